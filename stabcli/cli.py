@@ -1,0 +1,147 @@
+"""Command line: options -> config -> library call; errors -> one line + exit code.
+
+Exit codes: 0 done; 1 runtime error (one line on stderr); 2 usage error;
+130 interrupted (the output still holds every frame written so far).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import click
+
+from . import __version__
+from .config import (Border, FeatureConfig, MotionConfig, MotionModel, RenderConfig, SmoothingConfig,
+                     StabilizerConfig)
+from .errors import StabError
+from .io.sinks import SinkOptions, check_codec
+from .smoothing import REGISTRY
+
+EPILOG = """\b
+Examples:
+  stabilize shaky.mp4 -o steady.mp4
+  stabilize shaky.mp4 -o steady.mkv --crop 15 --crf 18
+  stabilize drone.mp4 -o steady.mp4 --smoother gaussian --lag 15
+  stabilize shaky.mp4 -o steady.mp4 --crop 0 --border reflect
+"""
+
+
+def _fail(message: str, code: int = 1) -> None:
+    click.echo(f"stabilize: error: {message}", err=True)
+    sys.exit(code)
+
+
+def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: float, border: str,
+                 analysis_width: int) -> StabilizerConfig:
+    return StabilizerConfig(
+        features=FeatureConfig(analysis_width=analysis_width),
+        motion=MotionConfig(model=MotionModel(motion)),
+        smoothing=SmoothingConfig(method=smoother, time_constant_s=smoothing, lag_frames=lag),
+        render=RenderConfig(crop_percent=crop, border=Border(border)),
+    )
+
+
+def summary_line(result) -> str:
+    st = result.stats
+    parts = [f"{result.frames_out} frames in {result.seconds:.1f} s ({result.fps:.1f} fps)",
+             f"correction mean {st.corr_mean_px:.1f} px, max {st.corr_max_px:.1f} px"]
+    if st.fallback_frames:
+        reasons = ", ".join(f"{k}: {v}" for k, v in st.fallbacks.most_common(3))
+        parts.append(f"{st.fallback_frames} frames fell back ({reasons})")
+    else:
+        parts.append("no fallbacks")
+    if st.limited:
+        parts.append(f"{st.limited} frames held by the crop budget")
+    if result.decode_errors:
+        parts.append(f"{result.decode_errors} damaged packets skipped")
+    return "; ".join(parts)
+
+
+@click.command(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("input", metavar="INPUT")
+@click.option("-o", "--output", required=True, metavar="FILE", help="Output video (.mp4, .mkv, .mov, ...).")
+@click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
+@click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
+              help="Camera-path smoother: kalman is causal (live); gaussian looks ahead --lag frames; none is the baseline.")
+@click.option("--smoothing", "smoothing_s", type=click.FloatRange(min=0.01, max=30), default=0.3, show_default=True,
+              metavar="SECONDS", help="Smoothing time constant of the kalman smoother.")
+@click.option("--lag", type=click.IntRange(min=1, max=300), default=15, show_default=True, metavar="FRAMES",
+              help="Look-ahead of the gaussian smoother.")
+@click.option("--motion", type=click.Choice([m.value for m in MotionModel]), default="similarity", show_default=True,
+              help="Motion model fitted between frames.")
+@click.option("--crop", type=click.FloatRange(min=0, max=50), default=10.0, show_default=True, metavar="PERCENT",
+              help="Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame.")
+@click.option("--border", type=click.Choice([b.value for b in Border]), default="replicate", show_default=True,
+              help="Fill for uncovered pixels (visible only with --crop 0).")
+@click.option("--analysis-width", type=click.IntRange(min=64, max=4096), default=640, show_default=True,
+              metavar="PX", help="Width of the grayscale copy used for motion analysis.")
+@click.option("--codec", default="libx264", show_default=True, help="Video encoder (any FFmpeg encoder name).")
+@click.option("--crf", type=click.IntRange(min=0, max=63), default=20, show_default=True, help="Encoder quality (lower is better).")
+@click.option("--preset", default="veryfast", show_default=True, help="Encoder speed preset (x264/x265).")
+@click.option("--no-audio", is_flag=True, help="Drop audio streams instead of copying them.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
+@click.version_option(__version__, prog_name="stabilize")
+def main(input, output, overwrite, smoother, smoothing_s, lag, motion, crop, border, analysis_width,
+         codec, crf, preset, no_audio, quiet):
+    """Stabilize a shaky video frame by frame (no look-ahead by default).
+
+    INPUT is a video file or URL; the result is written to -o FILE at the
+    same size, frame count and timing, with audio copied.
+    """
+    from .run import stabilize_file  # keeps --help fast
+
+    try:
+        check_codec(codec)
+    except StabError as e:
+        raise click.BadParameter(str(e), param_hint="--codec") from None
+    config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width)
+    sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio)
+
+    bar = None
+
+    def on_start(info):
+        nonlocal bar
+        if quiet:
+            return
+        from tqdm import tqdm
+
+        bar = tqdm(total=info.frame_count, unit="frame", desc=os.path.basename(str(input))[:30],
+                   file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
+
+    def progress(n):
+        if bar is not None:
+            bar.update(n - bar.n)
+
+    try:
+        result = stabilize_file(input, output, config, sink_opts, overwrite=overwrite,
+                                progress=progress, on_start=on_start)
+    except StabError as e:
+        if bar is not None:
+            bar.close()
+        _fail(str(e))
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        _fail("interrupted", 130)
+    except MemoryError:
+        _fail("out of memory")
+    except OSError as e:
+        _fail(f"{getattr(e, 'filename', None) or output}: {e.strerror or e}")
+    except Exception as e:  # never a traceback for the user; STABCLI_DEBUG=1 shows it
+        if os.environ.get("STABCLI_DEBUG"):
+            raise
+        _fail(f"{type(e).__name__}: {e}")
+    if bar is not None:
+        bar.close()
+    if result.dropped_streams:
+        click.echo(f"stabilize: warning: not copied (container cannot hold them): {', '.join(result.dropped_streams)}", err=True)
+    if not quiet:
+        click.echo(f"stabilize: {summary_line(result)}; wrote {output}", err=True)
+    if result.interrupted:
+        click.echo(f"stabilize: interrupted: {output} holds the {result.frames_out} frames done", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

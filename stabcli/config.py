@@ -1,0 +1,150 @@
+"""Typed, validated parameters for every stage of the pipeline.
+
+One frozen dataclass per stage, grouped in :class:`StabilizerConfig`. Every
+value is checked when the object is built, so a bad name or range fails
+before the first frame is read, not deep in a run. Each default carries its
+reason.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field, replace
+
+
+class MotionModel(str, enum.Enum):
+    """Degrees of freedom of the frame-to-frame fit."""
+
+    TRANSLATION = "translation"  # dx, dy
+    RIGID = "rigid"  # dx, dy, angle
+    SIMILARITY = "similarity"  # dx, dy, angle, scale (zoom)
+    AFFINE = "affine"  # full 2x3; shear is measured but only its similarity part smoothed
+
+
+class Border(str, enum.Enum):
+    """How pixels outside the source frame are filled (only visible with crop 0)."""
+
+    BLACK = "black"
+    REPLICATE = "replicate"
+    REFLECT = "reflect"
+
+
+def _check(cond: bool, message: str) -> None:
+    if not cond:
+        raise ValueError(message)
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Shi-Tomasi corner detection on the analysis copy of each frame."""
+
+    # Analysis width: 640 px keeps LK cheap at 1080p/4K while leaving enough
+    # detail for sub-pixel tracking; the warp itself is done at full size.
+    analysis_width: int = 640
+    # 300 corners: RANSAC on a similarity needs few, but foreground movers and
+    # blur eat many; more costs tracking time for no accuracy gain.
+    max_corners: int = 300
+    # Bucketing grid: one textured object can own at most one cell's share.
+    grid_cols: int = 6
+    grid_rows: int = 4
+    quality_level: float = 0.01
+    # In analysis pixels: denser than ~8 px adds corners on the same edge.
+    min_distance_px: float = 8.0
+    block_size: int = 7
+    # Re-seed when fewer than this share of max_corners survive tracking.
+    reseed_ratio: float = 0.6
+
+    def __post_init__(self) -> None:
+        _check(self.analysis_width >= 64, "analysis width must be >= 64 px")
+        _check(self.max_corners >= 8, "max corners must be >= 8")
+        _check(self.grid_cols >= 1 and self.grid_rows >= 1, "feature grid must be >= 1x1")
+        _check(0 < self.quality_level < 1, "quality level must be in (0, 1)")
+        _check(0 < self.reseed_ratio <= 1, "re-seed ratio must be in (0, 1]")
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Pyramidal Lucas-Kanade tracking and the robust fit between frames."""
+
+    model: MotionModel = MotionModel.SIMILARITY
+    lk_window_px: int = 21
+    # 4 levels at 640 px follow shifts of ~100 px/frame (violent hand shake).
+    lk_levels: int = 4
+    # Forward-backward check (Kalal et al. 2010): a point tracked back must
+    # land within this many analysis pixels of where it started.
+    fb_max_error_px: float = 1.0
+    ransac_threshold_px: float = 1.5
+    min_inliers: int = 12
+    # Beyond these a fit is a mis-registration, not a camera move.
+    max_scale_change: float = 0.15
+    max_shear: float = 0.1
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "model", MotionModel(self.model))
+        _check(self.lk_window_px >= 5, "LK window must be >= 5 px")
+        _check(0 <= self.lk_levels <= 8, "LK pyramid levels must be in 0..8")
+        _check(self.fb_max_error_px > 0, "forward-backward threshold must be > 0")
+        _check(self.ransac_threshold_px > 0, "RANSAC threshold must be > 0")
+        _check(self.min_inliers >= 3, "min inliers must be >= 3")
+
+
+@dataclass(frozen=True)
+class SmoothingConfig:
+    """Camera-path smoothing.
+
+    Strength is a time constant in seconds so the same setting behaves the
+    same at 10 fps and at 60 fps.
+    """
+
+    method: str = "kalman"
+    # 0.3 s: corner frequency 1/(2 pi 0.3) = 0.53 Hz, below hand shake
+    # (1.5-12 Hz) and vehicle vibration, while a deliberate pan that eases in
+    # over ~1 s is followed within ~0.1 s (measured in tests/test_quality.py).
+    time_constant_s: float = 0.3
+    # Let the filter widen its bandwidth as the correction nears the crop
+    # budget (return to centre); off, a hard limit clips the correction.
+    adaptive: bool = True
+    # Below this residual jitter (px RMS, full resolution) the feed counts as
+    # steady and is passed through instead of "smoothed" (the original design
+    # kept correcting estimation noise on a tripod feed).
+    steady_jitter_px: float = 0.25
+    lag_frames: int = 15  # used by look-ahead smoothers only
+
+    def __post_init__(self) -> None:
+        _check(self.time_constant_s > 0, "smoothing time constant must be > 0 s")
+        _check(self.steady_jitter_px >= 0, "steady threshold must be >= 0")
+        _check(self.lag_frames >= 0, "lag must be >= 0 frames")
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Warp, crop and zoom."""
+
+    # Share of width and height cut off (half on each side) and zoomed back:
+    # 10 % is the report's budget for hand-held shake at 30 fps.
+    crop_percent: float = 10.0
+    border: Border = Border.REPLICATE
+    interpolation: str = "linear"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "border", Border(self.border))
+        _check(0 <= self.crop_percent <= 50, "crop must be between 0 and 50 percent")
+        _check(self.interpolation in ("nearest", "linear", "cubic"), "interpolation must be nearest, linear or cubic")
+
+    @property
+    def zoom(self) -> float:
+        return 1.0 / (1.0 - self.crop_percent / 100.0)
+
+
+@dataclass(frozen=True)
+class StabilizerConfig:
+    """Everything :class:`stabcli.Stabilizer` needs, one typed object."""
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+    def with_(self, **stages) -> "StabilizerConfig":
+        """Copy with some stage configs replaced, e.g. ``cfg.with_(render=RenderConfig(crop_percent=5))``."""
+        return replace(self, **stages)

@@ -1,0 +1,66 @@
+"""Motion measured independently of the stabilizer, for tests and scores.
+
+The stabilizer tracks corners with LK; these functions measure the picture's
+global motion with phase correlation (Kuglin & Hines 1975), a different
+method with different failure modes, so a test built on them cannot pass
+just because both sides share a bug.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def frame_shifts(frames, width: int = 320, border: float = 0.15) -> np.ndarray:
+    """Frame-to-frame translation (N-1, 2) in full-resolution pixels.
+
+    Only the centre of each frame is compared (``border`` trimmed from each
+    side) so that a moving frame edge does not take part.
+    """
+    prev = None
+    win = None
+    out = []
+    scale = 1.0
+    for f in frames:
+        g = f if f.ndim == 2 else cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)
+        h, w = g.shape
+        y0, x0 = int(h * border), int(w * border)
+        g = g[y0:h - y0, x0:w - x0]
+        if g.shape[1] > width:
+            scale = g.shape[1] / width
+            g = cv2.resize(g, (width, round(g.shape[0] / scale)), interpolation=cv2.INTER_AREA)
+        g = g.astype(np.float32)
+        if win is None:
+            win = cv2.createHanningWindow(g.shape[::-1], cv2.CV_32F)
+        if prev is not None:
+            (dx, dy), _ = cv2.phaseCorrelate(prev, g, win)
+            out.append((dx * scale, dy * scale))
+        prev = g
+    return np.array(out, dtype=np.float64).reshape(-1, 2)
+
+
+def highpass_residual(path: np.ndarray, fps: float, cutoff_s: float = 0.2) -> np.ndarray:
+    """``path`` minus its Gaussian low-pass (sigma ``cutoff_s`` seconds): the jitter."""
+    sigma = max(cutoff_s * fps, 0.5)
+    radius = int(3 * sigma)
+    k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    k /= k.sum()
+    padded = np.pad(path, ((radius, radius), (0, 0)), mode="edge")
+    low = np.stack([np.convolve(padded[:, i], k, mode="valid") for i in range(path.shape[1])], axis=1)
+    return path - low
+
+
+def jitter_px(frames, fps: float, cutoff_s: float = 0.2, trim: int = 5) -> float:
+    """RMS high-frequency camera motion of a clip, in pixels (x and y together).
+
+    The path is the running sum of phase-correlation shifts; its Gaussian
+    low-pass (the intended motion) is removed and the rest is the jitter.
+    ``trim`` frames at each end are ignored (the low-pass is one-sided there).
+    """
+    shifts = frame_shifts(frames)
+    path = np.vstack([[0.0, 0.0], np.cumsum(shifts, axis=0)])
+    res = highpass_residual(path, fps, cutoff_s)
+    if len(res) > 2 * trim + 2:
+        res = res[trim:-trim]
+    return float(np.sqrt((res**2).sum(axis=1).mean()))

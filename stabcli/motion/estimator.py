@@ -1,0 +1,192 @@
+"""Pyramidal Lucas-Kanade tracking and a robust similarity fit, frame to frame.
+
+Bouguet (2001) "Pyramidal implementation of the Lucas Kanade feature
+tracker"; Kalal, Mikolajczyk & Matas (2010) for the forward-backward check;
+Fischler & Bolles (1981) RANSAC. Every failure is returned as a value with a
+reason (and a fallback motion), never raised: a blank frame, a cut or a
+violent jolt must not stop a live feed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..config import FeatureConfig, MotionConfig, MotionModel
+from ..geometry import matrix_to_params, shear
+from .features import detect_bucketed
+
+ZERO = np.zeros(4)
+
+
+@dataclass(frozen=True)
+class MotionEstimate:
+    """Motion from the previous frame to this one.
+
+    ``params`` is ``[dx_px, dy_px, da_rad, ds_log]`` in full-resolution,
+    centred coordinates (see :mod:`stabcli.geometry`). When ``failure`` is
+    set, ``params`` holds the fallback that was used instead (``method``
+    says which) and the failure is counted in the run summary.
+    """
+
+    params: np.ndarray
+    method: str  # "lk", "phase" (translation from phase correlation), "hold" (zero motion), "first"
+    features: int = 0
+    tracked: int = 0
+    inliers: int = 0
+    failure: str | None = None
+    scene_cut: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return self.failure is None
+
+
+def analysis_gray(frame: np.ndarray, width: int) -> tuple[np.ndarray, float]:
+    """Grayscale copy at about ``width`` px wide and the full/analysis scale factor."""
+    gray = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    h, w = gray.shape
+    if w <= width:
+        return gray, 1.0
+    scale = w / width
+    small = cv2.resize(gray, (width, max(8, round(h / scale))), interpolation=cv2.INTER_AREA)
+    return small, w / small.shape[1]
+
+
+def _hist(gray: np.ndarray) -> np.ndarray:
+    hist = cv2.calcHist([gray], [0], None, [32], [0, 256])
+    return cv2.normalize(hist, hist).flatten()
+
+
+class MotionEstimator:
+    """Stateful estimator: feed analysis frames in order, get one estimate each."""
+
+    #: Standard deviation (grey levels) under which a frame has nothing to track.
+    BLANK_STD = 3.0
+    #: Histogram correlation under which two frames are different scenes.
+    CUT_HIST_CORR = 0.5
+    #: Phase-correlation peak strength under which its shift is not trusted.
+    PHASE_MIN_RESPONSE = 0.08
+
+    def __init__(self, features: FeatureConfig | None = None, motion: MotionConfig | None = None):
+        self.fcfg = features or FeatureConfig()
+        self.mcfg = motion or MotionConfig()
+        self._prev: np.ndarray | None = None
+        self._prev_hist: np.ndarray | None = None
+        self._pts = np.empty((0, 1, 2), np.float32)
+        self._lk = dict(
+            winSize=(self.mcfg.lk_window_px, self.mcfg.lk_window_px),
+            maxLevel=self.mcfg.lk_levels,
+            criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
+        )
+        self._hann: np.ndarray | None = None
+
+    @property
+    def points(self) -> np.ndarray:
+        """Corners currently tracked, (N, 2) analysis pixels (for overlays)."""
+        return self._pts.reshape(-1, 2)
+
+    def reset(self) -> None:
+        self._prev = None
+        self._pts = np.empty((0, 1, 2), np.float32)
+
+    def estimate(self, gray: np.ndarray, scale: float = 1.0) -> MotionEstimate:
+        """Motion from the previous frame to ``gray``.
+
+        ``scale`` converts analysis pixels to full-resolution pixels.
+        """
+        prev, self._prev = self._prev, gray
+        hist = _hist(gray)
+        prev_hist, self._prev_hist = self._prev_hist, hist
+        if prev is None:
+            self._reseed(gray, keep=False)
+            return MotionEstimate(ZERO, "first", features=len(self._pts))
+        if gray.shape != prev.shape:
+            self._reseed(gray, keep=False)
+            return MotionEstimate(ZERO, "hold", failure="frame size changed", scene_cut=True)
+        if float(gray.std()) < self.BLANK_STD:
+            self._pts = np.empty((0, 1, 2), np.float32)
+            return MotionEstimate(ZERO, "hold", failure="blank or featureless frame")
+        if float(prev.std()) < self.BLANK_STD:
+            self._reseed(gray, keep=False)
+            return MotionEstimate(ZERO, "hold", failure="previous frame blank")
+        is_cut = float(cv2.compareHist(prev_hist, hist, cv2.HISTCMP_CORREL)) < self.CUT_HIST_CORR
+
+        if len(self._pts) < max(self.mcfg.min_inliers, 8):
+            self._reseed(prev, keep=False)
+        n_feat = len(self._pts)
+        est = self._track_and_fit(prev, gray, scale, n_feat)
+        if est.failure is not None:
+            if is_cut:
+                est = MotionEstimate(ZERO, "hold", n_feat, est.tracked, est.inliers, "scene cut", scene_cut=True)
+            else:
+                est = self._phase_fallback(prev, gray, scale, est)
+        # Carry the surviving points on and top them up where the frame thinned out.
+        if len(self._pts) < self.fcfg.reseed_ratio * self.fcfg.max_corners:
+            self._reseed(gray, keep=True)
+        return est
+
+    def _reseed(self, gray: np.ndarray, keep: bool) -> None:
+        existing = self._pts if keep else None
+        new = detect_bucketed(gray, self.fcfg, existing)
+        self._pts = np.concatenate([existing, new]) if keep and len(existing) else new
+
+    def _track_and_fit(self, prev: np.ndarray, curr: np.ndarray, scale: float, n_feat: int) -> MotionEstimate:
+        m = self.mcfg
+        p0 = self._pts
+        if len(p0) < m.min_inliers:
+            self._pts = np.empty((0, 1, 2), np.float32)
+            return MotionEstimate(ZERO, "hold", n_feat, failure=f"only {len(p0)} features")
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, curr, p0, None, **self._lk)
+        p0r, st_b, _ = cv2.calcOpticalFlowPyrLK(curr, prev, p1, None, **self._lk)
+        fb = np.linalg.norm((p0 - p0r).reshape(-1, 2), axis=1)
+        good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < m.fb_max_error_px)
+        h, w = curr.shape
+        inside = (p1[:, 0, 0] >= 0) & (p1[:, 0, 0] < w) & (p1[:, 0, 1] >= 0) & (p1[:, 0, 1] < h)
+        good &= inside
+        a, b = p0[good].reshape(-1, 2), p1[good].reshape(-1, 2)
+        n_tr = len(a)
+        if n_tr < m.min_inliers:
+            self._pts = b.reshape(-1, 1, 2)
+            return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure=f"only {n_tr} points tracked")
+        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0], np.float32)
+        ac, bc = a - centre, b - centre
+        fit = cv2.estimateAffine2D if m.model is MotionModel.AFFINE else cv2.estimateAffinePartial2D
+        mat, inl = fit(ac, bc, method=cv2.RANSAC, ransacReprojThreshold=m.ransac_threshold_px,
+                       maxIters=2000, confidence=0.995, refineIters=10)
+        if mat is None or inl is None:
+            self._pts = b.reshape(-1, 1, 2)
+            return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure="robust fit found no consensus")
+        inl = inl.ravel().astype(bool)
+        n_in = int(inl.sum())
+        # Keep only inliers: outliers sit on movers and would drag the next fit.
+        self._pts = b[inl].reshape(-1, 1, 2)
+        if n_in < m.min_inliers:
+            return MotionEstimate(ZERO, "hold", n_feat, n_tr, n_in, failure=f"only {n_in} inliers")
+        p = matrix_to_params(mat)
+        if abs(p[3]) > math.log1p(m.max_scale_change):
+            return MotionEstimate(ZERO, "hold", n_feat, n_tr, n_in, failure=f"implausible zoom {math.exp(p[3]):.2f}x")
+        if m.model is MotionModel.AFFINE and shear(mat) > m.max_shear:
+            return MotionEstimate(ZERO, "hold", n_feat, n_tr, n_in, failure=f"implausible shear {shear(mat):.2f}")
+        if m.model is MotionModel.TRANSLATION:
+            d = np.median(bc[inl] - ac[inl], axis=0)
+            p = np.array([d[0], d[1], 0.0, 0.0])
+        elif m.model is MotionModel.RIGID:
+            p[3] = 0.0
+        p[:2] *= scale
+        return MotionEstimate(p, "lk", n_feat, n_tr, n_in)
+
+    def _phase_fallback(self, prev: np.ndarray, curr: np.ndarray, scale: float, lk: MotionEstimate) -> MotionEstimate:
+        """Translation by phase correlation when tracking fails (blur, jolts)."""
+        if self._hann is None or self._hann.shape != curr.shape:
+            self._hann = cv2.createHanningWindow(curr.shape[::-1], cv2.CV_32F)
+        (sx, sy), resp = cv2.phaseCorrelate(prev.astype(np.float32), curr.astype(np.float32), self._hann)
+        h, w = curr.shape
+        if resp >= self.PHASE_MIN_RESPONSE and abs(sx) < w / 3 and abs(sy) < h / 3:
+            self._reseed(curr, keep=False)
+            return MotionEstimate(np.array([sx * scale, sy * scale, 0.0, 0.0]), "phase",
+                                  lk.features, lk.tracked, lk.inliers, failure=lk.failure)
+        return lk

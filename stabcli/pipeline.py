@@ -1,0 +1,143 @@
+"""The stabilizer: the one place that knows the order of the stages.
+
+frame -> analysis copy -> motion estimate -> raw path -> smoother (with its
+declared look-ahead) -> correction limited by the crop budget -> warp.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Callable
+
+import numpy as np
+
+from .config import StabilizerConfig
+from .motion import MotionEstimate, MotionEstimator, analysis_gray
+from .render import Renderer
+from .smoothing import Smoothed, make_smoother
+from .trace import FrameRecord, RunStats
+
+
+class Stabilizer:
+    """Frame-by-frame video stabilizer.
+
+    Parameters
+    ----------
+    config : StabilizerConfig, optional
+        All parameters; defaults stabilize a hand-held or vehicle feed live.
+    fps : float
+        Frame rate, used when :meth:`process` is not given timestamps.
+    on_frame : callable, optional
+        Called with a :class:`~stabcli.trace.FrameRecord` for each output frame
+        (for dumps and plots); the stabilizer itself keeps only totals.
+
+    Examples
+    --------
+    >>> stab = Stabilizer(StabilizerConfig(), fps=30)
+    >>> for frame in camera_frames():          # doctest: +SKIP
+    ...     steady = stab.process(frame)       # same size, BGR, frame by frame
+    ...     show(steady)
+
+    With the default causal smoother every call returns the stabilized
+    version of the frame it was given. A look-ahead smoother (``lag_frames``
+    > 0) returns the frame from ``lag_frames`` calls ago, ``None`` until it has
+    one, and :meth:`flush` gives the rest at the end.
+    """
+
+    def __init__(self, config: StabilizerConfig | None = None, fps: float = 30.0,
+                 on_frame: Callable[[FrameRecord], None] | None = None):
+        self.config = config or StabilizerConfig()
+        if not (fps > 0 and math.isfinite(fps)):
+            raise ValueError(f"fps must be a positive number, not {fps!r}")
+        self.fps = float(fps)
+        self.on_frame = on_frame
+        self.stats = RunStats()
+        self.estimator = MotionEstimator(self.config.features, self.config.motion)
+        self._smoother = None
+        self._renderer: Renderer | None = None
+        self._size: tuple[int, int] | None = None
+        self._raw = np.zeros(4)
+        self._last_time: float | None = None
+        self._n_in = 0
+        # Frames waiting for the smoother's look-ahead: (index, time, frame, estimate, raw path)
+        self._pending: deque = deque()
+
+    @property
+    def lag_frames(self) -> int:
+        """Frames held back before output (0 for the live smoothers)."""
+        return self._get_smoother().lag_frames
+
+    def _get_smoother(self):
+        if self._smoother is None:
+            w, h = self._size or (640, 360)
+            # Angle and log-scale move the corners by about half the diagonal per unit.
+            half_diag = 0.5 * math.hypot(w, h)
+            self._smoother = make_smoother(self.config.smoothing, self.fps, np.array([1.0, 1.0, half_diag, half_diag]))
+        return self._smoother
+
+    def process(self, frame: np.ndarray, time_s: float | None = None) -> np.ndarray | None:
+        """Stabilize one frame (H x W x 3 uint8 BGR, or H x W gray); returns a frame of the same size."""
+        out = self.push(frame, time_s)
+        return out[-1] if out else None
+
+    def push(self, frame: np.ndarray, time_s: float | None = None) -> list[np.ndarray]:
+        """Feed one frame; return every frame that is now final, in order."""
+        frame = np.asarray(frame)
+        if frame.ndim not in (2, 3) or frame.dtype != np.uint8:
+            raise ValueError(f"expected an HxW or HxWxC uint8 frame, got {frame.dtype} {frame.shape}")
+        h, w = frame.shape[:2]
+        if self._size is None:
+            self._size = (w, h)
+            self._renderer = Renderer(self.config.render, self._size)
+        elif (w, h) != self._size:
+            raise ValueError(f"frame size changed from {self._size[0]}x{self._size[1]} to {w}x{h}")
+        idx = self._n_in
+        self._n_in += 1
+        if time_s is None:
+            time_s = idx / self.fps
+        dt = (time_s - self._last_time) if self._last_time is not None else 1.0 / self.fps
+        if not (0 < dt < 10):
+            dt = 1.0 / self.fps
+        self._last_time = time_s
+
+        gray, scale = analysis_gray(frame, self.config.features.analysis_width)
+        est = self.estimator.estimate(gray, scale)
+        smoother = self._get_smoother()
+        if est.scene_cut:
+            smoother.reset(self._raw)
+        self._raw = self._raw + est.params
+        self._pending.append((idx, time_s, frame, est, self._raw.copy()))
+        return [self._finish(s) for s in smoother.push(self._raw, dt)]
+
+    def flush(self) -> list[np.ndarray]:
+        """End of stream: the frames a look-ahead smoother still holds."""
+        if self._smoother is None:
+            return []
+        return [self._finish(s) for s in self._smoother.flush()]
+
+    def _finish(self, sm: Smoothed) -> np.ndarray:
+        idx, time_s, frame, est, raw = self._pending.popleft()
+        assert idx == sm.index, "smoother broke its ordering contract"
+        wanted = sm.path - raw
+        usage = self._renderer.usage(wanted)
+        corr, factor = self._renderer.limit(wanted) if usage > 1.0 else (wanted, 1.0)
+        self._smoother.applied(idx, raw + corr, usage)
+        out = self._renderer.warp(frame, corr)
+        rec = FrameRecord(idx, time_s, est.params, raw, sm.path, corr, factor, sm.gain, sm.innovation,
+                          est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut)
+        self.stats.add(rec)
+        if self.on_frame is not None:
+            self.on_frame(rec)
+        return out
+
+
+def stabilize_frames(frames, config: StabilizerConfig | None = None, fps: float = 30.0, on_frame=None):
+    """Generator: stabilize an iterable of frames, yielding as many as it gets."""
+    stab = Stabilizer(config, fps, on_frame)
+    for f in frames:
+        yield from stab.push(f)
+    yield from stab.flush()
+
+
+__all__ = ["Stabilizer", "stabilize_frames", "MotionEstimate"]

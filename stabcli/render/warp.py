@@ -1,0 +1,38 @@
+"""Apply a correction to a full-resolution frame, zoomed so no border shows."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..config import Border, RenderConfig
+from ..geometry import budget_usage, frame_warp, limit_correction
+
+_BORDER = {Border.BLACK: cv2.BORDER_CONSTANT, Border.REPLICATE: cv2.BORDER_REPLICATE, Border.REFLECT: cv2.BORDER_REFLECT}
+_INTERP = {"nearest": cv2.INTER_NEAREST, "linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
+
+
+class Renderer:
+    """Warps frames of one fixed size; reuses its output buffer when asked to."""
+
+    def __init__(self, cfg: RenderConfig, size: tuple[int, int]):
+        self.cfg = cfg
+        self.size = size  # (width, height)
+        self.zoom = cfg.zoom
+        self._flags = _INTERP[cfg.interpolation]
+        self._border = _BORDER[cfg.border]
+
+    def limit(self, correction: np.ndarray) -> tuple[np.ndarray, float]:
+        """Correction limited to what the crop budget can show (and the factor used)."""
+        return limit_correction(correction, self.zoom, self.size)
+
+    def usage(self, correction: np.ndarray) -> float:
+        """Share of the crop budget ``correction`` needs (1 = at the edge)."""
+        return budget_usage(correction, self.zoom, self.size)
+
+    def warp(self, frame: np.ndarray, correction: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Frame moved by ``correction`` (``[dx_px, dy_px, da_rad, ds_log]``) and zoomed."""
+        if self.zoom == 1.0 and not np.any(correction):
+            return frame if out is None else np.copyto(out, frame) or out
+        m = frame_warp(correction, self.zoom, self.size)
+        return cv2.warpAffine(frame, m, self.size, dst=out, flags=self._flags, borderMode=self._border)

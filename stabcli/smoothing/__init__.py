@@ -1,0 +1,14 @@
+"""Camera-path smoothers, registered by name with a declared look-ahead.
+
+A smoother takes the raw camera path one frame at a time and gives back the
+smoothed path for frames it has finished with. ``lag_frames`` is how many
+frames it holds before answering: 0 for the live (causal) ones, so frame t
+leaves before frame t+1 arrives. The pipeline buffers exactly that many
+frames and nothing else.
+"""
+
+from .base import REGISTRY, Smoothed, Smoother, make_smoother, register
+from . import kalman as _kalman  # noqa: F401  (registers "kalman")
+from . import window as _window  # noqa: F401  (registers "none", "gaussian")
+
+__all__ = ["REGISTRY", "Smoothed", "Smoother", "make_smoother", "register"]

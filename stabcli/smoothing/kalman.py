@@ -1,0 +1,145 @@
+"""Causal Kalman smoother: the live default (zero look-ahead).
+
+Stage 1 is a constant-velocity Kalman filter per path axis (x, y, angle,
+log-scale), state ``[position, velocity]`` (Kalman 1960). A constant-velocity
+model follows a steady pan with no steady-state lag, which the original
+constant-position design could not: its gain settled to a constant and it
+trailed every deliberate turn.
+
+Stage 2 smooths stage 1's position once more with a first-order filter whose
+prediction uses stage 1's velocity. One CV stage has a zero in its response
+and lets shake through falling off only as 1/f; the second stage rolls it off
+as 1/f^2 while the velocity feed-forward keeps a steady pan lag-free (a
+second CV stage would add its own velocity state and overshoot every stop).
+
+Adaptation, each answering a known weakness:
+
+* Bandwidth in seconds. With measurement variance ``R`` per frame and
+  white-noise acceleration of density ``q``, the steady CV filter is a
+  second-order loop with natural frequency ``(q / (R dt)) ** 0.25``;
+  ``q = R dt / tau**4`` fixes it at ``1/tau`` rad/s whatever the fps.
+* Return to centre. As the wanted correction uses up the crop budget, the
+  process noise rises (up to ``BOOST_MAX``, bandwidth x5.6), so the path bends
+  towards the camera smoothly instead of hitting the hard limit, where all
+  shake would pass through. The gain therefore moves with the motion instead
+  of saturating.
+* Already-steady feeds. The innovation variance estimates the jitter; below
+  ``steady_jitter_px`` the correction fades out, so a tripod feed is passed
+  through instead of having estimation noise "corrected" into it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import SmoothingConfig
+from .base import Smoothed, register
+
+#: Most the process noise may rise (bandwidth rises by its fourth root, ~5.6x).
+BOOST_MAX = 1000.0
+#: Share of the crop budget from which the filter starts to give way.
+BUDGET_SOFT = 0.3
+#: Stage-2 time constant as a share of stage 1's.
+STAGE2_RATIO = 0.67
+#: Time constants (s) of the innovation mean and variance (jitter) estimates.
+MEAN_WINDOW_S = 0.2
+VAR_WINDOW_S = 1.5
+
+
+class KalmanSmoother:
+    lag_frames = 0
+
+    def __init__(self, cfg: SmoothingConfig, fps: float, axis_px: np.ndarray):
+        self.cfg = cfg
+        self.fps = fps
+        self.axis_px = axis_px
+        self._n = 0
+        self._x: np.ndarray | None = None  # (4, 2) stage-1 position, velocity per axis
+        self._P = np.zeros((4, 2, 2))  # normalised covariance (R = 1 units)
+        self._y = np.zeros(4)  # stage-2 position
+        self._mean = np.zeros(4)
+        self._var = np.zeros(4)
+        self._var_w = 0.0  # bias correction of the variance EMA
+        self._boost = 1.0
+
+    def reset(self, raw: np.ndarray) -> None:
+        """Start a new shot at pose ``raw``: position known, velocity a modest prior."""
+        raw = np.asarray(raw, float)
+        tau = self.cfg.time_constant_s
+        self._x = np.stack([raw.copy(), np.zeros(4)], axis=1)
+        # A wide velocity prior would let the first shaky frames through.
+        self._P = np.tile(np.array([[1.0, 0.0], [0.0, 1.0 / tau**2]]), (4, 1, 1))
+        self._y = raw.copy()
+        self._mean[:] = 0.0
+        self._boost = 1.0
+
+    def push(self, raw: np.ndarray, dt_s: float) -> list[Smoothed]:
+        raw = np.asarray(raw, float)
+        idx, self._n = self._n, self._n + 1
+        if self._x is None:
+            self.reset(raw)
+            return [Smoothed(idx, raw.copy(), np.ones(4), np.zeros(4))]
+        dt = float(dt_s) if dt_s > 0 else 1.0 / self.fps
+        tau = self.cfg.time_constant_s
+        x, P = self._x, self._P
+        # Predict: x = F x ; P = F P F' + Q, with F = [[1, dt], [0, 1]]
+        x[:, 0] += dt * x[:, 1]
+        q = (dt / tau**4) * self._boost
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        P[:] = F @ P @ F.T
+        P[:, 0, 0] += q * dt**3 / 3.0
+        P[:, 0, 1] += q * dt**2 / 2.0
+        P[:, 1, 0] += q * dt**2 / 2.0
+        P[:, 1, 1] += q * dt
+        # Update with z = raw position: nu = z - H x ; S = H P H' + R ; K = P H' / S
+        nu = raw - x[:, 0]
+        S = P[:, 0, 0] + 1.0
+        K = P[:, :, 0] / S[:, None]
+        x += K * nu[:, None]
+        # P = (I - K H) P
+        P[:] = P - K[:, :, None] * P[:, 0, None, :]
+        self._track_jitter(nu, S, dt)
+
+        # Stage 2: y = y + v dt + a (x - (y + v dt)), bandwidth boosted like stage 1.
+        pred = self._y + x[:, 1] * dt
+        a = 1.0 - np.exp(-dt * self._boost**0.25 / (STAGE2_RATIO * tau))
+        self._y = pred + a * (x[:, 0] - pred)
+
+        weight = self._steady_weight()
+        path = raw + weight * (self._y - raw)
+        return [Smoothed(idx, path, K[:, 0].copy(), nu)]
+
+    def _track_jitter(self, nu: np.ndarray, S: np.ndarray, dt: float) -> None:
+        b_mean = min(1.0, dt / MEAN_WINDOW_S)
+        b_var = min(1.0, dt / VAR_WINDOW_S)
+        self._mean += b_mean * (nu - self._mean)
+        # Innovations have variance S * R (R in px^2 per frame). Deviations from
+        # their short-term mean, so that a pan's bias is not taken for jitter.
+        self._var += b_var * ((nu - self._mean) ** 2 / S - self._var)
+        self._var_w += b_var * (1.0 - self._var_w)
+
+    def _steady_weight(self) -> np.ndarray:
+        """Per axis: 1 where it jitters, 0 where it is already steady, a ramp between."""
+        thr = self.cfg.steady_jitter_px
+        if thr <= 0:
+            return np.ones(4)
+        r = self._var / max(self._var_w, 1e-9)
+        jitter_px = np.sqrt(np.maximum(r, 0.0)) * self.axis_px
+        return np.clip(jitter_px / thr - 1.0, 0.0, 1.0)
+
+    def applied(self, index: int, shown: np.ndarray, usage: float) -> None:
+        u = float(np.clip((usage - BUDGET_SOFT) / (1.0 - BUDGET_SOFT), 0.0, 1.0))
+        self._boost = BOOST_MAX ** (u * u) if self.cfg.adaptive else 1.0
+        if usage > 1.0 and self._x is not None:
+            # The crop budget held the picture back from our estimate: follow it,
+            # so the filter never drifts outside what can be shown.
+            self._x[:, 0] = shown
+            self._y = np.asarray(shown, float).copy()
+
+    def flush(self) -> list[Smoothed]:
+        return []
+
+
+@register("kalman", "causal two-stage Kalman filter, budget-adaptive; zero look-ahead (live default)")
+def _make(cfg: SmoothingConfig, fps: float, axis_px: np.ndarray) -> KalmanSmoother:
+    return KalmanSmoother(cfg, fps, axis_px)

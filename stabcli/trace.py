@@ -1,0 +1,64 @@
+"""The per-frame trace: what the stabilizer measured and did, as data.
+
+One :class:`FrameRecord` per output frame. Plots and dumps are made from
+these records afterwards; nothing in the pipeline draws anything.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    index: int
+    time_s: float
+    motion: np.ndarray  # raw frame-to-frame motion [dx_px, dy_px, da_rad, ds_log]
+    raw_path: np.ndarray  # accumulated motion (the shaky camera)
+    smoothed_path: np.ndarray  # what the smoother wanted
+    correction: np.ndarray  # what was applied (after the crop limit)
+    limit_factor: float  # 1.0 = correction as wanted, < 1 = cut back by the crop budget
+    gain: np.ndarray
+    innovation: np.ndarray
+    features: int
+    tracked: int
+    inliers: int
+    method: str
+    failure: str | None
+    scene_cut: bool
+
+
+@dataclass
+class RunStats:
+    """Running totals for the end-of-run summary; constant memory over any stream."""
+
+    frames: int = 0
+    fallbacks: Counter = field(default_factory=Counter)
+    limited: int = 0
+    scene_cuts: int = 0
+    _corr_sum: float = 0.0
+    corr_max_px: float = 0.0
+
+    def add(self, rec: FrameRecord) -> None:
+        self.frames += 1
+        if rec.failure:
+            # "only 7 inliers" and "only 9 inliers" are one reason in the summary.
+            self.fallbacks[re.sub(r"\d+(\.\d+)?", "N", rec.failure)] += 1
+        if rec.limit_factor < 1.0:
+            self.limited += 1
+        self.scene_cuts += rec.scene_cut
+        mag = float(np.hypot(rec.correction[0], rec.correction[1]))
+        self._corr_sum += mag
+        self.corr_max_px = max(self.corr_max_px, mag)
+
+    @property
+    def fallback_frames(self) -> int:
+        return sum(self.fallbacks.values())
+
+    @property
+    def corr_mean_px(self) -> float:
+        return self._corr_sum / self.frames if self.frames else 0.0
