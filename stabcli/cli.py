@@ -64,26 +64,28 @@ def summary_line(result) -> str:
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
               help="Camera-path smoother: kalman is causal (live); gaussian looks ahead --lag frames; none is the baseline.")
-@click.option("--smoothing", "smoothing_s", type=click.FloatRange(min=0.01, max=30), default=0.3, show_default=True,
+@click.option("--smoothing", "smoothing_s", type=click.FloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
               metavar="SECONDS", help="Smoothing time constant of the kalman smoother.")
-@click.option("--lag", type=click.IntRange(min=1, max=300), default=15, show_default=True, metavar="FRAMES",
+@click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
               help="Look-ahead of the gaussian smoother.")
 @click.option("--motion", type=click.Choice([m.value for m in MotionModel]), default="similarity", show_default=True,
               help="Motion model fitted between frames.")
-@click.option("--crop", type=click.FloatRange(min=0, max=50), default=10.0, show_default=True, metavar="PERCENT",
+@click.option("--crop", type=click.FloatRange(min=0, max=50), default=RenderConfig.crop_percent, show_default=True, metavar="PERCENT",
               help="Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame.")
 @click.option("--border", type=click.Choice([b.value for b in Border]), default="replicate", show_default=True,
               help="Fill for uncovered pixels (visible only with --crop 0).")
-@click.option("--analysis-width", type=click.IntRange(min=64, max=4096), default=640, show_default=True,
+@click.option("--analysis-width", type=click.IntRange(min=64, max=4096), default=FeatureConfig.analysis_width, show_default=True,
               metavar="PX", help="Width of the grayscale copy used for motion analysis.")
-@click.option("--codec", default="libx264", show_default=True, help="Video encoder (any FFmpeg encoder name).")
-@click.option("--crf", type=click.IntRange(min=0, max=63), default=20, show_default=True, help="Encoder quality (lower is better).")
-@click.option("--preset", default="veryfast", show_default=True, help="Encoder speed preset (x264/x265).")
+@click.option("--codec", default=SinkOptions.codec, show_default=True, help="Video encoder (any FFmpeg encoder name).")
+@click.option("--crf", type=click.IntRange(min=0, max=63), default=SinkOptions.crf, show_default=True, help="Encoder quality (lower is better).")
+@click.option("--preset", default=SinkOptions.preset, show_default=True, help="Encoder speed preset (x264/x265).")
 @click.option("--no-audio", is_flag=True, help="Drop audio streams instead of copying them.")
+@click.option("--max-frames", type=click.IntRange(min=1), default=None, metavar="N",
+              help="Stop after N frames (a quick preview).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.version_option(__version__, prog_name="stabilize")
 def main(input, output, overwrite, smoother, smoothing_s, lag, motion, crop, border, analysis_width,
-         codec, crf, preset, no_audio, quiet):
+         codec, crf, preset, no_audio, max_frames, quiet):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
 
     INPUT is a video file or URL; the result is written to -o FILE at the
@@ -106,7 +108,8 @@ def main(input, output, overwrite, smoother, smoothing_s, lag, motion, crop, bor
             return
         from tqdm import tqdm
 
-        bar = tqdm(total=info.frame_count, unit="frame", desc=os.path.basename(str(input))[:30],
+        total = min(info.frame_count, max_frames) if info.frame_count and max_frames else info.frame_count or max_frames
+        bar = tqdm(total=total, unit="frame", desc=os.path.basename(str(input))[:30],
                    file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
 
     def progress(n):
@@ -115,7 +118,7 @@ def main(input, output, overwrite, smoother, smoothing_s, lag, motion, crop, bor
 
     try:
         result = stabilize_file(input, output, config, sink_opts, overwrite=overwrite,
-                                progress=progress, on_start=on_start)
+                                progress=progress, on_start=on_start, max_frames=max_frames)
     except StabError as e:
         if bar is not None:
             bar.close()

@@ -97,13 +97,10 @@ class SmoothingConfig:
     """
 
     method: str = "kalman"
-    # 0.3 s: corner frequency 1/(2 pi 0.3) = 0.53 Hz, below hand shake
+    # 0.4 s: corner frequency 1/(2 pi 0.4) = 0.4 Hz, below hand shake
     # (1.5-12 Hz) and vehicle vibration, while a deliberate pan that eases in
-    # over ~1 s is followed within ~0.1 s (measured in tests/test_quality.py).
-    time_constant_s: float = 0.3
-    # Let the filter widen its bandwidth as the correction nears the crop
-    # budget (return to centre); off, a hard limit clips the correction.
-    adaptive: bool = True
+    # over ~1 s is followed within ~0.2 s (pinned in tests/test_quality.py).
+    time_constant_s: float = 0.4
     # Below this residual jitter (px RMS, full resolution) the feed counts as
     # steady and is passed through instead of "smoothed" (the original design
     # kept correcting estimation noise on a tripod feed).

@@ -1,9 +1,11 @@
 """Motion measured independently of the stabilizer, for tests and scores.
 
 The stabilizer tracks corners with LK; these functions measure the picture's
-global motion with phase correlation (Kuglin & Hines 1975), a different
-method with different failure modes, so a test built on them cannot pass
-just because both sides share a bug.
+global motion by dense intensity alignment instead: phase correlation
+(Kuglin & Hines 1975) for a coarse start, refined by ECC (Evangelidis &
+Psarakis 2008) to a Euclidean motion. Different method, different failure
+modes, so a test built on them cannot pass just because both sides share a
+bug. (Phase correlation alone is biased by up to 25 % at sub-pixel shifts.)
 """
 
 from __future__ import annotations
@@ -12,8 +14,23 @@ import cv2
 import numpy as np
 
 
+def _align(prev: np.ndarray, curr: np.ndarray, win: np.ndarray) -> tuple[float, float]:
+    """Motion of the picture centre from ``prev`` to ``curr`` (float32 gray), in pixels."""
+    (dx, dy), _ = cv2.phaseCorrelate(prev, curr, win)
+    warp = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]], np.float32)
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-5)
+    try:
+        _, warp = cv2.findTransformECC(prev, curr, warp, cv2.MOTION_EUCLIDEAN, criteria, None, 3)
+    except cv2.error:
+        return dx, dy  # ECC did not converge (blank or cut): keep the coarse shift
+    h, w = prev.shape
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    moved = warp[:, :2] @ c + warp[:, 2] - c
+    return float(moved[0]), float(moved[1])
+
+
 def frame_shifts(frames, width: int = 320, border: float = 0.15) -> np.ndarray:
-    """Frame-to-frame translation (N-1, 2) in full-resolution pixels.
+    """Frame-to-frame translation (N-1, 2) of the picture centre, in full-resolution pixels.
 
     Only the centre of each frame is compared (``border`` trimmed from each
     side) so that a moving frame edge does not take part.
@@ -34,7 +51,7 @@ def frame_shifts(frames, width: int = 320, border: float = 0.15) -> np.ndarray:
         if win is None:
             win = cv2.createHanningWindow(g.shape[::-1], cv2.CV_32F)
         if prev is not None:
-            (dx, dy), _ = cv2.phaseCorrelate(prev, g, win)
+            dx, dy = _align(prev, g, win)
             out.append((dx * scale, dy * scale))
         prev = g
     return np.array(out, dtype=np.float64).reshape(-1, 2)

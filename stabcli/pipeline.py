@@ -15,6 +15,7 @@ import numpy as np
 from .config import StabilizerConfig
 from .motion import MotionEstimate, MotionEstimator, analysis_gray
 from .render import Renderer
+from .render.budget import BudgetLimiter
 from .smoothing import Smoothed, make_smoother
 from .trace import FrameRecord, RunStats
 
@@ -90,6 +91,7 @@ class Stabilizer:
         if self._size is None:
             self._size = (w, h)
             self._renderer = Renderer(self.config.render, self._size)
+            self._limiter = BudgetLimiter(self._renderer.zoom, self._size, self.fps)
         elif (w, h) != self._size:
             raise ValueError(f"frame size changed from {self._size[0]}x{self._size[1]} to {w}x{h}")
         idx = self._n_in
@@ -120,8 +122,7 @@ class Stabilizer:
         idx, time_s, frame, est, raw = self._pending.popleft()
         assert idx == sm.index, "smoother broke its ordering contract"
         wanted = sm.path - raw
-        usage = self._renderer.usage(wanted)
-        corr, factor = self._renderer.limit(wanted) if usage > 1.0 else (wanted, 1.0)
+        corr, factor, usage = self._limiter.apply(wanted)
         self._smoother.applied(idx, raw + corr, usage)
         out = self._renderer.warp(frame, corr)
         rec = FrameRecord(idx, time_s, est.params, raw, sm.path, corr, factor, sm.gain, sm.innovation,

@@ -71,11 +71,13 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                    sink_opts: SinkOptions | None = None, overwrite: bool = False,
                    on_frame: Callable[[FrameRecord], None] | None = None,
                    progress: Callable[[int], None] | None = None,
-                   on_start: Callable[[object], None] | None = None) -> RunResult:
+                   on_start: Callable[[object], None] | None = None,
+                   max_frames: int | None = None) -> RunResult:
     """Stabilize ``input_spec`` (path or URL) into the file ``output``.
 
     ``progress`` is called with the number of frames written after each one;
-    ``on_start`` with the source's :class:`~stabcli.io.StreamInfo` once open.
+    ``on_start`` with the source's :class:`~stabcli.io.StreamInfo` once open;
+    ``max_frames`` stops after that many input frames (a preview).
     """
     sink_opts = sink_opts or SinkOptions()
     check_paths(input_spec, output, overwrite)
@@ -112,6 +114,8 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
             old_term = None
         try:
             for fr in src:
+                if max_frames is not None and result.frames_in >= max_frames:
+                    break
                 result.frames_in += 1
                 pts_queue.append(fr.pts)
                 t = fr.time_s if fr.time_s == fr.time_s else None  # NaN -> use fps

@@ -32,6 +32,10 @@ def make_canvas(width: int, height: int, seed: int = 0) -> np.ndarray:
     """A textured BGR canvas of the given size with no near-black pixels."""
     base = scene_image()
     tile = np.vstack([np.hstack([base, base[:, ::-1]]), np.hstack([base[::-1], base[::-1, ::-1]])])
+    # The same detail per frame at any size: the mirrored tile spans ~ half the canvas.
+    f = max(width, height) / 2.0 / max(tile.shape[:2])
+    tile = cv2.resize(tile, (max(8, round(tile.shape[1] * f)), max(8, round(tile.shape[0] * f))),
+                      interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
     reps = (math.ceil(height / tile.shape[0]), math.ceil(width / tile.shape[1]))
     canvas = np.tile(tile, (reps[0], reps[1], 1))[:height, :width].copy()
     rng = np.random.default_rng(seed)
@@ -65,6 +69,8 @@ class CameraPath:
 def band_noise(n: int, fps: float, amp: float, f_lo: float, f_hi: float, rng: np.random.Generator) -> np.ndarray:
     """Zero-mean sum of sinusoids between f_lo and f_hi Hz, RMS ~ ``amp``."""
     t = np.arange(n) / fps
+    if n < 2 or amp == 0:
+        return np.zeros(n)
     freqs = rng.uniform(f_lo, f_hi, 12)
     phases = rng.uniform(0, 2 * np.pi, 12)
     sig = np.sin(2 * np.pi * freqs[:, None] * t[None, :] + phases[:, None]).sum(0)
@@ -123,3 +129,55 @@ def shaky_clip(n: int = 90, size: tuple[int, int] = (320, 180), fps: float = 30.
     span = int(abs(path.x_px).max() + abs(path.y_px).max()) + 2
     canvas = make_canvas(int(w * 1.6) + 2 * span, int(h * 1.6) + 2 * span, seed=path_kw.get("seed", 1))
     return list(render(canvas, path, size)), path
+
+
+def write_clip(path: str, frames, fps: float = 30.0, audio: bool = False, codec: str = "libx264",
+               crf: int = 18, preset: str = "veryfast", tone_hz: float = 440.0) -> int:
+    """Encode ``frames`` (BGR) to ``path`` with PyAV; optionally with an AAC sine tone.
+
+    Returns the number of frames written.
+    """
+    import av
+    from fractions import Fraction
+
+    frames = iter(frames)
+    first = next(frames)
+    h, w = first.shape[:2]
+    rate = Fraction(fps).limit_denominator(1001)
+    with av.open(path, "w") as out:
+        vs = out.add_stream(codec, rate=rate)
+        vs.width, vs.height, vs.pix_fmt = w, h, "yuv420p"
+        if codec == "libx264":
+            vs.options = {"crf": str(crf), "preset": preset}
+        astream = out.add_stream("aac", rate=48000, layout="mono") if audio else None
+        n = 0
+        samples_done = 0
+        for img in _chain(first, frames):
+            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="bgr24")
+            vf.pts = n
+            vf.time_base = 1 / rate
+            for p in vs.encode(vf):
+                out.mux(p)
+            n += 1
+            if astream is not None:
+                # Audio up to the end of this frame, so the streams interleave.
+                upto = int(round(n / fps * 48000))
+                while samples_done + 1024 <= upto:
+                    t = (samples_done + np.arange(1024)) / 48000.0
+                    pcm = (0.2 * np.sin(2 * np.pi * tone_hz * t)).astype(np.float32)[None, :]
+                    af = av.AudioFrame.from_ndarray(pcm, format="fltp", layout="mono")
+                    af.sample_rate, af.pts = 48000, samples_done
+                    for p in astream.encode(af):
+                        out.mux(p)
+                    samples_done += 1024
+        for p in vs.encode(None):
+            out.mux(p)
+        if astream is not None:
+            for p in astream.encode(None):
+                out.mux(p)
+    return n
+
+
+def _chain(first, rest):
+    yield first
+    yield from rest

@@ -80,7 +80,14 @@ class FileSink:
         self.size = even_size(info.width, info.height, opts.pix_fmt)
         self._v.width, self._v.height = self.size
         self._v.pix_fmt = opts.pix_fmt
-        self._v.time_base = info.time_base
+        # Timestamps pass through at the input's own precision, so variable frame
+        # rate stays in sync with audio. A coarse time base (MKV's 1 ms) is moved
+        # to 1/90000 (exact for 1 ms): the MP4 muxer would rescale a coarse one
+        # after the header, which breaks the encoder's flushed timestamps.
+        self._in_tb = info.time_base
+        self._tb = info.time_base if info.time_base.denominator >= 10000 else Fraction(1, 90000)
+        self._v.time_base = self._tb
+        self._v.codec_context.time_base = self._tb
         options = dict(opts.extra)
         if opts.crf is not None and opts.codec in ("libx264", "libx265", "libvpx-vp9", "libaom-av1", "libsvtav1"):
             options["crf"] = str(opts.crf)
@@ -99,6 +106,7 @@ class FileSink:
                     # The container cannot hold this codec (PCM in MP4, ...): left out, said once.
                     self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
         self._last_pts: int | None = None
+        self._rate = rate
         self._n = 0
         self.frames_written = 0
         self._closed = False
@@ -109,7 +117,9 @@ class FileSink:
             image = image[:h, :w]
         frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="bgr24")
         if pts is None:
-            pts = self._n if self._last_pts is None else self._last_pts + 1
+            pts = round(self._n / (self._rate * self._tb)) if self._rate else self._n
+        elif self._tb != self._in_tb:
+            pts = round(pts * self._in_tb / self._tb)
         # Timestamps must rise: a repeated or backward pts (broken input) becomes +1.
         if self._last_pts is not None and pts <= self._last_pts:
             pts = self._last_pts + 1

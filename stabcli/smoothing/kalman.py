@@ -12,17 +12,18 @@ and lets shake through falling off only as 1/f; the second stage rolls it off
 as 1/f^2 while the velocity feed-forward keeps a steady pan lag-free (a
 second CV stage would add its own velocity state and overshoot every stop).
 
-Adaptation, each answering a known weakness:
+Answers to the original design's weaknesses:
 
 * Bandwidth in seconds. With measurement variance ``R`` per frame and
   white-noise acceleration of density ``q``, the steady CV filter is a
   second-order loop with natural frequency ``(q / (R dt)) ** 0.25``;
   ``q = R dt / tau**4`` fixes it at ``1/tau`` rad/s whatever the fps.
-* Return to centre. As the wanted correction uses up the crop budget, the
-  process noise rises (up to ``BOOST_MAX``, bandwidth x5.6), so the path bends
-  towards the camera smoothly instead of hitting the hard limit, where all
-  shake would pass through. The gain therefore moves with the motion instead
-  of saturating.
+* Pans. The CV model follows a constant-speed pan with zero lag; while a
+  pan starts or stops, the crop budget is kept by the pipeline's
+  :class:`~stabcli.render.budget.BudgetLimiter`, which blends towards the
+  raw path and so never adds motion. (Raising the filter's bandwidth near the
+  budget edge was tried: it rings at the shake frequency and made real
+  walking clips shakier than the input.)
 * Already-steady feeds. The innovation variance estimates the jitter; below
   ``steady_jitter_px`` the correction fades out, so a tripod feed is passed
   through instead of having estimation noise "corrected" into it.
@@ -35,10 +36,6 @@ import numpy as np
 from ..config import SmoothingConfig
 from .base import Smoothed, register
 
-#: Most the process noise may rise (bandwidth rises by its fourth root, ~5.6x).
-BOOST_MAX = 1000.0
-#: Share of the crop budget from which the filter starts to give way.
-BUDGET_SOFT = 0.3
 #: Stage-2 time constant as a share of stage 1's.
 STAGE2_RATIO = 0.67
 #: Time constants (s) of the innovation mean and variance (jitter) estimates.
@@ -60,7 +57,6 @@ class KalmanSmoother:
         self._mean = np.zeros(4)
         self._var = np.zeros(4)
         self._var_w = 0.0  # bias correction of the variance EMA
-        self._boost = 1.0
 
     def reset(self, raw: np.ndarray) -> None:
         """Start a new shot at pose ``raw``: position known, velocity a modest prior."""
@@ -71,7 +67,6 @@ class KalmanSmoother:
         self._P = np.tile(np.array([[1.0, 0.0], [0.0, 1.0 / tau**2]]), (4, 1, 1))
         self._y = raw.copy()
         self._mean[:] = 0.0
-        self._boost = 1.0
 
     def push(self, raw: np.ndarray, dt_s: float) -> list[Smoothed]:
         raw = np.asarray(raw, float)
@@ -84,7 +79,7 @@ class KalmanSmoother:
         x, P = self._x, self._P
         # Predict: x = F x ; P = F P F' + Q, with F = [[1, dt], [0, 1]]
         x[:, 0] += dt * x[:, 1]
-        q = (dt / tau**4) * self._boost
+        q = dt / tau**4
         F = np.array([[1.0, dt], [0.0, 1.0]])
         P[:] = F @ P @ F.T
         P[:, 0, 0] += q * dt**3 / 3.0
@@ -100,9 +95,9 @@ class KalmanSmoother:
         P[:] = P - K[:, :, None] * P[:, 0, None, :]
         self._track_jitter(nu, S, dt)
 
-        # Stage 2: y = y + v dt + a (x - (y + v dt)), bandwidth boosted like stage 1.
+        # Stage 2: y = y + v dt + a (x - (y + v dt))
         pred = self._y + x[:, 1] * dt
-        a = 1.0 - np.exp(-dt * self._boost**0.25 / (STAGE2_RATIO * tau))
+        a = 1.0 - np.exp(-dt / (STAGE2_RATIO * tau))
         self._y = pred + a * (x[:, 0] - pred)
 
         weight = self._steady_weight()
@@ -128,18 +123,12 @@ class KalmanSmoother:
         return np.clip(jitter_px / thr - 1.0, 0.0, 1.0)
 
     def applied(self, index: int, shown: np.ndarray, usage: float) -> None:
-        u = float(np.clip((usage - BUDGET_SOFT) / (1.0 - BUDGET_SOFT), 0.0, 1.0))
-        self._boost = BOOST_MAX ** (u * u) if self.cfg.adaptive else 1.0
-        if usage > 1.0 and self._x is not None:
-            # The crop budget held the picture back from our estimate: follow it,
-            # so the filter never drifts outside what can be shown.
-            self._x[:, 0] = shown
-            self._y = np.asarray(shown, float).copy()
+        pass  # the budget limiter blends the output; the filter keeps its own estimate
 
     def flush(self) -> list[Smoothed]:
         return []
 
 
-@register("kalman", "causal two-stage Kalman filter, budget-adaptive; zero look-ahead (live default)")
+@register("kalman", "causal two-stage constant-velocity Kalman filter; zero look-ahead (live default)")
 def _make(cfg: SmoothingConfig, fps: float, axis_px: np.ndarray) -> KalmanSmoother:
     return KalmanSmoother(cfg, fps, axis_px)

@@ -1,0 +1,83 @@
+"""Shared fixtures: synthetic clips with known motion, and the real clips beside the repo."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import av
+import numpy as np
+import pytest
+
+from stabcli.synth import shaky_clip, write_clip
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+SHARED_VIDEOS = REPO.parent / "shared" / "videos"
+FPS = 30.0
+SIZE = (320, 180)
+
+
+@pytest.fixture(scope="session")
+def handheld():
+    """3 s of hand-held-like shake (3 px, 0.4 deg RMS) at 320x180: (frames, truth).
+
+    3 px at 320 px wide is 6 px at 640: a firm hand-held wobble that the default
+    10 % crop can absorb (its budget here is 16 x 9 px).
+    """
+    return shaky_clip(90, SIZE, FPS, shake_px=3.0, shake_deg=0.4, seed=3)
+
+
+@pytest.fixture(scope="session")
+def tripod():
+    """3 s from a camera on a tripod: sensor noise only."""
+    return shaky_clip(90, SIZE, FPS, shake_px=0.0, shake_deg=0.0, seed=4)
+
+
+@pytest.fixture(scope="session")
+def clip_with_audio(tmp_path_factory, handheld):
+    """The hand-held clip as an H.264 + AAC MP4 file."""
+    path = tmp_path_factory.mktemp("clips") / "shaky.mp4"
+    write_clip(str(path), handheld[0], FPS, audio=True)
+    return path
+
+
+def read_frames(path) -> list[np.ndarray]:
+    with av.open(str(path)) as c:
+        return [f.to_ndarray(format="bgr24") for f in c.decode(video=0)]
+
+
+def probe(path) -> dict:
+    """What a user checks with ffprobe: streams, frame count, rate, duration."""
+    with av.open(str(path)) as c:
+        v = c.streams.video[0]
+        n = sum(1 for _ in c.decode(video=0))
+        return {
+            "frames": n,
+            "fps": float(v.average_rate),
+            "width": v.codec_context.width,
+            "height": v.codec_context.height,
+            "duration_s": c.duration / 1e6 if c.duration else None,
+            "audio": [s.codec_context.name for s in c.streams.audio],
+        }
+
+
+def shared_clips() -> list[pathlib.Path]:
+    if not SHARED_VIDEOS.is_dir():
+        return []
+    return sorted(p for p in SHARED_VIDEOS.iterdir() if p.suffix.lower() in (".mp4", ".mkv", ".avi", ".mov"))
+
+
+def cut_clip(src, dst, max_frames: int) -> int:
+    """Re-encode the first ``max_frames`` frames of ``src`` to ``dst`` (H.264, no audio)."""
+    frames = []
+    with av.open(str(src)) as c:
+        fps = float(c.streams.video[0].average_rate or 25)
+        for f in c.decode(video=0):
+            frames.append(f.to_ndarray(format="bgr24"))
+            if len(frames) >= max_frames:
+                break
+    return write_clip(str(dst), frames, fps, crf=18), fps
+
+
+def needs_env(var: str):
+    return pytest.mark.skipif(not os.environ.get(var), reason=f"set {var}=1 to run")

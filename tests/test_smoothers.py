@@ -1,0 +1,111 @@
+"""One contract, every registered smoother."""
+
+import numpy as np
+import pytest
+
+from stabcli.config import SmoothingConfig
+from stabcli.smoothing import REGISTRY, make_smoother
+
+FPS = 30.0
+ALL = sorted(REGISTRY)
+
+
+def run(name, path, **kw):
+    sm = make_smoother(SmoothingConfig(method=name, **kw), FPS)
+    out = []
+    first_out_at = None
+    for i, p in enumerate(path):
+        got = sm.push(p, 1 / FPS)
+        if got and first_out_at is None:
+            first_out_at = i
+        out += got
+        for s in got:
+            sm.applied(s.index, s.path, 0.0)
+    out += sm.flush()
+    return sm, out, first_out_at
+
+
+def shaky(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / FPS
+    path = np.zeros((n, 4))
+    path[:, 0] = 5 * np.sin(2 * np.pi * 3.1 * t) + rng.normal(0, 2, n)
+    path[:, 1] = 4 * np.sin(2 * np.pi * 4.7 * t + 1)
+    path[:, 2] = 0.005 * np.sin(2 * np.pi * 2.3 * t)
+    return path
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_every_frame_comes_out_once_in_order(name):
+    _, out, _ = run(name, shaky())
+    assert [s.index for s in out] == list(range(300))
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_declared_lag_is_honoured(name):
+    sm, _, first = run(name, shaky())
+    assert first == sm.lag_frames
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_constant_path_stays_constant(name):
+    path = np.tile([12.0, -3.0, 0.01, 0.0], (120, 1))
+    _, out, _ = run(name, path)
+    np.testing.assert_allclose([s.path for s in out], path, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", [n for n in ALL if n != "none"])
+def test_jitter_loses_variance(name):
+    path = shaky()
+    _, out, _ = run(name, path)
+    sm = np.array([s.path for s in out])
+    # Frame-to-frame motion of the smoothed path vs the raw one, x and y.
+    raw_v = np.diff(path[30:, :2], axis=0).std()
+    sm_v = np.diff(sm[30:, :2], axis=0).std()
+    assert sm_v < raw_v / 5
+
+
+def test_none_is_the_identity():
+    path = shaky()
+    _, out, _ = run("none", path)
+    np.testing.assert_array_equal([s.path for s in out], path)
+
+
+def test_unknown_smoother_is_rejected_by_name():
+    with pytest.raises(ValueError, match="unknown smoother 'wobble'"):
+        make_smoother(SmoothingConfig(method="wobble"), FPS)
+
+
+def test_kalman_follows_a_steady_pan_without_lag():
+    """The original constant-position filter trailed every pan; a CV model does not."""
+    t = np.arange(240) / FPS
+    path = np.zeros((240, 4))
+    path[:, 0] = 150.0 * t  # 150 px/s
+    sm = make_smoother(SmoothingConfig(), FPS)
+    out = np.array([sm.push(p, 1 / FPS)[0].path[0] for p in path])
+    assert np.abs(out[120:] - path[120:, 0]).max() < 0.5
+
+
+def test_kalman_passes_a_steady_feed_through():
+    """Estimation noise on a still camera (0.05 px) is not "smoothed" into motion."""
+    rng = np.random.default_rng(2)
+    path = np.cumsum(rng.normal(0, 0.05, (300, 4)) * [1, 1, 1e-4, 1e-4], axis=0)
+    sm = make_smoother(SmoothingConfig(), FPS)
+    out = np.array([sm.push(p, 1 / FPS)[0].path for p in path])
+    np.testing.assert_allclose(out[60:, :2], path[60:, :2], atol=1e-6)
+
+
+def test_kalman_is_fps_invariant():
+    """The same motion sampled at 15 and 60 fps is smoothed alike (time constant in seconds)."""
+    res = {}
+    for fps in (15.0, 60.0):
+        t = np.arange(int(6 * fps)) / fps
+        path = np.zeros((len(t), 4))
+        path[:, 0] = 30 * np.sin(2 * np.pi * 0.2 * t) + 5 * np.sin(2 * np.pi * 4.0 * t)
+        sm = make_smoother(SmoothingConfig(steady_jitter_px=0), fps)
+        out = np.array([sm.push(p, 1 / fps)[0].path[0] for p in path])
+        at = (t >= 2.0) & (t < 5.0)
+        res[fps] = np.interp(np.arange(2.0, 5.0, 0.1), t[at], out[at])
+    # Within discretisation (half a frame of phase at 15 fps is ~1 px here); a
+    # filter tuned in frames instead of seconds would differ by tens of px.
+    np.testing.assert_allclose(res[15.0], res[60.0], atol=2.5)
