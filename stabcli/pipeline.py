@@ -32,6 +32,11 @@ class Stabilizer:
     on_frame : callable, optional
         Called with a :class:`~stabcli.trace.FrameRecord` for each output frame
         (for dumps and plots); the stabilizer itself keeps only totals.
+    record_tracks : bool
+        Put the tracked points of each frame in its record (for overlays).
+    on_output : callable, optional
+        Called as ``on_output(record, source_frame, stabilized_frame)`` for each
+        output frame (side-by-side and track overlays).
 
     Examples
     --------
@@ -47,12 +52,15 @@ class Stabilizer:
     """
 
     def __init__(self, config: StabilizerConfig | None = None, fps: float = 30.0,
-                 on_frame: Callable[[FrameRecord], None] | None = None):
+                 on_frame: Callable[[FrameRecord], None] | None = None, record_tracks: bool = False,
+                 on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None):
         self.config = config or StabilizerConfig()
         if not (fps > 0 and math.isfinite(fps)):
             raise ValueError(f"fps must be a positive number, not {fps!r}")
         self.fps = float(fps)
         self.on_frame = on_frame
+        self.record_tracks = record_tracks
+        self.on_output = on_output
         self.stats = RunStats()
         self.estimator = MotionEstimator(self.config.features, self.config.motion)
         self._smoother = None
@@ -105,11 +113,15 @@ class Stabilizer:
 
         gray, scale = analysis_gray(frame, self.config.features.analysis_width)
         est = self.estimator.estimate(gray, scale)
+        tracks = None
+        if self.record_tracks and self.estimator.last_tracks is not None:
+            a, b, inl = self.estimator.last_tracks
+            tracks = (a * scale, b * scale, inl.copy())
         smoother = self._get_smoother()
         if est.scene_cut:
             smoother.reset(self._raw)
         self._raw = self._raw + est.params
-        self._pending.append((idx, time_s, frame, est, self._raw.copy()))
+        self._pending.append((idx, time_s, frame, est, self._raw.copy(), tracks))
         return [self._finish(s) for s in smoother.push(self._raw, dt)]
 
     def flush(self) -> list[np.ndarray]:
@@ -119,17 +131,19 @@ class Stabilizer:
         return [self._finish(s) for s in self._smoother.flush()]
 
     def _finish(self, sm: Smoothed) -> np.ndarray:
-        idx, time_s, frame, est, raw = self._pending.popleft()
+        idx, time_s, frame, est, raw, tracks = self._pending.popleft()
         assert idx == sm.index, "smoother broke its ordering contract"
         wanted = sm.path - raw
         corr, factor, usage = self._limiter.apply(wanted)
         self._smoother.applied(idx, raw + corr, usage)
         out = self._renderer.warp(frame, corr)
         rec = FrameRecord(idx, time_s, est.params, raw, sm.path, corr, factor, sm.gain, sm.innovation,
-                          est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut)
+                          est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut, tracks)
         self.stats.add(rec)
         if self.on_frame is not None:
             self.on_frame(rec)
+        if self.on_output is not None:
+            self.on_output(rec, frame, out)
         return out
 
 

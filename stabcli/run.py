@@ -72,12 +72,14 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                    on_frame: Callable[[FrameRecord], None] | None = None,
                    progress: Callable[[int], None] | None = None,
                    on_start: Callable[[object], None] | None = None,
-                   max_frames: int | None = None) -> RunResult:
+                   max_frames: int | None = None, taps: list | None = None) -> RunResult:
     """Stabilize ``input_spec`` (path or URL) into the file ``output``.
 
     ``progress`` is called with the number of frames written after each one;
     ``on_start`` with the source's :class:`~stabcli.io.StreamInfo` once open;
     ``max_frames`` stops after that many input frames (a preview).
+    ``taps`` are objects with ``start(info)``, ``frame(record, source, output)`` and
+    ``close()`` (dumps, plots, overlay videos); each sees every output frame.
     """
     sink_opts = sink_opts or SinkOptions()
     check_paths(input_spec, output, overwrite)
@@ -94,7 +96,17 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         sink = FileSink(tmp, info, sink_opts)
         result.dropped_streams = list(sink.dropped_streams)
         src.on_packet = sink.copy_packet
-        stab = Stabilizer(config, fps=info.fps, on_frame=on_frame)
+        taps = list(taps or [])
+        for tap in taps:
+            tap.start(info)
+
+        def on_output(rec, source, out):
+            for tap in taps:
+                tap.frame(rec, source, out)
+
+        stab = Stabilizer(config, fps=info.fps, on_frame=on_frame,
+                          record_tracks=any(getattr(t, "needs_tracks", False) for t in taps),
+                          on_output=on_output if taps else None)
         result.stats = stab.stats
         pts_queue: deque = deque()
 
@@ -125,6 +137,8 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         emit(stab.flush())
         result.decode_errors = src.decode_errors
         sink.close()
+        for tap in taps:
+            tap.close()
     except BaseException:
         if sink is not None:
             try:

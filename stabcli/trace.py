@@ -30,6 +30,9 @@ class FrameRecord:
     method: str
     failure: str | None
     scene_cut: bool
+    #: Only with ``Stabilizer(record_tracks=True)``: (previous (N, 2), current (N, 2),
+    #: inlier mask (N,)) of the tracked points in full-resolution pixels.
+    tracks: tuple | None = None
 
 
 @dataclass

@@ -83,6 +83,9 @@ class MotionEstimator:
             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
         )
         self._hann: np.ndarray | None = None
+        #: Points of the last estimate in analysis pixels, for overlays:
+        #: (previous (N, 2), current (N, 2), inlier mask (N,)), or None.
+        self.last_tracks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def points(self) -> np.ndarray:
@@ -99,6 +102,7 @@ class MotionEstimator:
         ``scale`` converts analysis pixels to full-resolution pixels.
         """
         prev, self._prev = self._prev, gray
+        self.last_tracks = None
         hist = _hist(gray)
         prev_hist, self._prev_hist = self._prev_hist, hist
         if prev is None:
@@ -162,6 +166,7 @@ class MotionEstimator:
             return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure="robust fit found no consensus")
         inl = inl.ravel().astype(bool)
         n_in = int(inl.sum())
+        self.last_tracks = (a, b, inl)
         # Keep only inliers: outliers sit on movers and would drag the next fit.
         self._pts = b[inl].reshape(-1, 1, 2)
         if n_in < m.min_inliers:
