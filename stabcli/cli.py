@@ -15,7 +15,8 @@ from . import __version__
 from .config import (Border, FeatureConfig, MotionConfig, MotionModel, RenderConfig, SmoothingConfig,
                      StabilizerConfig)
 from .errors import StabError
-from .io.sinks import SinkOptions, check_codec
+from .io.sinks import FORMATS, SinkOptions, check_codec
+from .io.sources import RAW_PIX_FMTS, SourceOptions
 from .smoothing import REGISTRY
 
 EPILOG = """\b
@@ -23,8 +24,23 @@ Examples:
   stabilize shaky.mp4 -o steady.mp4
   stabilize shaky.mp4 -o steady.mkv --crop 15 --crf 18
   stabilize drone.mp4 -o steady.mp4 --smoother gaussian --lag 15
-  stabilize shaky.mp4 -o steady.mp4 --crop 0 --border reflect
+  stabilize 0 -o cam.mp4 --size 1280x720 --fps 30 --stats
+  ffmpeg -i in.mp4 -f nut - | stabilize - -o steady.mp4
+  stabilize cam.mp4 -o - | ffplay -
+  stabilize rtsp://robot/cam -o udp://127.0.0.1:5000 --format mpegts
 """
+
+
+def parse_size(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+        if w < 2 or h < 2 or w > 16384 or h > 16384:
+            raise ValueError
+        return w, h
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not WIDTHxHEIGHT (e.g. 1280x720)") from None
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -55,12 +71,27 @@ def summary_line(result) -> str:
         parts.append(f"{st.limited} frames held by the crop budget")
     if result.decode_errors:
         parts.append(f"{result.decode_errors} damaged packets skipped")
+    if result.dropped:
+        parts.append(f"{result.dropped} stale live frames skipped")
     return "; ".join(parts)
 
 
 @click.command(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("input", metavar="INPUT")
-@click.option("-o", "--output", required=True, metavar="FILE", help="Output video (.mp4, .mkv, .mov, ...).")
+@click.option("-o", "--output", required=True, metavar="OUT",
+              help="Output: a file (.mp4, .mkv, .mov, ...), - for stdout, or an URL (udp://, srt://, rtmp://).")
+@click.option("--format", "out_format", type=click.Choice(sorted(FORMATS)), default=None,
+              help="Container for - and URLs [default: nut for -, mpegts for udp/srt/tcp].")
+@click.option("--input-format", type=click.Choice(["rawvideo", "nut", "y4m", "matroska", "mpegts"]), default=None,
+              help="Force the input container (needed for raw frames on stdin).")
+@click.option("--size", callback=parse_size, metavar="WxH", help="Raw input size, or the size to ask a camera for.")
+@click.option("--pix-fmt", type=click.Choice(RAW_PIX_FMTS), default=None, help="Raw input pixel format.")
+@click.option("--fps", type=click.FloatRange(min=0.1, max=1000), default=None, help="Raw input rate, or a camera request.")
+@click.option("--live", is_flag=True, help="Treat the input as live: zero look-ahead, low-latency encoding, stale frames dropped (on by default for cameras and network URLs; a stdin pipe is paced by its writer).")
+@click.option("--realtime", is_flag=True, help="Read a file at its own frame rate, to rehearse a live feed (implies --live).")
+@click.option("--stats", "show_stats", is_flag=True, help="Print achieved fps and per-frame latency percentiles at the end.")
+@click.option("--stats-json", type=click.Path(dir_okay=False, writable=True), default=None, metavar="FILE",
+              help="Write the --stats figures as JSON.")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
               help="Camera-path smoother: kalman is causal (live); gaussian looks ahead --lag frames; none is the baseline.")
@@ -76,7 +107,7 @@ def summary_line(result) -> str:
               help="Fill for uncovered pixels (visible only with --crop 0).")
 @click.option("--analysis-width", type=click.IntRange(min=64, max=4096), default=FeatureConfig.analysis_width, show_default=True,
               metavar="PX", help="Width of the grayscale copy used for motion analysis.")
-@click.option("--codec", default=SinkOptions.codec, show_default=True, help="Video encoder (any FFmpeg encoder name).")
+@click.option("--codec", default=None, help="Video encoder, any FFmpeg encoder name [default: libx264; rawvideo for y4m, rawvideo and - ].")
 @click.option("--crf", type=click.IntRange(min=0, max=63), default=SinkOptions.crf, show_default=True, help="Encoder quality (lower is better).")
 @click.option("--preset", default=SinkOptions.preset, show_default=True, help="Encoder speed preset (x264/x265).")
 @click.option("--no-audio", is_flag=True, help="Drop audio streams instead of copying them.")
@@ -84,21 +115,32 @@ def summary_line(result) -> str:
               help="Stop after N frames (a quick preview).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.version_option(__version__, prog_name="stabilize")
-def main(input, output, overwrite, smoother, smoothing_s, lag, motion, crop, border, analysis_width,
+def main(input, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
+         overwrite, smoother, smoothing_s, lag, motion, crop, border, analysis_width,
          codec, crf, preset, no_audio, max_frames, quiet):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
 
-    INPUT is a video file or URL; the result is written to -o FILE at the
-    same size, frame count and timing, with audio copied.
+    INPUT is a video file, - for stdin, a camera (0, /dev/video0) or an URL
+    FFmpeg opens. The result has the same size, frame count and timing,
+    with audio copied.
     """
     from .run import stabilize_file  # keeps --help fast
 
-    try:
-        check_codec(codec)
-    except StabError as e:
-        raise click.BadParameter(str(e), param_hint="--codec") from None
+    if codec is not None:
+        try:
+            check_codec(codec)
+        except StabError as e:
+            raise click.BadParameter(str(e), param_hint="--codec") from None
+    if input_format == "rawvideo" and not (size and pix_fmt and fps):
+        raise click.UsageError("--input-format rawvideo needs --size WxH, --pix-fmt and --fps")
+    if (live or realtime) and smoother == "gaussian":
+        raise click.UsageError("--live/--realtime need a causal smoother (kalman or none), not gaussian")
     config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width)
-    sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio)
+    fmt = FORMATS[out_format] if out_format else None
+    sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt)
+    demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
+    source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
+                                copy_audio=not no_audio)
 
     bar = None
 
@@ -118,7 +160,8 @@ def main(input, output, overwrite, smoother, smoothing_s, lag, motion, crop, bor
 
     try:
         result = stabilize_file(input, output, config, sink_opts, overwrite=overwrite,
-                                progress=progress, on_start=on_start, max_frames=max_frames)
+                                progress=progress, on_start=on_start, max_frames=max_frames,
+                                source_opts=source_opts, live=True if live else None, realtime=realtime)
     except StabError as e:
         if bar is not None:
             bar.close()
@@ -139,8 +182,19 @@ def main(input, output, overwrite, smoother, smoothing_s, lag, motion, crop, bor
         bar.close()
     if result.dropped_streams:
         click.echo(f"stabilize: warning: not copied (container cannot hold them): {', '.join(result.dropped_streams)}", err=True)
+    if result.downstream_closed:
+        sys.exit(0)  # the reader went away (| head, a closed player): nothing to report
     if not quiet:
-        click.echo(f"stabilize: {summary_line(result)}; wrote {output}", err=True)
+        where = "stdout" if output == "-" else output
+        click.echo(f"stabilize: {summary_line(result)}; wrote {where}", err=True)
+    if show_stats:
+        for line in result.latency.lines():
+            click.echo(f"stabilize: {line}", err=True)
+    if stats_json:
+        import json
+
+        with open(stats_json, "w") as f:
+            json.dump(result.latency.as_dict(), f, indent=2)
     if result.interrupted:
         click.echo(f"stabilize: interrupted: {output} holds the {result.frames_out} frames done", err=True)
         sys.exit(130)

@@ -1,13 +1,14 @@
-"""Video sinks: encode stabilized frames with PyAV, copying audio through.
+"""Video sinks: encode stabilized frames with PyAV to a file, stdout or a network URL.
 
 A sink receives BGR frames with their source timestamps, so variable frame
 rate and audio sync survive; packets of copied streams arrive through
-:meth:`FileSink.copy_packet` as the source demuxes them.
+:meth:`AVSink.copy_packet` as the source demuxes them.
 """
 
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Protocol
@@ -18,20 +19,30 @@ import numpy as np
 from ..errors import StabError
 from .sources import StreamInfo
 
-#: Containers picked by output file extension.
-CONTAINERS = {".mp4": "mp4", ".m4v": "mp4", ".mov": "mov", ".mkv": "matroska", ".webm": "webm",
-              ".avi": "avi", ".ts": "mpegts", ".nut": "nut", ".y4m": "yuv4mpegpipe"}
+#: --format names -> FFmpeg muxers, for stdout and URLs (files go by extension).
+FORMATS = {"nut": "nut", "y4m": "yuv4mpegpipe", "mpegts": "mpegts", "matroska": "matroska",
+           "rawvideo": "rawvideo", "mp4": "mp4", "flv": "flv", "rtp": "rtp", "rtsp": "rtsp"}
+#: Formats that carry pictures uncompressed by default: no encode cost, no latency.
+RAW_FORMATS = {"yuv4mpegpipe", "rawvideo"}
+#: What ``-o -`` writes when no --format is given: NUT is self-describing (size,
+#: rate, timestamps), carries the copied audio, and ffplay/ffmpeg read it from
+#: a pipe; raw pictures inside cost no encoding time and lose nothing.
+STDOUT_FORMAT = "nut"
 
 
 @dataclass(frozen=True)
 class SinkOptions:
-    codec: str = "libx264"
+    codec: str | None = "libx264"  # None: rawvideo for raw/stdout formats, libx264 otherwise
     # CRF 20 / veryfast: visually clean at a fraction of x264 "medium"'s time;
     # 1080p encodes in real time on two cores (benchmarks/speed.py).
     crf: int | None = 20
     preset: str | None = "veryfast"
-    pix_fmt: str = "yuv420p"
+    pix_fmt: str | None = None  # None: yuv420p, or bgr24 for --format rawvideo
     copy_audio: bool = True
+    format: str | None = None  # muxer (FORMATS value); None: from the file extension
+    # Live: x264 zerolatency tuning (no B-frames, no look-ahead), a 1 s GOP, and
+    # every packet flushed to the output as soon as it is muxed.
+    live: bool = False
     extra: dict = field(default_factory=dict)  # further encoder options
 
 
@@ -58,28 +69,38 @@ def even_size(width: int, height: int, pix_fmt: str) -> tuple[int, int]:
     return width, height
 
 
-class FileSink:
-    """Encode to a container file (or anything PyAV opens for writing)."""
+def resolve_codec(opts: SinkOptions) -> tuple[str, str]:
+    """(codec, pix_fmt) the sink will use for these options."""
+    raw = opts.format in RAW_FORMATS or (opts.format == "nut" and opts.codec is None)
+    codec = opts.codec or ("rawvideo" if raw else "libx264")
+    pix_fmt = opts.pix_fmt or ("bgr24" if opts.format == "rawvideo" else "yuv420p")
+    return codec, pix_fmt
 
-    def __init__(self, target, info: StreamInfo, opts: SinkOptions, fmt: str | None = None):
+
+class AVSink:
+    """Encode to a container: a file, ``pipe:1`` (stdout) or a network URL."""
+
+    def __init__(self, target, info: StreamInfo, opts: SinkOptions):
         self.opts = opts
         self.dropped_streams: list[str] = []
-        check_codec(opts.codec)
+        codec, pix_fmt = resolve_codec(opts)
+        check_codec(codec)
+        copts = {"flush_packets": "1"} if opts.live else None
         try:
-            self._c = av.open(target, mode="w", format=fmt)
+            self._c = av.open(target, mode="w", format=opts.format, options=copts)
         except av.error.FFmpegError as e:
             raise StabError(f"{target}: cannot create output ({e.strerror or e})") from None
         except OSError as e:
             raise StabError(f"{target}: cannot create output ({e.strerror or e})") from None
         rate = Fraction(info.fps).limit_denominator(1001) if info.fps else Fraction(30)
         try:
-            self._v = self._c.add_stream(opts.codec, rate=rate)
+            self._v = self._c.add_stream(codec, rate=rate)
         except Exception as e:
             self._c.close()
-            raise StabError(f"encoder {opts.codec!r} cannot write to this container ({e})") from None
-        self.size = even_size(info.width, info.height, opts.pix_fmt)
+            raise StabError(f"encoder {codec!r} cannot write to this container ({e})") from None
+        self.size = even_size(info.width, info.height, pix_fmt)
         self._v.width, self._v.height = self.size
-        self._v.pix_fmt = opts.pix_fmt
+        self._v.pix_fmt = pix_fmt
         # Timestamps pass through at the input's own precision, so variable frame
         # rate stays in sync with audio. A coarse time base (MKV's 1 ms) is moved
         # to 1/90000 (exact for 1 ms): the MP4 muxer would rescale a coarse one
@@ -88,11 +109,14 @@ class FileSink:
         self._tb = info.time_base if info.time_base.denominator >= 10000 else Fraction(1, 90000)
         self._v.time_base = self._tb
         self._v.codec_context.time_base = self._tb
-        options = dict(opts.extra)
-        if opts.crf is not None and opts.codec in ("libx264", "libx265", "libvpx-vp9", "libaom-av1", "libsvtav1"):
+        options = {}
+        if opts.crf is not None and codec in ("libx264", "libx265", "libvpx-vp9", "libaom-av1", "libsvtav1"):
             options["crf"] = str(opts.crf)
-        if opts.preset and opts.codec in ("libx264", "libx265"):
+        if opts.preset and codec in ("libx264", "libx265"):
             options["preset"] = opts.preset
+        if opts.live and codec == "libx264":
+            options.update(tune="zerolatency", bf="0", g=str(max(1, round(info.fps or 30))))
+        options.update(opts.extra)
         self._v.options = options
         self._v.thread_type = "AUTO"
         if info.rotation_deg:
@@ -107,6 +131,7 @@ class FileSink:
                     self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
         self._last_pts: int | None = None
         self._rate = rate
+        self.bytes_written_at = 0.0
         self._n = 0
         self.frames_written = 0
         self._closed = False
@@ -129,6 +154,7 @@ class FileSink:
         for packet in self._v.encode(frame):
             self._c.mux(packet)
         self.frames_written += 1
+        self.bytes_written_at = time.perf_counter()
 
     def copy_packet(self, packet: av.Packet) -> None:
         out = self._copy.get(packet.stream.index)
@@ -157,3 +183,21 @@ def partial_path(target: str) -> str:
     d, name = os.path.split(os.path.abspath(target))
     stem, ext = os.path.splitext(name)
     return os.path.join(d, f".{stem}.partial{ext}")
+
+
+#: A file is one target among others; the name reads better where it is one.
+FileSink = AVSink
+
+
+def open_sink(target: str, info: StreamInfo, opts: SinkOptions) -> AVSink:
+    """``-`` writes to stdout (NUT by default), an URL streams, anything else is a file."""
+    from dataclasses import replace
+
+    from .sources import is_url
+
+    if target == "-":
+        return AVSink("pipe:1", info, replace(opts, format=opts.format or STDOUT_FORMAT))
+    if is_url(target):
+        fmt = opts.format or ("mpegts" if target.startswith(("udp:", "srt:", "tcp:")) else None)
+        return AVSink(target, info, replace(opts, format=fmt))
+    return AVSink(target, info, opts)

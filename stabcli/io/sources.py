@@ -1,14 +1,21 @@
-"""Video sources: anything FFmpeg reads, through PyAV.
+"""Video sources: files, URLs and stdin through PyAV; camera devices through OpenCV.
 
 A source yields :class:`Frame` objects (BGR image + timestamp) in
 presentation order and describes its stream once in :class:`StreamInfo`.
 Audio (and other) packets it demuxes on the way are handed, untouched, to
 ``on_packet`` so a sink can copy them without decoding.
+
+Cameras go through ``cv2.VideoCapture``: PyAV's wheels are built without
+libavdevice's v4l2 input, while OpenCV's V4L2 backend ships in the
+opencv-python-headless wheel and handles the usual MJPEG/YUYV webcams.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import sys
+import time
 from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Callable, Iterator, Protocol
@@ -32,6 +39,7 @@ class StreamInfo:
     # Input streams a sink may copy (audio), as PyAV stream objects.
     copy_streams: tuple = field(default=(), compare=False)
     name: str = ""
+    live: bool = False  # a camera, network stream or pipe: frames arrive in real time
 
 
 @dataclass
@@ -178,10 +186,121 @@ class AVSource:
         self._c.close()
 
 
-def open_source(spec: str, copy_audio: bool = True) -> AVSource:
-    """Open ``spec`` (a path or an URL FFmpeg understands) as a :class:`Source`."""
-    if isinstance(spec, str) and not os.path.exists(spec) and "://" not in spec:
+@dataclass(frozen=True)
+class SourceOptions:
+    """How to open an input that does not describe itself (raw frames, cameras)."""
+
+    input_format: str | None = None  # FFmpeg demuxer name, e.g. "rawvideo", "mpegts"
+    size: tuple[int, int] | None = None  # (width, height) for raw input or a camera request
+    pix_fmt: str | None = None  # raw input pixel format: bgr24, rgb24, gray, yuv420p
+    fps: float | None = None  # raw input rate or a camera request
+    copy_audio: bool = True
+    timeout_s: float = 10.0  # network inputs: give up when nothing arrives for this long
+
+
+RAW_PIX_FMTS = ("bgr24", "rgb24", "gray", "yuv420p")
+_URL = re.compile(r"^[a-z][a-z0-9+.-]*://", re.I)
+
+
+def is_url(spec: str) -> bool:
+    return bool(_URL.match(spec))
+
+
+def camera_index(spec: str) -> int | str | None:
+    """``0`` -> 0, ``/dev/video2`` -> "/dev/video2", anything else -> None."""
+    if re.fullmatch(r"\d{1,3}", spec):
+        return int(spec)
+    if re.fullmatch(r"/dev/video\d+", spec):
+        return spec
+    return None
+
+
+class CameraSource:
+    """Frames from a camera device through OpenCV's VideoCapture."""
+
+    def __init__(self, device: int | str, opts: SourceOptions):
+        import cv2
+
+        # OpenCV logs its own warnings for a missing device; the CLI says it in one line.
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        self.name = f"camera {device}"
+        self._cap = cv2.VideoCapture(device)
+        if not self._cap.isOpened():
+            raise StabError(f"{self.name}: cannot open (no such device, or busy)")
+        if opts.size:
+            self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, opts.size[0])
+            self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, opts.size[1])
+        if opts.fps:
+            self._cap.set(cv2.CAP_PROP_FPS, opts.fps)
+        ok, first = self._cap.read()
+        if not ok or first is None:
+            self._cap.release()
+            raise StabError(f"{self.name}: opened but delivers no frames")
+        fps = float(self._cap.get(cv2.CAP_PROP_FPS) or 0) or (opts.fps or 30.0)
+        self._t0 = time.monotonic()
+        self._first = Frame(first, 0, 0.0)
+        self.on_packet = None
+        self.decode_errors = 0
+        # Timestamps in microseconds of the host clock: cameras drift from nominal fps.
+        self.info = StreamInfo(first.shape[1], first.shape[0], fps, Fraction(1, 1_000_000), None,
+                               "camera", "bgr24", name=self.name, live=True)
+
+    def __iter__(self) -> Iterator[Frame]:
+        if self._first is not None:
+            first, self._first = self._first, None
+            yield first
+        while True:
+            ok, img = self._cap.read()
+            if not ok:
+                return
+            t = time.monotonic() - self._t0
+            yield Frame(img if img.ndim == 3 else np.dstack([img] * 3), int(t * 1e6), t)
+
+    def close(self) -> None:
+        self._cap.release()
+
+
+def open_source(spec: str, opts: SourceOptions | None = None):
+    """Open ``spec`` as a :class:`Source`.
+
+    ``spec`` is a file path, ``-`` for stdin, a camera (``0``, ``/dev/video0``)
+    or an URL FFmpeg opens (rtsp://, udp://, srt://, http://, ...).
+    """
+    opts = opts or SourceOptions()
+    open_kw: dict = {}
+    options: dict = {}
+    if opts.input_format:
+        open_kw["format"] = opts.input_format
+    if opts.input_format == "rawvideo":
+        if not (opts.size and opts.pix_fmt and opts.fps):
+            raise StabError("raw input needs --size WxH, --pix-fmt and --fps")
+        options.update(video_size=f"{opts.size[0]}x{opts.size[1]}", pixel_format=opts.pix_fmt,
+                       framerate=f"{opts.fps:g}")
+    if spec == "-":
+        if sys.stdin is None or sys.stdin.isatty():
+            raise StabError("-: stdin is a terminal, not a video stream (pipe one in)")
+        # Not live by default: a pipe's writer waits for us, so nothing needs dropping
+        # (`ffmpeg -i file -f nut - | stabilize -` must keep every frame).
+        return AVSource("pipe:0", name="stdin", copy_audio=opts.copy_audio, options=options, **open_kw)
+    cam = camera_index(spec)
+    if cam is not None and not os.path.exists(spec):
+        return CameraSource(cam, opts)
+    if is_url(spec) and not spec.startswith("file:"):
+        # Network inputs: do not wait forever for a sender that never comes.
+        us = str(int(opts.timeout_s * 1e6))
+        options.setdefault("timeout", us)
+        options.setdefault("rw_timeout", us)
+        src = AVSource(spec, copy_audio=opts.copy_audio, options=options, timeout=opts.timeout_s, **open_kw)
+        src.info = _with(src.info, live=True)
+        return src
+    if not os.path.exists(spec):
         raise StabError(f"{spec}: no such file")
-    if isinstance(spec, str) and os.path.exists(spec) and not os.access(spec, os.R_OK) and os.path.isfile(spec):
+    if os.path.isfile(spec) and not os.access(spec, os.R_OK):
         raise StabError(f"{spec}: permission denied")
-    return AVSource(spec, copy_audio=copy_audio)
+    return AVSource(spec, copy_audio=opts.copy_audio, options=options or None, **open_kw)
+
+
+def _with(info: StreamInfo, **changes) -> StreamInfo:
+    from dataclasses import replace
+
+    return replace(info, **changes)

@@ -1,0 +1,260 @@
+"""The per-frame trace as a file (CSV or JSON) or in memory, and back as columns.
+
+One row per output frame, made from a :class:`~stabcli.trace.FrameRecord`.
+Conventions are those of :mod:`stabcli.geometry`: a *motion* maps frame t-1
+to frame t, the *path* is the running sum of motions, the *correction* is
+what was applied to frame t (smoothed path minus raw path, after the crop
+budget). Columns, in file order:
+
+=================================================  ==========================================
+``frame``, ``time_s``                              output frame index, presentation time (s)
+``dx_px dy_px da_rad ds_log``                      raw frame-to-frame motion (``ds_log`` = ln of scale change)
+``raw_x_px raw_y_px raw_angle_rad raw_log_scale``  raw camera path (the shaky camera)
+``smooth_x_px ... smooth_log_scale``               path the smoother wanted
+``corr_x_px ... corr_log_scale``                   correction applied (after the crop limit)
+``limit_factor``                                   1 = correction as wanted, < 1 = cut back by the crop budget
+``gain_x gain_y gain_angle gain_scale``            Kalman position gain per axis (empty/NaN for other smoothers)
+``innov_x_px ... innov_log_scale``                 Kalman innovation (measurement - prediction)
+``features tracked inliers``                       corners tracked from, survived tracking, fitted the motion
+``method``                                         ``lk``, ``phase``, ``hold`` or ``first``
+``fallback``                                       why the LK estimate failed (empty when it did not)
+``scene_cut``                                      1 when the smoother restarted on this frame
+=================================================  ==========================================
+
+CSV writes a missing number as ``nan``; JSON (a list of objects, one per
+frame) writes it as ``null``. Both are written row by row and flushed, so
+memory stays flat over any length of run and the file on disk is complete
+and valid after every frame, even when the run dies before :meth:`close`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from dataclasses import replace
+
+import numpy as np
+
+from ..errors import StabError
+from ..trace import FrameRecord
+
+_AXES = ("x_px", "y_px", "angle_rad", "log_scale")
+
+#: (name, kind) of every column, in file order; kind is int, float, str or bool.
+COLUMNS: tuple[tuple[str, str], ...] = (
+    ("frame", "int"), ("time_s", "float"),
+    ("dx_px", "float"), ("dy_px", "float"), ("da_rad", "float"), ("ds_log", "float"),
+    *((f"raw_{a}", "float") for a in _AXES),
+    *((f"smooth_{a}", "float") for a in _AXES),
+    *((f"corr_{a}", "float") for a in _AXES),
+    ("limit_factor", "float"),
+    ("gain_x", "float"), ("gain_y", "float"), ("gain_angle", "float"), ("gain_scale", "float"),
+    *((f"innov_{a}", "float") for a in _AXES),
+    ("features", "int"), ("tracked", "int"), ("inliers", "int"),
+    ("method", "str"), ("fallback", "str"), ("scene_cut", "bool"),
+)
+NAMES: tuple[str, ...] = tuple(n for n, _ in COLUMNS)
+_KIND = dict(COLUMNS)
+
+
+def record_row(rec: FrameRecord) -> dict:
+    """One trace row (column name -> plain Python value) from a frame record."""
+    row: dict = {"frame": int(rec.index), "time_s": float(rec.time_s)}
+    row.update(zip(("dx_px", "dy_px", "da_rad", "ds_log"), map(float, rec.motion[:4])))
+    for prefix, vec in (("raw_", rec.raw_path), ("smooth_", rec.smoothed_path), ("corr_", rec.correction),
+                        ("innov_", rec.innovation)):
+        row.update(zip((prefix + a for a in _AXES), map(float, vec[:4])))
+    row["limit_factor"] = float(rec.limit_factor)
+    row.update(zip(("gain_x", "gain_y", "gain_angle", "gain_scale"), map(float, rec.gain[:4])))
+    row.update(features=int(rec.features), tracked=int(rec.tracked), inliers=int(rec.inliers),
+               method=str(rec.method), fallback=rec.failure or "", scene_cut=bool(rec.scene_cut))
+    return {n: row[n] for n in NAMES}
+
+
+def trace_columns(rows) -> dict[str, np.ndarray]:
+    """Columns (name -> array, one entry per frame) from records or row dicts.
+
+    Numbers are float64 (missing = NaN), counts int64, ``scene_cut`` bool,
+    ``method`` and ``fallback`` str arrays.
+    """
+    rows = [record_row(r) if isinstance(r, FrameRecord) else r for r in rows]
+    return {name: _column([r.get(name) for r in rows], kind) for name, kind in COLUMNS}
+
+
+def _column(values: list, kind: str) -> np.ndarray:
+    if kind == "float":
+        return np.array([np.nan if v is None or v == "" else float(v) for v in values], dtype=np.float64)
+    if kind == "int":
+        return np.array([int(float(v)) for v in values], dtype=np.int64)
+    if kind == "bool":
+        return np.array([v in (True, 1, "1", "true", "True") for v in values], dtype=bool)
+    return np.array(["" if v is None else str(v) for v in values], dtype=str)
+
+
+def trace_format(path: str) -> str:
+    """``"csv"`` or ``"json"`` from the file name; StabError for anything else."""
+    ext = os.path.splitext(str(path))[1].lower()
+    if ext not in (".csv", ".json"):
+        raise StabError(f"{path}: a trace file must end in .csv or .json")
+    return ext[1:]
+
+
+class TraceRecorder:
+    """Tap that keeps the frame records of a run in memory (for plots right after it).
+
+    Tracked points are dropped from the kept records, so memory grows by
+    about 1 kB per frame whatever the overlays record.
+
+    Examples
+    --------
+    >>> rec = TraceRecorder()
+    >>> stabilize_file("in.mp4", "out.mp4", taps=[rec])      # doctest: +SKIP
+    >>> plot_all(rec.columns(), "plots", title="in.mp4")      # doctest: +SKIP
+    """
+
+    needs_tracks = False
+
+    def __init__(self) -> None:
+        self.records: list[FrameRecord] = []
+        self.info = None
+
+    def start(self, info) -> None:
+        self.info = info
+
+    def add(self, record: FrameRecord) -> None:
+        """Keep one record; usable as ``Stabilizer(on_frame=recorder.add)``."""
+        self.records.append(replace(record, tracks=None) if record.tracks is not None else record)
+
+    def frame(self, record: FrameRecord, source_image=None, output_image=None) -> None:
+        self.add(record)
+
+    def close(self) -> None:
+        pass
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The records so far as trace columns (see :func:`trace_columns`)."""
+        return trace_columns(self.records)
+
+
+class TraceWriter:
+    """Tap that streams one trace row per frame to ``path`` (``.csv`` or ``.json``).
+
+    The file is created at once, so an unwritable path fails before the
+    run starts. Each row is flushed as it is written.
+
+    Parameters
+    ----------
+    path : str
+        Output file; the extension picks the format.
+    """
+
+    needs_tracks = False
+
+    def __init__(self, path) -> None:
+        self.path = os.fspath(path)
+        self.format = trace_format(self.path)
+        self.rows = 0
+        try:
+            # Binary for JSON: its closing bracket is overwritten by each new row (seek needs bytes).
+            self._f = open(self.path, "wb") if self.format == "json" else open(self.path, "w", newline="")
+        except OSError as e:
+            raise StabError(f"{self.path}: cannot create trace ({e.strerror or e})") from None
+        if self.format == "csv":
+            self._csv = csv.writer(self._f)
+            self._csv.writerow(NAMES)
+        else:
+            self._f.write(b"[]\n")
+            self._end = 1  # byte offset just after the last row (before the closing bracket)
+        self._f.flush()
+
+    def start(self, info) -> None:
+        pass
+
+    def add(self, record: FrameRecord) -> None:
+        """Write one record's row; usable as ``Stabilizer(on_frame=writer.add)``."""
+        if self._f.closed:
+            raise ValueError(f"{self.path}: trace already closed")
+        row = record_row(record)
+        if self.format == "csv":
+            self._csv.writerow([_csv_value(row[n]) for n in NAMES])
+        else:
+            text = json.dumps({k: _json_value(v) for k, v in row.items()}, allow_nan=False)
+            # The new row replaces the closing "\n]\n" and a new one follows it, so the
+            # file is a complete JSON list after every frame (never shorter: no stale bytes).
+            self._f.seek(self._end)
+            self._f.write((b"\n" if self.rows == 0 else b",\n") + text.encode())
+            self._end = self._f.tell()
+            self._f.write(b"\n]\n")
+        self.rows += 1
+        self._f.flush()
+
+    def frame(self, record: FrameRecord, source_image=None, output_image=None) -> None:
+        self.add(record)
+
+    def close(self) -> None:
+        """Close the file (it is already complete); safe to call twice."""
+        if not self._f.closed:
+            self._f.close()
+
+    def __enter__(self) -> "TraceWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _csv_value(v):
+    if isinstance(v, bool):
+        return int(v)
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else repr(v)  # repr: shortest text that reads back exactly
+    return v
+
+
+def _json_value(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def read_trace(path) -> dict[str, np.ndarray]:
+    """Load a trace written by :class:`TraceWriter` as columns (see :func:`trace_columns`).
+
+    A CSV cut off in the middle of its last line (a killed run) loses that
+    line only. Raises :class:`~stabcli.errors.StabError` for a missing file, an
+    unknown extension or a file that is not a stabcli trace.
+    """
+    path = os.fspath(path)
+    fmt = trace_format(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            if fmt == "csv":
+                reader = csv.DictReader(f)
+                header = reader.fieldnames or []
+                rows = [r for r in reader if None not in r.values()]
+            else:
+                try:
+                    rows = json.load(f)
+                except json.JSONDecodeError as e:
+                    raise StabError(f"{path}: not a JSON trace ({e.msg} at line {e.lineno})") from None
+                if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+                    raise StabError(f"{path}: not a stabcli trace (expected a JSON list of objects)")
+                header = list(rows[0]) if rows else list(NAMES)
+    except FileNotFoundError:
+        raise StabError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise StabError(f"{path}: is a directory, not a trace") from None
+    except UnicodeDecodeError:
+        raise StabError(f"{path}: not a stabcli trace (binary data)") from None
+    except OSError as e:
+        raise StabError(f"{path}: cannot read ({e.strerror or e})") from None
+    missing = [n for n in NAMES if n not in header]
+    if missing:
+        shown = ", ".join(missing[:4]) + (" ..." if len(missing) > 4 else "")
+        raise StabError(f"{path}: not a stabcli trace (missing columns: {shown})")
+    try:
+        return {name: _column([r[name] for r in rows], kind) for name, kind in COLUMNS}
+    except (TypeError, ValueError) as e:
+        raise StabError(f"{path}: not a stabcli trace (bad value: {e})") from None

@@ -1,0 +1,342 @@
+"""Figures drawn from a trace (the columns of :func:`~stabcli.diagnostics.dump.read_trace`).
+
+Every ``plot_*`` function takes the column dict and returns a
+:class:`matplotlib.figure.Figure` built without pyplot, so nothing touches a
+global backend or window state and any number of figures can be drawn from
+threads or a server under Agg. matplotlib is imported inside the functions:
+``stabilize --help`` and runs without plots never pay for it.
+
+Colours are fixed across figures: the raw (measured, shaky) camera in red,
+the smoothed camera in green, the crop budget as dashed black lines.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from collections import Counter
+
+import numpy as np
+
+from ..errors import StabError
+
+RAW_COLOR = "#d62728"  # matplotlib "tab:red"
+SMOOTH_COLOR = "#2ca02c"  # matplotlib "tab:green"
+BUDGET_COLOR = "black"
+FALLBACK_COLOR = "#d62728"
+AXIS_COLORS = {"x": "#1f77b4", "y": "#ff7f0e", "angle": "#9467bd", "scale": "#8c564b"}
+
+#: Figures written by :func:`plot_all`, in order: file stem -> drawing function name.
+FIGURES = ("motion", "path", "gain", "features", "summary")
+
+
+def crop_budget_px(crop_percent: float, size: tuple[int, int]) -> tuple[float, float]:
+    """Largest translation correction (x, y) in pixels the crop can hide without a border.
+
+    A crop of ``c`` percent zooms by ``1 / (1 - c/100)``; the window then has
+    ``c/100 * width/2`` pixels of slack on each side (32 px for 10 % of 640).
+    Rotation and zoom corrections use the same slack, so the real budget for
+    a pure translation is smaller when the frame is also turned.
+    """
+    w, h = size
+    return crop_percent / 100.0 * w / 2.0, crop_percent / 100.0 * h / 2.0
+
+
+# ---------------------------------------------------------------- axes painters
+
+
+def _smoothed_motion(t: dict, col: str) -> np.ndarray:
+    """Frame-to-frame motion of the smoothed camera: the difference of its path."""
+    p = t[col]
+    return np.diff(p, prepend=p[:1]) if len(p) else p
+
+
+_MOTION = {  # key -> (raw motion column, smooth path column, label, unit conversion)
+    "x": ("dx_px", "smooth_x_px", "dx (px)", 1.0),
+    "y": ("dy_px", "smooth_y_px", "dy (px)", 1.0),
+    "angle": ("da_rad", "smooth_angle_rad", "d angle (deg)", 180.0 / math.pi),
+}
+_PATH = {
+    "x": ("raw_x_px", "smooth_x_px", "x (px)", 1.0),
+    "y": ("raw_y_px", "smooth_y_px", "y (px)", 1.0),
+    "angle": ("raw_angle_rad", "smooth_angle_rad", "angle (deg)", 180.0 / math.pi),
+}
+
+
+def _mark_cuts(ax, t: dict) -> None:
+    for f in t["frame"][t["scene_cut"]]:
+        ax.axvline(f, color="0.5", linestyle=":", linewidth=1.0)
+
+
+def _draw_motion(ax, t: dict, key: str) -> None:
+    raw_col, smooth_col, label, k = _MOTION[key]
+    ax.plot(t["frame"], t[raw_col] * k, color=RAW_COLOR, linewidth=0.9, label="raw (measured)")
+    ax.plot(t["frame"], _smoothed_motion(t, smooth_col) * k, color=SMOOTH_COLOR, linewidth=1.4, label="smoothed")
+    _mark_cuts(ax, t)
+    ax.set_ylabel(label)
+    ax.set_title(f"frame-to-frame motion, {key}", fontsize="medium")
+
+
+def _draw_path(ax, t: dict, key: str) -> None:
+    raw_col, smooth_col, label, k = _PATH[key]
+    ax.plot(t["frame"], t[raw_col] * k, color=RAW_COLOR, linewidth=0.9, label="raw camera")
+    ax.plot(t["frame"], t[smooth_col] * k, color=SMOOTH_COLOR, linewidth=1.4, label="smoothed camera")
+    _mark_cuts(ax, t)
+    ax.set_ylabel(label)
+    ax.set_title(f"camera path, {key}", fontsize="medium")
+
+
+def _draw_correction(ax, t: dict, key: str, budget_px: float | None) -> None:
+    col = {"x": "corr_x_px", "y": "corr_y_px"}[key]
+    wanted = t[_PATH[key][1]] - t[_PATH[key][0]]
+    ax.plot(t["frame"], wanted, color="0.6", linewidth=0.9, label="wanted (smoothed - raw)")
+    ax.plot(t["frame"], t[col], color=AXIS_COLORS[key], linewidth=1.3, label="applied")
+    if budget_px is not None:
+        for sign in (1, -1):
+            ax.axhline(sign * budget_px, color=BUDGET_COLOR, linestyle="--", linewidth=1.0,
+                       label=f"crop budget +-{budget_px:.0f} px" if sign > 0 else None)
+    _mark_cuts(ax, t)
+    ax.set_ylabel(f"correction {key} (px)")
+    ax.set_title(f"correction {key} against the crop budget", fontsize="medium")
+
+
+def _draw_limit(ax, t: dict) -> None:
+    ax.plot(t["frame"], t["limit_factor"], color="0.2", linewidth=1.2, label="limit factor")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_ylabel("limit factor (1 = as wanted)")
+    ax.set_title("share of the wanted correction applied", fontsize="medium")
+
+
+def _draw_gain(ax, t: dict) -> None:
+    have = False
+    for key in ("x", "y", "angle", "scale"):
+        g = t[f"gain_{key}"]
+        if np.isfinite(g).any():
+            have = True
+            ax.plot(t["frame"], g, color=AXIS_COLORS[key], linewidth=1.2, label=f"gain {key}")
+    if not have:
+        ax.text(0.5, 0.5, "no Kalman gain in this trace (smoother is not kalman)", transform=ax.transAxes,
+                ha="center", va="center", color="0.4")
+    _mark_cuts(ax, t)
+    ax.set_ylabel("Kalman gain (0..1)")
+    ax.set_title("Kalman position gain per axis", fontsize="medium")
+
+
+def _draw_innovation(ax, t: dict) -> None:
+    for key in ("x", "y"):
+        ax.plot(t["frame"], t[f"innov_{key}_px"], color=AXIS_COLORS[key], linewidth=1.0, label=f"innovation {key}")
+    _mark_cuts(ax, t)
+    ax.set_ylabel("innovation (px)")
+    ax.set_title("Kalman innovation (measured - predicted)", fontsize="medium")
+
+
+def _fallback_summary(t: dict) -> str:
+    reasons = Counter(re.sub(r"\d+(\.\d+)?", "N", r) for r in t["fallback"] if r)
+    return "; ".join(f"{k}: {v}" for k, v in reasons.most_common(3))
+
+
+def _draw_features(ax, t: dict) -> None:
+    f = t["frame"]
+    ax.plot(f, t["features"], color="0.55", linewidth=1.0, label="features")
+    ax.plot(f, t["tracked"], color=AXIS_COLORS["x"], linewidth=1.0, label="tracked")
+    ax.plot(f, t["inliers"], color=SMOOTH_COLOR, linewidth=1.3, label="inliers")
+    failed = t["fallback"] != ""
+    if failed.any():
+        ax.scatter(f[failed], t["inliers"][failed], marker="x", color=FALLBACK_COLOR, zorder=3,
+                   label=f"fallback ({int(failed.sum())} frames)")
+        for x in f[failed]:
+            ax.axvline(x, color=FALLBACK_COLOR, alpha=0.15, linewidth=2.0)
+        ax.text(0.01, 0.02, _fallback_summary(t), transform=ax.transAxes, fontsize="small", color=FALLBACK_COLOR)
+    _mark_cuts(ax, t)
+    ax.set_ylim(bottom=0)
+    ax.set_ylabel("points per frame")
+    ax.set_title("features tracked and inliers", fontsize="medium")
+
+
+# ---------------------------------------------------------------- figures
+
+
+def _figure(rows: int, cols: int, size_in: tuple[float, float], title: str, what: str):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size_in, layout="constrained")
+    FigureCanvasAgg(fig)  # a canvas of its own: no pyplot, no global backend
+    axes = fig.subplots(rows, cols, sharex=True, squeeze=False)
+    fig.suptitle(f"{title}: {what}" if title else what)
+    return fig, axes
+
+
+def _finish(axes) -> None:
+    for ax in axes.flat:
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper right", fontsize="small")
+    for ax in axes[-1]:
+        ax.set_xlabel("frame")
+
+
+def _check(t: dict) -> None:
+    if len(t.get("frame", ())) == 0:
+        raise StabError("the trace has no frames to plot")
+
+
+def plot_motion(trace: dict, title: str = ""):
+    """Frame-to-frame motion dx, dy (px) and d angle (deg): raw red, smoothed green.
+
+    Smoothed motion is the difference of the smoothed path from one frame to
+    the next (what the steady camera moves per frame).
+    """
+    _check(trace)
+    fig, axes = _figure(3, 1, (11, 7.5), title, "frame-to-frame motion")
+    for ax, key in zip(axes[:, 0], ("x", "y", "angle")):
+        _draw_motion(ax, trace, key)
+    _finish(axes)
+    return fig
+
+
+def plot_gain(trace: dict, title: str = ""):
+    """Kalman position gain per axis, and the innovation in x and y (px), against frame."""
+    _check(trace)
+    fig, axes = _figure(2, 1, (11, 6), title, "Kalman filter")
+    _draw_gain(axes[0, 0], trace)
+    _draw_innovation(axes[1, 0], trace)
+    _finish(axes)
+    return fig
+
+
+def plot_path(trace: dict, title: str = "", crop_percent: float | None = 10.0,
+              size: tuple[int, int] | None = None, budget_px: tuple[float, float] | None = None):
+    """Camera path x, y, angle (raw red, smoothed green) and the correction against the crop budget.
+
+    The budget is ``budget_px`` (x, y) if given, else computed from
+    ``crop_percent`` and the frame ``size`` (w, h) by :func:`crop_budget_px`;
+    with neither, the budget lines are left out.
+    """
+    _check(trace)
+    if budget_px is None and size is not None and crop_percent:
+        budget_px = crop_budget_px(crop_percent, size)
+    fig, axes = _figure(3, 2, (14, 8.5), title, "camera path and correction")
+    for ax, key in zip(axes[:, 0], ("x", "y", "angle")):
+        _draw_path(ax, trace, key)
+    for ax, key, b in zip(axes[:2, 1], ("x", "y"), budget_px or (None, None)):
+        _draw_correction(ax, trace, key, b)
+    _draw_limit(axes[2, 1], trace)
+    _finish(axes)
+    return fig
+
+
+def plot_features(trace: dict, title: str = ""):
+    """Features, tracked points and inliers per frame; fallback frames marked with red x."""
+    _check(trace)
+    fig, axes = _figure(1, 1, (11, 4), title, "motion estimation")
+    _draw_features(axes[0, 0], trace)
+    _finish(axes)
+    return fig
+
+
+def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0,
+                 size: tuple[int, int] | None = None, budget_px: tuple[float, float] | None = None):
+    """One page with every panel: motion, path, correction, gain and features."""
+    _check(trace)
+    if budget_px is None and size is not None and crop_percent:
+        budget_px = crop_budget_px(crop_percent, size)
+    fig, axes = _figure(5, 2, (15, 17), title, "stabilization summary")
+    _draw_motion(axes[0, 0], trace, "x")
+    _draw_motion(axes[0, 1], trace, "y")
+    _draw_motion(axes[1, 0], trace, "angle")
+    _draw_path(axes[1, 1], trace, "angle")
+    _draw_path(axes[2, 0], trace, "x")
+    _draw_path(axes[2, 1], trace, "y")
+    for ax, key, b in zip(axes[3], ("x", "y"), budget_px or (None, None)):
+        _draw_correction(ax, trace, key, b)
+    _draw_gain(axes[4, 0], trace)
+    _draw_features(axes[4, 1], trace)
+    _finish(axes)
+    return fig
+
+
+def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
+             size: tuple[int, int] | None = None, stem: str | None = None, dpi: int = 100) -> list[str]:
+    """Write every figure to ``out_dir`` (made if missing) and return the paths.
+
+    Files are ``motion``, ``path``, ``gain``, ``features`` and ``summary``
+    with extension ``ext`` (``png``, ``svg`` or ``pdf``), prefixed by
+    ``stem + "_"`` when given (several clips in one folder).
+    """
+    ext = ext.lower().lstrip(".")
+    if ext not in ("png", "svg", "pdf"):
+        raise ValueError(f"plot format must be png, svg or pdf, not {ext!r}")
+    _check(trace)
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    figures = {
+        "motion": lambda: plot_motion(trace, title),
+        "path": lambda: plot_path(trace, title, crop_percent, size),
+        "gain": lambda: plot_gain(trace, title),
+        "features": lambda: plot_features(trace, title),
+        "summary": lambda: plot_summary(trace, title, crop_percent, size),
+    }
+    paths = []
+    for name in FIGURES:
+        path = os.path.join(out_dir, f"{stem}_{name}.{ext}" if stem else f"{name}.{ext}")
+        figures[name]().savefig(path, format=ext, dpi=dpi)
+        paths.append(path)
+    return paths
+
+
+class PlotTap:
+    """Tap that draws :func:`plot_all` when the run closes.
+
+    Records the run in memory (a :class:`~.dump.TraceRecorder`), or, given
+    ``dump`` (a :class:`~.dump.TraceWriter` of the same run), re-reads that
+    file at the end instead, so memory stays flat on long runs.
+
+    Parameters
+    ----------
+    out_dir : str
+        Folder for the figures (made now, so a bad path fails before the run).
+    title : str
+        Names the clip in every figure title.
+    ext, crop_percent, stem : see :func:`plot_all`.
+    size : (int, int), optional
+        Frame size for the crop budget lines; taken from the stream when omitted.
+    dump : TraceWriter, optional
+        Read the trace back from this writer's file instead of keeping it in memory.
+    """
+
+    needs_tracks = False
+
+    def __init__(self, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
+                 size: tuple[int, int] | None = None, stem: str | None = None, dump=None):
+        from .dump import TraceRecorder
+
+        self.out_dir = os.fspath(out_dir)
+        try:
+            os.makedirs(self.out_dir, exist_ok=True)
+        except OSError as e:
+            raise StabError(f"{self.out_dir}: cannot create plot folder ({e.strerror or e})") from None
+        self.title, self.ext, self.crop_percent, self.size, self.stem = title, ext, crop_percent, size, stem
+        self.dump = dump
+        self._recorder = None if dump is not None else TraceRecorder()
+        self.paths: list[str] = []
+
+    def start(self, info) -> None:
+        if self.size is None:
+            self.size = (info.width, info.height)
+
+    def frame(self, record, source_image=None, output_image=None) -> None:
+        if self._recorder is not None:
+            self._recorder.add(record)
+
+    def close(self) -> None:
+        if self.dump is not None:
+            from .dump import read_trace
+
+            self.dump.close()  # idempotent; the file must be complete before it is read
+            trace = read_trace(self.dump.path)
+        else:
+            trace = self._recorder.columns()
+        if len(trace["frame"]):
+            self.paths = plot_all(trace, self.out_dir, self.title, self.ext, self.crop_percent, self.size, self.stem)

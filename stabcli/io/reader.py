@@ -1,0 +1,131 @@
+"""Read a source on its own thread, so decoding overlaps stabilizing and encoding.
+
+Decoding releases the GIL (PyAV, OpenCV), so a reader thread keeps the next
+frames ready while the main thread stabilizes and encodes. What happens when
+the consumer is slower than the source depends on the source:
+
+* a file is read as fast as it is consumed (the queue blocks, nothing lost);
+* a live source (camera, network, pipe, ``--realtime``) must not pile up
+  frames without bound: when the queue is full the *oldest* frame is dropped
+  and counted, so what reaches the operator is always the freshest picture.
+
+Copied audio packets travel through the same queue, in demux order, so all
+muxing stays on the consumer's thread (PyAV containers are not thread-safe).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+from .sources import Frame
+
+
+@dataclass
+class Item:
+    frame: Frame | None = None
+    packet: object = None
+    read_at: float = 0.0  # perf_counter() when the frame was decoded
+    error: BaseException | None = None
+
+
+class ThreadedReader:
+    """Iterate over :class:`Item` objects produced by a reader thread.
+
+    Parameters
+    ----------
+    source : a Source (``__iter__`` of Frames, ``on_packet`` hook).
+    live : drop the oldest frame instead of waiting when the queue is full.
+    realtime : pace the frames at their own timestamps (rehearse a live feed
+        from a file).
+    max_frames_queued : frames held at most; 2 keeps live latency to about
+        one frame period and is enough to overlap decode with the work.
+    """
+
+    def __init__(self, source, live: bool = False, realtime: bool = False, max_frames_queued: int = 2,
+                 max_frames: int | None = None):
+        self.source = source
+        self.live = live or realtime
+        self.realtime = realtime
+        self.max_queued = max(1, max_frames_queued)
+        self.max_frames = max_frames
+        self.dropped = 0
+        self._q: deque[Item] = deque()
+        self._frames_queued = 0
+        self._cv = threading.Condition()
+        self._done = False
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="stabcli-reader", daemon=True)
+
+    def start(self) -> "ThreadedReader":
+        self.source.on_packet = self._on_packet
+        self._thread.start()
+        return self
+
+    def _on_packet(self, packet) -> None:
+        with self._cv:
+            self._q.append(Item(packet=packet))
+            self._cv.notify_all()
+
+    def _run(self) -> None:
+        t0 = None
+        n = 0
+        try:
+            for fr in self.source:
+                if self._stop or (self.max_frames is not None and n >= self.max_frames):
+                    break
+                n += 1
+                if self.realtime and fr.time_s == fr.time_s:
+                    if t0 is None:
+                        t0 = time.perf_counter() - fr.time_s
+                    delay = t0 + fr.time_s - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+                item = Item(frame=fr, read_at=time.perf_counter())
+                with self._cv:
+                    while not self.live and self._frames_queued >= self.max_queued and not self._stop:
+                        self._cv.wait()
+                    if self.live and self._frames_queued >= self.max_queued:
+                        self._drop_oldest_frame()
+                    self._q.append(item)
+                    self._frames_queued += 1
+                    self._cv.notify_all()
+        except BaseException as e:  # handed to the consumer, raised there
+            with self._cv:
+                self._q.append(Item(error=e))
+        finally:
+            with self._cv:
+                self._done = True
+                self._cv.notify_all()
+
+    def _drop_oldest_frame(self) -> None:
+        for i, it in enumerate(self._q):
+            if it.frame is not None:
+                del self._q[i]
+                self._frames_queued -= 1
+                self.dropped += 1
+                return
+
+    def __iter__(self):
+        while True:
+            with self._cv:
+                while not self._q and not self._done:
+                    self._cv.wait(0.5)
+                if not self._q:
+                    return
+                item = self._q.popleft()
+                if item.frame is not None:
+                    self._frames_queued -= 1
+                self._cv.notify_all()
+            if item.error is not None:
+                raise item.error
+            yield item
+
+    def stop(self) -> None:
+        """Ask the thread to stop and wait briefly (it may be blocked in a read)."""
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._thread.join(timeout=2.0)
