@@ -122,7 +122,10 @@ class AVSink:
         if info.rotation_deg:
             self._v.set_display_rotation(info.rotation_deg)
         self._copy = {}
-        if opts.copy_audio:
+        if opts.copy_audio and opts.format in RAW_FORMATS:
+            # A raw picture stream has nowhere to put audio (rawvideo would interleave it).
+            self.dropped_streams += [f"{s.type} {s.codec_context.name}" for s in info.copy_streams]
+        elif opts.copy_audio:
             for s in info.copy_streams:
                 try:
                     self._copy[s.index] = self._c.add_stream_from_template(s)

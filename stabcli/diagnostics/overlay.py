@@ -1,0 +1,263 @@
+"""Diagnostic videos: tracked features over the source, and source beside output.
+
+Both are taps for :func:`stabcli.run.stabilize_file`. Like the main output,
+each video is written to a hidden ``.NAME.partial.EXT`` beside the target
+and renamed when the tap is closed (end of input or interrupt), so the
+target is either absent or a playable video. Audio is never copied.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from dataclasses import replace
+
+import cv2
+import numpy as np
+
+from ..errors import StabError
+from ..io.sinks import CONTAINERS, FileSink, SinkOptions, partial_path
+
+OUTLIER_BGR = (0, 0, 255)
+TEXT_BGR = (255, 255, 255)
+
+
+def _check_video_path(path: str) -> str:
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in CONTAINERS:
+        raise StabError(f"{path}: unknown video extension (use one of {', '.join(sorted(CONTAINERS))})")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise StabError(f"{parent}: output folder does not exist")
+    return path
+
+
+def _palette(n: int = 48) -> list[tuple[int, int, int]]:
+    """Distinct saturated BGR colours with no red in them (red marks outliers)."""
+    # OpenCV hue runs 0..180 with red at both ends; keep 20..160, stepping by a
+    # large prime so neighbouring track ids get far-apart hues.
+    hues = [20 + (i * 53) % 141 for i in range(n)]
+    hsv = np.array([[[h, 230, 255] for h in hues]], np.uint8)
+    return [tuple(int(c) for c in bgr) for bgr in cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0]]
+
+
+PALETTE = _palette()
+
+
+def put_label(img: np.ndarray, text: str, org: tuple[int, int], scale: float, color=TEXT_BGR) -> None:
+    """Text with a dark outline, readable on any picture (drawn in place)."""
+    thick = max(1, round(scale * 2))
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, thick, cv2.LINE_AA)
+
+
+class _VideoTap:
+    """Shared plumbing: one FileSink opened on ``start``, finalised and renamed on ``close``."""
+
+    needs_tracks = False
+
+    def __init__(self, path, sink_options: SinkOptions | None = None):
+        self.path = _check_video_path(path)
+        self.opts = sink_options or SinkOptions(copy_audio=False)
+        if self.opts.copy_audio:
+            self.opts = replace(self.opts, copy_audio=False)
+        self._sink: FileSink | None = None
+        self._tmp = partial_path(self.path)
+        self.frames_written = 0
+
+    def _open(self, info) -> None:
+        self._tb = info.time_base
+        self._sink = FileSink(self._tmp, replace(info, copy_streams=()), self.opts)
+
+    def _write(self, image: np.ndarray, time_s: float) -> None:
+        pts = int(round(time_s / float(self._tb))) if self._tb else None
+        self._sink.write(image, pts)
+        self.frames_written += 1
+
+    def close(self) -> None:
+        """Finalise the container and move it onto the target; safe to call twice."""
+        if self._sink is None:
+            return
+        sink, self._sink = self._sink, None
+        sink.close()
+        if self.frames_written:
+            os.replace(self._tmp, self.path)
+        elif os.path.exists(self._tmp):
+            os.remove(self._tmp)
+
+    def abort(self) -> None:
+        """Drop the partial file (the run failed); the target is left as it was."""
+        sink, self._sink = self._sink, None
+        if sink is not None:
+            try:
+                sink.close()
+            except Exception:
+                pass
+        if os.path.exists(self._tmp):
+            os.remove(self._tmp)
+
+
+class TrackOverlayTap(_VideoTap):
+    """Video of the *source* frames with the tracked features drawn on them.
+
+    Each current point is a filled circle (inlier of the motion fit) or a
+    red x (outlier), at the end of a trail through its last ``trail_frames``
+    positions, one colour per track. Tracks carry no ids across frames, so
+    a trail is continued when a point's previous position lies within
+    ``match_px`` of a point of the previous frame; anything else starts a
+    new trail (re-seeded corners). A status line gives the frame number,
+    method, counts and fallback reason.
+
+    Parameters
+    ----------
+    path : str
+        Output video (container from the extension).
+    trail_frames : int
+        Positions kept per trail.
+    match_px : float
+        Largest distance, in full-resolution pixels, at which a point continues a trail.
+    sink_options : SinkOptions, optional
+        Encoder settings; audio is never copied.
+    """
+
+    needs_tracks = True
+
+    def __init__(self, path, trail_frames: int = 10, match_px: float = 1.0, sink_options: SinkOptions | None = None):
+        super().__init__(path, sink_options)
+        self.trail_frames = max(2, int(trail_frames))
+        self.match_px = float(match_px)
+        self._heads = np.empty((0, 2))  # previous frame's current points
+        self._trails: list[tuple[int, deque]] = []  # (track id, positions) aligned with _heads
+        self._next_id = 0
+
+    def start(self, info) -> None:
+        self._open(info)
+        h = info.height
+        self._thick = max(1, round(h / 360))
+        self._radius = max(2, round(h / 180))
+        self._font = max(0.4, h / 720 * 0.7)
+
+    def _update_trails(self, prev_pts: np.ndarray, curr_pts: np.ndarray) -> None:
+        trails = []
+        taken = set()
+        if len(self._heads) and len(prev_pts):
+            d2 = ((prev_pts[:, None, :] - self._heads[None, :, :]) ** 2).sum(axis=2)
+            nearest = d2.argmin(axis=1)
+            near_ok = d2[np.arange(len(prev_pts)), nearest] <= self.match_px**2
+        else:
+            nearest = near_ok = None
+        for i, (p, c) in enumerate(zip(prev_pts, curr_pts)):
+            j = int(nearest[i]) if near_ok is not None and near_ok[i] else -1
+            if j >= 0 and j not in taken:
+                taken.add(j)
+                tid, old = self._trails[j]
+                pts = deque(old, maxlen=self.trail_frames)
+            else:
+                tid, self._next_id = self._next_id, self._next_id + 1
+                pts = deque([tuple(p)], maxlen=self.trail_frames)
+            pts.append(tuple(c))
+            trails.append((tid, pts))
+        self._trails = trails
+        self._heads = np.asarray(curr_pts, np.float64).reshape(-1, 2)
+
+    def frame(self, record, source_image, output_image=None) -> None:
+        img = np.array(source_image, copy=True)
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        if record.tracks is None:
+            self._update_trails(np.empty((0, 2)), np.empty((0, 2)))
+            inliers = np.zeros(0, bool)
+        else:
+            prev_pts, curr_pts, inliers = record.tracks
+            self._update_trails(np.asarray(prev_pts, float).reshape(-1, 2), np.asarray(curr_pts, float).reshape(-1, 2))
+            inliers = np.asarray(inliers, bool).ravel()
+        self._draw(img, inliers)
+        self._draw_status(img, record)
+        self._write(img, record.time_s)
+
+    def _draw(self, img: np.ndarray, inliers: np.ndarray) -> None:
+        r, t = self._radius, self._thick
+        for (tid, pts), inl in zip(self._trails, inliers):
+            color = PALETTE[tid % len(PALETTE)]
+            line = np.round(np.array(pts)).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(img, [line], False, color, t, cv2.LINE_AA)
+            x, y = (int(round(v)) for v in pts[-1])
+            if inl:
+                cv2.circle(img, (x, y), r, color, -1, cv2.LINE_AA)
+            else:
+                cv2.drawMarker(img, (x, y), OUTLIER_BGR, cv2.MARKER_TILTED_CROSS, 3 * r, t + 1, cv2.LINE_AA)
+
+    def _draw_status(self, img: np.ndarray, record) -> None:
+        s = self._font
+        line_px = int(32 * s) + 4
+        text = (f"frame {record.index}  {record.method}  features {record.features}  "
+                f"tracked {record.tracked}  inliers {record.inliers}")
+        put_label(img, text, (8, line_px), s)
+        if record.failure:
+            put_label(img, f"fallback: {record.failure}", (8, 2 * line_px), s, OUTLIER_BGR)
+        if record.scene_cut:
+            put_label(img, "scene cut", (8, 3 * line_px), s, (0, 255, 255))
+        put_label(img, "o inlier   x outlier", (8, img.shape[0] - 10), s * 0.8)
+
+
+class CompareTap(_VideoTap):
+    """Video of the original and the stabilized frame together, labelled.
+
+    Side by side for landscape frames; stacked (original on top) when the
+    frame is portrait (height > width), or as ``layout`` forces. Both halves
+    are scaled down (never up) so the video is at most ``max_width_px`` wide.
+
+    Parameters
+    ----------
+    path : str
+        Output video (container from the extension).
+    max_width_px : int
+        Upper bound on the output width.
+    labels : (str, str)
+        Captions of the original and the stabilized half.
+    layout : {"auto", "horizontal", "vertical"}
+    sink_options : SinkOptions, optional
+        Encoder settings; audio is never copied.
+    """
+
+    def __init__(self, path, max_width_px: int = 1920, labels: tuple[str, str] = ("original", "stabilized"),
+                 layout: str = "auto", sink_options: SinkOptions | None = None):
+        super().__init__(path, sink_options)
+        if layout not in ("auto", "horizontal", "vertical"):
+            raise ValueError(f"layout must be auto, horizontal or vertical, not {layout!r}")
+        self.max_width_px = int(max_width_px)
+        self.labels = labels
+        self.layout = layout
+
+    def start(self, info) -> None:
+        w, h = info.width, info.height
+        self.vertical = (h > w) if self.layout == "auto" else self.layout == "vertical"
+        across = w if self.vertical else 2 * w
+        s = min(1.0, self.max_width_px / across)
+        # Halves with even sides (scaled only), so 4:2:0 keeps the whole of both.
+        self.panel = (w, h) if s == 1.0 else (max(2, 2 * round(w * s / 2)), max(2, 2 * round(h * s / 2)))
+        pw, ph = self.panel
+        self.size = (pw, 2 * ph) if self.vertical else (2 * pw, ph)
+        self._open(replace(info, width=self.size[0], height=self.size[1]))
+        self._font = max(0.45, ph / 720 * 0.9)
+
+    def frame(self, record, source_image, output_image) -> None:
+        halves = []
+        for img, label in zip((source_image, output_image), self.labels):
+            if img.ndim == 2:
+                img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+            if (img.shape[1], img.shape[0]) != self.panel:
+                img = cv2.resize(img, self.panel, interpolation=cv2.INTER_AREA)
+            else:
+                img = img.copy()
+            put_label(img, label, (10, int(34 * self._font) + 6), self._font)
+            halves.append(img)
+        both = np.vstack(halves) if self.vertical else np.hstack(halves)
+        # A thin divider drawn over the seam, so the picture size stays exactly 2x.
+        pw, ph = self.panel
+        if self.vertical:
+            both[ph - 1:ph + 1] = 255
+        else:
+            both[:, pw - 1:pw + 1] = 255
+        self._write(both, record.time_s)

@@ -1,0 +1,193 @@
+"""Live paths end to end, in subprocesses: pipes in and out, UDP, cameras, the library loop."""
+
+import json
+import socket
+import subprocess
+import sys
+import threading
+
+import av
+import numpy as np
+import pytest
+
+from stabcli import Stabilizer, StabilizerConfig
+from stabcli.synth import shaky_clip
+
+from .conftest import FPS, SIZE, probe
+from .test_cli import one_line_error, run_cli
+
+N = 45
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return shaky_clip(N, SIZE, FPS, shake_px=3.0, seed=31)[0]
+
+
+def encode_stream(frames, fmt: str, audio: bool = False) -> bytes:
+    """Frames as a y4m / nut / mpegts byte stream, made with PyAV (no ffmpeg binary needed)."""
+    import io
+
+    buf = io.BytesIO()
+    with av.open(buf, "w", format=fmt) as out:
+        codec = "rawvideo" if fmt in ("yuv4mpegpipe", "nut") else "libx264"
+        vs = out.add_stream(codec, rate=int(FPS))
+        vs.width, vs.height, vs.pix_fmt = SIZE[0], SIZE[1], "yuv420p"
+        astream = out.add_stream("aac" if fmt == "mpegts" else "pcm_s16le", rate=48000, layout="mono") if audio else None
+        for i, img in enumerate(frames):
+            vf = av.VideoFrame.from_ndarray(img, format="bgr24")
+            vf.pts = i
+            for p in vs.encode(vf):
+                out.mux(p)
+            if astream is not None:
+                af = av.AudioFrame.from_ndarray(np.zeros((1, 1600), np.int16 if fmt != "mpegts" else np.float32),
+                                                format="s16" if fmt != "mpegts" else "fltp", layout="mono")
+                af.sample_rate, af.pts = 48000, i * 1600
+                for p in astream.encode(af):
+                    out.mux(p)
+        for p in vs.encode(None):
+            out.mux(p)
+        if astream is not None:
+            for p in astream.encode(None):
+                out.mux(p)
+    return buf.getvalue()
+
+
+def stabilize_cmd(*args, stdin: bytes | None = None, timeout=120):
+    return subprocess.run([sys.executable, "-m", "stabcli", *map(str, args)], input=stdin,
+                          capture_output=True, timeout=timeout)
+
+
+def count_frames(data: bytes, fmt: str | None = None, **options) -> tuple[int, list[str]]:
+    import io
+
+    with av.open(io.BytesIO(data), format=fmt, options=options or None) as c:
+        kinds = [s.type for s in c.streams]
+        return sum(1 for _ in c.decode(video=0)), kinds
+
+
+@pytest.mark.parametrize("fmt", ["yuv4mpegpipe", "nut", "mpegts"])
+def test_self_describing_stream_on_stdin(tmp_path, frames, fmt):
+    out = tmp_path / "out.mp4"
+    res = stabilize_cmd("-", "-o", out, "-q", stdin=encode_stream(frames, fmt, audio=fmt != "yuv4mpegpipe"))
+    assert res.returncode == 0, res.stderr.decode()
+    p = probe(out)
+    assert p["frames"] == N
+    if fmt != "yuv4mpegpipe":
+        assert len(p["audio"]) == 1  # audio came through the pipe too
+
+
+def test_raw_bgr24_on_stdin_needs_and_uses_size(tmp_path, frames):
+    raw = b"".join(f.tobytes() for f in frames)
+    out = tmp_path / "out.mp4"
+    res = stabilize_cmd("-", "-o", out, "-q", "--input-format", "rawvideo", "--size", "320x180",
+                        "--pix-fmt", "bgr24", "--fps", "30", stdin=raw)
+    assert res.returncode == 0, res.stderr.decode()
+    assert probe(out)["frames"] == N
+    res = stabilize_cmd("-", "-o", out, "-y", "--input-format", "rawvideo", stdin=raw)
+    assert res.returncode == 2 and b"--size" in res.stderr
+
+
+@pytest.mark.parametrize("fmt,expect_codec", [(None, "rawvideo"), ("mpegts", "h264"), ("y4m", "rawvideo"),
+                                              ("matroska", "h264")])
+def test_stdout_carries_only_video_bytes(clip_with_audio, fmt, expect_codec):
+    args = [clip_with_audio, "-o", "-"] + (["--format", fmt] if fmt else [])
+    res = stabilize_cmd(*args)
+    assert res.returncode == 0, res.stderr.decode()
+    # Progress and the summary went to stderr; stdout parses as a stream on its own.
+    assert b"frames in" in res.stderr
+    demuxer = {"y4m": "yuv4mpegpipe", None: "nut"}.get(fmt, fmt)
+    n, kinds = count_frames(res.stdout, demuxer)
+    assert n == 90
+    import io
+
+    with av.open(io.BytesIO(res.stdout), format=demuxer) as c:
+        assert c.streams.video[0].codec_context.name == expect_codec
+
+
+def test_raw_bgr24_on_stdout(clip_with_audio):
+    res = stabilize_cmd(clip_with_audio, "-o", "-", "--format", "rawvideo", "-q")
+    assert res.returncode == 0
+    assert len(res.stdout) == 90 * 320 * 180 * 3  # a robot can read fixed-size BGR frames
+
+
+def test_closed_downstream_pipe_ends_quietly(clip_with_audio):
+    proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(clip_with_audio), "-o", "-", "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.read(50_000)  # like `| head -c 50000`
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 0
+    assert err == ""
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_udp_stream_to_localhost_is_received(clip_with_audio):
+    port = free_udp_port()
+    got = {}
+
+    def receive():
+        with av.open(f"udp://127.0.0.1:{port}?timeout=8000000", format="mpegts", timeout=15) as c:
+            n = 0
+            try:
+                for _ in c.decode(video=0):
+                    n += 1
+            except av.error.FFmpegError:
+                pass  # the sender stopped: the timeout ends the read
+            got["frames"] = n
+
+    t = threading.Thread(target=receive)
+    t.start()
+    import time
+
+    time.sleep(1.0)  # the receiver must be listening before the first datagram
+    res = stabilize_cmd(clip_with_audio, "-o", f"udp://127.0.0.1:{port}", "-q", "--realtime")
+    t.join(timeout=30)
+    assert res.returncode == 0, res.stderr.decode()
+    # UDP may lose a datagram on a busy machine; the stream must still arrive and decode.
+    assert got.get("frames", 0) >= 80
+
+
+def test_realtime_paces_a_file_and_reports_latency(tmp_path, clip_with_audio):
+    stats = tmp_path / "stats.json"
+    import time
+
+    t0 = time.perf_counter()
+    res = stabilize_cmd(clip_with_audio, "-o", tmp_path / "o.mp4", "-q", "--realtime", "--stats",
+                        "--stats-json", stats)
+    elapsed = time.perf_counter() - t0
+    assert res.returncode == 0, res.stderr.decode()
+    assert elapsed >= 90 / FPS * 0.95  # 3 s of video took at least ~3 s
+    d = json.loads(stats.read_text())
+    assert d["frames"] == 90 and d["dropped"] == 0
+    for key in ("work_ms", "read_to_encoder_ms", "read_to_written_ms"):
+        s = d[key]
+        assert 0 < s["p50_ms"] <= s["p95_ms"] <= s["p99_ms"] <= s["max_ms"]
+    assert b"p99" in res.stderr
+
+
+def test_live_rejects_a_look_ahead_smoother(clip_with_audio, tmp_path):
+    code, text = run_cli(clip_with_audio, "-o", tmp_path / "o.mp4", "--live", "--smoother", "gaussian")
+    assert code == 2 and "causal" in text
+
+
+@pytest.mark.parametrize("spec", ["7", "/dev/video9"])
+def test_missing_camera_is_one_line_exit_1(tmp_path, spec):
+    code, text = run_cli(spec, "-o", tmp_path / "o.mp4")
+    assert code == 1
+    assert "cannot open" in one_line_error(text)
+
+
+def test_library_api_on_a_list_of_frames(frames):
+    stab = Stabilizer(StabilizerConfig(), fps=FPS)
+    out = [stab.process(f) for f in frames]
+    assert len(out) == N
+    assert all(o.shape == f.shape and o.dtype == np.uint8 for o, f in zip(out, frames))
+    assert stab.lag_frames == 0
+    gray = [stab.process(f[:, :, 1]) for f in frames[:3]]  # grayscale frames work too
+    assert gray[0].shape == frames[0].shape[:2]
