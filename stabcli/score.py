@@ -27,8 +27,10 @@ stability (0..1, higher is steadier)
     amplitude, so an axis that hardly moves (the roll of a tripod, or of a
     well-stabilized clip) is scored on its measurement noise alone, and a
     minimum would then report that noise instead of the picture.
-    The score needs a few seconds of video: at 3 s (90 frames) the five
-    lowest bins already reach 1.7 Hz.
+    The five bins span ``5 / duration`` Hz (1.7 Hz for 3 s, 0.6 Hz for
+    8 s), so the score falls as clips get longer: compare the scores of
+    one clip (input against output, or stabilizer against stabilizer),
+    not scores of clips of different lengths.
 cropping_ratio (1.0 = nothing cropped, 0.9 = 10 % zoom)
     The area scale ``sqrt(|det A|)`` of the affine ``A`` that maps output
     pixel positions to input pixel positions (ECC, ``MOTION_AFFINE``,
@@ -69,6 +71,7 @@ import numpy as np
 
 from .errors import StabError
 from .io import open_source
+from .io.sources import SourceOptions
 from .metrics import highpass_residual
 
 #: Pixels whose largest channel is below this count as black (H.264 lifts pure black to ~1-4).
@@ -183,11 +186,14 @@ def ring_black_share(img: np.ndarray, share: float = RING_SHARE, thr: int = BLAC
     """Share of the outer ring (``share`` of each side) whose largest channel is below ``thr``."""
     h, w = img.shape[:2]
     by, bx = max(1, round(h * share)), max(1, round(w * share))
-    peak = img if img.ndim == 2 else img.max(axis=2)
-    black = peak < thr
-    inner = black[by:h - by, bx:w - bx]
-    n_ring = h * w - inner.size
-    return float((black.sum() - inner.sum()) / n_ring) if n_ring else 0.0
+    # The four strips only: a max over channels of the whole frame cost more than the ECC.
+    strips = (img[:by], img[h - by:], img[by:h - by, :bx], img[by:h - by, w - bx:])
+    n_black = n_ring = 0
+    for s in strips:
+        peak = s if s.ndim == 2 else s.max(axis=2)
+        n_black += int(np.count_nonzero(peak < thr))
+        n_ring += peak.size
+    return n_black / n_ring if n_ring else 0.0
 
 
 def fit_affine(output_img: np.ndarray, input_img: np.ndarray, width: int = 320, levels: int = 3) -> np.ndarray | None:
@@ -234,7 +240,7 @@ def crop_and_distortion(a: np.ndarray) -> tuple[float, float]:
 
 
 def _frames(spec: str):
-    src = open_source(spec, copy_audio=False)
+    src = open_source(spec, SourceOptions(copy_audio=False))
     return src, (f.image for f in src)
 
 

@@ -16,17 +16,15 @@ import cv2
 import numpy as np
 
 from ..errors import StabError
-from ..io.sinks import CONTAINERS, FileSink, SinkOptions, partial_path
+from ..io.sinks import FileSink, SinkOptions, partial_path
 
 OUTLIER_BGR = (0, 0, 255)
 TEXT_BGR = (255, 255, 255)
 
 
 def _check_video_path(path: str) -> str:
+    """The folder must exist now; the container (from the extension) is checked when the sink opens."""
     path = os.fspath(path)
-    ext = os.path.splitext(path)[1].lower()
-    if ext not in CONTAINERS:
-        raise StabError(f"{path}: unknown video extension (use one of {', '.join(sorted(CONTAINERS))})")
     parent = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(parent):
         raise StabError(f"{parent}: output folder does not exist")
@@ -133,10 +131,6 @@ class TrackOverlayTap(_VideoTap):
 
     def start(self, info) -> None:
         self._open(info)
-        h = info.height
-        self._thick = max(1, round(h / 360))
-        self._radius = max(2, round(h / 180))
-        self._font = max(0.4, h / 720 * 0.7)
 
     def _update_trails(self, prev_pts: np.ndarray, curr_pts: np.ndarray) -> None:
         trails = []
@@ -161,7 +155,16 @@ class TrackOverlayTap(_VideoTap):
         self._trails = trails
         self._heads = np.asarray(curr_pts, np.float64).reshape(-1, 2)
 
+    @property
+    def trails(self) -> list[tuple[int, np.ndarray]]:
+        """Current trails as (track id, positions (K, 2), oldest first), one per current point."""
+        return [(tid, np.array(pts)) for tid, pts in self._trails]
+
     def frame(self, record, source_image, output_image=None) -> None:
+        self._write(self.render(record, source_image), record.time_s)
+
+    def render(self, record, source_image: np.ndarray) -> np.ndarray:
+        """The overlay picture for one frame (also advances the trails); usable without a file."""
         img = np.array(source_image, copy=True)
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
@@ -172,12 +175,14 @@ class TrackOverlayTap(_VideoTap):
             prev_pts, curr_pts, inliers = record.tracks
             self._update_trails(np.asarray(prev_pts, float).reshape(-1, 2), np.asarray(curr_pts, float).reshape(-1, 2))
             inliers = np.asarray(inliers, bool).ravel()
-        self._draw(img, inliers)
-        self._draw_status(img, record)
-        self._write(img, record.time_s)
+        # Marks scale with the picture, so they read the same at 360p and 4K.
+        h, w = img.shape[:2]
+        self._draw(img, inliers, radius=max(2, round(h / 180)), thick=max(1, round(h / 360)))
+        self._draw_status(img, record, font=max(0.3, min(h / 720 * 0.7, w / 1100)))
+        return img
 
-    def _draw(self, img: np.ndarray, inliers: np.ndarray) -> None:
-        r, t = self._radius, self._thick
+    def _draw(self, img: np.ndarray, inliers: np.ndarray, radius: int, thick: int) -> None:
+        r, t = radius, thick
         for (tid, pts), inl in zip(self._trails, inliers):
             color = PALETTE[tid % len(PALETTE)]
             line = np.round(np.array(pts)).astype(np.int32).reshape(-1, 1, 2)
@@ -188,8 +193,8 @@ class TrackOverlayTap(_VideoTap):
             else:
                 cv2.drawMarker(img, (x, y), OUTLIER_BGR, cv2.MARKER_TILTED_CROSS, 3 * r, t + 1, cv2.LINE_AA)
 
-    def _draw_status(self, img: np.ndarray, record) -> None:
-        s = self._font
+    def _draw_status(self, img: np.ndarray, record, font: float) -> None:
+        s = font
         line_px = int(32 * s) + 4
         text = (f"frame {record.index}  {record.method}  features {record.features}  "
                 f"tracked {record.tracked}  inliers {record.inliers}")
@@ -243,6 +248,10 @@ class CompareTap(_VideoTap):
         self._font = max(0.45, ph / 720 * 0.9)
 
     def frame(self, record, source_image, output_image) -> None:
+        self._write(self.render(source_image, output_image), record.time_s)
+
+    def render(self, source_image: np.ndarray, output_image: np.ndarray) -> np.ndarray:
+        """The comparison picture for one frame pair (needs :meth:`start` for the layout)."""
         halves = []
         for img, label in zip((source_image, output_image), self.labels):
             if img.ndim == 2:
@@ -260,4 +269,4 @@ class CompareTap(_VideoTap):
             both[ph - 1:ph + 1] = 255
         else:
             both[:, pw - 1:pw + 1] = 255
-        self._write(both, record.time_s)
+        return both

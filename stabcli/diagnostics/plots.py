@@ -27,7 +27,7 @@ BUDGET_COLOR = "black"
 FALLBACK_COLOR = "#d62728"
 AXIS_COLORS = {"x": "#1f77b4", "y": "#ff7f0e", "angle": "#9467bd", "scale": "#8c564b"}
 
-#: Figures written by :func:`plot_all`, in order: file stem -> drawing function name.
+#: Figures written by :func:`plot_all`, in order (file name stems).
 FIGURES = ("motion", "path", "gain", "features", "summary")
 
 
@@ -96,13 +96,16 @@ def _draw_correction(ax, t: dict, key: str, budget_px: float | None) -> None:
         for sign in (1, -1):
             ax.axhline(sign * budget_px, color=BUDGET_COLOR, linestyle="--", linewidth=1.0,
                        label=f"crop budget +-{budget_px:.0f} px" if sign > 0 else None)
+        # Head room above the budget line, so the legend never hides it.
+        reach = max(budget_px, float(np.nanmax(np.abs(np.r_[t[col], wanted]), initial=0.0))) or 1.0
+        ax.set_ylim(-1.15 * reach, 1.4 * reach)
     _mark_cuts(ax, t)
     ax.set_ylabel(f"correction {key} (px)")
     ax.set_title(f"correction {key} against the crop budget", fontsize="medium")
 
 
 def _draw_limit(ax, t: dict) -> None:
-    ax.plot(t["frame"], t["limit_factor"], color="0.2", linewidth=1.2, label="limit factor")
+    ax.plot(t["frame"], t["limit_factor"], color="0.2", linewidth=1.2)
     ax.set_ylim(-0.05, 1.05)
     ax.set_ylabel("limit factor (1 = as wanted)")
     ax.set_title("share of the wanted correction applied", fontsize="medium")
@@ -147,7 +150,8 @@ def _draw_features(ax, t: dict) -> None:
                    label=f"fallback ({int(failed.sum())} frames)")
         for x in f[failed]:
             ax.axvline(x, color=FALLBACK_COLOR, alpha=0.15, linewidth=2.0)
-        ax.text(0.01, 0.02, _fallback_summary(t), transform=ax.transAxes, fontsize="small", color=FALLBACK_COLOR)
+        ax.text(0.01, 0.97, _fallback_summary(t), transform=ax.transAxes, va="top", fontsize="small",
+                color=FALLBACK_COLOR)
     _mark_cuts(ax, t)
     ax.set_ylim(bottom=0)
     ax.set_ylabel("points per frame")
@@ -245,12 +249,12 @@ def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0
     fig, axes = _figure(5, 2, (15, 17), title, "stabilization summary")
     _draw_motion(axes[0, 0], trace, "x")
     _draw_motion(axes[0, 1], trace, "y")
-    _draw_motion(axes[1, 0], trace, "angle")
-    _draw_path(axes[1, 1], trace, "angle")
-    _draw_path(axes[2, 0], trace, "x")
-    _draw_path(axes[2, 1], trace, "y")
-    for ax, key, b in zip(axes[3], ("x", "y"), budget_px or (None, None)):
+    _draw_path(axes[1, 0], trace, "x")
+    _draw_path(axes[1, 1], trace, "y")
+    for ax, key, b in zip(axes[2], ("x", "y"), budget_px or (None, None)):
         _draw_correction(ax, trace, key, b)
+    _draw_motion(axes[3, 0], trace, "angle")
+    _draw_path(axes[3, 1], trace, "angle")
     _draw_gain(axes[4, 0], trace)
     _draw_features(axes[4, 1], trace)
     _finish(axes)

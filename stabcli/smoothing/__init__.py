@@ -9,6 +9,7 @@ frames and nothing else.
 
 from .base import REGISTRY, Smoothed, Smoother, make_smoother, register
 from . import kalman as _kalman  # noqa: F401  (registers "kalman")
+from . import lag as _lag  # noqa: F401  (registers "lag", "tripod")
 from . import window as _window  # noqa: F401  (registers "none", "gaussian")
 
 __all__ = ["REGISTRY", "Smoothed", "Smoother", "make_smoother", "register"]

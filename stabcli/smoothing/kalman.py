@@ -43,6 +43,39 @@ MEAN_WINDOW_S = 0.2
 VAR_WINDOW_S = 1.5
 
 
+def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float) -> np.ndarray:
+    """Constant-velocity prediction, in place for every axis; returns F.
+
+    ``x = F x`` and ``P = F P F' + Q`` with ``F = [[1, dt], [0, 1]]`` and the
+    white-noise-acceleration ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]``.
+    """
+    F = np.array([[1.0, dt], [0.0, 1.0]])
+    x[:, 0] += dt * x[:, 1]
+    P[:] = F @ P @ F.T
+    P[:, 0, 0] += q * dt**3 / 3.0
+    P[:, 0, 1] += q * dt**2 / 2.0
+    P[:, 1, 0] += q * dt**2 / 2.0
+    P[:, 1, 1] += q * dt
+    return F
+
+
+def cv_update(x: np.ndarray, P: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Position measurement update in place (R = 1 units); returns (innovation, S, K)."""
+    nu = z - x[:, 0]  # nu = z - H x
+    S = P[:, 0, 0] + 1.0  # S = H P H' + R
+    K = P[:, :, 0] / S[:, None]  # K = P H' / S
+    x += K * nu[:, None]
+    P[:] = P - K[:, :, None] * P[:, 0, None, :]  # P = (I - K H) P
+    return nu, S, K
+
+
+def initial_state(raw: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """Position as measured, velocity 0 with a modest prior (a wide one lets the first shake through)."""
+    x = np.stack([np.asarray(raw, float).copy(), np.zeros(4)], axis=1)
+    P = np.tile(np.array([[1.0, 0.0], [0.0, 1.0 / tau**2]]), (4, 1, 1))
+    return x, P
+
+
 class KalmanSmoother:
     lag_frames = 0
 
@@ -61,10 +94,7 @@ class KalmanSmoother:
     def reset(self, raw: np.ndarray) -> None:
         """Start a new shot at pose ``raw``: position known, velocity a modest prior."""
         raw = np.asarray(raw, float)
-        tau = self.cfg.time_constant_s
-        self._x = np.stack([raw.copy(), np.zeros(4)], axis=1)
-        # A wide velocity prior would let the first shaky frames through.
-        self._P = np.tile(np.array([[1.0, 0.0], [0.0, 1.0 / tau**2]]), (4, 1, 1))
+        self._x, self._P = initial_state(raw, self.cfg.time_constant_s)
         self._y = raw.copy()
         self._mean[:] = 0.0
 
@@ -76,23 +106,9 @@ class KalmanSmoother:
             return [Smoothed(idx, raw.copy(), np.ones(4), np.zeros(4))]
         dt = float(dt_s) if dt_s > 0 else 1.0 / self.fps
         tau = self.cfg.time_constant_s
-        x, P = self._x, self._P
-        # Predict: x = F x ; P = F P F' + Q, with F = [[1, dt], [0, 1]]
-        x[:, 0] += dt * x[:, 1]
-        q = dt / tau**4
-        F = np.array([[1.0, dt], [0.0, 1.0]])
-        P[:] = F @ P @ F.T
-        P[:, 0, 0] += q * dt**3 / 3.0
-        P[:, 0, 1] += q * dt**2 / 2.0
-        P[:, 1, 0] += q * dt**2 / 2.0
-        P[:, 1, 1] += q * dt
-        # Update with z = raw position: nu = z - H x ; S = H P H' + R ; K = P H' / S
-        nu = raw - x[:, 0]
-        S = P[:, 0, 0] + 1.0
-        K = P[:, :, 0] / S[:, None]
-        x += K * nu[:, None]
-        # P = (I - K H) P
-        P[:] = P - K[:, :, None] * P[:, 0, None, :]
+        x = self._x
+        cv_predict(x, self._P, dt, dt / tau**4)
+        nu, S, K = cv_update(x, self._P, raw)
         self._track_jitter(nu, S, dt)
 
         # Stage 2: y = y + v dt + a (x - (y + v dt))

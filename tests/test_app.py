@@ -1,0 +1,113 @@
+"""The `stabcli` tool box as a user types it: `stabcli score` and `stabcli plot`."""
+
+import json
+import pathlib
+
+import pytest
+from click.testing import CliRunner
+
+from stabcli.app import main
+from stabcli.diagnostics import TraceWriter
+from stabcli.run import stabilize_file
+from stabcli.synth import write_clip
+
+from .conftest import FPS
+
+
+def run_app(*args):
+    res = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    return res.exit_code, res.stdout, res.stderr
+
+
+def one_line_error(err: str) -> str:
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    assert lines[0].startswith("stabcli: error: ")
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory, handheld):
+    d = tmp_path_factory.mktemp("app")
+    shaky, steady, trace = d / "shaky.mp4", d / "steady.mp4", d / "run.csv"
+    write_clip(str(shaky), handheld[0][:60], FPS)
+    stabilize_file(str(shaky), str(steady), taps=[TraceWriter(trace)])
+    (d / "notes.txt").write_text("hello\n")
+    (d / "fake.mp4").write_text("this is text, not a video\n" * 10)
+    (d / "other.csv").write_text("time,value\n0,1\n")
+    return {"shaky": shaky, "steady": steady, "trace": trace, "dir": d}
+
+
+def test_help_lists_the_tools():
+    code, out, _ = run_app("--help")
+    assert code == 0
+    assert "score" in out and "plot" in out and "stabilize INPUT -o OUTPUT" in out
+
+
+def test_score_prints_a_table(files):
+    code, out, err = run_app("score", files["shaky"], files["steady"])
+    assert code == 0, err
+    lines = out.splitlines()
+    assert "60 frames" in lines[0]
+    rows = {ln[:38].strip(): ln[38:].split() for ln in lines[2:]}
+    stab_in, stab_out = (float(v) for v in rows["stability (0-1, higher = steadier)"])
+    jit_in, jit_out = (float(v) for v in rows["jitter (px RMS, lower = steadier)"])
+    assert stab_out > stab_in and jit_out < jit_in
+    assert rows["cropping ratio (1 = no zoom)"][0] == "-"
+    assert float(rows["cropping ratio (1 = no zoom)"][1]) == pytest.approx(0.9, abs=0.01)
+
+
+def test_score_json(files):
+    code, out, err = run_app("score", files["shaky"], files["steady"], "--json", "--max-frames", "30")
+    assert code == 0, err
+    r = json.loads(out)
+    assert r["frames"] == 30 and r["output"] == str(files["steady"])
+    assert {"stability", "input_stability", "cropping_ratio", "distortion", "itf_psnr_db", "jitter_px",
+            "jitter_deg", "black_border_share"} <= r.keys()
+    assert r["jitter_px"] < r["input_jitter_px"]
+
+
+@pytest.mark.parametrize("which, reason", [("missing.mp4", "no such file"), ("fake.mp4", "fake.mp4"),
+                                           ("notes.txt", "notes.txt")])
+def test_score_bad_file_is_one_line_and_exit_1(files, which, reason):
+    code, out, err = run_app("score", files["shaky"], files["dir"] / which)
+    assert code == 1 and out == ""
+    assert reason in one_line_error(err)
+
+
+def test_score_usage_errors_exit_2(files):
+    assert run_app("score", files["shaky"])[0] == 2
+    assert run_app("score", files["shaky"], files["steady"], "--max-frames", "0")[0] == 2
+
+
+def test_plot_from_a_saved_trace(files, tmp_path):
+    out_dir = tmp_path / "figs"
+    code, out, err = run_app("plot", files["trace"], "-o", out_dir, "--format", "svg", "--size", "320x180",
+                             "--title", "my clip")
+    assert code == 0, err
+    paths = out.split()
+    assert [p.rsplit("/", 1)[-1] for p in paths] == ["motion.svg", "path.svg", "gain.svg", "features.svg",
+                                                     "summary.svg"]
+    for p in paths:
+        text = pathlib.Path(p).read_text(encoding="utf-8")
+        assert text.startswith("<?xml") and "<svg" in text
+    assert "my clip" in pathlib.Path(paths[0]).read_text(encoding="utf-8")  # the title, kept as a comment
+
+
+@pytest.mark.parametrize("which, reason", [("missing.csv", "no such file"), ("other.csv", "not a stabcli trace"),
+                                           ("notes.txt", "must end in .csv or .json")])
+def test_plot_bad_trace_is_one_line_and_exit_1(files, tmp_path, which, reason):
+    code, _, err = run_app("plot", files["dir"] / which, "-o", tmp_path / "figs")
+    assert code == 1
+    assert reason in one_line_error(err)
+    assert not (tmp_path / "figs").exists()
+
+
+@pytest.mark.parametrize("args", [["--size", "320by180"], ["--size", "0x180"], ["--format", "gif"],
+                                  ["--crop", "80"], []])
+def test_plot_usage_errors_exit_2(files, tmp_path, args):
+    extra = [] if not args else ["-o", tmp_path / "figs"]
+    code, _, err = run_app("plot", files["trace"], *extra, *args)
+    assert code == 2, err
+    assert "Traceback" not in err

@@ -1,0 +1,329 @@
+"""Diagnostics of a run: the trace file, the figures drawn from it and the overlay videos."""
+
+import json
+import sys
+from dataclasses import replace
+from fractions import Fraction
+
+import numpy as np
+import pytest
+from matplotlib.colors import to_rgb
+
+from stabcli import SmoothingConfig, StabilizerConfig
+from stabcli.diagnostics import (CompareTap, PlotTap, TraceRecorder, TraceWriter, TrackOverlayTap, plot_all,
+                                 plot_features, plot_gain, plot_motion, plot_path, read_trace)
+from stabcli.diagnostics.overlay import PALETTE
+from stabcli.diagnostics.plots import RAW_COLOR, SMOOTH_COLOR
+from stabcli.errors import StabError
+from stabcli.io import StreamInfo
+from stabcli.run import stabilize_file
+from stabcli.synth import shaky_clip, write_clip
+from stabcli.trace import FrameRecord
+
+from .conftest import FPS, probe, read_frames
+
+BLANK = (30, 31)  # frames of the clip made black
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, handheld):
+    """One stabilization of a shaky clip with two black frames, every tap attached."""
+    d = tmp_path_factory.mktemp("diag")
+    frames = [f.copy() for f in handheld[0]]
+    for i in BLANK:
+        frames[i][:] = 0
+    src = d / "shaky clip.mp4"
+    write_clip(str(src), frames, FPS)
+    recorder = TraceRecorder()
+    taps = [TraceWriter(d / "trace.csv"), TraceWriter(d / "trace.json"), recorder,
+            PlotTap(d / "plots", title="shaky clip.mp4"), TrackOverlayTap(d / "tracks.mp4"),
+            CompareTap(d / "compare.mp4")]
+    result = stabilize_file(str(src), str(d / "out.mp4"), taps=taps)
+    return {"dir": d, "src": src, "result": result, "records": recorder.records, "plots": taps[3].paths}
+
+
+# ---------------------------------------------------------------- the trace file
+
+
+@pytest.mark.parametrize("name", ["trace.csv", "trace.json"])
+def test_trace_has_one_row_per_frame_matching_the_run(run, name):
+    t = read_trace(run["dir"] / name)
+    recs = run["records"]
+    assert len(t["frame"]) == run["result"].frames_out == len(recs) == 90
+    assert list(t["frame"]) == list(range(90))
+    corr = np.array([r.correction for r in recs])
+    # Exactly what was applied, not a rounded copy.
+    for i, col in enumerate(("corr_x_px", "corr_y_px", "corr_angle_rad", "corr_log_scale")):
+        assert np.array_equal(t[col], corr[:, i]), col
+    assert np.array_equal(t["raw_x_px"], [r.raw_path[0] for r in recs])
+    assert np.array_equal(t["dx_px"], [r.motion[0] for r in recs])
+    assert np.array_equal(t["inliers"], [r.inliers for r in recs])
+    assert np.array_equal(t["gain_y"], [r.gain[1] for r in recs])
+    assert list(t["method"]) == [r.method for r in recs]
+
+
+def test_csv_and_json_traces_agree(run):
+    c, j = read_trace(run["dir"] / "trace.csv"), read_trace(run["dir"] / "trace.json")
+    assert c.keys() == j.keys()
+    for k in c:
+        assert np.array_equal(c[k], j[k]), k
+
+
+def test_json_trace_is_a_list_of_objects_with_units_in_names(run):
+    rows = json.loads((run["dir"] / "trace.json").read_text())
+    assert isinstance(rows, list) and len(rows) == 90
+    assert {"frame", "time_s", "dx_px", "corr_x_px", "corr_angle_rad", "limit_factor", "gain_x",
+            "innov_x_px", "features", "inliers", "method", "fallback", "scene_cut"} <= rows[0].keys()
+    assert rows[10]["time_s"] == pytest.approx(10 / FPS, abs=1e-3)
+
+
+def test_fallback_reasons_are_in_the_trace(run):
+    t = read_trace(run["dir"] / "trace.csv")
+    failed = {int(f): str(r) for f, r in zip(t["frame"], t["fallback"]) if r}
+    assert failed.get(BLANK[0]) == "blank or featureless frame"
+    assert failed.get(BLANK[1]) == "blank or featureless frame"
+    assert failed.get(BLANK[1] + 1) == "previous frame blank"
+    # The rest of the clip tracks fine: a fallback column that was always set would say nothing.
+    assert len(failed) <= 4
+    assert t["method"][BLANK[0]] == "hold"
+
+
+def _record(i: int, gain=np.nan, failure=None) -> FrameRecord:
+    v = np.array([0.5 * i, -1.0, 1e-3, 0.0])
+    return FrameRecord(i, i / FPS, v, v, v, v, 1.0, np.full(4, gain), v, 200, 190, 180, "lk", failure, False)
+
+
+def test_json_trace_is_valid_after_every_frame_even_unclosed(tmp_path):
+    w = TraceWriter(tmp_path / "t.json")
+    assert json.loads((tmp_path / "t.json").read_text()) == []
+    for i in range(3):
+        w.add(_record(i, failure="only 7 inliers" if i == 1 else None))
+        rows = json.loads((tmp_path / "t.json").read_text())  # a crash now would leave this file
+        assert [r["frame"] for r in rows] == list(range(i + 1))
+    w.close()
+    t = read_trace(tmp_path / "t.json")
+    assert list(t["fallback"]) == ["", "only 7 inliers", ""]
+    # No Kalman gain (another smoother): null in JSON, NaN when read back, never the text "NaN".
+    assert "NaN" not in (tmp_path / "t.json").read_text()
+    assert np.isnan(t["gain_x"]).all()
+
+
+def test_interrupted_run_leaves_a_complete_trace_and_playable_overlay(tmp_path, handheld):
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), handheld[0][:40], FPS)
+
+    class CtrlC:
+        needs_tracks = False
+
+        def start(self, info):
+            pass
+
+        def frame(self, rec, source, out):
+            if rec.index == 19:
+                raise KeyboardInterrupt
+
+        def close(self):
+            pass
+
+    taps = [TraceWriter(tmp_path / "t.json"), TrackOverlayTap(tmp_path / "tracks.mp4"), CtrlC()]
+    result = stabilize_file(str(src), str(tmp_path / "out.mp4"), taps=taps)
+    assert result.interrupted
+    assert len(read_trace(tmp_path / "t.json")["frame"]) == 20
+    assert probe(tmp_path / "tracks.mp4")["frames"] == 20
+
+
+def test_bad_trace_paths_fail_with_a_reason(tmp_path):
+    with pytest.raises(StabError, match="must end in .csv or .json"):
+        TraceWriter(tmp_path / "t.txt")
+    with pytest.raises(StabError, match="no such file"):
+        read_trace(tmp_path / "missing.csv")
+    (tmp_path / "other.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(StabError, match="not a stabcli trace"):
+        read_trace(tmp_path / "other.csv")
+    (tmp_path / "broken.json").write_text("[{")
+    with pytest.raises(StabError, match="not a JSON trace"):
+        read_trace(tmp_path / "broken.json")
+
+
+# ---------------------------------------------------------------- figures
+
+
+def _lines(ax):
+    return {ln.get_label(): ln for ln in ax.get_lines()}
+
+
+def _is_red(c):
+    r, g, b = to_rgb(c)
+    return r > 0.6 and g < 0.4 and b < 0.4
+
+
+def _is_green(c):
+    r, g, b = to_rgb(c)
+    return g > 0.5 and r < 0.4 and b < 0.4
+
+
+def test_motion_plot_raw_red_smoothed_green_with_units(run):
+    t = read_trace(run["dir"] / "trace.csv")
+    fig = plot_motion(t, "shaky clip.mp4")
+    assert "shaky clip.mp4" in fig.get_suptitle()
+    axes = fig.get_axes()
+    assert [ax.get_ylabel() for ax in axes] == ["dx (px)", "dy (px)", "d angle (deg)"]
+    assert axes[-1].get_xlabel() == "frame"
+    raw, smooth = _lines(axes[0])["raw (measured)"], _lines(axes[0])["smoothed"]
+    assert _is_red(raw.get_color()) and raw.get_color() == RAW_COLOR
+    assert _is_green(smooth.get_color()) and smooth.get_color() == SMOOTH_COLOR
+    assert np.allclose(raw.get_ydata(), t["dx_px"])
+    # Smoothed motion is the frame-to-frame difference of the smoothed path.
+    assert np.allclose(smooth.get_ydata()[1:], np.diff(t["smooth_x_px"]))
+    # Angles are shown in degrees.
+    assert np.allclose(_lines(axes[2])["raw (measured)"].get_ydata(), np.degrees(t["da_rad"]))
+    # Stabilizing means the green line moves far less than the red one.
+    assert np.std(smooth.get_ydata()) < 0.5 * np.std(raw.get_ydata())
+
+
+def test_path_plot_draws_the_crop_budget(run):
+    t = read_trace(run["dir"] / "trace.csv")
+    fig = plot_path(t, "clip", crop_percent=10, size=(320, 180))
+    axes = fig.get_axes()
+    assert [ax.get_ylabel() for ax in axes[::2]] == ["x (px)", "y (px)", "angle (deg)"]
+    assert all(_is_red(_lines(ax)["raw camera"].get_color()) for ax in axes[::2])
+    assert all(_is_green(_lines(ax)["smoothed camera"].get_color()) for ax in axes[::2])
+    corr_x, corr_y = axes[1], axes[3]
+    assert corr_x.get_ylabel() == "correction x (px)"
+    # 10 % crop of 320 x 180: 16 px of slack left and right, 9 px up and down.
+    levels_x = sorted({round(float(ln.get_ydata()[0]), 6) for ln in corr_x.get_lines() if ln.get_linestyle() == "--"})
+    levels_y = sorted({round(float(ln.get_ydata()[0]), 6) for ln in corr_y.get_lines() if ln.get_linestyle() == "--"})
+    assert levels_x == [-16.0, 16.0] and levels_y == [-9.0, 9.0]
+    assert np.array_equal(_lines(corr_x)["applied"].get_ydata(), t["corr_x_px"])
+    # Without a frame size there is no budget to draw.
+    no_size = plot_path(t, "clip", crop_percent=10, size=None).get_axes()[1]
+    assert not [ln for ln in no_size.get_lines() if ln.get_linestyle() == "--"]
+
+
+def test_gain_and_feature_plots(run):
+    t = read_trace(run["dir"] / "trace.csv")
+    gain_ax = plot_gain(t, "clip").get_axes()[0]
+    assert gain_ax.get_ylabel().startswith("Kalman gain")
+    assert {"gain x", "gain y", "gain angle", "gain scale"} <= _lines(gain_ax).keys()
+    g = _lines(gain_ax)["gain x"].get_ydata()
+    assert 0 < g[-1] < g[1] <= 1  # the filter settles from trusting each frame to averaging
+    ax = plot_features(t, "clip").get_axes()[0]
+    assert {"features", "tracked", "inliers"} <= _lines(ax).keys()
+    marks = [c for c in ax.collections if c.get_label().startswith("fallback")]
+    failed = t["frame"][t["fallback"] != ""]
+    assert len(marks) == 1 and marks[0].get_label() == f"fallback ({len(failed)} frames)"
+    assert sorted(marks[0].get_offsets()[:, 0]) == list(failed)
+    assert {*BLANK, BLANK[-1] + 1} <= set(failed)
+
+
+def test_gain_plot_says_so_without_a_kalman_filter(tmp_path, handheld):
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), handheld[0][:20], FPS)
+    rec = TraceRecorder()
+    cfg = StabilizerConfig().with_(smoothing=SmoothingConfig(method="none"))
+    stabilize_file(str(src), str(tmp_path / "out.mp4"), cfg, taps=[rec])
+    ax = plot_gain(rec.columns(), "clip").get_axes()[0]
+    assert not ax.get_lines()
+    assert any("no Kalman gain" in txt.get_text() for txt in ax.texts)
+
+
+def test_plot_tap_writes_png_figures(run):
+    names = [p.rsplit("/", 1)[-1] for p in run["plots"]]
+    assert names == ["motion.png", "path.png", "gain.png", "features.png", "summary.png"]
+    for p in run["plots"]:
+        with open(p, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    # The tap knew the frame size from the stream: its path figure has budget lines (checked above
+    # for plot_path itself); no global pyplot figure was left behind.
+    if "matplotlib.pyplot" in sys.modules:
+        assert not sys.modules["matplotlib.pyplot"].get_fignums()
+
+
+def test_plot_all_writes_pdf(run, tmp_path):
+    t = read_trace(run["dir"] / "trace.json")
+    paths = plot_all(t, tmp_path / "pdf", "clip", ext="pdf", size=(320, 180), stem="clip")
+    assert paths[0].endswith("/clip_motion.pdf")
+    for p in paths:
+        with open(p, "rb") as f:
+            assert f.read(5) == b"%PDF-"
+
+
+def test_empty_trace_is_refused(tmp_path):
+    TraceWriter(tmp_path / "empty.csv").close()
+    with pytest.raises(StabError, match="no frames"):
+        plot_all(read_trace(tmp_path / "empty.csv"), tmp_path / "p")
+
+
+# ---------------------------------------------------------------- overlay videos
+
+
+def test_track_overlay_has_every_source_frame_with_marks(run):
+    p, src = probe(run["dir"] / "tracks.mp4"), probe(run["src"])
+    assert p["frames"] == src["frames"] == 90
+    assert (p["width"], p["height"]) == (src["width"], src["height"])
+    assert p["audio"] == []
+    over, orig = read_frames(run["dir"] / "tracks.mp4"), read_frames(run["src"])
+    # The source picture (not the stabilized one) under the marks: most pixels unchanged.
+    diff = np.abs(over[50].astype(int) - orig[50].astype(int)).max(axis=2)
+    assert 0.02 < (diff > 40).mean() < 0.5
+
+
+def test_compare_video_is_twice_as_wide(run):
+    p = probe(run["dir"] / "compare.mp4")
+    assert (p["width"], p["height"], p["frames"]) == (640, 180, 90)
+    frames = read_frames(run["dir"] / "compare.mp4")
+    out = read_frames(run["dir"] / "out.mp4")
+    # Right half is the stabilized output, label aside.
+    right = frames[60][40:, 330:].astype(int)
+    assert np.abs(right - out[60][40:, 10:].astype(int)).mean() < 6
+
+
+def test_compare_video_of_portrait_clip_is_stacked(tmp_path):
+    frames, _ = shaky_clip(12, (180, 320), FPS, shake_px=2.0, seed=5)
+    src = tmp_path / "portrait.mp4"
+    write_clip(str(src), frames, FPS)
+    stabilize_file(str(src), str(tmp_path / "out.mp4"), taps=[CompareTap(tmp_path / "cmp.mp4")])
+    p = probe(tmp_path / "cmp.mp4")
+    assert (p["width"], p["height"], p["frames"]) == (180, 640, 12)
+
+
+def test_compare_video_is_scaled_to_1920_wide(tmp_path):
+    info = StreamInfo(width=1280, height=720, fps=FPS, time_base=Fraction(1, 30), frame_count=None,
+                      codec="h264", pix_fmt="yuv420p")
+    tap = CompareTap(tmp_path / "c.mp4")
+    tap.start(info)
+    img = np.full((720, 1280, 3), 100, np.uint8)
+    for i in range(3):
+        tap.frame(_record(i), img, img)
+    tap.close()
+    p = probe(tmp_path / "c.mp4")
+    assert (p["width"], p["height"], p["frames"]) == (1920, 540, 3)
+
+
+def _tracked(i, prev, curr, inl):
+    return replace(_record(i), tracks=(np.array(prev, float), np.array(curr, float), np.array(inl)))
+
+
+def test_trails_follow_points_and_mark_outliers(tmp_path):
+    tap = TrackOverlayTap(tmp_path / "t.mp4", trail_frames=10)
+    img = np.full((180, 320, 3), 128, np.uint8)
+    # Two points move right by 2 px a frame; the second is an outlier of the fit.
+    for i in range(15):
+        prev = [(50 + 2 * i, 60), (200 + 2 * i, 100)]
+        curr = [(52 + 2 * i, 60.3), (202 + 2 * i, 100)]
+        out = tap.render(_tracked(i, prev, curr, [True, False]), img)
+    trails = tap.trails
+    assert [tid for tid, _ in trails] == [0, 1]  # the same two tracks all along, one colour each
+    assert all(len(pts) == 10 for _, pts in trails)  # the last 10 positions
+    assert np.allclose(trails[0][1][-1], (80, 60.3)) and np.allclose(trails[0][1][0], (62, 60.3))
+    # Inlier: a filled dot in its track colour (never red); outlier: a red x.
+    assert tuple(int(v) for v in out[60, 80]) == PALETTE[0]
+    assert not _is_red(np.array(PALETTE[0][::-1]) / 255)
+    b, g, r = (int(v) for v in out[100, 230])
+    assert r > 200 and g < 80 and b < 80
+    # A point that does not continue a trail (re-seeded elsewhere) starts a new one.
+    tap.render(_tracked(15, [(10, 10)], [(11, 10)], [True]), img)
+    assert [tid for tid, _ in tap.trails] == [2] and len(tap.trails[0][1]) == 2
+    # A frame without tracks (fallback) clears the trails.
+    tap.render(_record(16), img)
+    assert tap.trails == []
