@@ -43,8 +43,18 @@ def parse_size(ctx, param, value):
         raise click.BadParameter(f"{value!r} is not WIDTHxHEIGHT (e.g. 1280x720)") from None
 
 
-def _fail(message: str, code: int = 1) -> None:
-    click.echo(f"stabilize: error: {message}", err=True)
+def _fail(message: str, code: int = 1, bar=None) -> None:
+    """Print ``message`` as the one error line on stderr and exit with ``code``.
+
+    A progress bar still on screen is cleared first rather than left above the
+    error, and a message that spans lines (an FFmpeg log, a chained error) is
+    joined into one: scripts read the error as the last line of stderr.
+    """
+    if bar is not None:
+        bar.leave = False
+        bar.close()
+    line = " ".join(str(message).split())
+    click.echo(f"stabilize: error: {line}", err=True)
     sys.exit(code)
 
 
@@ -76,6 +86,44 @@ def summary_line(result) -> str:
     return "; ".join(parts)
 
 
+def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare) -> list:
+    """The diagnostics asked for, as taps; their files obey the same rules as -o."""
+    from .run import check_paths
+
+    extra = [p for p in (transforms, show_tracks, compare) if p]
+    if len(set(map(os.path.abspath, extra + [output]))) != len(extra) + 1:
+        raise click.UsageError("-o, --transforms, --show-tracks and --compare need different files")
+    taps: list = []
+    if not extra and not plot_dir:
+        return taps
+    from .diagnostics import CompareTap, PlotTap, TraceWriter, TrackOverlayTap
+    from .diagnostics.dump import trace_format
+
+    try:
+        for path in extra:
+            check_paths(input, path, overwrite)
+        writer = None
+        if transforms:
+            try:
+                trace_format(transforms)
+            except StabError as e:
+                raise click.BadParameter(str(e), param_hint="--transforms") from None
+            writer = TraceWriter(transforms)
+            taps.append(writer)
+        if plot_dir:
+            os.makedirs(plot_dir, exist_ok=True)
+            title = "camera" if input.isdigit() else os.path.basename(input)
+            taps.append(PlotTap(plot_dir, title=title, ext=plot_format,
+                                crop_percent=config.render.crop_percent, dump=writer))
+        if show_tracks:
+            taps.append(TrackOverlayTap(show_tracks))
+        if compare:
+            taps.append(CompareTap(compare))
+    except (StabError, OSError) as e:
+        _fail(str(e))
+    return taps
+
+
 @click.command(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("input", metavar="INPUT")
 @click.option("-o", "--output", required=True, metavar="OUT",
@@ -94,11 +142,11 @@ def summary_line(result) -> str:
               help="Write the --stats figures as JSON.")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
-              help="Camera-path smoother: kalman is causal (live); gaussian looks ahead --lag frames; none is the baseline.")
+              help="Camera-path smoother: kalman (causal, live), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), tripod (lock the view), none (baseline).")
 @click.option("--smoothing", "smoothing_s", type=click.FloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
               metavar="SECONDS", help="Smoothing time constant of the kalman smoother.")
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
-              help="Look-ahead of the gaussian smoother.")
+              help="Look-ahead of the lag and gaussian smoothers.")
 @click.option("--motion", type=click.Choice([m.value for m in MotionModel]), default="similarity", show_default=True,
               help="Motion model fitted between frames.")
 @click.option("--crop", type=click.FloatRange(min=0, max=50), default=RenderConfig.crop_percent, show_default=True, metavar="PERCENT",
@@ -113,11 +161,21 @@ def summary_line(result) -> str:
 @click.option("--no-audio", is_flag=True, help="Drop audio streams instead of copying them.")
 @click.option("--max-frames", type=click.IntRange(min=1), default=None, metavar="N",
               help="Stop after N frames (a quick preview).")
+@click.option("--transforms", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="Write the per-frame motion trace (.csv or .json; columns in the README).")
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help="Draw motion, path, gain and feature plots into DIR at the end of the run.")
+@click.option("--plot-format", type=click.Choice(["png", "svg", "pdf"]), default="png", show_default=True,
+              help="File type of the --plot figures.")
+@click.option("--show-tracks", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="Also write the source video with the tracked features and their trails drawn.")
+@click.option("--compare", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="Also write original and stabilized side by side (stacked for portrait).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.version_option(__version__, prog_name="stabilize")
 def main(input, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
          overwrite, smoother, smoothing_s, lag, motion, crop, border, analysis_width,
-         codec, crf, preset, no_audio, max_frames, quiet):
+         codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
 
     INPUT is a video file, - for stdin, a camera (0, /dev/video0) or an URL
@@ -139,6 +197,7 @@ def main(input, output, out_format, input_format, size, pix_fmt, fps, live, real
     fmt = FORMATS[out_format] if out_format else None
     sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt)
     demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
+    taps = build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare)
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
                                 copy_audio=not no_audio)
 
@@ -161,23 +220,31 @@ def main(input, output, out_format, input_format, size, pix_fmt, fps, live, real
     try:
         result = stabilize_file(input, output, config, sink_opts, overwrite=overwrite,
                                 progress=progress, on_start=on_start, max_frames=max_frames,
-                                source_opts=source_opts, live=True if live else None, realtime=realtime)
+                                source_opts=source_opts, live=True if live else None, realtime=realtime,
+                                taps=taps)
+        if bar is not None:
+            bar.close()
+        # Said even with -q: frames lost from a damaged input are not progress chatter.
+        for warning in result.warnings:
+            click.echo(f"stabilize: warning: {warning}", err=True)
     except StabError as e:
-        if bar is not None:
-            bar.close()
-        _fail(str(e))
+        _fail(str(e), bar=bar)
     except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
-        _fail("interrupted", 130)
+        _fail("interrupted", 130, bar=bar)
     except MemoryError:
-        _fail("out of memory")
+        _fail("out of memory", bar=bar)
     except OSError as e:
-        _fail(f"{getattr(e, 'filename', None) or output}: {e.strerror or e}")
+        from .io.sinks import partial_path
+
+        # The user named the output, not the hidden file it is written to first.
+        name = getattr(e, "filename", None)
+        where = output if name is None or name == partial_path(output) else name
+        _fail(f"{where}: {e.strerror or e}", bar=bar)
     except Exception as e:  # never a traceback for the user; STABCLI_DEBUG=1 shows it
         if os.environ.get("STABCLI_DEBUG"):
             raise
-        _fail(f"{type(e).__name__}: {e}")
+        _fail(f"internal error (please report it): {type(e).__name__}: {e}; STABCLI_DEBUG=1 shows the traceback",
+              bar=bar)
     if bar is not None:
         bar.close()
     if result.dropped_streams:
