@@ -41,9 +41,10 @@ class FeatureConfig:
     # Analysis width: 640 px keeps LK cheap at 1080p/4K while leaving enough
     # detail for sub-pixel tracking; the warp itself is done at full size.
     analysis_width: int = 640
-    # 300 corners: RANSAC on a similarity needs few, but foreground movers and
-    # blur eat many; more costs tracking time for no accuracy gain.
-    max_corners: int = 300
+    # 200 corners: RANSAC on a similarity needs few, but foreground movers and
+    # blur eat many; 300 cost 15 % more tracking time and changed no measured
+    # jitter on the shared real clips.
+    max_corners: int = 200
     # Bucketing grid: one textured object can own at most one cell's share.
     grid_cols: int = 6
     grid_rows: int = 4
@@ -67,8 +68,11 @@ class MotionConfig:
     """Pyramidal Lucas-Kanade tracking and the robust fit between frames."""
 
     model: MotionModel = MotionModel.SIMILARITY
-    lk_window_px: int = 21
-    # 4 levels at 640 px follow shifts of ~100 px/frame (violent hand shake).
+    # 15 px window, 4 levels (16x): follows ~100 px/frame at the 640 px
+    # analysis size (violent hand shake); beyond that phase correlation takes
+    # over. A 21 px window cost 15 % more CPU for no jitter change on the
+    # shared real clips; 3 levels lost the 70 px jolts of tests/test_motion.py.
+    lk_window_px: int = 15
     lk_levels: int = 4
     # Forward-backward check (Kalal et al. 2010): a point tracked back must
     # land within this many analysis pixels of where it started.
