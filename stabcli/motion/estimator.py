@@ -70,6 +70,12 @@ class MotionEstimator:
     CUT_HIST_CORR = 0.5
     #: Phase-correlation peak strength under which its shift is not trusted.
     PHASE_MIN_RESPONSE = 0.08
+    #: Inlier share under which the fit is checked against phase correlation: with
+    #: blur or two motion layers (a dashboard and the road) RANSAC can settle on
+    #: a small wrong consensus.
+    WEAK_CONSENSUS = 0.5
+    #: Disagreement (analysis px) beyond which the dense estimate wins.
+    CROSS_CHECK_PX = 3.0
 
     def __init__(self, features: FeatureConfig | None = None, motion: MotionConfig | None = None):
         self.fcfg = features or FeatureConfig()
@@ -123,6 +129,8 @@ class MotionEstimator:
             self._reseed(prev, keep=False)
         n_feat = len(self._pts)
         est = self._track_and_fit(prev, gray, scale, n_feat)
+        if est.ok and est.tracked and est.inliers < self.WEAK_CONSENSUS * est.tracked:
+            est = self._cross_check(prev, gray, scale, est)
         if est.failure is not None:
             if is_cut:
                 est = MotionEstimate(ZERO, "hold", n_feat, est.tracked, est.inliers, "scene cut", scene_cut=True)
@@ -184,11 +192,25 @@ class MotionEstimator:
         p[:2] *= scale
         return MotionEstimate(p, "lk", n_feat, n_tr, n_in)
 
-    def _phase_fallback(self, prev: np.ndarray, curr: np.ndarray, scale: float, lk: MotionEstimate) -> MotionEstimate:
-        """Translation by phase correlation when tracking fails (blur, jolts)."""
+    def _phase(self, prev: np.ndarray, curr: np.ndarray) -> tuple[float, float, float]:
         if self._hann is None or self._hann.shape != curr.shape:
             self._hann = cv2.createHanningWindow(curr.shape[::-1], cv2.CV_32F)
         (sx, sy), resp = cv2.phaseCorrelate(prev.astype(np.float32), curr.astype(np.float32), self._hann)
+        return sx, sy, resp
+
+    def _cross_check(self, prev: np.ndarray, curr: np.ndarray, scale: float, lk: MotionEstimate) -> MotionEstimate:
+        """A weak LK consensus that the whole picture contradicts gives way to the picture."""
+        sx, sy, resp = self._phase(prev, curr)
+        dx, dy = lk.params[0] / scale, lk.params[1] / scale
+        if resp >= self.PHASE_MIN_RESPONSE and np.hypot(sx - dx, sy - dy) > self.CROSS_CHECK_PX:
+            self._reseed(curr, keep=False)
+            return MotionEstimate(np.array([sx * scale, sy * scale, 0.0, 0.0]), "phase", lk.features, lk.tracked,
+                                  lk.inliers, failure=f"weak consensus ({lk.inliers}/{lk.tracked}) contradicted")
+        return lk
+
+    def _phase_fallback(self, prev: np.ndarray, curr: np.ndarray, scale: float, lk: MotionEstimate) -> MotionEstimate:
+        """Translation by phase correlation when tracking fails (blur, jolts)."""
+        sx, sy, resp = self._phase(prev, curr)
         h, w = curr.shape
         if resp >= self.PHASE_MIN_RESPONSE and abs(sx) < w / 3 and abs(sy) < h / 3:
             self._reseed(curr, keep=False)
