@@ -1,0 +1,357 @@
+"""Live latency of stabcli: per-frame work and read-to-written time, paced at 30 fps. One table.
+
+For each size (640x360, 1280x720 and 1920x1080 by default) a synthetic shaky
+clip of ``--seconds`` seconds at 30 fps is rendered with :mod:`stabcli.synth`
+and written as H.264 in Matroska (``synth.write_clip``). Then, each in a
+fresh process, the CLI rehearses a live feed from it::
+
+    stabilize CLIP -o OUT --realtime --stats-json J -q
+
+* ``file``: OUT is an .mp4 file;
+* ``pipe``: OUT is ``-`` with ``--format mpegts``, its stdout drained by a
+  reader thread as fast as it can (the bytes are thrown away);
+* ``baseline``: each of the two again with ``--smoother none --crop 0``. The
+  baseline still decodes, analyses the motion and encodes, but applies no
+  correction, and with no crop zoom the warp is skipped altogether: the
+  difference to the default run is the smoother, the crop-budget limiter and
+  the full-resolution warp (plus the encoder seeing different pictures).
+
+``--realtime`` paces the reader at the clip's own timestamps and turns on
+the live policy (x264 zerolatency, packets flushed as muxed, the oldest
+queued frame dropped when stabcli falls behind). The figures are the ones
+``--stats-json`` writes (``stabcli/latency.py``): *work* is
+``Stabilizer.push`` alone; *read->encoder* and *read->written* run from the
+moment the reader thread had the frame to the moment it was handed to the
+encoder, and to the moment the encoder and muxer returned (bytes out).
+Percentiles come from a log histogram with 2 % bins: a value is the upper
+edge of its bin. ``-q`` only silences the progress bar, which runs after a
+frame's latency has been taken.
+
+Why Matroska and not MP4: an MP4 input has a 1/15360 time base, which the
+sink keeps, and the MPEG-TS and NUT muxers replace the stream's time base by
+1/90000 when they write their header. At 8c9e50e ``AVSink.write`` labelled
+frames with the new time base but the old tick counts, and every mux after
+the header failed with EINVAL ("'pipe:1' returned 22"); a fix (the codec's
+time base on the frame) is in the work tree but not committed. MKV's 1 ms
+time base is moved to 1/90000 by the sink, so the runs work either way.
+
+The targets checked are those of the project's issue: stabilization work
+p99 <= 10 ms at 720p and <= 20 ms at 1080p; read->written p99 under one frame
+period (33.3 ms) at 720p30. Latencies only cover the frames that were
+delivered, so a target met while frames were dropped is flagged.
+
+Usage::
+
+    python benchmarks/latency.py [--seconds N] [--sizes 640x360,1280x720,1920x1080] [--profile]
+
+``--profile`` adds a cProfile of ``Stabilizer.push`` over 200 frames of the
+largest clip (top entries by own time). The machine may be shared and has
+few cores: the load average is printed before and after, and the one-minute
+load before each run is a column of the table. Each row is one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from _util import (Measured, format_table, git_revision, run_measured, run_measured_drained,
+                   source_fingerprint)
+
+ROOT = Path(__file__).resolve().parent.parent
+FPS = 30
+DEFAULT_SIZES = "640x360,1280x720,1920x1080"
+PERIOD_MS = 1000.0 / FPS
+# (width, height) -> p99 limit of the stabilization work, ms (the issue's targets).
+WORK_P99_TARGET_MS = {(1280, 720): 10.0, (1920, 1080): 20.0}
+# Sizes at which read->written p99 must stay under one frame period.
+WRITTEN_P99_TARGET_SIZES = {(1280, 720)}
+BASELINE_ARGS = ["--smoother", "none", "--crop", "0"]
+OUTPUTS = ("file", "pipe")
+
+
+# --------------------------------------------------------------------------------------------
+# Child side: each function runs in a fresh interpreter and returns a JSON-able dict.
+# --------------------------------------------------------------------------------------------
+
+def child_render(width: str, height: str, seconds: str, out: str) -> dict:
+    """Render a shaky clip with :mod:`stabcli.synth` and write it with ``synth.write_clip``.
+
+    Rendered without noise (drawing it at 1080p is slow); a cycled bank of
+    noise frames (``speed.noise_bank``) is added with a saturating add. Shake
+    and pan are proportional to the width, as in ``benchmarks/speed.py``.
+    """
+    import cv2
+
+    from speed import noise_bank
+    from stabcli import synth
+
+    w, h = int(width), int(height)
+    n = max(2, round(float(seconds) * FPS))
+    path = synth.shaky_path(n, FPS, shake_px=0.01 * w, shake_deg=0.4, pan_px_per_s=0.05 * w, seed=1)
+    span = int(abs(path.x_px).max() + abs(path.y_px).max()) + 2
+    canvas = synth.make_canvas(int(w * 1.6) + 2 * span, int(h * 1.6) + 2 * span, seed=1)
+    noise = noise_bank(w, h)
+    frames = (cv2.add(img, noise[i % len(noise)], dtype=cv2.CV_8U)
+              for i, img in enumerate(synth.render(canvas, path, (w, h), noise_sigma=0.0)))
+    written = synth.write_clip(out, frames, fps=FPS)
+    return {"frames": written}
+
+
+def child_env() -> dict:
+    from speed import child_env as speed_env
+
+    return speed_env()
+
+
+def child_profile(clip: str, frames: str, top: str) -> dict:
+    """cProfile ``Stabilizer.push`` (default configuration) over the first ``frames`` frames."""
+    import cProfile
+    import io
+    import pstats
+
+    from stabcli.io import open_source
+    from stabcli.io.sources import SourceOptions
+    from stabcli.pipeline import Stabilizer
+
+    n = int(frames)
+    src = open_source(clip, SourceOptions(copy_audio=False))
+    fps = src.info.fps
+    imgs = []
+    for fr in src:
+        imgs.append((fr.image, fr.time_s if fr.time_s == fr.time_s else None))
+        if len(imgs) >= n:
+            break
+    src.close()  # its decoder threads would compete with push
+    stab = Stabilizer(fps=fps)
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    for img, t in imgs:
+        stab.push(img, t)
+    prof.disable()
+    seconds = time.perf_counter() - t0
+    buf = io.StringIO()
+    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(int(top))
+    text = buf.getvalue()
+    start = text.find("   ncalls")  # drop pstats' preamble; keep the column header and the rows
+    return {"frames": len(imgs), "seconds": seconds, "text": text[start:] if start >= 0 else text}
+
+
+CHILD_IMPORTS = ["av", "cv2", "numpy", "stabcli.io", "stabcli.pipeline", "stabcli.synth"]
+
+
+def child_main(kind: str, args: list[str]) -> None:
+    sys.path.insert(0, str(ROOT))  # this checkout, even if another stabcli is installed
+    job = {"render": child_render, "env": child_env, "profile": child_profile}[kind]
+    for name in CHILD_IMPORTS:
+        importlib.import_module(name)
+    report = job(*args)
+    print(json.dumps(report), flush=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Parent side: standard library only, so it takes little memory and CPU from the runs.
+# --------------------------------------------------------------------------------------------
+
+def run_child(kind: str, *args: str) -> Measured:
+    return run_measured([sys.executable, os.path.abspath(__file__), "--child", kind, *args])
+
+
+def failure(m: Measured) -> str:
+    tail = m.stderr_tail.splitlines()[-1] if m.stderr_tail else ""
+    return f"failed (exit {m.returncode}): {tail[-160:]}"
+
+
+@dataclass
+class Run:
+    """One live run of the CLI: its settings, its process figures, and the --stats-json it wrote."""
+
+    size: tuple[int, int]
+    output: str  # "file" or "pipe"
+    baseline: bool
+    load1: float
+    measured: Measured | None = None
+    stats: dict | None = None
+    stdout_bytes: int = 0
+    note: str = ""
+
+    @property
+    def label(self) -> str:
+        w, h = self.size
+        return f"{w}x{h} {self.output}{' baseline' if self.baseline else ''}"
+
+
+def stabilize_cmd(clip: str, out: str, stats_json: str, baseline: bool) -> list[str]:
+    """``python -m stabcli`` from the checkout's root: the checkout is what runs."""
+    cmd = [sys.executable, "-m", "stabcli", clip, "-o", out, "--realtime", "--stats-json", stats_json, "-q", "-y"]
+    if out == "-":
+        cmd += ["--format", "mpegts"]
+    return cmd + (BASELINE_ARGS if baseline else [])
+
+
+def live_run(clip: str, tmp: str, size: tuple[int, int], output: str, baseline: bool) -> Run:
+    w, h = size
+    tag = f"{w}x{h}.{output}.{'base' if baseline else 'stab'}"
+    stats_json = os.path.join(tmp, f"{tag}.json")
+    out = os.path.join(tmp, f"{tag}.mp4") if output == "file" else "-"
+    run = Run(size, output, baseline, os.getloadavg()[0])
+    cmd = stabilize_cmd(clip, out, stats_json, baseline)
+    if output == "pipe":
+        m, run.stdout_bytes = run_measured_drained(cmd, cwd=str(ROOT))
+    else:
+        m = run_measured(cmd, cwd=str(ROOT))
+    run.measured = m
+    if not m.ok:
+        run.note = failure(m)
+    elif not os.path.exists(stats_json):
+        run.note = "no --stats-json written"
+    else:
+        with open(stats_json) as f:
+            run.stats = json.load(f)
+        if output == "pipe" and run.stdout_bytes == 0:
+            run.note = "nothing came out of stdout"
+    if output == "file" and os.path.exists(out):
+        os.remove(out)  # ~10 s of 1080p each: do not let them pile up in /tmp
+    return run
+
+
+def ms4(s: dict) -> str:
+    return "/".join(f"{s[k]:.1f}" for k in ("p50_ms", "p95_ms", "p99_ms", "max_ms"))
+
+
+HEADER = ["run", "fps", "frames", "dropped", "work ms p50/p95/p99/max", "read->enc p99", "read->written ms p50/p95/p99/max",
+          "cpu s", "load1"]
+
+
+def table_row(run: Run) -> list[str]:
+    if run.stats is None:
+        return [run.label, run.note]
+    s = run.stats
+    return [run.label, f"{s['fps']:.1f}", str(s["frames"]), str(s["dropped"]), ms4(s["work_ms"]),
+            f"{s['read_to_encoder_ms']['p99_ms']:.1f}", ms4(s["read_to_written_ms"]), f"{run.measured.cpu_s:.1f}",
+            f"{run.load1:.2f}"]
+
+
+def target_lines(runs: list[Run]) -> list[str]:
+    """PASS/MISS per target and output, for the default (stabilizing) runs."""
+    lines = []
+    for run in runs:
+        if run.baseline:
+            continue
+        w, h = run.size
+        checks = []
+        if run.size in WORK_P99_TARGET_MS:
+            checks.append(("stabilization work p99", "work_ms", WORK_P99_TARGET_MS[run.size], "<="))
+        if run.size in WRITTEN_P99_TARGET_SIZES:
+            checks.append(("read->written p99", "read_to_written_ms", PERIOD_MS, "<"))
+        for name, key, limit, op in checks:
+            head = f"{name} at {w}x{h} ({run.output}) {op} {limit:.1f} ms:"
+            if run.stats is None:
+                lines.append(f"  {head} NO DATA ({run.note})")
+                continue
+            value = run.stats[key]["p99_ms"]
+            ok = value <= limit if op == "<=" else value < limit
+            flag = f"; {run.stats['dropped']} frames dropped" if run.stats["dropped"] else ""
+            lines.append(f"  {head} {value:.1f} ms  {'PASS' if ok else 'MISS'}{flag}")
+    return lines
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    sizes = []
+    for part in text.split(","):
+        w, h = (int(v) for v in part.strip().lower().split("x"))
+        if w < 16 or h < 16 or w % 2 or h % 2:
+            raise ValueError(part)
+        sizes.append((w, h))
+    return sizes
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--seconds", type=float, default=10.0, help="length of each clip (and run) in seconds [10]")
+    p.add_argument("--sizes", default=DEFAULT_SIZES, help=f"comma-separated WIDTHxHEIGHT, even sides [{DEFAULT_SIZES}]")
+    p.add_argument("--profile", action="store_true",
+                   help="also cProfile Stabilizer.push over 200 frames of the largest clip")
+    p.add_argument("--child", nargs="+", metavar="ARG", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.seconds <= 0:
+        p.error("--seconds must be > 0")
+    try:
+        args.sizes = parse_sizes(args.sizes)
+    except ValueError:
+        p.error(f"--sizes: {args.sizes!r} is not a list of WIDTHxHEIGHT with even sides, e.g. {DEFAULT_SIZES}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.child:
+        child_main(args.child[0], args.child[1:])
+        return 0
+    t_start = time.perf_counter()
+    fingerprint = source_fingerprint(str(ROOT / "stabcli"))
+    env = run_child("env")
+    print(env.report.get("line", failure(env)) + f", {os.cpu_count()} CPUs")
+    print(f"stabcli: {ROOT} at {git_revision(str(ROOT))}, source fingerprint {fingerprint}")
+    print(f"start: load average {'%.2f %.2f %.2f' % os.getloadavg()}")
+    print(f"live rehearsal: stabilize CLIP -o OUT --realtime --stats-json J -q; {FPS} fps, {args.seconds:g} s"
+          f" per run; file = .mp4, pipe = '-o - --format mpegts' drained at once; baseline adds"
+          f" {' '.join(BASELINE_ARGS)}")
+    runs: list[Run] = []
+    rows: list[list[str]] = []
+    largest_clip = None
+    with tempfile.TemporaryDirectory(prefix="stabcli-latency-") as tmp:
+        for w, h in args.sizes:
+            clip = os.path.join(tmp, f"synth_{w}x{h}.mkv")
+            m = run_child("render", str(w), str(h), str(args.seconds), clip)
+            if not m.ok:
+                print(f"rendering {w}x{h}: {failure(m)}")
+                rows.append([f"{w}x{h}", f"no clip: {failure(m)}"])
+                continue
+            print(f"rendered {w}x{h}: {m.report.get('frames')} frames in {m.seconds:.1f} s", flush=True)
+            for baseline in (False, True):
+                for output in OUTPUTS:
+                    run = live_run(clip, tmp, (w, h), output, baseline)
+                    runs.append(run)
+                    rows.append(table_row(run))
+            if largest_clip is None or w * h > largest_clip[1][0] * largest_clip[1][1]:
+                largest_clip = (clip, (w, h))
+        print()
+        print(format_table(HEADER, rows))
+        print(f"  fps = frames out / run time (paced at {FPS}); dropped = stale frames skipped by the live reader;"
+              f" ms per frame; read->enc = read -> handed to the encoder; cpu s = user+system of the process,"
+              f" all threads; load1 = 1-min load average before the run")
+        print()
+        print("targets (default stabilizing runs):")
+        lines = target_lines(runs)
+        print("\n".join(lines) if lines else "  none of the target sizes (1280x720, 1920x1080) was run")
+        if args.profile and largest_clip is not None:
+            clip, (w, h) = largest_clip
+            m = run_child("profile", clip, "200", "15")
+            print()
+            if m.ok:
+                r = m.report
+                print(f"cProfile of Stabilizer.push, {r['frames']} frames at {w}x{h}: {r['seconds']:.2f} s"
+                      f" under the profiler ({1000 * r['seconds'] / max(1, r['frames']):.1f} ms a frame);"
+                      f" top 15 by tottime")
+                print(r["text"].rstrip())
+            else:
+                print(f"profile at {w}x{h}: {failure(m)}")
+    print()
+    if source_fingerprint(str(ROOT / "stabcli")) != fingerprint:
+        print("WARNING: stabcli's source changed during this run; its figures may mix code versions")
+    print(f"end: load average {'%.2f %.2f %.2f' % os.getloadavg()}; git {git_revision(str(ROOT))};"
+          f" whole run {time.perf_counter() - t_start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
