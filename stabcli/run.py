@@ -7,6 +7,10 @@ target is always either absent, the previous file, or a complete playable
 video. On a real failure (encoder error, disk full) the partial file is
 removed and the target is left as it was. Stdout and network outputs are
 written directly; a reader that goes away (closed pipe) ends the run quietly.
+
+A damaged or truncated input is stabilized as far as it decodes; what was
+lost (frames the container declares but that never decoded, pictures whose
+size changed mid-stream) is said in ``RunResult.warnings``.
 """
 
 from __future__ import annotations
@@ -16,15 +20,16 @@ import os
 import signal
 import time
 from collections import deque
+from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable
 
 import av
 
 from .config import StabilizerConfig
 from .errors import StabError
 from .io.reader import ThreadedReader
-from .io.sinks import SinkOptions, open_sink, partial_path
+from .io.sinks import SinkOptions, is_stream_path, open_sink, partial_path
 from .io.sources import SourceOptions, is_url, open_source
 from .latency import LatencyStats
 from .pipeline import Stabilizer
@@ -44,6 +49,10 @@ class RunResult:
     downstream_closed: bool = False
     dropped_streams: list[str] = field(default_factory=list)
     output: str = ""
+    #: frames the input's container declares but that did not decode (truncated or damaged file)
+    frames_missing: int = 0
+    #: what the user should know about the input beyond the summary, one sentence each
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def fps(self) -> float:
@@ -58,24 +67,163 @@ def _same_file(a: str, b: str) -> bool:
 
 
 def is_file_target(output: str) -> bool:
-    return output != "-" and not is_url(output)
+    """A regular file (existing or to be made): written to a partial file, then renamed onto it."""
+    return output != "-" and not is_url(output) and not is_stream_path(output)
 
 
 def check_paths(input_spec: str, output: str, overwrite: bool) -> None:
-    """Refuse to clobber the input or an existing output (without ``overwrite``)."""
+    """Refuse to clobber the input or an existing output (without ``overwrite``).
+
+    The input is recognised by its inode, so another spelling (``./a/../x.mp4``),
+    a symbolic or a hard link is refused too; so is an input that happens to be
+    the hidden partial file the output is written to first.
+    """
     if not is_file_target(output):
         return
-    if os.path.exists(input_spec) and _same_file(input_spec, output):
-        raise StabError(f"{output}: output is the input file; choose another name")
+    if os.path.exists(input_spec):
+        if _same_file(input_spec, output):
+            raise StabError(f"{output}: output is the input file; choose another name")
+        if _same_file(input_spec, partial_path(output)):
+            raise StabError(f"{input_spec}: is the temporary file {output} is written to first; rename it")
     if os.path.isdir(output):
         raise StabError(f"{output}: is a directory; give an output file name")
     if os.path.exists(output) and not overwrite:
         raise StabError(f"{output}: already exists (use -y to overwrite)")
-    parent = os.path.dirname(os.path.abspath(output))
+    # The folder as the kernel resolves it: ``nodir/../x.mp4`` has no folder even
+    # though abspath() would tidy ``nodir/..`` away.
+    parent = os.path.dirname(output) or "."
     if not os.path.isdir(parent):
         raise StabError(f"{parent}: output folder does not exist")
     if not os.access(parent, os.W_OK):
-        raise StabError(f"{parent}: output folder is not writable")
+        raise StabError(f"{os.path.abspath(parent)}: output folder is not writable")
+    _probe_create(partial_path(output))
+
+
+def _probe_create(path: str) -> None:
+    """Create and remove ``path`` now, so an output that cannot be written fails before any work.
+
+    ``os.access`` says yes to root everywhere, and says nothing about file
+    systems that refuse new files (/proc, some network shares); PyAV opens the
+    file only when the first frame is muxed.
+    """
+    existed = os.path.exists(path)
+    try:
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT, 0o644))
+    except OSError as e:
+        raise StabError(f"{os.path.dirname(path)}: cannot create the output there "
+                        f"({_WRITE_REASONS.get(e.errno) or e.strerror})") from None
+    if not existed:
+        os.remove(path)
+
+
+#: errno -> what a user can do about a failed write.
+_WRITE_REASONS = {
+    errno.EFBIG: "file too large: a file-size limit (ulimit -f) or the file system's maximum",
+    errno.ENOSPC: "no space left on device",
+    getattr(errno, "EDQUOT", -1): "disk quota exceeded",  # not in every errno module
+    errno.EROFS: "read-only file system",
+    errno.EACCES: "permission denied",
+    errno.EIO: "input/output error (failing disk or lost network share?)",
+}
+
+
+@contextmanager
+def _writing(output: str):
+    """Turn a failed encode or write into one StabError that names the output, not its temporary file.
+
+    A closed pipe passes through unchanged: it ends the run quietly instead.
+    """
+    try:
+        yield
+    except (OSError, av.error.FFmpegError) as e:
+        if _is_broken_pipe(e):
+            raise
+        code = getattr(e, "errno", None)
+        reason = _WRITE_REASONS.get(code) or getattr(e, "strerror", None) or str(e) or type(e).__name__
+        where = "stdout" if output == "-" else output
+        kept = f"; {output} left as it was" if is_file_target(output) else ""
+        raise StabError(f"{where}: write failed ({reason}){kept}") from e
+
+
+def _set_signal(sig_name: str, handler):
+    """Install ``handler`` for ``signal.<sig_name>``; the previous handler, or None where that cannot be done.
+
+    Signals can only be set from the main thread, and SIGXFSZ does not exist on Windows.
+    """
+    sig = getattr(signal, sig_name, None)
+    if sig is None:
+        return None
+    try:
+        return signal.signal(sig, handler)
+    except ValueError:  # not the main thread: the caller handles signals
+        return None
+
+
+@dataclass
+class TimeSpan:
+    """First and last timestamp (s) of the frames read, to compare with the declared duration."""
+
+    first_s: float = float("nan")
+    last_s: float = float("nan")
+    frames: int = 0
+
+    def add(self, t: float) -> None:
+        if t == t:  # NaN: the frame had no timestamp
+            if self.frames == 0:
+                self.first_s = t
+            self.last_s = t
+            self.frames += 1
+
+    def frame_period_s(self, fps: float) -> float:
+        """Mean spacing of the frames read; 1/fps when there are too few to tell."""
+        if self.frames >= 2 and self.last_s > self.first_s:
+            return (self.last_s - self.first_s) / (self.frames - 1)
+        return 1.0 / fps if fps else 1.0 / 30
+
+
+def missing_frames(info, frames_read: int, span: TimeSpan) -> tuple[int, bool]:
+    """Frames the container declares but that never decoded: ``(count, exact)``.
+
+    A counted total (MP4's sample table) is compared as is. Otherwise the
+    declared duration is compared with where the decoded frames end, and the
+    gap is converted at the rate the frames actually came at: a variable-rate
+    file's nominal rate says little about its count, its timestamps do.
+    """
+    if info.frame_count:
+        return max(0, info.frame_count - frames_read), True
+    if not info.duration_s or span.frames == 0:
+        return 0, False
+    period = span.frame_period_s(info.fps)
+    gap_s = info.duration_s - (span.last_s + period)
+    # Rounding of durations and the last frame's own length: 2 periods or 2 %.
+    if gap_s <= max(2 * period, 0.02 * info.duration_s):
+        return 0, False
+    return round(gap_s / period), False
+
+
+def input_warnings(info, src, frames_read: int, span: TimeSpan, stopped_early: bool) -> tuple[int, list[str]]:
+    """Frames lost from a damaged input, and the sentences that tell the user what was lost.
+
+    Parameters
+    ----------
+    info : the source's StreamInfo (declared count or duration).
+    src : the source (``resized_frames`` if it scaled pictures whose size changed).
+    frames_read : frames that decoded (live frames dropped on purpose included).
+    span : timestamps of the frames that decoded.
+    stopped_early : the run stopped on purpose (``max_frames``): nothing was lost.
+    """
+    name = info.name or "input"
+    warnings = []
+    missing, exact = (0, True) if stopped_early else missing_frames(info, frames_read, span)
+    if missing:
+        total = f"{frames_read + missing}" if exact else f"about {frames_read + missing}"
+        warnings.append(f"{name}: only {frames_read} of {total} frames could be decoded ({missing} lost: "
+                        f"the file is truncated or damaged)")
+    resized = getattr(src, "resized_frames", 0)
+    if resized:
+        warnings.append(f"{name}: {resized} frames changed size mid-stream and were scaled to "
+                        f"{info.width}x{info.height}")
+    return missing, warnings
 
 
 class _Terminate(Exception):
@@ -144,7 +292,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     t0 = time.perf_counter()
     sink = None
     reader = None
-    old_term = None
+    old_term = old_xfsz = None
     try:
         sink = open_sink(target, info, sink_opts)
         result.dropped_streams = list(sink.dropped_streams)
@@ -152,12 +300,14 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
             tap.start(info)
         result.stats = stab.stats
         pending: deque = deque()  # (pts, read_at) of frames inside the stabilizer
+        span = TimeSpan()
 
         def emit(images):
             for img in images:
                 pts, read_at = pending.popleft()
                 lat.to_encoder.add((time.perf_counter() - read_at) * 1e3)
-                sink.write(img, pts)
+                with _writing(output):
+                    sink.write(img, pts)
                 lat.to_written.add((time.perf_counter() - read_at) * 1e3)
                 result.frames_out += 1
                 if progress:
@@ -166,10 +316,11 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         def on_term(signum, frame):
             raise _Terminate()
 
-        try:
-            old_term = signal.signal(signal.SIGTERM, on_term)
-        except ValueError:  # not the main thread: the caller handles signals
-            old_term = None
+        old_term = _set_signal("SIGTERM", on_term)
+        # A file-size limit (ulimit -f) must fail the write with EFBIG, reported
+        # and cleaned up, not kill the process and leave a corrupt partial file.
+        # CPython ignores SIGXFSZ already; an embedding application may not.
+        old_xfsz = _set_signal("SIGXFSZ", signal.SIG_IGN)
         reader = ThreadedReader(src, live=live, realtime=realtime, max_frames=max_frames).start()
         try:
             for item in reader:
@@ -178,6 +329,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                     continue
                 fr = item.frame
                 result.frames_in += 1
+                span.add(fr.time_s)
                 pending.append((fr.pts, item.read_at))
                 t = fr.time_s if fr.time_s == fr.time_s else None  # NaN -> use fps
                 w0 = time.perf_counter()
@@ -194,8 +346,16 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
             result.downstream_closed = True
         result.dropped = lat.dropped = reader.dropped
         result.decode_errors = src.decode_errors
+        if not (result.interrupted or result.downstream_closed):
+            stopped = max_frames is not None and result.frames_in + result.dropped >= max_frames
+            result.frames_missing, result.warnings = input_warnings(info, src, result.frames_in + result.dropped,
+                                                                    span, stopped)
+            if getattr(sink, "timestamps_repaired", 0):
+                result.warnings.append(f"{info.name or 'input'}: {sink.timestamps_repaired} damaged or "
+                                       f"discontinuous timestamps replaced to keep the output playable")
         try:
-            sink.close()
+            with _writing(output):
+                sink.close()
         except BaseException as e:
             if not _is_broken_pipe(e):
                 raise
@@ -217,11 +377,22 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         src.close()
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+        if old_xfsz is not None:
+            signal.signal(signal.SIGXFSZ, old_xfsz)
     result.seconds = lat.seconds = time.perf_counter() - t0
     lat.frames = result.frames_out
     if file_out:
-        if result.frames_out == 0:
-            os.remove(target)
-            raise StabError(f"{input_spec}: no frame could be stabilized")
-        os.replace(target, output)
+        _put_in_place(target, output, result.frames_out, input_spec)
     return result
+
+
+def _put_in_place(partial: str, output: str, frames_out: int, input_spec: str) -> None:
+    """Rename the finished partial file onto ``output``; remove it if there is nothing to keep."""
+    if frames_out == 0:
+        os.remove(partial)
+        raise StabError(f"{input_spec}: no frame could be stabilized")
+    try:
+        os.replace(partial, output)
+    except OSError as e:
+        os.remove(partial)
+        raise StabError(f"{output}: cannot put the finished file in place ({e.strerror or e})") from None

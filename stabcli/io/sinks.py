@@ -8,6 +8,7 @@ rate and audio sync survive; packets of copied streams arrive through
 from __future__ import annotations
 
 import os
+import stat
 import time
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -28,6 +29,13 @@ RAW_FORMATS = {"yuv4mpegpipe", "rawvideo"}
 #: rate, timestamps), carries the copied audio, and ffplay/ffmpeg read it from
 #: a pipe; raw pictures inside cost no encoding time and lose nothing.
 STDOUT_FORMAT = "nut"
+#: A jump between two frames' timestamps beyond this is damage or a discontinuity,
+#: not variable frame rate: phones and webcams vary their period by milliseconds,
+#: a stalled camera by a second or two.
+MAX_PTS_JUMP_S = 10.0
+#: Muxers whose time base is one frame (AVI): a finer one would round two
+#: close frames of a variable-rate input onto one tick, which they refuse.
+FRAME_TICK_MUXERS = {"avi"}
 
 
 @dataclass(frozen=True)
@@ -107,6 +115,10 @@ class AVSink:
         # after the header, which breaks the encoder's flushed timestamps.
         self._in_tb = info.time_base
         self._tb = info.time_base if info.time_base.denominator >= 10000 else Fraction(1, 90000)
+        if self._c.format.name in FRAME_TICK_MUXERS:
+            # Such a container counts frames, not time: timestamps are rounded to
+            # frame ticks, and the +1 rule in write() keeps close ones apart.
+            self._tb = 1 / rate
         self._v.time_base = self._tb
         self._v.codec_context.time_base = self._tb
         options = {}
@@ -133,6 +145,8 @@ class AVSink:
                     # The container cannot hold this codec (PCM in MP4, ...): left out, said once.
                     self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
         self._last_pts: int | None = None
+        self._pts_offset = 0  # added to input pts since the last discontinuity (see _rising)
+        self.timestamps_repaired = 0
         self._rate = rate
         self.bytes_written_at = 0.0
         self._n = 0
@@ -148,16 +162,40 @@ class AVSink:
             pts = round(self._n / (self._rate * self._tb)) if self._rate else self._n
         elif self._tb != self._in_tb:
             pts = round(pts * self._in_tb / self._tb)
-        # Timestamps must rise: a repeated or backward pts (broken input) becomes +1.
-        if self._last_pts is not None and pts <= self._last_pts:
-            pts = self._last_pts + 1
-        frame.pts, frame.time_base = pts, self._v.time_base
+        pts = self._rising(pts)
+        # The codec's time base, not the stream's: a muxer may change the stream's when
+        # it writes its header (MPEG-TS and NUT move it to 1/90000), and mux() rescales.
+        frame.pts, frame.time_base = pts, self._tb
         self._last_pts = pts
         self._n += 1
         for packet in self._v.encode(frame):
             self._c.mux(packet)
         self.frames_written += 1
         self.bytes_written_at = time.perf_counter()
+
+    def _rising(self, pts: int) -> int:
+        """``pts`` made safe to mux: rising, and without jumps a damaged input makes.
+
+        A repeated or slightly backward pts (broken input) becomes the previous
+        +1 tick. A jump of more than :data:`MAX_PTS_JUMP_S` either way is a
+        damaged timestamp or a discontinuity (spliced recordings, a TS clock
+        reset): the frame goes one frame period after the previous one, and the
+        frames after it keep their own spacing from there. Left alone, one
+        garbled pts hours ahead would drag every later frame after it, and the
+        MP4 muxer refuses such gaps outright.
+        """
+        pts += self._pts_offset
+        last = self._last_pts
+        if last is not None:
+            max_jump = round(MAX_PTS_JUMP_S / self._tb)
+            if pts > last + max_jump or pts < last - max_jump:
+                step = max(1, round(1 / (self._rate * self._tb))) if self._rate else 1
+                self._pts_offset += last + step - pts
+                pts = last + step
+                self.timestamps_repaired += 1
+            elif pts <= last:
+                pts = last + 1
+        return pts
 
     def copy_packet(self, packet: av.Packet) -> None:
         out = self._copy.get(packet.stream.index)
@@ -181,11 +219,29 @@ class AVSink:
             self._c.close()
 
 
+def is_stream_path(path: str) -> bool:
+    """An existing path that is neither a regular file nor a folder: a device (/dev/null), a FIFO, a socket.
+
+    Such a target is written like stdout: directly, never through a partial
+    file renamed onto it (that would replace /dev/null with a regular file).
+    """
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
 def partial_path(target: str) -> str:
-    """Where a file output is written until it is complete (same folder, same extension)."""
-    d, name = os.path.split(os.path.abspath(target))
+    """Where a file output is written until it is complete (same folder, same extension).
+
+    The folder is resolved as the kernel will resolve the target's (symbolic
+    links followed, ``..`` after them), so the final rename never crosses file
+    systems.
+    """
+    d, name = os.path.split(target)
     stem, ext = os.path.splitext(name)
-    return os.path.join(d, f".{stem}.partial{ext}")
+    return os.path.join(os.path.realpath(d or "."), f".{stem}.partial{ext}")
 
 
 #: A file is one target among others; the name reads better where it is one.
@@ -203,4 +259,6 @@ def open_sink(target: str, info: StreamInfo, opts: SinkOptions) -> AVSink:
     if is_url(target):
         fmt = opts.format or ("mpegts" if target.startswith(("udp:", "srt:", "tcp:")) else None)
         return AVSink(target, info, replace(opts, format=fmt))
+    if is_stream_path(target):  # /dev/null, a FIFO: no extension to go by, a stream like stdout
+        return AVSink(target, info, replace(opts, format=opts.format or STDOUT_FORMAT))
     return AVSink(target, info, opts)

@@ -16,9 +16,10 @@ import os
 import re
 import sys
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from fractions import Fraction
-from typing import Callable, Iterator, Protocol
+from typing import Protocol
 
 import av
 import numpy as np
@@ -40,6 +41,10 @@ class StreamInfo:
     copy_streams: tuple = field(default=(), compare=False)
     name: str = ""
     live: bool = False  # a camera, network stream or pipe: frames arrive in real time
+    # Video duration the container's header declares (None if unknown): it tells
+    # how much of a file that does not count its frames (Matroska, MPEG-TS) was
+    # lost when the decoded frames end early.
+    duration_s: float | None = None
 
 
 @dataclass
@@ -62,8 +67,10 @@ class Source(Protocol):
 
 
 def _open_container(spec, **kw):
+    # metadata_errors="replace": a damaged or foreign-encoded tag (title, handler
+    # name) must not stop a video from opening; PyAV raises UnicodeDecodeError otherwise.
     try:
-        return av.open(spec, mode="r", **kw)
+        return av.open(spec, mode="r", metadata_errors="replace", **kw)
     except FileNotFoundError:
         raise StabError(f"{spec}: no such file") from None
     except IsADirectoryError:
@@ -71,12 +78,76 @@ def _open_container(spec, **kw):
     except PermissionError:
         raise StabError(f"{spec}: permission denied") from None
     except av.error.FFmpegError as e:
+        if _mp4_without_index(spec):
+            raise StabError(f"{spec}: MP4 index (moov box) not found: the recording was cut off before it "
+                            f"was finished, or the file is damaged; its frames cannot be located") from None
         raise StabError(f"{spec}: cannot open as video ({_ff_reason(e)})") from None
+    except (UnicodeError, ValueError) as e:
+        raise StabError(f"{spec}: cannot open as video (damaged header: {e})") from None
+
+
+def _mp4_without_index(spec) -> bool:
+    """True for an MP4/MOV file whose top-level boxes end before any ``moov`` box.
+
+    That is what a camera or encoder leaves when it stops before finalising
+    (power cut, full card, killed process): the frames are there, but the
+    table that says where each one starts is not, so FFmpeg cannot open it.
+    """
+    if not isinstance(spec, (str, os.PathLike)) or not os.path.isfile(spec):
+        return False
+    size, seen, pos = os.path.getsize(spec), [], 0
+    with open(spec, "rb") as f:
+        while pos + 8 <= size and len(seen) < 64:
+            f.seek(pos)
+            head = f.read(16)
+            box_len, kind = int.from_bytes(head[:4], "big"), head[4:8]
+            if box_len == 1 and len(head) == 16:  # 64-bit size follows the type
+                box_len = int.from_bytes(head[8:16], "big")
+            seen.append(kind)
+            if box_len < 8:
+                break
+            pos += box_len
+    return bool(seen) and seen[0] == b"ftyp" and b"moov" not in seen
 
 
 def _ff_reason(e: Exception) -> str:
     msg = getattr(e, "strerror", None) or str(e)
     return msg.split(":")[0].strip() if msg else type(e).__name__
+
+
+#: Demuxers that read pictures, not videos: one file is one frame (image2), or
+#: a stream of pictures (jpeg_pipe, png_pipe, ...); GIF, APNG and WebP may be
+#: animated. Such an input with a single frame is a still image.
+_IMAGE_FORMATS = ("image2", "gif", "apng", "webp")
+
+
+def _is_image_format(name: str) -> bool:
+    return any(n in _IMAGE_FORMATS or n.endswith("_pipe") for n in name.split(","))
+
+
+def _copyable(stream) -> bool:
+    """An audio stream whose parameters are known (a damaged file can leave them blank).
+
+    A muxer refuses to write a header for an audio stream without a sample
+    rate or channel count, which would fail the whole output for a sound
+    track that is lost anyway.
+    """
+    cc = stream.codec_context
+    return cc is not None and bool(cc.sample_rate) and bool(cc.channels)
+
+
+def _declared_duration_s(c, v) -> float | None:
+    """Duration the header declares for video stream ``v`` of container ``c``, in seconds."""
+    if v.duration and v.time_base:
+        return float(v.duration * v.time_base)
+    tag = (v.metadata or {}).get("DURATION")  # Matroska writes it per stream
+    if tag:
+        try:
+            h, m, sec = tag.split(":")
+            return int(h) * 3600 + int(m) * 60 + float(sec)
+        except ValueError:
+            pass
+    return c.duration / 1e6 if c.duration else None
 
 
 class AVSource:
@@ -90,40 +161,68 @@ class AVSource:
                 raise StabError(f"{path}: is a directory, not a video")
             if os.path.exists(path) and os.path.getsize(path) == 0:
                 raise StabError(f"{path}: empty file (0 bytes)")
+        self._copy_audio = copy_audio
         self._c = _open_container(spec, **open_kw)
-        if not self._c.streams.video:
-            kinds = sorted({s.type for s in self._c.streams}) or ["no streams"]
+        try:
+            self._v = self._video_stream()
+            self._open_stream()
+        except BaseException:
             self._c.close()
+            raise
+
+    def _video_stream(self):
+        """The first video stream, or a StabError that says what the file holds instead."""
+        if not self._c.streams.video:
+            kinds = sorted({s.type for s in self._c.streams})
+            if not kinds:
+                raise StabError(f"{self.name}: no streams found (damaged, or not a video)")
             raise StabError(f"{self.name}: no video stream (found: {', '.join(kinds)})")
-        self._v = self._c.streams.video[0]
-        self._v.thread_type = "AUTO"
+        v = self._c.streams.video[0]
+        if v.codec_context is None:
+            raise StabError(f"{self.name}: video codec unknown to this FFmpeg (damaged header, or an "
+                            f"unsupported codec)")
+        return v
+
+    def _open_stream(self) -> None:
+        # Slice threads, not frame threads: frame threading keeps one frame per
+        # thread in flight (latency a live feed does not want) and, when a packet
+        # is damaged, drops the frames in flight with it (a truncated file lost
+        # two more frames than a plain decode gets). Decoding runs on the reader
+        # thread, beside the stabilizer, which costs more per frame anyway.
+        self._v.thread_type = "SLICE"
         cc = self._v.codec_context
         if not cc.width or not cc.height:
-            self._c.close()
             raise StabError(f"{self.name}: video stream has no picture size (not a video?)")
         rate = self._v.average_rate or self._v.guessed_rate or self._v.base_rate
         fps = float(rate) if rate else 0.0
         if not (0 < fps < 1000):
             fps = 30.0
         tb = self._v.time_base or (Fraction(1, round(fps)) if fps else Fraction(1, 30))
-        self._copy = tuple(s for s in self._c.streams.audio) if copy_audio else ()
+        self._copy = tuple(s for s in self._c.streams.audio if _copyable(s)) if self._copy_audio else ()
         self._frames: Iterator[Frame] | None = None
-        self._first: Frame | None = None
         self.on_packet = None
         self.decode_errors = 0
+        self.resized_frames = 0  # frames whose size changed mid-stream, scaled to the first's
         self.packets_read = 0
-        # Read the first frame now: it tells the rotation, and a file that
-        # opens but has no decodable picture fails here, before any output.
+        self._size: tuple[int, int] | None = None
+        # Read the first frame now: it tells the rotation and the size, and a file
+        # that opens but has no decodable picture fails here, before any output.
         self._frames = self._decode()
-        self._first = next(self._frames, None)
-        if self._first is None:
-            self._c.close()
+        first = next(self._frames, None)
+        if first is None:
             raise StabError(f"{self.name}: no decodable video frame")
-        rotation = self._first.rotation_deg
+        self._head = [first]
+        fmt = self._c.format.name
+        if _is_image_format(fmt):
+            second = next(self._frames, None)
+            if second is None:
+                raise StabError(f"{self.name}: is a still image ({cc.name}), not a video")
+            self._head.append(second)
         self.info = StreamInfo(
-            width=self._first.image.shape[1], height=self._first.image.shape[0], fps=fps, time_base=tb,
-            frame_count=self._v.frames or None, codec=cc.name, pix_fmt=str(cc.pix_fmt), rotation_deg=rotation,
-            copy_streams=self._copy, name=self.name,
+            width=first.image.shape[1], height=first.image.shape[0], fps=fps, time_base=tb,
+            frame_count=self._v.frames or None, codec=cc.name, pix_fmt=str(cc.pix_fmt),
+            rotation_deg=first.rotation_deg, copy_streams=self._copy, name=self.name,
+            duration_s=_declared_duration_s(self._c, self._v),
         )
 
     def _decode(self) -> Iterator[Frame]:
@@ -160,26 +259,50 @@ class AVSource:
             except av.error.FFmpegError:
                 self.decode_errors += 1
                 continue
-            for f in frames:
-                yield self._to_frame(f, start, tb)
+            yield from self._convert(frames, start, tb)
         try:
-            for f in self._v.decode(None):
-                yield self._to_frame(f, start, tb)
+            yield from self._convert(self._v.decode(None), start, tb)
         except av.error.EOFError:
             pass  # the demuxer's own empty packet already flushed the decoder
         except av.error.FFmpegError:
             self.decode_errors += 1
 
+    def _convert(self, frames, start: int, tb: Fraction) -> Iterator[Frame]:
+        for f in frames:
+            try:
+                fr = self._to_frame(f, start, tb)
+            except (av.error.FFmpegError, ValueError):
+                self.decode_errors += 1  # a picture swscale cannot convert (damaged parameters)
+                continue
+            yield fr
+
     def _to_frame(self, f: av.VideoFrame, start: int, tb: Fraction) -> Frame:
         img = f.to_ndarray(format="bgr24")
+        img = self._keep_size(img)
         pts = f.pts
         t = float((pts - start) * tb) if pts is not None else float("nan")
         return Frame(img, pts, t, int(getattr(f, "rotation", 0) or 0))
 
+    def _keep_size(self, img: np.ndarray) -> np.ndarray:
+        """Scale a picture whose size changed mid-stream back to the first one's.
+
+        The output has one picture size, and the stabilizer tracks features
+        between frames of one size; a stream that changes size (spliced
+        recordings, a damaged parameter set) keeps going, and is reported.
+        """
+        h, w = img.shape[:2]
+        if self._size is None:
+            self._size = (w, h)
+        elif (w, h) != self._size:
+            import cv2
+
+            self.resized_frames += 1
+            img = cv2.resize(img, self._size, interpolation=cv2.INTER_AREA)
+        return img
+
     def __iter__(self) -> Iterator[Frame]:
-        if self._first is not None:
-            first, self._first = self._first, None
-            yield first
+        while self._head:
+            yield self._head.pop(0)
         yield from self._frames
 
     def close(self) -> None:
