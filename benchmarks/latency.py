@@ -27,13 +27,9 @@ Percentiles come from a log histogram with 2 % bins: a value is the upper
 edge of its bin. ``-q`` only silences the progress bar, which runs after a
 frame's latency has been taken.
 
-Why Matroska and not MP4: an MP4 input has a 1/15360 time base, which the
-sink keeps, and the MPEG-TS and NUT muxers replace the stream's time base by
-1/90000 when they write their header. At 8c9e50e ``AVSink.write`` labelled
-frames with the new time base but the old tick counts, and every mux after
-the header failed with EINVAL ("'pipe:1' returned 22"); a fix (the codec's
-time base on the frame) is in the work tree but not committed. MKV's 1 ms
-time base is moved to 1/90000 by the sink, so the runs work either way.
+The clips are Matroska; any container works since the sink labels frames
+with the codec's time base (an MP4 input into an MPEG-TS pipe used to fail
+when the muxer changed the stream's time base at its header).
 
 The targets checked are those of the project's issue: stabilization work
 p99 <= 10 ms at 720p and <= 20 ms at 1080p; read->written p99 under one frame
