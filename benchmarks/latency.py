@@ -58,8 +58,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from _util import (Measured, format_table, git_revision, run_measured, run_measured_drained,
-                   source_fingerprint)
+from _util import Measured, format_table, git_revision, run_measured, run_measured_drained, source_fingerprint
 
 ROOT = Path(__file__).resolve().parent.parent
 FPS = 30
@@ -85,8 +84,8 @@ def child_render(width: str, height: str, seconds: str, out: str) -> dict:
     and pan are proportional to the width, as in ``benchmarks/speed.py``.
     """
     import cv2
-
     from speed import noise_bank
+
     from stabcli import synth
 
     w, h = int(width), int(height)

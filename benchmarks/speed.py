@@ -72,7 +72,7 @@ class Row:
     measured: Measured | None = None
     note: str = ""
     part: bool = False  # one step of the row above it (not compared on its own)
-    parts: list["Row"] = field(default_factory=list)
+    parts: list[Row] = field(default_factory=list)
 
     def report(self, key: str, default=None):
         return self.measured.report.get(key, default) if self.measured else default

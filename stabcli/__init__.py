@@ -1,7 +1,6 @@
 """stabcli: frame-by-frame video stabilization for live feeds and files."""
 
-from .config import (Border, FeatureConfig, MotionConfig, MotionModel, RenderConfig, SmoothingConfig,
-                     StabilizerConfig)
+from .config import Border, FeatureConfig, MotionConfig, MotionModel, RenderConfig, SmoothingConfig, StabilizerConfig
 from .pipeline import Stabilizer, stabilize_frames
 from .trace import FrameRecord
 

@@ -146,6 +146,6 @@ class StabilizerConfig:
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
 
-    def with_(self, **stages) -> "StabilizerConfig":
+    def with_(self, **stages) -> StabilizerConfig:
         """Copy with some stage configs replaced, e.g. ``cfg.with_(render=RenderConfig(crop_percent=5))``."""
         return replace(self, **stages)

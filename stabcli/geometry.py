@@ -84,7 +84,8 @@ def window_inside(warp: np.ndarray, size: tuple[int, int], margin_px: float = 0.
     )
 
 
-def limit_correction(correction: np.ndarray, zoom: float, size: tuple[int, int], steps: int = 14) -> tuple[np.ndarray, float]:
+def limit_correction(correction: np.ndarray, zoom: float, size: tuple[int, int],
+                     steps: int = 14) -> tuple[np.ndarray, float]:
     """Scale ``correction`` down until the zoomed crop window stays inside the frame.
 
     Returns the limited correction and the factor applied (1.0 = untouched).

@@ -147,8 +147,9 @@ def write_clip(path: str, frames, fps: float = 30.0, audio: bool = False, codec:
 
     Returns the number of frames written.
     """
-    import av
     from fractions import Fraction
+
+    import av
 
     frames = iter(frames)
     first = next(frames)

@@ -6,7 +6,6 @@ import subprocess
 import sys
 import time
 
-import av
 import numpy as np
 import pytest
 from click.testing import CliRunner

@@ -10,8 +10,19 @@ import pytest
 from matplotlib.colors import to_rgb
 
 from stabcli import SmoothingConfig, StabilizerConfig
-from stabcli.diagnostics import (CompareTap, PlotTap, TraceRecorder, TraceWriter, TrackOverlayTap, plot_all,
-                                 plot_features, plot_gain, plot_motion, plot_path, read_trace)
+from stabcli.diagnostics import (
+    CompareTap,
+    PlotTap,
+    TraceRecorder,
+    TraceWriter,
+    TrackOverlayTap,
+    plot_all,
+    plot_features,
+    plot_gain,
+    plot_motion,
+    plot_path,
+    read_trace,
+)
 from stabcli.diagnostics.overlay import PALETTE
 from stabcli.diagnostics.plots import RAW_COLOR, SMOOTH_COLOR
 from stabcli.errors import StabError

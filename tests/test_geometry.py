@@ -1,8 +1,14 @@
 import numpy as np
 import pytest
 
-from stabcli.geometry import (budget_usage, frame_warp, limit_correction, matrix_to_params, params_to_matrix,
-                              window_inside)
+from stabcli.geometry import (
+    budget_usage,
+    frame_warp,
+    limit_correction,
+    matrix_to_params,
+    params_to_matrix,
+    window_inside,
+)
 
 
 @pytest.mark.parametrize("p", [[0, 0, 0, 0], [3.5, -2.0, 0.02, 0.01], [-40, 12, -0.3, -0.1]])

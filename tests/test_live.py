@@ -33,7 +33,8 @@ def encode_stream(frames, fmt: str, audio: bool = False) -> bytes:
         codec = "rawvideo" if fmt in ("yuv4mpegpipe", "nut") else "libx264"
         vs = out.add_stream(codec, rate=int(FPS))
         vs.width, vs.height, vs.pix_fmt = SIZE[0], SIZE[1], "yuv420p"
-        astream = out.add_stream("aac" if fmt == "mpegts" else "pcm_s16le", rate=48000, layout="mono") if audio else None
+        acodec = "aac" if fmt == "mpegts" else "pcm_s16le"
+        astream = out.add_stream(acodec, rate=48000, layout="mono") if audio else None
         for i, img in enumerate(frames):
             vf = av.VideoFrame.from_ndarray(img, format="bgr24")
             vf.pts = i

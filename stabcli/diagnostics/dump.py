@@ -198,7 +198,7 @@ class TraceWriter:
         if not self._f.closed:
             self._f.close()
 
-    def __enter__(self) -> "TraceWriter":
+    def __enter__(self) -> TraceWriter:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -59,7 +59,7 @@ class ThreadedReader:
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="stabcli-reader", daemon=True)
 
-    def start(self) -> "ThreadedReader":
+    def start(self) -> ThreadedReader:
         self.source.on_packet = self._on_packet
         self._thread.start()
         return self

@@ -8,7 +8,8 @@ import numpy as np
 from ..config import Border, RenderConfig
 from ..geometry import budget_usage, frame_warp, limit_correction
 
-_BORDER = {Border.BLACK: cv2.BORDER_CONSTANT, Border.REPLICATE: cv2.BORDER_REPLICATE, Border.REFLECT: cv2.BORDER_REFLECT}
+_BORDER = {Border.BLACK: cv2.BORDER_CONSTANT, Border.REPLICATE: cv2.BORDER_REPLICATE,
+           Border.REFLECT: cv2.BORDER_REFLECT}
 _INTERP = {"nearest": cv2.INTER_NEAREST, "linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
 
 

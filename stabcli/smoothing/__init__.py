@@ -7,9 +7,9 @@ leaves before frame t+1 arrives. The pipeline buffers exactly that many
 frames and nothing else.
 """
 
-from .base import REGISTRY, Smoothed, Smoother, make_smoother, register
 from . import kalman as _kalman  # noqa: F401  (registers "kalman")
 from . import lag as _lag  # noqa: F401  (registers "lag", "tripod")
 from . import window as _window  # noqa: F401  (registers "none", "gaussian")
+from .base import REGISTRY, Smoothed, Smoother, make_smoother, register
 
 __all__ = ["REGISTRY", "Smoothed", "Smoother", "make_smoother", "register"]
