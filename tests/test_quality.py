@@ -9,6 +9,7 @@ import pytest
 
 from stabcli import RenderConfig, SmoothingConfig, Stabilizer, StabilizerConfig
 from stabcli.metrics import frame_shifts, jitter_px
+from stabcli.smoothing import REGISTRY
 from stabcli.synth import pan_profile, shaky_clip
 
 from .conftest import FPS, SIZE
@@ -41,8 +42,9 @@ def test_negative_control_none_does_not_reduce_jitter(handheld):
     assert after > 0.9 * before
 
 
-def test_tripod_shot_stays_still(tripod):
-    out, recs = stabilize(tripod[0])
+@pytest.mark.parametrize("method", sorted(REGISTRY))
+def test_tripod_shot_stays_still(tripod, method):
+    out, recs = stabilize(tripod[0], method=method)
     corr = np.array([r.correction[:2] for r in recs])
     # The only motion the stabilizer adds is its correction; on a still feed it must be nil.
     assert np.sqrt((corr**2).sum(1).mean()) < 0.1
