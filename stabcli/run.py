@@ -29,6 +29,7 @@ import av
 from .config import StabilizerConfig
 from .errors import StabError
 from .io.reader import ThreadedReader
+from .io.writer import ThreadedWriter
 from .io.sinks import SinkOptions, is_stream_path, open_sink, partial_path
 from .io.sources import SourceOptions, is_url, open_source
 from .latency import LatencyStats
@@ -290,11 +291,12 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     result = RunResult(output=output)
     lat = result.latency
     t0 = time.perf_counter()
-    sink = None
+    sink = writer = None
     reader = None
     old_term = old_xfsz = None
     try:
         sink = open_sink(target, info, sink_opts)
+        writer = ThreadedWriter(sink, on_written=lambda s: lat.to_written.add(s * 1e3))
         result.dropped_streams = list(sink.dropped_streams)
         for tap in taps:
             tap.start(info)
@@ -307,8 +309,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                 pts, read_at = pending.popleft()
                 lat.to_encoder.add((time.perf_counter() - read_at) * 1e3)
                 with _writing(output):
-                    sink.write(img, pts)
-                lat.to_written.add((time.perf_counter() - read_at) * 1e3)
+                    writer.write(img, pts, read_at)
                 result.frames_out += 1
                 if progress:
                     progress(result.frames_out)
@@ -325,7 +326,8 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         try:
             for item in reader:
                 if item.packet is not None:
-                    sink.copy_packet(item.packet)
+                    with _writing(output):
+                        writer.copy_packet(item.packet)
                     continue
                 fr = item.frame
                 result.frames_in += 1
@@ -350,19 +352,21 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
             stopped = max_frames is not None and result.frames_in + result.dropped >= max_frames
             result.frames_missing, result.warnings = input_warnings(info, src, result.frames_in + result.dropped,
                                                                     span, stopped)
-            if getattr(sink, "timestamps_repaired", 0):
-                result.warnings.append(f"{info.name or 'input'}: {sink.timestamps_repaired} damaged or "
-                                       f"discontinuous timestamps replaced to keep the output playable")
         try:
             with _writing(output):
-                sink.close()
+                writer.close()
         except BaseException as e:
             if not _is_broken_pipe(e):
                 raise
             result.downstream_closed = True
+        if not (result.interrupted or result.downstream_closed) and getattr(sink, "timestamps_repaired", 0):
+            result.warnings.append(f"{info.name or 'input'}: {sink.timestamps_repaired} damaged or "
+                                   f"discontinuous timestamps replaced to keep the output playable")
         for tap in taps:
             tap.close()
     except BaseException:
+        if writer is not None:
+            writer.abort()
         if sink is not None:
             try:
                 sink.close()
