@@ -28,6 +28,7 @@ Examples:
   ffmpeg -i in.mp4 -f nut - | stabilize - -o steady.mp4
   stabilize cam.mp4 -o - | ffplay -
   stabilize rtsp://robot/cam -o udp://127.0.0.1:5000 --format mpegts
+  stabilize a.mp4 b.mov clips/ -o steady/ --jobs 2 --skip-existing
 """
 
 
@@ -125,9 +126,10 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 
 
 @click.command(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
-@click.argument("input", metavar="INPUT")
+@click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
 @click.option("-o", "--output", required=True, metavar="OUT",
-              help="Output: a file (.mp4, .mkv, .mov, ...), - for stdout, or an URL (udp://, srt://, rtmp://).")
+              help="Output: a file (.mp4, .mkv, .mov, ...), - for stdout, or an URL (udp://, srt://, rtmp://); "
+                   "a folder (existing, or ending in /) for a batch.")
 @click.option("--format", "out_format", type=click.Choice(sorted(FORMATS)), default=None,
               help="Container for - and URLs [default: nut for -, mpegts for udp/srt/tcp].")
 @click.option("--input-format", type=click.Choice(["rawvideo", "nut", "y4m", "matroska", "mpegts"]), default=None,
@@ -161,10 +163,13 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.option("--no-audio", is_flag=True, help="Drop audio streams instead of copying them.")
 @click.option("--max-frames", type=click.IntRange(min=1), default=None, metavar="N",
               help="Stop after N frames (a quick preview).")
-@click.option("--transforms", type=click.Path(dir_okay=False), default=None, metavar="FILE",
-              help="Write the per-frame motion trace (.csv or .json; columns in the README).")
+# Not dir_okay=False: in batch mode --transforms names a folder; a single run checks that itself.
+@click.option("--transforms", type=click.Path(), default=None, metavar="FILE",
+              help="Write the per-frame motion trace (.csv or .json; columns in the README); "
+                   "in batch mode a folder, one DIR/NAME.csv per file.")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
-              help="Draw motion, path, gain and feature plots into DIR at the end of the run.")
+              help="Draw motion, path, gain and feature plots into DIR at the end of the run; "
+                   "in batch mode DIR/NAME/ per file.")
 @click.option("--plot-format", type=click.Choice(["png", "svg", "pdf"]), default="png", show_default=True,
               help="File type of the --plot figures.")
 @click.option("--show-tracks", type=click.Path(dir_okay=False), default=None, metavar="FILE",
@@ -172,15 +177,29 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.option("--compare", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Also write original and stabilized side by side (stacked for portrait).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
+@click.option("--jobs", "n_jobs", type=click.IntRange(min=1, max=256), default=None, metavar="N",
+              help="Batch: files stabilized at once, each in its own process [default: the number of cores].")
+@click.option("--suffix", default="_stab", show_default=True, help="Batch: added to each input name to name its output.")
+@click.option("--ext", "out_ext", default=None, metavar="EXT",
+              help="Batch: output extension (mp4, mkv, ...) [default: the input's].")
+@click.option("--skip-existing", is_flag=True,
+              help="Batch: skip files whose output is already complete; redo interrupted or damaged ones.")
+@click.option("--cluster", default=None, metavar="ADDRESS",
+              help="Batch: run each file as a task on a Dask scheduler (tcp://host:8786); paths must be on "
+                   "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
-def main(input, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
+def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
          overwrite, smoother, smoothing_s, lag, motion, crop, border, analysis_width,
-         codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet):
+         codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
+         n_jobs, suffix, out_ext, skip_existing, cluster):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
 
     INPUT is a video file, - for stdin, a camera (0, /dev/video0) or an URL
     FFmpeg opens. The result has the same size, frame count and timing,
     with audio copied.
+
+    Several files, a folder or a pattern (*.mp4) with -o FOLDER/ is a batch:
+    each INPUT gives FOLDER/NAME_stab.EXT, --jobs files at a time.
     """
     from .run import stabilize_file  # keeps --help fast
 
@@ -194,6 +213,27 @@ def main(input, output, out_format, input_format, size, pix_fmt, fps, live, real
     if (live or realtime) and smoother == "gaussian":
         raise click.UsageError("--live/--realtime need a causal smoother (kalman or none), not gaussian")
     config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width)
+    from . import batch
+
+    if batch.is_batch(list(inputs), output):
+        batch_opts = {"--format": out_format, "--input-format": input_format, "--size": size, "--pix-fmt": pix_fmt,
+                      "--fps": fps, "--live": live, "--realtime": realtime, "--stats": show_stats,
+                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare}
+        refused = [name for name, value in batch_opts.items() if value]
+        if refused:
+            raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
+        sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio)
+        settings = batch.BatchSettings(config=config, sink_opts=sink_opts, overwrite=overwrite,
+                                       skip_existing=skip_existing, max_frames=max_frames, plot_format=plot_format)
+        sys.exit(run_batch(list(inputs), output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster,
+                           quiet))
+    batch_only = {"--jobs": n_jobs, "--ext": out_ext, "--skip-existing": skip_existing, "--cluster": cluster}
+    if any(batch_only.values()):
+        names = ", ".join(k for k, v in batch_only.items() if v)
+        raise click.UsageError(f"{names}: only for a batch (several inputs, a folder, or -o FOLDER/)")
+    input = inputs[0]  # not a batch: exactly one
+    if transforms and os.path.isdir(transforms):
+        raise click.BadParameter(f"File {transforms!r} is a directory.", param_hint="'--transforms'")
     fmt = FORMATS[out_format] if out_format else None
     sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt)
     demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
@@ -265,6 +305,53 @@ def main(input, output, out_format, input_format, size, pix_fmt, fps, live, real
     if result.interrupted:
         click.echo(f"stabilize: interrupted: {output} holds the {result.frames_out} frames done", err=True)
         sys.exit(130)
+
+
+def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster, quiet) -> int:
+    """Batch mode: plan, run (here or on a cluster), print the table; the exit code.
+
+    0 all done or skipped; 1 any file failed; 130 interrupted.
+    """
+    import time
+
+    from . import batch
+
+    try:
+        jobs = batch.plan_jobs(inputs, output, suffix, out_ext, transforms, plot_dir)
+        for folder in filter(None, (output, transforms, plot_dir)):
+            os.makedirs(folder, exist_ok=True)
+    except StabError as e:
+        _fail(str(e))
+    except OSError as e:
+        _fail(f"{e.filename or output}: {e.strerror or e}")
+    display = None if quiet else batch.BatchDisplay(jobs)
+    t0 = time.perf_counter()
+    try:
+        if cluster:
+            results, interrupted = batch.run_on_cluster(jobs, settings, cluster, observer=display)
+        else:
+            results, interrupted = batch.run_local(jobs, settings, n_jobs, observer=display)
+    except StabError as e:
+        _fail(str(e), bar=display.overall if display else None)
+    finally:
+        if display is not None:
+            display.close()
+    seconds = time.perf_counter() - t0
+    for r in results:
+        for warning in r.warnings:
+            click.echo(f"stabilize: warning: {warning}", err=True)
+    if quiet:
+        # Failures are not progress chatter: named even with -q.
+        for r in results:
+            if r.status == "failed":
+                click.echo(f"stabilize: error: {r.message}", err=True)
+    else:
+        for line in batch.summary_table(results):
+            click.echo(line, err=True)
+        click.echo(f"stabilize: {batch.totals_line(results, seconds)}; wrote {output}", err=True)
+    if interrupted:
+        return 130
+    return 1 if any(r.status == "failed" for r in results) else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -29,9 +29,9 @@ import av
 from .config import StabilizerConfig
 from .errors import StabError
 from .io.reader import ThreadedReader
-from .io.writer import ThreadedWriter
 from .io.sinks import SinkOptions, is_stream_path, open_sink, partial_path
 from .io.sources import SourceOptions, is_url, open_source
+from .io.writer import ThreadedWriter
 from .latency import LatencyStats
 from .pipeline import Stabilizer
 from .trace import FrameRecord, RunStats
