@@ -12,8 +12,7 @@ import sys
 import click
 
 from . import __version__
-from .config import (Border, FeatureConfig, MotionConfig, MotionModel, RenderConfig, SmoothingConfig,
-                     StabilizerConfig)
+from .config import Border, FeatureConfig, MotionConfig, MotionModel, RenderConfig, SmoothingConfig, StabilizerConfig
 from .errors import StabError
 from .io.sinks import FORMATS, SinkOptions, check_codec
 from .io.sources import RAW_PIX_FMTS, SourceOptions
@@ -179,7 +178,8 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1, max=256), default=None, metavar="N",
               help="Batch: files stabilized at once, each in its own process [default: the number of cores].")
-@click.option("--suffix", default="_stab", show_default=True, help="Batch: added to each input name to name its output.")
+@click.option("--suffix", default="_stab", show_default=True,
+              help="Batch: added to each input name to name its output.")
 @click.option("--ext", "out_ext", default=None, metavar="EXT",
               help="Batch: output extension (mp4, mkv, ...) [default: the input's].")
 @click.option("--skip-existing", is_flag=True,

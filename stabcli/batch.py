@@ -1,0 +1,590 @@
+"""Many files in one command: plan the outputs, run them in parallel, report each one.
+
+A batch is a list of :class:`Job` (one input, one output, optional trace and
+plot folder), planned up front by :func:`plan_jobs` so that name clashes are
+refused before any work. Each job runs :func:`stabcli.run.stabilize_file`
+through :func:`run_job`, which never raises: a bad file is a
+:class:`JobResult` with ``status="failed"`` and the one-line message, and the
+other files go on.
+
+Three runners share that contract:
+
+* :func:`run_local` with ``jobs=1``: in this process, one file after another.
+* :func:`run_local` with ``jobs>1``: a pool of *spawned* processes (fork would
+  copy OpenCV's and FFmpeg's threads in an undefined state), OpenCV limited
+  to one thread per worker so N files do not fight over the cores.
+* :func:`run_on_cluster`: one Dask distributed task per file. Paths are sent
+  as absolute paths and opened by the workers, so inputs and outputs must be
+  on storage every worker sees under the same path (NFS, a cluster file system).
+
+Stopping: workers ignore SIGINT; the runner sets a stop flag instead, which a
+running file sees at its next frame (it then finalises its output, as a
+single run does on Ctrl-C) and a file not yet started sees before it opens
+anything (``status="cancelled"``, no output written).
+
+Progress goes to an *observer* (``started(i, total_frames)``,
+``advanced(i, frames_done)``, ``finished(i, result)``); :class:`BatchDisplay`
+is the tqdm one used by the CLI, :class:`NullObserver` the default.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from .config import StabilizerConfig
+from .errors import StabError
+from .io.sinks import SinkOptions
+
+#: Extensions a folder input is scanned for (lower case, compared case-insensitively).
+VIDEO_EXTS = (".mp4", ".mkv", ".mov", ".avi", ".ts", ".webm", ".m4v")
+
+#: An output counts as complete when it is at most this many frames short of
+#: the input (or 2 %, whichever is more): container durations are rounded and
+#: the last frame's own length is not always counted.
+COMPLETE_TOLERANCE_FRAMES = 2
+
+#: Seconds between progress messages from a worker (and between stop-flag
+#: checks on a cluster, where each check is a round trip to the scheduler).
+REPORT_INTERVAL_S = 0.25
+
+
+@dataclass(frozen=True)
+class Job:
+    """One file of a batch. Paths are absolute; ``label`` is the input as the user spelled it."""
+
+    index: int
+    input: str
+    output: str
+    label: str
+    transforms: str | None = None  # per-file trace CSV
+    plot_dir: str | None = None  # per-file plot folder
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    """What every job of a batch shares (sent to each worker, so it must pickle)."""
+
+    config: StabilizerConfig = field(default_factory=StabilizerConfig)
+    sink_opts: SinkOptions = field(default_factory=SinkOptions)
+    overwrite: bool = False
+    skip_existing: bool = False
+    max_frames: int | None = None
+    plot_format: str = "png"
+    #: cv2.setNumThreads in the worker; None leaves OpenCV's default (all cores)
+    cv_threads: int | None = None
+
+
+@dataclass
+class JobResult:
+    """How one file went. ``status``: ok, skipped, failed, interrupted or cancelled."""
+
+    index: int
+    label: str
+    output: str
+    status: str
+    frames: int = 0
+    seconds: float = 0.0
+    message: str = ""
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+
+# --------------------------------------------------------------------------- planning
+
+def _is_glob(spec: str) -> bool:
+    return any(c in spec for c in "*?[")
+
+
+def _is_video_name(name: str) -> bool:
+    # Hidden files include the .NAME.partial.EXT files of runs in progress or killed.
+    return not name.startswith(".") and os.path.splitext(name)[1].lower() in VIDEO_EXTS
+
+
+def expand_inputs(specs: list[str]) -> list[tuple[str, bool]]:
+    """Files named by ``specs``: ``(path, named_explicitly)`` in order, duplicates dropped.
+
+    A folder gives its video files (by extension, not recursive, sorted); a
+    pattern that is not an existing file is expanded here as well, for shells
+    (Windows) and callers (subprocess lists) that do not expand it. A folder or
+    pattern that yields no video is an error: it is almost always a typo.
+    """
+    found: list[tuple[str, bool]] = []
+    for spec in specs:
+        if os.path.isdir(spec):
+            names = sorted(n for n in os.listdir(spec) if _is_video_name(n))
+            if not names:
+                raise StabError(f"{spec}: no video files in this folder ({' '.join(VIDEO_EXTS)})")
+            found += [(os.path.join(spec, n), False) for n in names]
+        elif _is_glob(spec) and not os.path.exists(spec):
+            paths = sorted(p for p in glob.glob(spec) if os.path.isfile(p) and _is_video_name(os.path.basename(p)))
+            if not paths:
+                raise StabError(f"{spec}: no video file matches")
+            found += [(p, False) for p in paths]
+        else:
+            found.append((spec, True))  # a missing file fails as that file's own error
+    seen, unique = set(), []
+    for path, explicit in found:
+        key = os.path.abspath(path)
+        if key not in seen:
+            seen.add(key)
+            unique.append((path, explicit))
+    return unique
+
+
+def is_batch(specs: list[str], output: str) -> bool:
+    """Batch mode: several inputs, a folder or pattern, or an output that is a folder.
+
+    A lone folder or pattern with ``-o name.ext`` is not a batch: that asks for
+    one file, and the single run says why it cannot make one.
+    """
+    if len(specs) > 1 or output.endswith(("/", os.sep)) or os.path.isdir(output):
+        return True
+    spec = specs[0]
+    many = os.path.isdir(spec) or (_is_glob(spec) and not os.path.exists(spec))
+    return many and not os.path.splitext(output)[1]
+
+
+#: Input extensions whose container cannot hold the default encoder (H.264), and what to write instead.
+DEFAULT_EXT_FOR = {".webm": ".mkv"}  # Matroska is WebM's superset; --ext webm --codec libvpx-vp9 keeps WebM
+
+
+def output_name(input_path: str, suffix: str = "_stab", ext: str | None = None) -> str:
+    """``clip.mov`` -> ``clip_stab.mov`` (``clip_stab.mp4`` with ``ext="mp4"``; ``.webm`` -> ``.mkv``)."""
+    stem, in_ext = os.path.splitext(os.path.basename(input_path))
+    out_ext = ("." + ext.lstrip(".")) if ext else DEFAULT_EXT_FOR.get(in_ext.lower(), in_ext)
+    return stem + suffix + out_ext
+
+
+def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | None = None,
+              transforms_dir: str | None = None, plot_dir: str | None = None) -> list[Job]:
+    """Expand ``specs`` and name every output; refuse two files that would write the same name.
+
+    A file found by a folder scan or a pattern that is itself one of this
+    batch's outputs (``stabilize in/ -o in/`` run a second time) is left out
+    rather than stabilized again; a file named explicitly is never left out.
+    """
+    inputs = expand_inputs(specs)
+    planned = [(path, explicit, os.path.abspath(os.path.join(out_dir, output_name(path, suffix, ext))))
+               for path, explicit in inputs]
+    outputs = {out for _, _, out in planned}
+    jobs: list[Job] = []
+    claimed: dict[str, str] = {}
+    for path, explicit, out in planned:
+        if not explicit and os.path.abspath(path) in outputs:
+            continue
+        stem = os.path.splitext(os.path.basename(path))[0]
+        trace = os.path.abspath(os.path.join(transforms_dir, stem + ".csv")) if transforms_dir else None
+        plots = os.path.abspath(os.path.join(plot_dir, stem)) if plot_dir else None
+        for name in filter(None, (out, trace, plots)):
+            if name in claimed:
+                raise StabError(f"{claimed[name]} and {path} would both write {name}; "
+                                f"rename one or run them separately")
+            claimed[name] = path
+        jobs.append(Job(len(jobs), os.path.abspath(path), out, path, trace, plots))
+    return jobs
+
+
+# --------------------------------------------------------------------------- resuming
+
+def declared_frames(path: str) -> int | None:
+    """Frame count the container declares (sample table, else duration x rate); None if unreadable."""
+    import av
+
+    try:
+        with av.open(path) as c:
+            if not c.streams.video:
+                return None
+            v = c.streams.video[0]
+            if v.frames:
+                return int(v.frames)
+            rate = float(v.average_rate or v.guessed_rate or 0)
+            if c.duration and rate:
+                return round(c.duration / 1e6 * rate)
+            if v.duration and v.time_base and rate:
+                return round(float(v.duration * v.time_base) * rate)
+            return None
+    except (av.error.FFmpegError, OSError, ValueError):
+        return None
+
+
+def output_is_complete(input_path: str, output_path: str, max_frames: int | None = None) -> bool:
+    """True when ``output_path`` holds a finished stabilization of ``input_path``.
+
+    Finished means: the file opens as video and its container declares the
+    input's frame count (or ``max_frames``), less a small tolerance. This
+    reads container headers only, so it costs milliseconds per file; it tells
+    a finished file from a truncated one (an MP4 cut short does not open) and
+    from an interrupted run (Ctrl-C finalises a shorter, playable file under
+    the target name), but not from a file damaged in the middle after it was
+    written. The hidden ``.NAME.partial.EXT`` leftovers are never targets.
+    """
+    if not os.path.isfile(output_path):
+        return False
+    have = declared_frames(output_path)
+    if have is None:
+        return False
+    want = declared_frames(input_path)
+    if want is None:
+        return True  # the input's length is unknown: a readable video is all we can ask
+    if max_frames:
+        want = min(want, max_frames)
+    return have >= want - max(COMPLETE_TOLERANCE_FRAMES, 0.02 * want)
+
+
+# --------------------------------------------------------------------------- one job
+
+def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> list:
+    if not (job.transforms or job.plot_dir):
+        return []
+    from .diagnostics import PlotTap, TraceWriter
+    from .run import check_paths
+
+    taps: list = []
+    writer = None
+    if job.transforms:
+        check_paths(job.input, job.transforms, overwrite)
+        writer = TraceWriter(job.transforms)
+        taps.append(writer)
+    if job.plot_dir:
+        taps.append(PlotTap(job.plot_dir, title=os.path.basename(job.input), ext=settings.plot_format,
+                            crop_percent=settings.config.render.crop_percent, dump=writer))
+    return taps
+
+
+def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int], None] | None = None,
+            should_stop: Callable[[], bool] | None = None) -> JobResult:
+    """Stabilize one file of a batch; every outcome, failures included, is the returned result.
+
+    Parameters
+    ----------
+    report : called as ``report(index, "start", total_frames)`` once the input
+        is open, then ``report(index, "frames", frames_done)`` at most every
+        :data:`REPORT_INTERVAL_S`.
+    should_stop : polled before the file starts and as frames are written; once
+        it says yes the run stops as on Ctrl-C (output finalised and kept).
+    """
+    from .run import stabilize_file
+
+    result = JobResult(job.index, job.label, job.output, "ok")
+    if should_stop and should_stop():
+        result.status = "cancelled"
+        return result
+    overwrite = settings.overwrite
+    if settings.skip_existing and os.path.exists(job.output):
+        if output_is_complete(job.input, job.output, settings.max_frames):
+            result.status = "skipped"
+            result.frames = declared_frames(job.output) or 0
+            return result
+        overwrite = True  # an interrupted or damaged output of an earlier batch: redo it
+    if settings.cv_threads is not None:
+        import cv2
+
+        cv2.setNumThreads(settings.cv_threads)
+
+    last = [0.0]
+    stopped = [False]
+
+    def progress(n: int) -> None:
+        now = time.monotonic()
+        if now - last[0] < REPORT_INTERVAL_S:
+            return
+        last[0] = now
+        if report:
+            report(job.index, "frames", n)
+        # Raised once only: stabilize_file catches it, flushes and finalises the
+        # output, and calls back here while flushing.
+        if should_stop and not stopped[0] and should_stop():
+            stopped[0] = True
+            raise KeyboardInterrupt
+
+    def on_start(info) -> None:
+        if report:
+            total = info.frame_count or 0
+            report(job.index, "start", min(total, settings.max_frames) if settings.max_frames and total else total)
+
+    try:
+        taps = _build_taps(job, settings, overwrite)
+        run = stabilize_file(job.input, job.output, settings.config, settings.sink_opts, overwrite=overwrite,
+                             progress=progress, on_start=on_start, max_frames=settings.max_frames, taps=taps,
+                             live=False)
+    except StabError as e:
+        return _failed(result, str(e), job)
+    except MemoryError:
+        return _failed(result, "out of memory", job)
+    except OSError as e:
+        return _failed(result, f"{getattr(e, 'filename', None) or job.label}: {e.strerror or e}", job)
+    except Exception as e:  # one file's bug must not end the batch; it is reported with its type
+        return _failed(result, f"internal error (please report it): {type(e).__name__}: {e}", job)
+    result.frames, result.seconds, result.warnings = run.frames_out, run.seconds, list(run.warnings)
+    if run.interrupted:
+        result.status = "interrupted"
+    if report:
+        report(job.index, "frames", run.frames_out)
+    return result
+
+
+def _failed(result: JobResult, message: str, job: Job) -> JobResult:
+    """Mark ``result`` failed with a one-line message that names the file as the user spelled it."""
+    message = " ".join(message.split()).replace(job.input, job.label)
+    if job.label not in message:  # encoder and container errors name no file
+        message = f"{job.label}: {message}"
+    result.status = "failed"
+    result.message = message
+    return result
+
+
+# --------------------------------------------------------------------------- runners
+
+class NullObserver:
+    """Progress observer that shows nothing (the library default)."""
+
+    def started(self, index: int, total_frames: int) -> None: ...
+
+    def advanced(self, index: int, frames_done: int) -> None: ...
+
+    def finished(self, index: int, result: JobResult) -> None: ...
+
+
+# Worker-process globals, set once per process by _init_worker.
+_STOP = None
+_QUEUE = None
+
+
+def _init_worker(stop, queue) -> None:
+    import signal
+
+    global _STOP, _QUEUE
+    _STOP, _QUEUE = stop, queue
+    # Ctrl-C reaches the whole process group; the parent turns it into the stop
+    # flag, so an idle worker is not killed mid-handshake and a busy one
+    # finalises its file instead of dying.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _pool_task(job: Job, settings: BatchSettings) -> JobResult:
+    return run_job(job, settings, report=lambda i, kind, n: _QUEUE.put((i, kind, n)),
+                   should_stop=_STOP.is_set)
+
+
+def _drain(queue, observer, timeout: float) -> None:
+    import queue as queue_mod
+
+    try:
+        item = queue.get(timeout=timeout)
+        while True:
+            index, kind, n = item
+            (observer.started if kind == "start" else observer.advanced)(index, n)
+            item = queue.get_nowait()
+    except queue_mod.Empty:
+        pass
+
+
+def run_local(jobs: list[Job], settings: BatchSettings, n_jobs: int | None = None,
+              observer=None) -> tuple[list[JobResult], bool]:
+    """Run ``jobs`` on this machine, ``n_jobs`` files at a time (default: one per core).
+
+    Returns the results in job order and whether the batch was interrupted.
+    """
+    observer = observer or NullObserver()
+    n_jobs = max(1, min(n_jobs or os.cpu_count() or 1, len(jobs)))
+    if n_jobs == 1:
+        return _run_in_process(jobs, settings, observer)
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    from dataclasses import replace
+
+    settings = replace(settings, cv_threads=1 if settings.cv_threads is None else settings.cv_threads)
+    ctx = mp.get_context("spawn")
+    stop, queue = ctx.Event(), ctx.Queue()
+    results: dict[int, JobResult] = {}
+    interrupted = False
+    with cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_init_worker, initargs=(stop, queue)) as pool:
+        pending = {pool.submit(_pool_task, job, settings): job for job in jobs}
+        while pending:
+            try:
+                _drain(queue, observer, 0.1)
+                for fut in [f for f in pending if f.done()]:
+                    job = pending.pop(fut)
+                    results[job.index] = _outcome(fut, job, "worker process died")
+                    observer.finished(job.index, results[job.index])
+            except KeyboardInterrupt:
+                # Not-started files see the flag and return at once; running ones finalise.
+                interrupted = True
+                stop.set()
+    return [results[j.index] for j in jobs], interrupted
+
+
+def _run_in_process(jobs, settings, observer) -> tuple[list[JobResult], bool]:
+    results: list[JobResult] = []
+
+    def report(i, kind, n):
+        (observer.started if kind == "start" else observer.advanced)(i, n)
+
+    for job in jobs:
+        if results and results[-1].status == "interrupted":
+            res = JobResult(job.index, job.label, job.output, "cancelled")
+        else:
+            try:
+                res = run_job(job, settings, report=report)
+            except KeyboardInterrupt:  # between two files, or in an input's open
+                res = JobResult(job.index, job.label, job.output, "interrupted")
+        results.append(res)
+        observer.finished(job.index, res)
+    return results, any(r.status == "interrupted" for r in results)
+
+
+def _outcome(fut, job: Job, lost: str) -> JobResult:
+    try:
+        return fut.result()
+    except Exception as e:  # the worker itself died (crash, OOM kill), not the file's own error
+        return _failed(JobResult(job.index, job.label, job.output, "failed"), f"{lost} ({type(e).__name__}: {e})",
+                       job)
+
+
+def _cluster_task(job: Job, settings: BatchSettings, stop_name: str) -> JobResult:
+    """One file on a Dask worker; the stop flag is a named distributed.Event, polled at most every 0.25 s."""
+    from distributed import Event
+
+    stop = Event(stop_name)
+    last = [0.0, False]
+
+    def should_stop() -> bool:
+        now = time.monotonic()
+        if now - last[0] >= REPORT_INTERVAL_S:
+            last[0], last[1] = now, stop.is_set()
+        return last[1]
+
+    return run_job(job, settings, should_stop=should_stop)
+
+
+def run_on_cluster(jobs: list[Job], settings: BatchSettings, address: str, observer=None,
+                   connect_timeout_s: float = 10.0) -> tuple[list[JobResult], bool]:
+    """Run each job as one task on the Dask distributed scheduler at ``address``.
+
+    Workers open the same absolute paths as this machine: inputs and outputs
+    must be on storage shared under the same path. Workers need stabcli installed.
+    """
+    try:
+        from distributed import Client, Event, as_completed
+    except ImportError:
+        raise StabError("--cluster needs Dask distributed: pip install stabcli[cluster]") from None
+    observer = observer or NullObserver()
+    try:
+        client = Client(address, timeout=connect_timeout_s)
+    except (OSError, TimeoutError) as e:
+        raise StabError(f"{address}: cannot reach the Dask scheduler ({e})") from None
+    results: dict[int, JobResult] = {}
+    interrupted = False
+    try:
+        stop = Event(f"stabcli-stop-{uuid.uuid4().hex}", client=client)
+        stop.clear()
+        # pure=False: the same file submitted twice (a rerun) is work to do, not a cached result.
+        futures = {client.submit(_cluster_task, job, settings, stop.name, pure=False, retries=0,
+                                 key=f"stabilize-{job.index}-{uuid.uuid4().hex[:8]}"): job for job in jobs}
+        remaining = as_completed(list(futures))
+        while len(results) < len(jobs):
+            try:
+                for fut in remaining:
+                    job = futures[fut]
+                    results[job.index] = _outcome(fut, job, "Dask worker lost")
+                    observer.finished(job.index, results[job.index])
+            except KeyboardInterrupt:
+                interrupted = True
+                stop.set()
+    finally:
+        client.close()
+    return [results[j.index] for j in jobs], interrupted
+
+
+# --------------------------------------------------------------------------- reporting
+
+class BatchDisplay:
+    """tqdm on stderr: an overall bar (files done) and one line per running file.
+
+    Bars for running files take the free line nearest the top, so at most
+    ``jobs`` file lines show at once.
+    """
+
+    def __init__(self, jobs: list[Job], file=None):
+        import sys
+
+        from tqdm import tqdm
+
+        self._tqdm = tqdm
+        self._file = file or sys.stderr
+        self._labels = {j.index: os.path.basename(j.label)[:30] for j in jobs}
+        self._bars: dict[int, object] = {}
+        self._free: list[int] = []
+        self.overall = tqdm(total=len(jobs), unit="file", desc="batch", position=0, file=self._file,
+                            dynamic_ncols=True, mininterval=0.5)
+
+    def _line(self) -> int:
+        if self._free:
+            self._free.sort()
+            return self._free.pop(0)
+        return len(self._bars) + 1
+
+    def started(self, index: int, total_frames: int) -> None:
+        if index not in self._bars:
+            self._bars[index] = self._tqdm(total=total_frames or None, unit="frame", desc=self._labels[index],
+                                           position=self._line(), leave=False, file=self._file,
+                                           dynamic_ncols=True, mininterval=0.5)
+
+    def advanced(self, index: int, frames_done: int) -> None:
+        bar = self._bars.get(index)
+        if bar is not None:
+            bar.update(frames_done - bar.n)
+
+    def finished(self, index: int, result: JobResult) -> None:
+        bar = self._bars.pop(index, None)
+        if bar is not None:
+            self._free.append(bar.pos if bar.pos >= 0 else -bar.pos)
+            bar.close()
+        self.overall.update(1)
+
+    def close(self) -> None:
+        for bar in self._bars.values():
+            bar.close()
+        self.overall.close()
+
+
+def status_text(r: JobResult) -> str:
+    if r.status == "failed":
+        return f"FAILED: {r.message}"
+    if r.status == "interrupted":
+        return f"interrupted ({r.frames} frames kept)"
+    if r.status == "skipped":
+        return "skipped (already complete)"
+    if r.status == "cancelled":
+        return "not started"
+    return "ok"
+
+
+def summary_table(results: list[JobResult]) -> list[str]:
+    """The end-of-batch table as lines: file, frames, fps, status (with the error message)."""
+    width = max([4] + [len(r.label) for r in results])
+    lines = [f"{'file':<{width}}  {'frames':>6}  {'fps':>6}  status"]
+    for r in results:
+        frames = str(r.frames) if r.frames or r.status in ("ok", "interrupted") else "-"
+        fps = f"{r.fps:.1f}" if r.seconds > 0 else "-"
+        lines.append(f"{r.label:<{width}}  {frames:>6}  {fps:>6}  {status_text(r)}")
+    return lines
+
+
+def totals_line(results: list[JobResult], seconds: float) -> str:
+    counts: dict[str, int] = {}
+    for r in results:
+        counts[r.status] = counts.get(r.status, 0) + 1
+    order = [("ok", "done"), ("skipped", "skipped"), ("failed", "failed"), ("interrupted", "interrupted"),
+             ("cancelled", "not started")]
+    parts = [f"{counts[k]} {word}" for k, word in order if counts.get(k)]
+    frames = sum(r.frames for r in results if r.status in ("ok", "interrupted"))
+    return f"{len(results)} files: {', '.join(parts)}; {frames} frames in {seconds:.1f} s"

@@ -1,0 +1,189 @@
+"""Batch mode as a user sees it: many files in, one folder out, one table at the end."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from click.testing import CliRunner
+
+from stabcli.cli import main
+from stabcli.synth import shaky_clip, write_clip
+
+from .conftest import FPS, probe
+
+N = 30  # frames per clip: 1 s, enough for the smoother, quick to encode
+
+
+def run_cli(*args):
+    res = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    return res.exit_code, res.output
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return shaky_clip(N, (160, 90), FPS, shake_px=2.0, shake_deg=0.3, seed=8)[0]
+
+
+@pytest.fixture
+def clips(tmp_path, frames):
+    """A folder with a.mp4, b.mov, c.mkv, plus things a folder scan must pass over."""
+    d = tmp_path / "in"
+    d.mkdir()
+    for name in ("a.mp4", "b.mov", "c.mkv"):
+        write_clip(str(d / name), frames, FPS)
+    (d / "notes.txt").write_text("not a video\n")
+    (d / ".a.partial.mp4").write_bytes(b"leftover of a killed run")
+    return d
+
+
+def row(text: str, name: str) -> str:
+    """The summary-table line of ``name``."""
+    lines = [ln for ln in text.splitlines() if ln.startswith(name + " ")]
+    assert len(lines) == 1, text
+    return lines[0]
+
+
+def test_several_files_in_parallel_into_a_new_folder(tmp_path, clips):
+    out = tmp_path / "steady"
+    code, text = run_cli(clips / "a.mp4", clips / "c.mkv", "-o", f"{out}/", "--jobs", "2")
+    assert code == 0, text
+    assert sorted(os.listdir(out)) == ["a_stab.mp4", "c_stab.mkv"]
+    for name in os.listdir(out):
+        assert probe(out / name)["frames"] == N
+    assert "ok" in row(text, str(clips / "a.mp4")) and "ok" in row(text, str(clips / "c.mkv"))
+    assert "2 files: 2 done" in text.splitlines()[-1]
+
+
+def test_folder_input_takes_its_videos_only(tmp_path, clips):
+    out = tmp_path / "out"
+    code, text = run_cli(clips, "-o", out, "--jobs", "1", "--suffix", "-steady", "--ext", "mkv", "-q")
+    assert code == 0 and text == ""
+    assert sorted(os.listdir(out)) == ["a-steady.mkv", "b-steady.mkv", "c-steady.mkv"]
+
+
+def test_pattern_is_expanded_when_the_shell_did_not(tmp_path, clips):
+    out = tmp_path / "out"
+    code, text = run_cli(str(clips / "*.m[pk][4v]"), "-o", f"{out}/", "--jobs", "1", "-q")
+    assert code == 0, text
+    assert sorted(os.listdir(out)) == ["a_stab.mp4", "c_stab.mkv"]
+
+
+def test_a_second_run_into_the_input_folder_does_not_take_its_outputs_as_inputs(clips):
+    assert run_cli(clips / "a.mp4", "-o", f"{clips}/", "-q")[0] == 0
+    code, text = run_cli(clips, "-o", clips, "--skip-existing", "--jobs", "1")
+    assert code == 0, text
+    assert "a_stab_stab" not in " ".join(os.listdir(clips))
+    assert "3 files: 2 done, 1 skipped" in text
+
+
+def test_a_bad_file_fails_alone_and_is_named(tmp_path, clips):
+    shutil.copy(clips / "notes.txt", clips / "broken.mp4")
+    out = tmp_path / "out"
+    code, text = run_cli(clips, "-o", f"{out}/", "--jobs", "2")
+    assert code == 1, text
+    assert sorted(os.listdir(out)) == ["a_stab.mp4", "b_stab.mov", "c_stab.mkv"]
+    line = row(text, str(clips / "broken.mp4"))
+    assert "FAILED" in line and "cannot open as video" in line
+    assert "Traceback" not in text and "3 done, 1 failed" in text
+
+
+def test_quiet_batch_still_names_the_failure(tmp_path, clips):
+    code, text = run_cli(clips / "a.mp4", tmp_path / "missing.mp4", "-o", f"{tmp_path}/out/", "-q")
+    assert code == 1
+    assert text.strip().splitlines() == [f"stabilize: error: {tmp_path / 'missing.mp4'}: no such file"]
+
+
+def test_skip_existing_skips_complete_and_redoes_partial_outputs(tmp_path, clips, frames):
+    out = tmp_path / "out"
+    assert run_cli(clips, "-o", out, "-q")[0] == 0
+    # b: cut short as by a crash (an MP4 without its index); c: the shorter, playable
+    # file an interrupted run leaves under the target name.
+    b = out / "b_stab.mov"
+    b.write_bytes(b.read_bytes()[: b.stat().st_size // 2])
+    write_clip(str(out / "c_stab.mkv"), frames[:10], FPS)
+    a_mtime = (out / "a_stab.mp4").stat().st_mtime_ns
+
+    code, text = run_cli(clips, "-o", out)
+    assert code == 1 and "already exists" in row(text, str(clips / "a.mp4"))
+
+    code, text = run_cli(clips, "-o", out, "--skip-existing", "--jobs", "1")
+    assert code == 0, text
+    assert "skipped" in row(text, str(clips / "a.mp4"))
+    assert (out / "a_stab.mp4").stat().st_mtime_ns == a_mtime
+    for name in ("b_stab.mov", "c_stab.mkv"):
+        assert probe(out / name)["frames"] == N
+    assert "ok" in row(text, str(clips / "b.mov")) and "ok" in row(text, str(clips / "c.mkv"))
+
+
+def test_transforms_and_plots_per_file(tmp_path, clips):
+    tr, pl = tmp_path / "traces", tmp_path / "plots"
+    code, text = run_cli(clips / "a.mp4", clips / "b.mov", "-o", f"{tmp_path}/out/", "--transforms", tr,
+                         "--plot", pl, "--jobs", "2", "-q")
+    assert code == 0, text
+    assert sorted(os.listdir(tr)) == ["a.csv", "b.csv"]
+    for stem in ("a", "b"):
+        assert len((tr / f"{stem}.csv").read_text().strip().splitlines()) == N + 1  # header + a row per frame
+        assert "summary.png" in os.listdir(pl / stem)
+
+
+def test_batch_refuses_single_run_options_and_vice_versa(tmp_path, clips):
+    code, text = run_cli(clips, "-o", f"{tmp_path}/out/", "--compare", tmp_path / "c.mp4")
+    assert code == 2 and "--compare" in text
+    code, text = run_cli(clips / "a.mp4", "-o", tmp_path / "one.mp4", "--jobs", "2")
+    assert code == 2 and "--jobs" in text
+
+
+def test_two_inputs_with_one_output_name_are_refused(tmp_path, clips, frames):
+    other = tmp_path / "other"
+    other.mkdir()
+    write_clip(str(other / "a.mp4"), frames, FPS)
+    code, text = run_cli(clips / "a.mp4", other / "a.mp4", "-o", f"{tmp_path}/out/", "-q")
+    assert code == 1 and "would both write" in text
+    assert not (tmp_path / "out").exists()
+
+
+def test_ctrl_c_stops_the_batch_and_keeps_what_was_written(tmp_path):
+    src = tmp_path / "in"
+    src.mkdir()
+    long, _ = shaky_clip(900, (320, 180), FPS, shake_px=3.0, seed=9)
+    for name in ("x.mp4", "y.mp4", "z.mp4"):
+        write_clip(str(src / name), long, FPS)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--jobs", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    partial = out / ".x_stab.partial.mp4"
+    deadline = time.time() + 60
+    while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 30_000):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    assert "interrupted" in row(err, str(src / "x.mp4"))
+    assert "not started" in row(err, str(src / "z.mp4"))
+    assert 0 < probe(out / "x_stab.mp4")["frames"] < 900
+    assert not (out / "z_stab.mp4").exists()
+
+
+def test_cluster_without_the_extra_says_what_to_install(tmp_path, clips, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import fails as if not installed
+    code, text = run_cli(clips, "-o", f"{tmp_path}/out/", "--cluster", "tcp://127.0.0.1:1", "-q")
+    assert code == 1 and "pip install stabcli[cluster]" in text
+
+
+def test_local_dask_cluster_writes_every_output(tmp_path, clips):
+    distributed = pytest.importorskip("distributed")
+    shutil.copy(clips / "notes.txt", clips / "broken.mp4")
+    out = tmp_path / "out"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        code, text = run_cli(clips, "-o", f"{out}/", "--cluster", cluster.scheduler_address)
+    assert code == 1, text
+    assert sorted(os.listdir(out)) == ["a_stab.mp4", "b_stab.mov", "c_stab.mkv"]
+    for name in os.listdir(out):
+        assert probe(out / name)["frames"] == N
+    assert "cannot open as video" in row(text, str(clips / "broken.mp4"))
