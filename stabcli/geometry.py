@@ -94,14 +94,23 @@ def limit_correction(correction: np.ndarray, zoom: float, size: tuple[int, int],
     """
     if zoom <= 1.0 or window_inside(frame_warp(correction, zoom, size), size):
         return correction, 1.0
-    lo, hi = 0.0, 1.0  # lo is always feasible: zero correction with zoom >= 1 is inside
+    lo = _largest_inside(correction, zoom, size, 1.0, steps)
+    return correction * lo, lo
+
+
+def _largest_inside(correction: np.ndarray, zoom: float, size: tuple[int, int], hi: float, steps: int) -> float:
+    """Largest ``alpha`` in ``[0, hi]`` (to ``hi / 2**steps``) keeping ``alpha * correction`` inside.
+
+    0 is always feasible: no correction with ``zoom >= 1`` samples inside the frame.
+    """
+    lo = 0.0
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
         if window_inside(frame_warp(correction * mid, zoom, size), size):
             lo = mid
         else:
             hi = mid
-    return correction * lo, lo
+    return lo
 
 
 def budget_usage(correction: np.ndarray, zoom: float, size: tuple[int, int], steps: int = 12) -> float:
@@ -116,11 +125,4 @@ def budget_usage(correction: np.ndarray, zoom: float, size: tuple[int, int], ste
         return 0.0
     if window_inside(frame_warp(correction * 4.0, zoom, size), size):
         return 0.25
-    lo, hi = 0.0, 4.0
-    for _ in range(steps):
-        mid = 0.5 * (lo + hi)
-        if window_inside(frame_warp(correction * mid, zoom, size), size):
-            lo = mid
-        else:
-            hi = mid
-    return 1.0 / max(lo, 1e-6)
+    return 1.0 / max(_largest_inside(correction, zoom, size, 4.0, steps), 1e-6)

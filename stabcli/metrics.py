@@ -14,19 +14,19 @@ import cv2
 import numpy as np
 
 
-def _align(prev: np.ndarray, curr: np.ndarray, win: np.ndarray) -> tuple[float, float]:
-    """Motion of the picture centre from ``prev`` to ``curr`` (float32 gray), in pixels."""
+def align(prev: np.ndarray, curr: np.ndarray, win: np.ndarray) -> tuple[float, float, float]:
+    """Motion from ``prev`` to ``curr`` (float32 gray): dx, dy of the picture centre (px), angle (rad)."""
     (dx, dy), _ = cv2.phaseCorrelate(prev, curr, win)
     warp = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]], np.float32)
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-5)
     try:
         _, warp = cv2.findTransformECC(prev, curr, warp, cv2.MOTION_EUCLIDEAN, criteria, None, 3)
     except cv2.error:
-        return dx, dy  # ECC did not converge (blank or cut): keep the coarse shift
+        return dx, dy, 0.0  # ECC did not converge (blank or cut): keep the coarse shift
     h, w = prev.shape
     c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     moved = warp[:, :2] @ c + warp[:, 2] - c
-    return float(moved[0]), float(moved[1])
+    return float(moved[0]), float(moved[1]), float(np.arctan2(warp[1, 0], warp[0, 0]))
 
 
 def frame_shifts(frames, width: int = 320, border: float = 0.15) -> np.ndarray:
@@ -51,7 +51,7 @@ def frame_shifts(frames, width: int = 320, border: float = 0.15) -> np.ndarray:
         if win is None:
             win = cv2.createHanningWindow(g.shape[::-1], cv2.CV_32F)
         if prev is not None:
-            dx, dy = _align(prev, g, win)
+            dx, dy, _ = align(prev, g, win)
             out.append((dx * scale, dy * scale))
         prev = g
     return np.array(out, dtype=np.float64).reshape(-1, 2)

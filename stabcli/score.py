@@ -72,7 +72,7 @@ import numpy as np
 from .errors import StabError
 from .io import open_source
 from .io.sources import SourceOptions
-from .metrics import highpass_residual
+from .metrics import align, highpass_residual
 
 #: Pixels whose largest channel is below this count as black (H.264 lifts pure black to ~1-4).
 BLACK_MAX = 12
@@ -81,26 +81,6 @@ LOW_BINS = 5  # bins 1..5 (the 2nd to 6th, counting DC)
 PSNR_CAP_DB = 100.0
 CUTOFF_S = 0.2  # as stabcli.metrics.jitter_px
 TRIM = 5
-
-
-def _align_euclidean(prev: np.ndarray, curr: np.ndarray, win: np.ndarray) -> tuple[float, float, float]:
-    """Motion (dx, dy of the picture centre in pixels, angle in rad) from ``prev`` to ``curr``.
-
-    The same phase correlation + Euclidean ECC as ``stabcli.metrics._align``,
-    which returns only the translation; here the angle of the ECC warp is
-    kept as well.
-    """
-    (dx, dy), _ = cv2.phaseCorrelate(prev, curr, win)
-    warp = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]], np.float32)
-    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-5)
-    try:
-        _, warp = cv2.findTransformECC(prev, curr, warp, cv2.MOTION_EUCLIDEAN, criteria, None, 3)
-    except cv2.error:
-        return dx, dy, 0.0  # ECC did not converge (blank or cut): keep the coarse shift
-    h, w = prev.shape
-    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    moved = warp[:, :2] @ c + warp[:, 2] - c
-    return float(moved[0]), float(moved[1]), float(math.atan2(warp[1, 0], warp[0, 0]))
 
 
 class ClipMeter:
@@ -137,7 +117,7 @@ class ClipMeter:
         if self._win is None:
             self._win = cv2.createHanningWindow(g.shape[::-1], cv2.CV_32F)
         if self._prev is not None:
-            dx, dy, da = _align_euclidean(self._prev, g, self._win)
+            dx, dy, da = align(self._prev, g, self._win)
             self.motion.append((dx * scale, dy * scale, da))
         self._prev = g
 
