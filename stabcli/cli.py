@@ -59,12 +59,16 @@ def _fail(message: str, code: int = 1, bar=None) -> None:
 
 
 def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: float, border: str,
-                 analysis_width: int) -> StabilizerConfig:
+                 analysis_width: int, max_zoom: float | None = None) -> StabilizerConfig:
+    render = RenderConfig(crop_percent=crop, border=Border(border))
+    if max_zoom is not None and max_zoom < render.zoom:
+        raise click.BadParameter(f"{max_zoom:g} is below the zoom of --crop {crop:g} ({render.zoom:.3f})",
+                                 param_hint="--max-zoom")
     return StabilizerConfig(
         features=FeatureConfig(analysis_width=analysis_width),
         motion=MotionConfig(model=MotionModel(motion)),
         smoothing=SmoothingConfig(method=smoother, time_constant_s=smoothing, lag_frames=lag),
-        render=RenderConfig(crop_percent=crop, border=Border(border)),
+        render=RenderConfig(crop_percent=crop, border=Border(border), max_zoom=max_zoom),
     )
 
 
@@ -152,6 +156,8 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Motion model fitted between frames.")
 @click.option("--crop", type=click.FloatRange(min=0, max=50), default=RenderConfig.crop_percent, show_default=True, metavar="PERCENT",
               help="Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame.")
+@click.option("--max-zoom", type=click.FloatRange(min=1.0, max=4.0), default=None, metavar="FACTOR",
+              help="Let the crop grow (0.1x per second at most) up to this zoom while shake exceeds it, then relax back; e.g. 1.25.")
 @click.option("--border", type=click.Choice([b.value for b in Border]), default="replicate", show_default=True,
               help="Fill for uncovered pixels (visible only with --crop 0).")
 @click.option("--analysis-width", type=click.IntRange(min=64, max=4096), default=FeatureConfig.analysis_width, show_default=True,
@@ -189,7 +195,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
                    "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
 def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
-         overwrite, smoother, smoothing_s, lag, motion, crop, border, analysis_width,
+         overwrite, smoother, smoothing_s, lag, motion, crop, max_zoom, border, analysis_width,
          codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
          n_jobs, suffix, out_ext, skip_existing, cluster):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
@@ -212,7 +218,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         raise click.UsageError("--input-format rawvideo needs --size WxH, --pix-fmt and --fps")
     if (live or realtime) and smoother == "gaussian":
         raise click.UsageError("--live/--realtime need a causal smoother (kalman or none), not gaussian")
-    config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width)
+    config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom)
     from . import batch
 
     if batch.is_batch(list(inputs), output):

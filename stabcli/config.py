@@ -126,11 +126,15 @@ class RenderConfig:
     crop_percent: float = 10.0
     border: Border = Border.REPLICATE
     interpolation: str = "linear"
+    # Adaptive crop for violent shake: the zoom may grow (at 0.1x per second)
+    # up to this factor and relaxes back; None keeps the crop fixed.
+    max_zoom: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "border", Border(self.border))
         _check(0 <= self.crop_percent <= 50, "crop must be between 0 and 50 percent")
         _check(self.interpolation in ("nearest", "linear", "cubic"), "interpolation must be nearest, linear or cubic")
+        _check(self.max_zoom is None or 1.0 <= self.max_zoom <= 4.0, "max zoom must be between 1 and 4")
 
     @property
     def zoom(self) -> float:

@@ -99,7 +99,8 @@ class Stabilizer:
         if self._size is None:
             self._size = (w, h)
             self._renderer = Renderer(self.config.render, self._size)
-            self._limiter = BudgetLimiter(self._renderer.zoom, self._size, self.fps)
+            self._limiter = BudgetLimiter(self._renderer.zoom, self._size, self.fps,
+                                          max_zoom=self.config.render.max_zoom)
         elif (w, h) != self._size:
             raise ValueError(f"frame size changed from {self._size[0]}x{self._size[1]} to {w}x{h}")
         idx = self._n_in
@@ -136,7 +137,7 @@ class Stabilizer:
         wanted = sm.path - raw
         corr, factor, usage = self._limiter.apply(wanted)
         self._smoother.applied(idx, raw + corr, usage)
-        out = self._renderer.warp(frame, corr)
+        out = self._renderer.warp(frame, corr, zoom=self._limiter.zoom)
         rec = FrameRecord(idx, time_s, est.params, raw, sm.path, corr, factor, sm.gain, sm.innovation,
                           est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut, tracks)
         self.stats.add(rec)

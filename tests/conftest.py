@@ -79,5 +79,14 @@ def cut_clip(src, dst, max_frames: int) -> int:
     return write_clip(str(dst), frames, fps, crf=18), fps
 
 
+def default_sigint() -> None:
+    """``preexec_fn`` for a child that must see Ctrl-C: a job started in the
+    background (``cmd &``, nohup, some CI runners) inherits SIGINT ignored, and
+    Python then never turns it into KeyboardInterrupt."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def needs_env(var: str):
     return pytest.mark.skipif(not os.environ.get(var), reason=f"set {var}=1 to run")

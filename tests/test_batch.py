@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from stabcli.cli import main
 from stabcli.synth import shaky_clip, write_clip
 
-from .conftest import FPS, probe
+from .conftest import FPS, default_sigint, probe
 
 N = 30  # frames per clip: 1 s, enough for the smoother, quick to encode
 
@@ -154,7 +154,8 @@ def test_ctrl_c_stops_the_batch_and_keeps_what_was_written(tmp_path):
         write_clip(str(src / name), long, FPS)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--jobs", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=default_sigint)
     partial = out / ".x_stab.partial.mp4"
     deadline = time.time() + 60
     while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 30_000):

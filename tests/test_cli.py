@@ -14,7 +14,7 @@ from stabcli.cli import main
 from stabcli.metrics import jitter_px
 from stabcli.synth import shaky_clip, write_clip
 
-from .conftest import FPS, probe, read_frames
+from .conftest import FPS, default_sigint, probe, read_frames
 
 
 def run_cli(*args):
@@ -121,6 +121,7 @@ def test_bad_input_is_one_line_and_exit_1(tmp_path, make, needle):
     (["--codec", "nosuchcodec"], "--codec"),
     (["--smoother", "wobble"], "--smoother"),
     (["--motion", "perspective"], "--motion"),
+    (["--max-zoom", "1.05"], "--max-zoom"),  # below the default crop's own zoom
 ])
 def test_usage_errors_exit_2(tmp_path, clip_with_audio, args, needle):
     code, text = run_cli(clip_with_audio, "-o", tmp_path / "o.mp4", *args)
@@ -152,7 +153,7 @@ def test_sigint_mid_run_leaves_a_playable_file(tmp_path):
     write_clip(str(src), frames, FPS)
     out = tmp_path / "partial.mp4"
     proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", str(out), "-q"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
     partial = tmp_path / ".partial.partial.mp4"
     deadline = time.time() + 60
     while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 50_000):

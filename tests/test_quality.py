@@ -94,3 +94,22 @@ def test_crop_zero_shows_border_policy():
     assert out[0].shape == frames[0].shape
     # With no crop budget the corrected frames uncover black somewhere.
     assert min(f.max(axis=2).min() for f in out[5:]) == 0
+
+
+def test_adaptive_zoom_grows_under_violent_shake_and_relaxes_after():
+    calm, _ = shaky_clip(150, SIZE, FPS, shake_px=0.5, shake_deg=0.0, seed=12)
+    wild, _ = shaky_clip(90, SIZE, FPS, shake_px=12.0, shake_deg=1.0, seed=12)
+    frames = wild + calm
+    zooms = []
+    cfg = StabilizerConfig().with_(render=RenderConfig(max_zoom=1.3))
+    st = Stabilizer(cfg, fps=FPS)
+    st.on_frame = lambda r: zooms.append(st._limiter.zoom)
+    out = [st.process(f) for f in frames]
+    base = RenderConfig().zoom
+    assert max(zooms[:90]) > base + 0.1  # it took more crop while the shake needed it
+    assert max(zooms) <= 1.3 + 1e-9
+    assert np.abs(np.diff(zooms)).max() <= 0.1 / FPS + 1e-9  # rate-limited: no jump
+    assert zooms[-1] < max(zooms) - 0.05  # and gave the field of view back once calm
+    for f in out:
+        ring = np.concatenate([f[0], f[-1], f[:, 0], f[:, -1]])
+        assert ring.max(axis=1).min() >= 20

@@ -31,9 +31,12 @@ class Renderer:
         """Share of the crop budget ``correction`` needs (1 = at the edge)."""
         return budget_usage(correction, self.zoom, self.size)
 
-    def warp(self, frame: np.ndarray, correction: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """Frame moved by ``correction`` (``[dx_px, dy_px, da_rad, ds_log]``) and zoomed."""
-        if self.zoom == 1.0 and not np.any(correction):
+    def warp(self, frame: np.ndarray, correction: np.ndarray, out: np.ndarray | None = None,
+             zoom: float | None = None) -> np.ndarray:
+        """Frame moved by ``correction`` (``[dx_px, dy_px, da_rad, ds_log]``) and zoomed (by ``zoom``
+        when given: the adaptive crop's current value)."""
+        zoom = self.zoom if zoom is None else zoom
+        if zoom == 1.0 and not np.any(correction):
             return frame if out is None else np.copyto(out, frame) or out
-        m = frame_warp(correction, self.zoom, self.size)
+        m = frame_warp(correction, zoom, self.size)
         return cv2.warpAffine(frame, m, self.size, dst=out, flags=self._flags, borderMode=self._border)
