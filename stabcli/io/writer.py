@@ -23,7 +23,7 @@ class ThreadedWriter:
     encoded and muxed, with the ``perf_counter()`` time its source frame was read.
     """
 
-    def __init__(self, sink, max_queued: int = 3, on_written=None):
+    def __init__(self, sink, max_queued: int = 2, on_written=None):
         self.sink = sink
         self.max_queued = max(1, max_queued)
         self.on_written = on_written
