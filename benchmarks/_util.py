@@ -206,3 +206,16 @@ def run_measured_drained(cmd: list[str], cwd: str | None = None) -> tuple[Measur
     m = Measured(seconds, usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime, proc.returncode, "",
                  "\n".join(stderr.strip().splitlines()[-3:]))
     return m, total[0]
+
+
+def run_child_script(script: str, kind: str, *args: str) -> Measured:
+    """Run ``script --child KIND ARGS`` in a fresh interpreter (each benchmark's child jobs)."""
+    import sys
+
+    return run_measured([sys.executable, os.path.abspath(script), "--child", kind, *args])
+
+
+def failure(m: Measured) -> str:
+    """Why ``m`` failed, in one line."""
+    tail = m.stderr_tail.splitlines()[-1] if m.stderr_tail else ""
+    return f"failed (exit {m.returncode}): {tail[-160:]}"

@@ -58,7 +58,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from _util import Measured, format_table, git_revision, run_measured, run_measured_drained, source_fingerprint
+from _util import (
+    Measured,
+    failure,
+    format_table,
+    git_revision,
+    run_child_script,
+    run_measured,
+    run_measured_drained,
+    source_fingerprint,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 FPS = 30
@@ -157,12 +166,8 @@ def child_main(kind: str, args: list[str]) -> None:
 # --------------------------------------------------------------------------------------------
 
 def run_child(kind: str, *args: str) -> Measured:
-    return run_measured([sys.executable, os.path.abspath(__file__), "--child", kind, *args])
-
-
-def failure(m: Measured) -> str:
-    tail = m.stderr_tail.splitlines()[-1] if m.stderr_tail else ""
-    return f"failed (exit {m.returncode}): {tail[-160:]}"
+    """Run one child job of this script in a fresh interpreter."""
+    return run_child_script(__file__, kind, *args)
 
 
 @dataclass

@@ -39,7 +39,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from _util import Measured, format_table, git_revision, own_peak_rss_mb, run_measured, source_fingerprint
+from _util import (
+    Measured,
+    failure,
+    format_table,
+    git_revision,
+    own_peak_rss_mb,
+    run_child_script,
+    run_measured,
+    source_fingerprint,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED_VIDEOS = ROOT.parent / "shared" / "videos"
@@ -293,14 +302,8 @@ def child_main(kind: str, args: list[str]) -> None:
 # --------------------------------------------------------------------------------------------
 
 def run_child(kind: str, *args: str) -> Measured:
-    """Run one child job in a fresh interpreter."""
-    return run_measured([sys.executable, os.path.abspath(__file__), "--child", kind, *args])
-
-
-def failure(m: Measured) -> str:
-    """Why ``m`` failed, in one line."""
-    tail = m.stderr_tail.splitlines()[-1] if m.stderr_tail else ""
-    return f"failed (exit {m.returncode}): {tail[-160:]}"
+    """Run one child job of this script in a fresh interpreter."""
+    return run_child_script(__file__, kind, *args)
 
 
 def measured_row(label: str, m: Measured, **kw) -> Row:

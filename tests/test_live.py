@@ -10,7 +10,7 @@ import av
 import numpy as np
 import pytest
 
-from stabcli import Stabilizer, StabilizerConfig
+from stabcli import SmoothingConfig, Stabilizer, StabilizerConfig
 from stabcli.synth import shaky_clip
 
 from .conftest import FPS, SIZE, probe
@@ -192,3 +192,12 @@ def test_library_api_on_a_list_of_frames(frames):
     assert stab.lag_frames == 0
     gray = [stab.process(f[:, :, 1]) for f in frames[:3]]  # grayscale frames work too
     assert gray[0].shape == frames[0].shape[:2]
+
+
+def test_stabilize_frames_generator_keeps_every_frame(frames):
+    from stabcli import stabilize_frames
+
+    for method in ("kalman", "lag"):  # with and without look-ahead
+        cfg = StabilizerConfig().with_(smoothing=SmoothingConfig(method=method, lag_frames=5))
+        out = list(stabilize_frames(iter(frames), cfg, fps=FPS))
+        assert len(out) == N and out[0].shape == frames[0].shape

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from ..config import Border, RenderConfig
-from ..geometry import budget_usage, frame_warp, limit_correction
+from ..geometry import frame_warp
 
 _BORDER = {Border.BLACK: cv2.BORDER_CONSTANT, Border.REPLICATE: cv2.BORDER_REPLICATE,
            Border.REFLECT: cv2.BORDER_REFLECT}
@@ -22,14 +22,6 @@ class Renderer:
         self.zoom = cfg.zoom
         self._flags = _INTERP[cfg.interpolation]
         self._border = _BORDER[cfg.border]
-
-    def limit(self, correction: np.ndarray) -> tuple[np.ndarray, float]:
-        """Correction limited to what the crop budget can show (and the factor used)."""
-        return limit_correction(correction, self.zoom, self.size)
-
-    def usage(self, correction: np.ndarray) -> float:
-        """Share of the crop budget ``correction`` needs (1 = at the edge)."""
-        return budget_usage(correction, self.zoom, self.size)
 
     def warp(self, frame: np.ndarray, correction: np.ndarray, out: np.ndarray | None = None,
              zoom: float | None = None) -> np.ndarray:
