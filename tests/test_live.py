@@ -201,3 +201,28 @@ def test_stabilize_frames_generator_keeps_every_frame(frames):
         cfg = StabilizerConfig().with_(smoothing=SmoothingConfig(method=method, lag_frames=5))
         out = list(stabilize_frames(iter(frames), cfg, fps=FPS))
         assert len(out) == N and out[0].shape == frames[0].shape
+
+
+def test_http_url_input_keeps_every_frame(tmp_path, handheld):
+    """An URL FFmpeg opens, here a file served over HTTP on loopback.
+
+    Matroska, since Python's test server ignores Range requests and an MP4's
+    index sits at its end; real HTTP servers serve either.
+    """
+    import functools
+    import http.server
+
+    from stabcli.synth import write_clip
+
+    write_clip(str(tmp_path / "clip.mkv"), handheld[0], FPS, audio=True)
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tmp_path))
+    handler.log_message = lambda *a, **k: None
+    with http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler) as httpd:
+        threading.Thread(target=httpd.serve_forever, daemon=True).start()
+        url = f"http://127.0.0.1:{httpd.server_address[1]}/clip.mkv"
+        out = tmp_path / "out.mp4"
+        res = stabilize_cmd(url, "-o", out, "-q")
+        httpd.shutdown()
+    assert res.returncode == 0, res.stderr.decode()
+    p = probe(out)
+    assert p["frames"] == 90 and p["audio"] == ["aac"]

@@ -322,6 +322,7 @@ class SourceOptions:
 
 
 RAW_PIX_FMTS = ("bgr24", "rgb24", "gray", "yuv420p")
+LIVE_SCHEMES = ("udp", "rtp", "rtsp", "rtsps", "srt", "tcp", "rtmp", "rtmps")
 _URL = re.compile(r"^[a-z][a-z0-9+.-]*://", re.I)
 
 
@@ -414,7 +415,11 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         options.setdefault("timeout", us)
         options.setdefault("rw_timeout", us)
         src = AVSource(spec, copy_audio=opts.copy_audio, options=options, timeout=opts.timeout_s, **open_kw)
-        src.info = _with(src.info, live=True)
+        # Streaming protocols deliver in real time: live. http(s) and ftp are
+        # usually a file being downloaded, which must not lose frames for being
+        # faster than us (a live HTTP stream can be marked with --live).
+        scheme = spec.split(":", 1)[0].lower()
+        src.info = _with(src.info, live=scheme in LIVE_SCHEMES)
         return src
     if not os.path.exists(spec):
         raise StabError(f"{spec}: no such file")
