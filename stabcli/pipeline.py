@@ -75,6 +75,9 @@ class Stabilizer:
     @property
     def lag_frames(self) -> int:
         """Frames held back before output (0 for the live smoothers)."""
+        if self._smoother is None and self._size is None:
+            # Not built yet: ask a throwaway one, so the real one is sized from the first frame.
+            return make_smoother(self.config.smoothing, self.fps).lag_frames
         return self._get_smoother().lag_frames
 
     def _get_smoother(self):

@@ -231,6 +231,18 @@ class _Terminate(Exception):
     pass
 
 
+def _finishing(result: RunResult) -> list:
+    """From here on the output is being finalised: a further Ctrl-C or SIGTERM is noted, not obeyed.
+
+    Obeyed, it would land in the failure path and delete the partial file with
+    every frame done so far. Returns the previous handlers, to restore.
+    """
+    def note(signum, frame):
+        result.interrupted = True
+
+    return [(name, _set_signal(name, note)) for name in ("SIGINT", "SIGTERM")]
+
+
 def _is_broken_pipe(e: BaseException) -> bool:
     if isinstance(e, BrokenPipeError):
         return True
@@ -253,7 +265,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     input_spec : a file, ``-`` (stdin), a camera (``0``, ``/dev/video0``) or an URL.
     output : a file, ``-`` (stdout) or an URL.
     live : zero look-ahead, low-latency encoding, stale frames dropped; ``None``
-        decides from the input (cameras, URLs and stdin are live).
+        decides from the input (cameras and streaming URLs are live; stdin and http are not).
     realtime : pace a file at its own frame rate (rehearse a live feed); implies live.
     progress : called with the number of frames written after each one.
     on_start : called with the source's :class:`~stabcli.io.StreamInfo` once open.
@@ -294,6 +306,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     sink = writer = None
     reader = None
     old_term = old_xfsz = None
+    shielded = None
     try:
         sink = open_sink(target, info, sink_opts)
         writer = ThreadedWriter(sink, on_written=lambda s: lat.to_written.add(s * 1e3))
@@ -341,11 +354,14 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
             emit(stab.flush())
         except (KeyboardInterrupt, _Terminate):
             result.interrupted = True
+            shielded = _finishing(result)
             emit(stab.flush())
         except BaseException as e:
             if not _is_broken_pipe(e):
                 raise
             result.downstream_closed = True
+        if shielded is None:
+            shielded = _finishing(result)
         result.dropped = lat.dropped = reader.dropped
         result.decode_errors = src.decode_errors
         if not (result.interrupted or result.downstream_closed):
@@ -376,6 +392,9 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
             os.remove(target)
         raise
     finally:
+        for name, old in shielded or ():
+            if old is not None:
+                signal.signal(getattr(signal, name), old)
         if reader is not None:
             reader.stop()
         src.close()

@@ -226,3 +226,40 @@ def test_http_url_input_keeps_every_frame(tmp_path, handheld):
     assert res.returncode == 0, res.stderr.decode()
     p = probe(out)
     assert p["frames"] == 90 and p["audio"] == ["aac"]
+
+
+def test_asking_the_lag_first_does_not_size_the_smoother_for_another_frame():
+    stab = Stabilizer(StabilizerConfig(), fps=FPS)
+    assert stab.lag_frames == 0  # asked before any frame, as the CLI does for live input
+    stab.process(np.zeros((1080, 1920, 3), np.uint8))
+    assert stab._smoother.axis_px[2] == pytest.approx(0.5 * np.hypot(1920, 1080))
+
+
+def test_aborting_the_writer_mid_frame_leaves_no_thread_traceback():
+    import time
+
+    from stabcli.io.writer import ThreadedWriter
+
+    class SlowSink:
+        def write(self, image, pts):
+            time.sleep(0.2)
+
+        def copy_packet(self, packet):
+            pass
+
+        def close(self):
+            pass
+
+    errors = []
+    old = threading.excepthook
+    threading.excepthook = lambda args: errors.append(args.exc_value)
+    try:
+        w = ThreadedWriter(SlowSink())
+        w.write(None, 0)
+        w.write(None, 1)
+        time.sleep(0.05)  # the worker is inside write()
+        w.abort()
+        time.sleep(0.3)
+    finally:
+        threading.excepthook = old
+    assert errors == []

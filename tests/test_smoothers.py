@@ -109,3 +109,8 @@ def test_kalman_is_fps_invariant():
     # Within discretisation (half a frame of phase at 15 fps is ~1 px here); a
     # filter tuned in frames instead of seconds would differ by tens of px.
     np.testing.assert_allclose(res[15.0], res[60.0], atol=2.5)
+
+
+def test_lag_smoother_with_zero_lag_still_answers_every_frame():
+    _, out, first = run("lag", shaky(60), lag_frames=0)
+    assert [s.index for s in out] == list(range(60)) and first == 1

@@ -75,7 +75,8 @@ class ThreadedWriter:
                     self._cv.notify_all()
                 return
             with self._cv:
-                self._q.popleft()
+                if self._q:  # abort() may have emptied it meanwhile
+                    self._q.popleft()
                 self._cv.notify_all()
 
     def close(self) -> None:

@@ -22,7 +22,9 @@ class FixedLagSmoother:
     def __init__(self, cfg: SmoothingConfig, fps: float):
         self.cfg = cfg
         self.fps = fps
-        self.lag_frames = cfg.lag_frames
+        # At least one frame: with none the window would be empty between pushes (and
+        # a zero-lag RTS smoother is just the causal filter: use "kalman").
+        self.lag_frames = max(1, cfg.lag_frames)
         self._n = 0
         self._next_out = 0
         self._x: np.ndarray | None = None
