@@ -219,3 +219,12 @@ def failure(m: Measured) -> str:
     """Why ``m`` failed, in one line."""
     tail = m.stderr_tail.splitlines()[-1] if m.stderr_tail else ""
     return f"failed (exit {m.returncode}): {tail[-160:]}"
+
+
+def print_end(stabcli_dir: str, fingerprint: str, t_start: float, *extra: str) -> None:
+    """The closing lines of a benchmark: a warning if stabcli changed under it, then the load."""
+    if source_fingerprint(stabcli_dir) != fingerprint:
+        print("WARNING: stabcli's source changed during this run; its figures may mix code versions")
+    parts = [f"end: load average {'%.2f %.2f %.2f' % os.getloadavg()}", *extra,
+             f"whole run {time.perf_counter() - t_start:.0f} s"]
+    print("; ".join(parts))

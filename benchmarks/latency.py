@@ -63,6 +63,7 @@ from _util import (
     failure,
     format_table,
     git_revision,
+    print_end,
     run_child_script,
     run_measured,
     run_measured_drained,
@@ -346,10 +347,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 print(f"profile at {w}x{h}: {failure(m)}")
     print()
-    if source_fingerprint(str(ROOT / "stabcli")) != fingerprint:
-        print("WARNING: stabcli's source changed during this run; its figures may mix code versions")
-    print(f"end: load average {'%.2f %.2f %.2f' % os.getloadavg()}; git {git_revision(str(ROOT))};"
-          f" whole run {time.perf_counter() - t_start:.0f} s")
+    print_end(str(ROOT / "stabcli"), fingerprint, t_start, f"git {git_revision(str(ROOT))}")
     return 0
 
 

@@ -45,6 +45,7 @@ from _util import (
     format_table,
     git_revision,
     own_peak_rss_mb,
+    print_end,
     run_child_script,
     run_measured,
     source_fingerprint,
@@ -500,10 +501,8 @@ def main(argv: list[str] | None = None) -> int:
             print()
             print(clip_block(clip, rows, push), flush=True)
     print()
-    if source_fingerprint(str(ROOT / "stabcli")) != fingerprint:
-        print("WARNING: stabcli's source changed during this run; its figures may mix code versions")
-    print(f"end: load average {'%.2f %.2f %.2f' % os.getloadavg()}; whole run {time.perf_counter() - t_start:.0f} s;"
-          f" peak RSS of this parent (a floor under the ffmpeg figures) {fmt(own_peak_rss_mb(), '.0f')} MB")
+    print_end(str(ROOT / "stabcli"), fingerprint, t_start,
+              f"peak RSS of this parent (a floor under the ffmpeg figures) {fmt(own_peak_rss_mb(), '.0f')} MB")
     return 0
 
 
