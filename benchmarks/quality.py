@@ -1,6 +1,6 @@
 """Stabilization quality on real clips: stabcli smoothers against ffmpeg vid.stab and deshake.
 
-    python benchmarks/quality.py [--clips DIR] [--modes kalman,gaussian,none] [--quick]
+    python benchmarks/quality.py [--clips DIR] [--modes kalman,lag,l1] [--quick]
 
 Clips: every video in ``../shared/videos`` (beside the repo; skipped with a
 message when absent) and every ``.mp4`` in ``sample_videos/``; ``--clips DIR``
@@ -62,7 +62,7 @@ import _quality_util as qu  # noqa: E402
 
 SHARED = os.path.normpath(os.path.join(REPO, "..", "shared", "videos"))
 SAMPLES = os.path.join(REPO, "sample_videos")
-STAB_MODES = ("kalman", "gaussian", "none")
+STAB_MODES = ("kalman", "lag", "gaussian", "l1", "tripod", "none")
 FF_MODES = ("vidstab", "deshake")
 QUICK_FRAMES = 150
 
@@ -78,6 +78,10 @@ class Row:
     ratio_1x: float = float("nan")  # ratio * zoom: jitter compared at the input's scale
     black_pct: float = float("nan")  # output minus input, percentage points (input row: its own share)
     fps: float = float("nan")
+    stability: float = float("nan")  # stabcli.score: low-frequency share of the output's motion (0..1)
+    cropping: float = float("nan")  # stabcli.score: area scale input -> output (1 = nothing cropped)
+    distortion: float = float("nan")  # stabcli.score: worst singular-value ratio (1 = none)
+    itf_db: float = float("nan")
     seconds: float = float("nan")
     fallbacks: int | None = None
     limited: int | None = None
@@ -93,14 +97,15 @@ GAUSSIAN_LAG = 15
 
 def cli_defaults() -> dict:
     """The ``stabilize`` command's defaults, read from the config dataclasses it takes them from."""
-    from stabcli.config import FeatureConfig, RenderConfig, SmoothingConfig
+    from stabcli.config import FeatureConfig, SmoothingConfig
 
+    # crop None: each smoother's own default (a fixed 10 %; automatic for l1), as on the command line.
     return dict(smoothing=SmoothingConfig.time_constant_s, lag=GAUSSIAN_LAG, motion="similarity",
-                crop=RenderConfig.crop_percent, border="replicate", analysis_width=FeatureConfig.analysis_width)
+                crop=None, border="replicate", analysis_width=FeatureConfig.analysis_width)
 
 
 def build_stab_config(mode: str):
-    """Config for ``mode`` exactly as ``stabilize --smoother MODE`` builds it (gaussian: --lag 15)."""
+    """Config for ``mode`` exactly as ``stabilize --smoother MODE`` builds it (gaussian, lag: --lag 15)."""
     from stabcli.cli import build_config
 
     d = cli_defaults()
@@ -155,11 +160,17 @@ def run_stabcli(inp: str, out: str, mode: str, fps: float, trace_dir: str | None
         raise KeyboardInterrupt
     st = res.stats
     row = Row(clip, mode, frames=res.frames_out, fps=res.fps, seconds=res.seconds, fallbacks=st.fallback_frames,
-              limited=st.limited, fallback_reasons=dict(st.fallbacks), zoom=build_stab_config(mode).render.zoom)
+              limited=st.limited, fallback_reasons=dict(st.fallbacks), zoom=res.zoom)
     if trace_dir:
         qu.write_trace_csv(os.path.join(trace_dir, f"{clip}.{mode}.csv"), records)
     row.trace = asdict(qu.summarize_trace(records, fps))
     return row
+
+
+def score_pair(inp: str, out: str) -> dict:
+    from stabcli.score import score_pair as score
+
+    return score(inp, out)
 
 
 def run_task(task: dict) -> Row:
@@ -167,9 +178,10 @@ def run_task(task: dict) -> Row:
     clip, mode, inp, out, fps = task["clip"], task["mode"], task["inp"], task["out"], task["fps"]
     try:
         if mode == "input":
-            sc = qu.score_video(inp, fps)
-            return Row(clip, mode, frames=sc.frames, jitter_px=sc.jitter_px, ratio=1.0, zoom=1.0, ratio_1x=1.0,
-                       black_pct=100.0 * sc.black_share)
+            sc = score_pair(inp, inp)  # the input against itself: crop 1, distortion 1, border 0 (a control)
+            return Row(clip, mode, frames=sc["frames"], jitter_px=sc["jitter_px"], ratio=1.0, zoom=1.0, ratio_1x=1.0,
+                       black_pct=100.0 * sc["black_border_share"], stability=sc["stability"],
+                       cropping=sc["cropping_ratio"], distortion=sc["distortion"], itf_db=sc["itf_psnr_db"])
         if mode in FF_MODES:
             secs, zoom = qu.run_vidstab(inp, out, out + ".trf") if mode == "vidstab" else qu.run_deshake(inp, out)
             row = Row(clip, mode, seconds=secs, zoom=zoom)
@@ -188,12 +200,16 @@ def run_task(task: dict) -> Row:
                 row.native_error = native
                 row.note = (f"stabilize_file crashed on the {os.path.splitext(inp)[1]} input "
                             f"({native.strip().splitlines()[-1][:100]}); ran on a lossless .mp4 copy")
-        sc = qu.score_video(out, fps)
-        row.frames = row.frames or sc.frames
+        sc = score_pair(inp, out)
+        row.frames = row.frames or sc["frames"]
         if mode in FF_MODES:
-            row.fps = sc.frames / row.seconds if row.seconds > 0 else float("nan")
-        row.jitter_px = sc.jitter_px
-        row.black_pct = 100.0 * sc.black_share
+            row.fps = sc["frames"] / row.seconds if row.seconds > 0 else float("nan")
+        row.jitter_px = sc["jitter_px"]
+        row.ratio = sc["input_jitter_px"] / sc["jitter_px"] if sc["jitter_px"] > 0 else float("inf")
+        row.ratio_1x = row.ratio * row.zoom
+        row.black_pct = 100.0 * sc["black_border_share"]
+        row.stability, row.cropping, row.distortion = sc["stability"], sc["cropping_ratio"], sc["distortion"]
+        row.itf_db = sc["itf_psnr_db"]
         return row
     except (KeyboardInterrupt, MemoryError):
         raise
@@ -213,16 +229,17 @@ def fmt(v, spec: str, none: str = "-") -> str:
 
 
 def print_table(rows: list[Row], file=sys.stdout) -> None:
-    head = ["clip", "mode", "frames", "jitter px", "ratio", "zoom", "ratio@1x", "black +%", "fps", "fallback", "limited"]
+    head = ["clip", "mode", "frames", "stability", "jitter px", "ratio", "zoom", "ratio@1x", "crop", "distort",
+            "black +%", "fps", "fallback", "limited"]
     body = []
     for r in rows:
         mode = r.mode + ("*" if r.note else "")
         if r.error:
             body.append([r.clip, mode, "ERROR"] + [""] * (len(head) - 3))
             continue
-        black = f"[{r.black_pct:.2f}]" if r.mode == "input" else fmt(r.black_pct, "+.2f")
-        body.append([r.clip, mode, str(r.frames), fmt(r.jitter_px, ".2f"), fmt(r.ratio, ".2f"), fmt(r.zoom, ".3f"),
-                     fmt(r.ratio_1x, ".2f"), black,
+        black = fmt(r.black_pct, "+.2f")
+        body.append([r.clip, mode, str(r.frames), fmt(r.stability, ".3f"), fmt(r.jitter_px, ".2f"), fmt(r.ratio, ".2f"),
+                     fmt(r.zoom, ".3f"), fmt(r.ratio_1x, ".2f"), fmt(r.cropping, ".3f"), fmt(r.distortion, ".3f"), black,
                      fmt(r.fps, ".1f"), fmt(r.fallbacks, "d"), fmt(r.limited, "d")])
     widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h) for i, h in enumerate(head)]
     line = "  ".join(h.ljust(w) if i < 2 else h.rjust(w) for i, (h, w) in enumerate(zip(head, widths)))
@@ -237,6 +254,81 @@ def print_table(rows: list[Row], file=sys.stdout) -> None:
     notes = sorted({(r.clip, r.note) for r in rows if r.note})
     for clip, note in notes:
         print(f"* {clip}: {note}", file=file)
+
+
+def _by(rows: list[Row], mode: str) -> dict[str, Row]:
+    return {r.clip: r for r in rows if r.mode == mode and not r.error}
+
+
+def _median(values) -> float:
+    import statistics
+
+    vals = [v for v in values if v == v]
+    return statistics.median(vals) if vals else float("nan")
+
+
+def print_medians(rows: list[Row], file=sys.stdout) -> None:
+    """Median over the clips every mode was scored on, per mode."""
+    modes = list(dict.fromkeys(r.mode for r in rows if not r.error))
+    clips = set.intersection(*(set(_by(rows, m)) for m in modes)) if modes else set()
+    if not clips:
+        return
+    print(f"\nmedian over the {len(clips)} clips every mode was scored on:", file=file)
+    print(f"{'mode':<9} {'stability':>9} {'jitter px':>9} {'ratio@1x':>8} {'crop':>6} {'distort':>7} "
+          f"{'black +%':>8} {'fps':>6}", file=file)
+    for m in modes:
+        rs = [_by(rows, m)[c] for c in clips]
+        print(f"{m:<9} {_median(r.stability for r in rs):9.3f} {_median(r.jitter_px for r in rs):9.2f} "
+              f"{_median(r.ratio_1x for r in rs):8.2f} {_median(r.cropping for r in rs):6.3f} "
+              f"{min(r.distortion for r in rs):7.3f} {max(r.black_pct for r in rs):+8.2f} "
+              f"{_median(r.fps for r in rs):6.1f}", file=file)
+    print("(distort: the worst clip; black +%: the worst clip)", file=file)
+
+
+def print_targets(rows: list[Row], file=sys.stdout) -> None:
+    """The quality bar of the issue, checked on this run (skipped for what was not run)."""
+    vs, ds = _by(rows, "vidstab"), _by(rows, "deshake")
+    lines = []
+
+    def check(name: str, ok: bool, detail: str) -> None:
+        lines.append(f"  {'PASS' if ok else 'MISS'}  {name}: {detail}")
+
+    k = _by(rows, "kalman")
+    both = sorted(set(k) & set(vs))
+    if both:
+        # Jitter compared at the input's scale (ratio@1x), as the zoom of each tool differs.
+        mk, mv = _median(k[c].ratio_1x for c in both), _median(vs[c].ratio_1x for c in both)
+        check("kalman residual jitter <= vid.stab two-pass, median clip", mk >= mv,
+              f"jitter ratio@1x median {mk:.2f} vs vid.stab {mv:.2f}")
+    both = sorted(set(k) & set(ds))
+    if both:
+        worse = [c for c in both if k[c].jitter_px * k[c].zoom >= ds[c].jitter_px * ds[c].zoom]
+        check("kalman better than deshake on every clip", not worse,
+              f"{len(both) - len(worse)}/{len(both)} clips" + (f"; not on {', '.join(worse)}" if worse else ""))
+    if k:
+        low = [c for c in k if not k[c].cropping >= 0.88]
+        black = [c for c in k if k[c].black_pct > 0.05]
+        check("kalman cropping ratio >= 0.88", not low, "every clip" if not low else f"not on {', '.join(low)}")
+        check("kalman adds no black border", not black, "none" if not black else f"on {', '.join(black)}")
+    for mode, margin in (("lag", 0.0), ("l1", 0.03)):
+        m = _by(rows, mode)
+        both = sorted(set(m) & set(vs))
+        if not both:
+            continue
+        diff = _median(m[c].stability - vs[c].stability for c in both)
+        check(f"{mode} stability >= vid.stab two-pass{f' + {margin:g}' if margin else ''}, median clip",
+              diff >= margin, f"median of per-clip differences {diff:+.3f} (median {mode} "
+              f"{_median(m[c].stability for c in both):.3f}, vid.stab {_median(vs[c].stability for c in both):.3f})")
+        if mode == "l1":
+            dc = _median(m[c].cropping - vs[c].cropping for c in both)
+            check("l1 cropping ratio >= vid.stab's, median clip", dc >= 0,
+                  f"median of per-clip differences {dc:+.3f}")
+            worst = min(m[c].distortion for c in m)
+            check("l1 distortion >= 0.98 everywhere", worst >= 0.98, f"worst clip {worst:.3f}")
+    if lines:
+        print("\ntargets (issue 5):", file=file)
+        for ln in lines:
+            print(ln, file=file)
 
 
 def print_traces(rows: list[Row], file=sys.stdout) -> None:
@@ -287,8 +379,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clips", metavar="DIR", help="score the videos in DIR instead of ../shared/videos and sample_videos/")
-    ap.add_argument("--modes", default="kalman,gaussian,none",
-                    help="stabcli smoothers to run, comma-separated (default: kalman,gaussian,none)")
+    ap.add_argument("--modes", default=",".join(STAB_MODES),
+                    help=f"stabcli smoothers to run, comma-separated (default: {','.join(STAB_MODES)})")
     ap.add_argument("--baselines", default="vidstab,deshake",
                     help="ffmpeg baselines, comma-separated; '' for none (default: vidstab,deshake)")
     ap.add_argument("--quick", action="store_true", help=f"only the first {QUICK_FRAMES} frames of each clip")
@@ -413,20 +505,14 @@ def main(argv=None) -> int:
             pool.shutdown(wait=True, cancel_futures=True)
         tmp.cleanup()
 
-    # Ratios and black-border excess against each clip's input row.
-    by_clip: dict[str, Row] = {r.clip: r for r in results if r.mode == "input" and not r.error}
-    for r in results:
-        ref = by_clip.get(r.clip)
-        if r.mode != "input" and not r.error and ref is not None:
-            r.ratio = ref.jitter_px / r.jitter_px if r.jitter_px > 0 else float("inf")
-            r.ratio_1x = r.ratio * r.zoom
-            r.black_pct -= ref.black_pct
     rows = errors_in + results
     total = time.perf_counter() - t_start
     print()
     for h in header:
         print(f"# {h}")
     print_table(rows)
+    print_medians(rows)
+    print_targets(rows)
     print_traces(rows)
     for r in rows:
         if r.error:

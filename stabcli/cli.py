@@ -58,24 +58,53 @@ def _fail(message: str, code: int = 1, bar=None) -> None:
     sys.exit(code)
 
 
-def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: float, border: str,
+def parse_crop(ctx, param, value):
+    """``--crop``: a percentage, ``auto``, or None (the default of the smoother chosen)."""
+    if value is None or str(value).lower() == "auto":
+        return None if value is None else "auto"
+    try:
+        crop = float(value)
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not a percentage or auto") from None
+    if not 0 <= crop <= 50:
+        raise click.BadParameter(f"{value} is not between 0 and 50")
+    return crop
+
+
+#: Smoothers whose default crop is the automatic one (they run in two passes anyway).
+AUTO_CROP_DEFAULT = ("l1",)
+
+
+def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: float | str | None, border: str,
                  analysis_width: int, max_zoom: float | None = None) -> StabilizerConfig:
-    render = RenderConfig(crop_percent=crop, border=Border(border))
-    if max_zoom is not None and max_zoom < render.zoom:
-        raise click.BadParameter(f"{max_zoom:g} is below the zoom of --crop {crop:g} ({render.zoom:.3f})",
+    """The config ``stabilize`` runs with; ``crop`` is a percentage, ``"auto"`` or None (the smoother's default)."""
+    if crop is None:
+        crop = "auto" if smoother in AUTO_CROP_DEFAULT else RenderConfig.crop_percent
+    auto = crop == "auto"
+    # auto: the crop percentage is the budget's default bound (--max-zoom raises it).
+    percent = RenderConfig.crop_percent if auto else float(crop)
+    render = RenderConfig(crop_percent=percent, border=Border(border))
+    if max_zoom is not None and max_zoom < render.zoom and not auto:
+        raise click.BadParameter(f"{max_zoom:g} is below the zoom of --crop {percent:g} ({render.zoom:.3f})",
                                  param_hint="--max-zoom")
+    if auto and max_zoom is not None:
+        # The bound of the automatic crop is --max-zoom itself, even when below the default crop's.
+        percent = 100.0 * (1.0 - 1.0 / max_zoom)
+        max_zoom = None
     return StabilizerConfig(
         features=FeatureConfig(analysis_width=analysis_width),
         motion=MotionConfig(model=MotionModel(motion)),
         smoothing=SmoothingConfig(method=smoother, time_constant_s=smoothing, lag_frames=lag),
-        render=RenderConfig(crop_percent=crop, border=Border(border), max_zoom=max_zoom),
+        render=RenderConfig(crop_percent=percent, border=Border(border), max_zoom=max_zoom, auto_crop=auto),
     )
 
 
-def summary_line(result) -> str:
+def summary_line(result, auto_crop: bool = False) -> str:
     st = result.stats
     parts = [f"{result.frames_out} frames in {result.seconds:.1f} s ({result.fps:.1f} fps)",
              f"correction mean {st.corr_mean_px:.1f} px, max {st.corr_max_px:.1f} px"]
+    if auto_crop:
+        parts.append(f"automatic crop {100 * (1 - 1 / result.zoom):.1f} % (zoom {result.zoom:.3f})")
     if st.fallback_frames:
         reasons = ", ".join(f"{k}: {v}" for k, v in st.fallbacks.most_common(3))
         parts.append(f"{st.fallback_frames} frames fell back ({reasons})")
@@ -147,17 +176,17 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Write the --stats figures as JSON.")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
-              help="Camera-path smoother: kalman (causal, live), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), tripod (lock the view), none (baseline).")
+              help="Camera-path smoother: kalman (causal, live), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), l1 (offline optimal path, two passes over a file), tripod (lock the view), none (baseline).")
 @click.option("--smoothing", "smoothing_s", type=click.FloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
               metavar="SECONDS", help="Smoothing time constant of the kalman smoother.")
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
               help="Look-ahead of the lag and gaussian smoothers.")
 @click.option("--motion", type=click.Choice([m.value for m in MotionModel]), default="similarity", show_default=True,
               help="Motion model fitted between frames.")
-@click.option("--crop", type=click.FloatRange(min=0, max=50), default=RenderConfig.crop_percent, show_default=True, metavar="PERCENT",
-              help="Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame.")
+@click.option("--crop", callback=parse_crop, default=None, metavar="PERCENT|auto",
+              help=f"Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame. auto (files only, two passes): the smallest crop that keeps every frame border-free, at most --max-zoom or {RenderConfig.crop_percent:g} %.  [default: {RenderConfig.crop_percent:g}; auto for l1]")
 @click.option("--max-zoom", type=click.FloatRange(min=1.0, max=4.0), default=None, metavar="FACTOR",
-              help="Let the crop grow (0.1x per second at most) up to this zoom while shake exceeds it, then relax back; e.g. 1.25.")
+              help="Let the crop grow (0.1x per second at most) up to this zoom while shake exceeds it, then relax back; e.g. 1.25. With --crop auto: the largest zoom it may choose.")
 @click.option("--border", type=click.Choice([b.value for b in Border]), default="replicate", show_default=True,
               help="Fill for uncovered pixels (visible only with --crop 0).")
 @click.option("--analysis-width", type=click.IntRange(min=64, max=4096), default=FeatureConfig.analysis_width, show_default=True,
@@ -248,6 +277,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
                                 copy_audio=not no_audio)
 
     bar = None
+    name = os.path.basename(str(input))[:30]
 
     def on_start(info):
         nonlocal bar
@@ -256,18 +286,31 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         from tqdm import tqdm
 
         total = min(info.frame_count, max_frames) if info.frame_count and max_frames else info.frame_count or max_frames
-        bar = tqdm(total=total, unit="frame", desc=os.path.basename(str(input))[:30],
+        bar = tqdm(total=total, unit="frame", desc=name,
                    file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
 
     def progress(n):
         if bar is not None:
+            if n == 1 and two_pass:  # the second pass of an offline mode starts over
+                bar.reset()
+                bar.set_description(f"{name} pass 2/2 (warp)")
             bar.update(n - bar.n)
+
+    def analysis_progress(n):
+        if bar is not None:
+            if n == 1:
+                bar.set_description(f"{name} pass 1/2 (motion)")
+            bar.update(n - bar.n)
+
+    from .twopass import needs_two_passes
+
+    two_pass = needs_two_passes(config)
 
     try:
         result = stabilize_file(input, output, config, sink_opts, overwrite=overwrite,
                                 progress=progress, on_start=on_start, max_frames=max_frames,
                                 source_opts=source_opts, live=True if live else None, realtime=realtime,
-                                taps=taps)
+                                taps=taps, analysis_progress=analysis_progress)
         if bar is not None:
             bar.close()
         # Said even with -q: frames lost from a damaged input are not progress chatter.
@@ -299,7 +342,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         sys.exit(0)  # the reader went away (| head, a closed player): nothing to report
     if not quiet:
         where = "stdout" if output == "-" else output
-        click.echo(f"stabilize: {summary_line(result)}; wrote {where}", err=True)
+        click.echo(f"stabilize: {summary_line(result, config.render.auto_crop)}; wrote {where}", err=True)
     if show_stats:
         for line in result.latency.lines():
             click.echo(f"stabilize: {line}", err=True)

@@ -13,10 +13,11 @@ from collections.abc import Callable
 import numpy as np
 
 from .config import StabilizerConfig
+from .geometry import limit_correction
 from .motion import MotionEstimate, MotionEstimator, analysis_gray
 from .render import Renderer
 from .render.budget import BudgetLimiter
-from .smoothing import Smoothed, make_smoother
+from .smoothing import Smoothed, is_offline, make_smoother
 from .trace import FrameRecord, RunStats
 
 
@@ -37,6 +38,10 @@ class Stabilizer:
     on_output : callable, optional
         Called as ``on_output(record, source_frame, stabilized_frame)`` for each
         output frame (side-by-side and track overlays).
+    plan : stabcli.twopass.Plan, optional
+        The second pass of a two-pass run: motion, smooth path and zoom of
+        every frame are already known (from :func:`stabcli.twopass.plan_file`),
+        so each frame is only warped, with no look-ahead.
 
     Examples
     --------
@@ -53,7 +58,8 @@ class Stabilizer:
 
     def __init__(self, config: StabilizerConfig | None = None, fps: float = 30.0,
                  on_frame: Callable[[FrameRecord], None] | None = None, record_tracks: bool = False,
-                 on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None):
+                 on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None,
+                 plan=None):
         self.config = config or StabilizerConfig()
         if not (fps > 0 and math.isfinite(fps)):
             raise ValueError(f"fps must be a positive number, not {fps!r}")
@@ -61,6 +67,7 @@ class Stabilizer:
         self.on_frame = on_frame
         self.record_tracks = record_tracks
         self.on_output = on_output
+        self.plan = plan
         self.stats = RunStats()
         self.estimator = MotionEstimator(self.config.features, self.config.motion)
         self._smoother = None
@@ -74,18 +81,22 @@ class Stabilizer:
 
     @property
     def lag_frames(self) -> int:
-        """Frames held back before output (0 for the live smoothers)."""
+        """Frames held back before output (0 for the live smoothers and for a planned second pass)."""
+        if self.plan is not None:
+            return 0
         if self._smoother is None and self._size is None:
             # Not built yet: ask a throwaway one, so the real one is sized from the first frame.
-            return make_smoother(self.config.smoothing, self.fps).lag_frames
+            return make_smoother(self.config.smoothing, self.fps, zoom=self.config.render.zoom).lag_frames
         return self._get_smoother().lag_frames
 
     def _get_smoother(self):
         if self._smoother is None:
-            w, h = self._size or (640, 360)
-            # Angle and log-scale move the corners by about half the diagonal per unit.
-            half_diag = 0.5 * math.hypot(w, h)
-            self._smoother = make_smoother(self.config.smoothing, self.fps, np.array([1.0, 1.0, half_diag, half_diag]))
+            self._smoother = make_smoother(self.config.smoothing, self.fps, self._size or (640, 480),
+                                           self.config.render.zoom)
+            if is_offline(self._smoother) and self.plan is None:
+                raise ValueError(f"the {self.config.smoothing.method} smoother needs the whole motion path "
+                                 f"first: run it in two passes (stabcli.twopass.stabilize_two_pass, or "
+                                 f"Stabilizer(plan=stabcli.twopass.plan_path(...)))")
         return self._smoother
 
     def process(self, frame: np.ndarray, time_s: float | None = None) -> np.ndarray | None:
@@ -95,6 +106,29 @@ class Stabilizer:
 
     def push(self, frame: np.ndarray, time_s: float | None = None) -> list[np.ndarray]:
         """Feed one frame; return every frame that is now final, in order."""
+        idx, time_s, dt, gray_scale = self._accept(frame, time_s)
+        if self.plan is not None:
+            if idx >= len(self.plan):
+                raise ValueError(f"the plan covers {len(self.plan)} frames; frame {idx} is beyond it")
+            est, raw, path = self.plan.estimates[idx], self.plan.raw[idx], self.plan.path[idx]
+            self._pending.append((idx, time_s, frame, est, raw, None))
+            return [self._finish(Smoothed(idx, path))]
+        est, tracks = self._estimate(gray_scale)
+        smoother = self._get_smoother()
+        if est.scene_cut:
+            smoother.reset(self._raw)
+        self._raw = self._raw + est.params
+        self._pending.append((idx, time_s, frame, est, self._raw.copy(), tracks))
+        return [self._finish(s) for s in smoother.push(self._raw, dt)]
+
+    def analyze(self, frame: np.ndarray, time_s: float | None = None) -> tuple[MotionEstimate, float]:
+        """First pass of a two-pass run: the motion into this frame and the time step, no picture out."""
+        _, _, dt, gray_scale = self._accept(frame, time_s)
+        est, _ = self._estimate(gray_scale)
+        return est, dt
+
+    def _accept(self, frame: np.ndarray, time_s: float | None):
+        """Check a frame, size the stages on the first one; (index, time, dt, analysis copy)."""
         frame = np.asarray(frame)
         if frame.ndim not in (2, 3) or frame.dtype != np.uint8:
             raise ValueError(f"expected an HxW or HxWxC uint8 frame, got {frame.dtype} {frame.shape}")
@@ -102,8 +136,9 @@ class Stabilizer:
         if self._size is None:
             self._size = (w, h)
             self._renderer = Renderer(self.config.render, self._size)
-            self._limiter = BudgetLimiter(self._renderer.zoom, self._size, self.fps,
-                                          max_zoom=self.config.render.max_zoom)
+            zoom = self.plan.zoom if self.plan is not None else self._renderer.zoom
+            self._limiter = BudgetLimiter(zoom, self._size, self.fps,
+                                          max_zoom=None if self.plan is not None else self.config.render.max_zoom)
         elif (w, h) != self._size:
             raise ValueError(f"frame size changed from {self._size[0]}x{self._size[1]} to {w}x{h}")
         idx = self._n_in
@@ -114,23 +149,22 @@ class Stabilizer:
         if not (0 < dt < 10):
             dt = 1.0 / self.fps
         self._last_time = time_s
+        if self.plan is not None:
+            return idx, time_s, dt, None
+        return idx, time_s, dt, analysis_gray(frame, self.config.features.analysis_width)
 
-        gray, scale = analysis_gray(frame, self.config.features.analysis_width)
+    def _estimate(self, gray_scale) -> tuple[MotionEstimate, tuple | None]:
+        gray, scale = gray_scale
         est = self.estimator.estimate(gray, scale)
         tracks = None
         if self.record_tracks and self.estimator.last_tracks is not None:
             a, b, inl = self.estimator.last_tracks
             tracks = (a * scale, b * scale, inl.copy())
-        smoother = self._get_smoother()
-        if est.scene_cut:
-            smoother.reset(self._raw)
-        self._raw = self._raw + est.params
-        self._pending.append((idx, time_s, frame, est, self._raw.copy(), tracks))
-        return [self._finish(s) for s in smoother.push(self._raw, dt)]
+        return est, tracks
 
     def flush(self) -> list[np.ndarray]:
         """End of stream: the frames a look-ahead smoother still holds."""
-        if self._smoother is None:
+        if self._smoother is None or self.plan is not None:
             return []
         return [self._finish(s) for s in self._smoother.flush()]
 
@@ -138,8 +172,14 @@ class Stabilizer:
         idx, time_s, frame, est, raw, tracks = self._pending.popleft()
         assert idx == sm.index, "smoother broke its ordering contract"
         wanted = sm.path - raw
-        corr, factor, usage = self._limiter.apply(wanted)
-        self._smoother.applied(idx, raw + corr, usage)
+        if self.plan is not None:
+            # The plan was limited to its zoom with the whole clip in view; only
+            # the exact geometry check is left (the plan's is linearised).
+            corr, factor = limit_correction(wanted, self.plan.zoom, self._size)
+            factor *= self.plan.factor[idx]
+        else:
+            corr, factor, usage = self._limiter.apply(wanted)
+            self._smoother.applied(idx, raw + corr, usage)
         out = self._renderer.warp(frame, corr, zoom=self._limiter.zoom)
         rec = FrameRecord(idx, time_s, est.params, raw, sm.path, corr, factor, sm.gain, sm.innovation,
                           est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut, tracks)

@@ -35,6 +35,7 @@ from .io.writer import ThreadedWriter
 from .latency import LatencyStats
 from .pipeline import Stabilizer
 from .trace import FrameRecord, RunStats
+from .twopass import detect_motion, needs_two_passes, plan_path
 
 
 @dataclass
@@ -52,6 +53,8 @@ class RunResult:
     output: str = ""
     #: frames the input's container declares but that did not decode (truncated or damaged file)
     frames_missing: int = 0
+    #: magnification of the output (1 / (1 - crop)); chosen per clip by --crop auto
+    zoom: float = 1.0
     #: what the user should know about the input beyond the summary, one sentence each
     warnings: list[str] = field(default_factory=list)
 
@@ -257,7 +260,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                    on_start: Callable[[object], None] | None = None,
                    max_frames: int | None = None, taps: list | None = None,
                    source_opts: SourceOptions | None = None, live: bool | None = None,
-                   realtime: bool = False) -> RunResult:
+                   realtime: bool = False, analysis_progress: Callable[[int], None] | None = None) -> RunResult:
     """Stabilize ``input_spec`` into ``output``.
 
     Parameters
@@ -272,6 +275,8 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     max_frames : stop after that many input frames (a preview).
     taps : objects with ``start(info)``, ``frame(record, source, output)`` and
         ``close()`` (dumps, plots, overlay videos); each sees every output frame.
+    analysis_progress : called with the number of frames analysed by the first
+        pass of an offline mode (``l1``, ``--crop auto``: see :mod:`stabcli.twopass`).
     """
     sink_opts = sink_opts or SinkOptions()
     source_opts = source_opts or SourceOptions(copy_audio=sink_opts.copy_audio)
@@ -285,9 +290,20 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         for tap in taps:
             tap.frame(rec, source, out)
 
+    if on_start:
+        on_start(info)
+    t0 = time.perf_counter()
+    plan = None
+    if needs_two_passes(config or StabilizerConfig()):
+        try:
+            plan = _first_pass(input_spec, info, config or StabilizerConfig(), source_opts, live, max_frames,
+                               analysis_progress)
+        except BaseException:
+            src.close()
+            raise
     stab = Stabilizer(config, fps=info.fps, on_frame=on_frame,
                       record_tracks=any(getattr(t, "needs_tracks", False) for t in taps),
-                      on_output=on_output if taps else None)
+                      on_output=on_output if taps else None, plan=plan)
     if live and stab.lag_frames:
         src.close()
         raise StabError(f"live input needs a causal smoother (kalman or none); "
@@ -296,13 +312,10 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         from dataclasses import replace
 
         sink_opts = replace(sink_opts, live=True)
-    if on_start:
-        on_start(info)
     file_out = is_file_target(output)
     target = partial_path(output) if file_out else output
-    result = RunResult(output=output)
+    result = RunResult(output=output, zoom=plan.zoom if plan is not None else stab.config.render.zoom)
     lat = result.latency
-    t0 = time.perf_counter()
     sink = writer = None
     reader = None
     old_term = old_xfsz = None
@@ -342,6 +355,12 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                     with _writing(output):
                         writer.copy_packet(item.packet)
                     continue
+                if plan is not None and result.frames_in >= len(plan):
+                    # Decoded more than the first pass did (a damaged file read differently):
+                    # the frames beyond have no motion, so they are not invented.
+                    result.warnings.append(f"{info.name or 'input'}: decoded past the {len(plan)} frames of "
+                                           f"the first pass; the rest was left out")
+                    break
                 fr = item.frame
                 result.frames_in += 1
                 span.add(fr.time_s)
@@ -407,6 +426,30 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     if file_out:
         _put_in_place(target, output, result.frames_out, input_spec)
     return result
+
+
+def _first_pass(input_spec: str, info, config: StabilizerConfig, source_opts: SourceOptions, live: bool,
+                max_frames: int | None, progress: Callable[[int], None] | None):
+    """Offline modes: read the whole file once for its motion, and plan every frame's correction."""
+    from .smoothing import is_offline
+
+    mode = f"the {config.smoothing.method} smoother" if is_offline(config.smoothing.method) else "--crop auto"
+    if live or input_spec == "-" or not os.path.isfile(input_spec):
+        raise StabError(f"{info.name or input_spec}: {mode} reads the input twice; give it a file "
+                        f"(not a pipe, camera or stream), or use a one-pass smoother (kalman, lag)")
+    from dataclasses import replace
+
+    src = open_source(input_spec, replace(source_opts, copy_audio=False, picture="gray"))
+    try:
+        frames = ((f.image, f.time_s if f.time_s == f.time_s else None) for f in src)
+        if max_frames is not None:
+            from itertools import islice
+
+            frames = islice(frames, max_frames)
+        motion = detect_motion(frames, config, info.fps, progress)
+    finally:
+        src.close()
+    return plan_path(motion, config)
 
 
 def _put_in_place(partial: str, output: str, frames_out: int, input_spec: str) -> None:

@@ -11,6 +11,7 @@ from stabcli import RenderConfig, SmoothingConfig, Stabilizer, StabilizerConfig
 from stabcli.metrics import frame_shifts, jitter_px
 from stabcli.smoothing import REGISTRY
 from stabcli.synth import pan_profile, shaky_clip
+from stabcli.twopass import needs_two_passes, stabilize_two_pass
 
 from .conftest import FPS, SIZE
 
@@ -18,6 +19,8 @@ from .conftest import FPS, SIZE
 def stabilize(frames, **smoothing):
     recs = []
     cfg = StabilizerConfig().with_(smoothing=SmoothingConfig(**smoothing))
+    if needs_two_passes(cfg):
+        return list(stabilize_two_pass(lambda: frames, cfg, FPS, on_frame=recs.append)), recs
     st = Stabilizer(cfg, fps=FPS, on_frame=recs.append)
     out = [o for f in frames for o in st.push(f)] + st.flush()
     return out, recs

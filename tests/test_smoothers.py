@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 
 from stabcli.config import SmoothingConfig
-from stabcli.smoothing import REGISTRY, make_smoother
+from stabcli.smoothing import REGISTRY, is_offline, make_smoother
 
 FPS = 30.0
 ALL = sorted(REGISTRY)
 
 
 def run(name, path, **kw):
-    sm = make_smoother(SmoothingConfig(method=name, **kw), FPS)
+    sm = make_smoother(SmoothingConfig(method=name, **kw), FPS, size=(640, 360), zoom=1 / 0.9)
     out = []
     first_out_at = None
     for i, p in enumerate(path):
@@ -44,7 +44,10 @@ def test_every_frame_comes_out_once_in_order(name):
 @pytest.mark.parametrize("name", ALL)
 def test_declared_lag_is_honoured(name):
     sm, _, first = run(name, shaky())
-    assert first == sm.lag_frames
+    if is_offline(sm):
+        assert first is None  # nothing before the whole path is in
+    else:
+        assert first == sm.lag_frames
 
 
 @pytest.mark.parametrize("name", ALL)

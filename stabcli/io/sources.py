@@ -49,7 +49,7 @@ class StreamInfo:
 
 @dataclass
 class Frame:
-    image: np.ndarray  # H x W x 3 uint8 BGR
+    image: np.ndarray  # H x W x 3 uint8 BGR (H x W with SourceOptions(picture="gray"))
     pts: int | None  # in ``StreamInfo.time_base``
     time_s: float
     rotation_deg: int = 0
@@ -153,8 +153,9 @@ def _declared_duration_s(c, v) -> float | None:
 class AVSource:
     """Frames decoded by PyAV from a file, URL or file-like object."""
 
-    def __init__(self, spec, name: str | None = None, copy_audio: bool = True, **open_kw):
+    def __init__(self, spec, name: str | None = None, copy_audio: bool = True, picture: str = "bgr24", **open_kw):
         self.name = name or str(spec)
+        self._picture = picture
         if isinstance(spec, (str, os.PathLike)) and not str(spec).startswith(("-", "pipe:")) and "://" not in str(spec):
             path = os.fspath(spec)
             if os.path.isdir(path):
@@ -277,7 +278,7 @@ class AVSource:
             yield fr
 
     def _to_frame(self, f: av.VideoFrame, start: int, tb: Fraction) -> Frame:
-        img = f.to_ndarray(format="bgr24")
+        img = f.to_ndarray(format=self._picture)
         img = self._keep_size(img)
         pts = f.pts
         t = float((pts - start) * tb) if pts is not None else float("nan")
@@ -319,6 +320,8 @@ class SourceOptions:
     fps: float | None = None  # raw input rate or a camera request
     copy_audio: bool = True
     timeout_s: float = 10.0  # network inputs: give up when nothing arrives for this long
+    # Pictures as "bgr24" (H x W x 3) or "gray" (H x W, the luma: all a motion pass needs).
+    picture: str = "bgr24"
 
 
 RAW_PIX_FMTS = ("bgr24", "rgb24", "gray", "yuv420p")
@@ -405,7 +408,8 @@ def open_source(spec: str, opts: SourceOptions | None = None):
             raise StabError("-: stdin is a terminal, not a video stream (pipe one in)")
         # Not live by default: a pipe's writer waits for us, so nothing needs dropping
         # (`ffmpeg -i file -f nut - | stabilize -` must keep every frame).
-        return AVSource("pipe:0", name="stdin", copy_audio=opts.copy_audio, options=options, **open_kw)
+        return AVSource("pipe:0", name="stdin", copy_audio=opts.copy_audio, picture=opts.picture, options=options,
+                        **open_kw)
     cam = camera_index(spec)
     if cam is not None and not os.path.exists(spec):
         return CameraSource(cam, opts)
@@ -414,7 +418,8 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         us = str(int(opts.timeout_s * 1e6))
         options.setdefault("timeout", us)
         options.setdefault("rw_timeout", us)
-        src = AVSource(spec, copy_audio=opts.copy_audio, options=options, timeout=opts.timeout_s, **open_kw)
+        src = AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options,
+                       timeout=opts.timeout_s, **open_kw)
         # Streaming protocols deliver in real time: live. http(s) and ftp are
         # usually a file being downloaded, which must not lose frames for being
         # faster than us (a live HTTP stream can be marked with --live).
@@ -425,7 +430,7 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         raise StabError(f"{spec}: no such file")
     if os.path.isfile(spec) and not os.access(spec, os.R_OK):
         raise StabError(f"{spec}: permission denied")
-    return AVSource(spec, copy_audio=opts.copy_audio, options=options or None, **open_kw)
+    return AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options or None, **open_kw)
 
 
 def _with(info: StreamInfo, **changes) -> StreamInfo:

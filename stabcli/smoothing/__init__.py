@@ -8,8 +8,9 @@ frames and nothing else.
 """
 
 from . import kalman as _kalman  # noqa: F401  (registers "kalman")
+from . import l1 as _l1  # noqa: F401  (registers "l1")
 from . import lag as _lag  # noqa: F401  (registers "lag", "tripod")
 from . import window as _window  # noqa: F401  (registers "none", "gaussian")
-from .base import REGISTRY, Smoothed, Smoother, make_smoother, register
+from .base import REGISTRY, WHOLE_STREAM, Smoothed, Smoother, Stream, is_offline, make_smoother, register
 
-__all__ = ["REGISTRY", "Smoothed", "Smoother", "make_smoother", "register"]
+__all__ = ["REGISTRY", "WHOLE_STREAM", "Smoothed", "Smoother", "Stream", "is_offline", "make_smoother", "register"]

@@ -44,30 +44,60 @@ class Smoother(Protocol):
     def applied(self, index: int, shown: np.ndarray, usage: float) -> None: ...
 
 
-Factory = Callable[[SmoothingConfig, float, np.ndarray], Smoother]
+#: Smoothers that need the whole raw path before answering declare this look-ahead;
+#: they run in two passes over a file (see :mod:`stabcli.twopass`), never on a live feed.
+WHOLE_STREAM = 2**31 - 1
+
+
+def is_offline(smoother: Smoother | str) -> bool:
+    """True for a smoother (or registered name) that needs the whole raw path first."""
+    if isinstance(smoother, str):
+        return smoother in OFFLINE
+    return smoother.lag_frames >= WHOLE_STREAM
+
+
+@dataclass(frozen=True)
+class Stream:
+    """What a smoother may know about the stream it smooths.
+
+    ``axis_px`` converts each path axis to pixels of apparent motion: 1 for x
+    and y, about the half-diagonal for angle and log-scale (a unit of either
+    moves the corners by that much), so thresholds in pixels apply to every
+    axis. ``zoom`` is the crop's magnification: the budget a correction has.
+    """
+
+    fps: float = 30.0
+    size: tuple[int, int] = (640, 480)
+    zoom: float = 1.0
+
+    @property
+    def axis_px(self) -> np.ndarray:
+        half_diag = 0.5 * float(np.hypot(*self.size))
+        return np.array([1.0, 1.0, half_diag, half_diag])
+
+
+Factory = Callable[[SmoothingConfig, Stream], Smoother]
 #: name -> (factory, one-line description)
 REGISTRY: dict[str, tuple[Factory, str]] = {}
+#: names registered with ``offline=True``: their look-ahead is WHOLE_STREAM
+OFFLINE: set[str] = set()
 
 
-def register(name: str, description: str) -> Callable[[Factory], Factory]:
+def register(name: str, description: str, offline: bool = False) -> Callable[[Factory], Factory]:
     def deco(factory: Factory) -> Factory:
         REGISTRY[name] = (factory, description)
+        if offline:
+            OFFLINE.add(name)
         return factory
 
     return deco
 
 
-def make_smoother(cfg: SmoothingConfig, fps: float, axis_px: np.ndarray | None = None) -> Smoother:
-    """Build the smoother ``cfg.method`` for a stream at ``fps``.
-
-    ``axis_px`` converts each path axis to pixels of apparent motion (1 for
-    x and y; about the half-diagonal for angle and log-scale), so thresholds
-    in pixels apply to every axis.
-    """
+def make_smoother(cfg: SmoothingConfig, fps: float, size: tuple[int, int] = (640, 480),
+                  zoom: float = 1.0) -> Smoother:
+    """Build the smoother ``cfg.method`` for a ``size`` (width, height) stream at ``fps``, cropped by ``zoom``."""
     try:
         factory, _ = REGISTRY[cfg.method]
     except KeyError:
         raise ValueError(f"unknown smoother {cfg.method!r} (choose from {', '.join(sorted(REGISTRY))})") from None
-    if axis_px is None:
-        axis_px = np.array([1.0, 1.0, 400.0, 400.0])
-    return factory(cfg, float(fps), np.asarray(axis_px, float))
+    return factory(cfg, Stream(float(fps), (int(size[0]), int(size[1])), float(zoom)))

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import SmoothingConfig
-from .base import Smoothed, register
+from .base import Smoothed, Stream, register
 
 #: Stage-2 time constant as a share of stage 1's.
 STAGE2_RATIO = 0.67
@@ -146,5 +146,5 @@ class KalmanSmoother:
 
 
 @register("kalman", "causal two-stage constant-velocity Kalman filter; zero look-ahead (live default)")
-def _make(cfg: SmoothingConfig, fps: float, axis_px: np.ndarray) -> KalmanSmoother:
-    return KalmanSmoother(cfg, fps, axis_px)
+def _make(cfg: SmoothingConfig, stream: Stream) -> KalmanSmoother:
+    return KalmanSmoother(cfg, stream.fps, stream.axis_px)

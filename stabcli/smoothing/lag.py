@@ -14,7 +14,7 @@ from collections import deque
 import numpy as np
 
 from ..config import SmoothingConfig
-from .base import Smoothed, register
+from .base import Smoothed, Stream, register
 from .kalman import cv_predict, cv_update, initial_state
 
 
@@ -119,10 +119,10 @@ class TripodSmoother:
 
 
 @register("lag", "fixed-lag Kalman (RTS) smoother; look-ahead --lag frames (near-live)")
-def _lag(cfg: SmoothingConfig, fps: float, axis_px: np.ndarray) -> FixedLagSmoother:
-    return FixedLagSmoother(cfg, fps)
+def _lag(cfg: SmoothingConfig, stream: Stream) -> FixedLagSmoother:
+    return FixedLagSmoother(cfg, stream.fps)
 
 
 @register("tripod", "lock the view to the first frame of each shot; zero look-ahead")
-def _tripod(cfg: SmoothingConfig, fps: float, axis_px: np.ndarray) -> TripodSmoother:
+def _tripod(cfg: SmoothingConfig, stream: Stream) -> TripodSmoother:
     return TripodSmoother()

@@ -7,7 +7,7 @@ from collections import deque
 import numpy as np
 
 from ..config import SmoothingConfig
-from .base import Smoothed, register
+from .base import Smoothed, Stream, register
 
 
 class NoSmoother:
@@ -81,10 +81,10 @@ class GaussianSmoother:
 
 
 @register("none", "no smoothing: the output keeps the input's motion (baseline)")
-def _none(cfg: SmoothingConfig, fps: float, axis_px: np.ndarray) -> NoSmoother:
+def _none(cfg: SmoothingConfig, stream: Stream) -> NoSmoother:
     return NoSmoother()
 
 
 @register("gaussian", "centred Gaussian moving average; look-ahead --lag frames (offline/near-live)")
-def _gaussian(cfg: SmoothingConfig, fps: float, axis_px: np.ndarray) -> GaussianSmoother:
+def _gaussian(cfg: SmoothingConfig, stream: Stream) -> GaussianSmoother:
     return GaussianSmoother(cfg.lag_frames)
