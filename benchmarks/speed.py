@@ -204,8 +204,9 @@ def child_env() -> dict:
                     f" ({cv2.getNumThreads()} threads), numpy {numpy.__version__}"}
 
 
-def child_ceiling(inp: str, out: str) -> dict:
-    """Decode to BGR ndarrays and encode them again, as stabcli's source and sink do."""
+def child_ceiling(inp: str, out: str, path: str = "direct") -> dict:
+    """Decode and encode again: ``direct`` hands the decoded pictures to the encoder as they are
+    (the true ceiling); ``bgr`` goes through BGR ndarrays, as stabcli's BGR path does."""
     from fractions import Fraction
 
     import av
@@ -220,8 +221,11 @@ def child_ceiling(inp: str, out: str) -> dict:
     dst, vout = open_writer(out, w, h, rate, tb)
     n = 0
     for f in src.decode(vin):
-        img = np.ascontiguousarray(f.to_ndarray(format="bgr24")[:h, :w])
-        frame = av.VideoFrame.from_ndarray(img, format="bgr24")
+        if path == "bgr":
+            img = np.ascontiguousarray(f.to_ndarray(format="bgr24")[:h, :w])
+            frame = av.VideoFrame.from_ndarray(img, format="bgr24")
+        else:
+            frame = f if (f.width, f.height) == (w, h) else f.reformat(width=w, height=h)
         frame.pts, frame.time_base = f.pts, tb
         dst.mux(vout.encode(frame))
         n += 1
@@ -231,15 +235,15 @@ def child_ceiling(inp: str, out: str) -> dict:
     return {"frames": n}
 
 
-def child_stabcli(inp: str, out: str) -> dict:
-    """stabcli end to end, with the default configuration."""
+def child_stabcli(inp: str, out: str, path: str = "auto") -> dict:
+    """stabcli end to end, with the default configuration (``bgr``: the planar YUV path turned off)."""
     from stabcli.run import stabilize_file
 
-    res = stabilize_file(inp, out, overwrite=True)
+    res = stabilize_file(inp, out, overwrite=True, planar=False if path == "bgr" else None)
     return {"frames": res.frames_out, "fallbacks": res.stats.fallback_frames, "limited": res.stats.limited}
 
 
-def child_push(inp: str) -> dict:
+def child_push(inp: str, picture: str = "yuv420p") -> dict:
     """Time ``Stabilizer.push`` per frame on frames decoded beforehand.
 
     The decoder is closed before timing starts: its threads would otherwise
@@ -254,6 +258,8 @@ def child_push(inp: str) -> dict:
     from stabcli.pipeline import Stabilizer
 
     src = open_source(inp, SourceOptions(copy_audio=False))
+    if picture == "yuv420p" and src.info.width % 2 == 0 and src.info.height % 2 == 0:
+        src.picture = "yuv420p"  # as stabilize_file does for a 4:2:0 input and encoder
     fps = src.info.fps
     frames = [(f.image, f.time_s if f.time_s == f.time_s else None) for f in src]
     src.close()
@@ -381,8 +387,11 @@ def measure_clip(clip: Clip, tmp: str, filters: set[str] | None) -> tuple[list[R
     """The end-to-end rows for ``clip`` (ceiling first, stabcli second) and the push-only row."""
     out = os.path.join(tmp, clip.name)
     rows = [python_row("ceiling: PyAV decode+encode", "ceiling", clip.path, out + ".ceiling.mp4"),
-            python_row("stabcli end to end", "stabcli", clip.path, out + ".stabcli.mp4")]
-    push = python_row("Stabilizer.push only", "push", clip.path)
+            python_row("stabcli end to end", "stabcli", clip.path, out + ".stabcli.mp4"),
+            python_row("  ceiling via BGR ndarrays", "ceiling", clip.path, out + ".ceiling_bgr.mp4", "bgr"),
+            python_row("  stabcli, BGR path", "stabcli", clip.path, out + ".stabcli_bgr.mp4", "bgr")]
+    push = [python_row("Stabilizer.push only", "push", clip.path),
+            python_row("Stabilizer.push only, BGR frames", "push", clip.path, "bgr24")]
     return rows + peer_rows(clip, tmp, filters), push
 
 
@@ -400,7 +409,7 @@ def table_cells(row: Row, frames: int, clip_fps: float, stab_fps: float | None) 
             fmt(fps / clip_fps if fps else None, ".2f"), fmt(ratio, ".2f"), fmt(row.rss_mb, ".0f")]
 
 
-def clip_block(clip: Clip, rows: list[Row], push: Row) -> str:
+def clip_block(clip: Clip, rows: list[Row], pushes: list[Row]) -> str:
     """The printed block for one clip: a table, then the ratio and per-frame lines."""
     ceiling, stab = rows[0], rows[1]
     # The ceiling decodes every frame, so its count is the clip's; the peers do not report one.
@@ -416,13 +425,20 @@ def clip_block(clip: Clip, rows: list[Row], push: Row) -> str:
         lines.append(f"  stabcli/ceiling speed ratio: {ceiling.seconds / stab.seconds:.2f} by wall time,"
                      f" {ceiling.cpu_s / stab.cpu_s:.2f} by CPU time; stabcli minus ceiling:"
                      f" {stab.seconds - ceiling.seconds:+.2f} s wall, {stab.cpu_s - ceiling.cpu_s:+.2f} CPU s")
-    if push.measured:
-        r = push.measured.report
-        lines.append(f"  stabilization only (Stabilizer.push on pre-decoded frames): p50 {r['p50_ms']:.1f} ms,"
-                     f" p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.1f} ms per frame; {r['frames'] / r['seconds']:.1f}"
-                     f" fps; {r['seconds']:.2f} s wall, {r['cpu_s']:.2f} CPU s in all")
-    else:
-        lines.append(f"  stabilization only: {push.note}")
+    bgr_ceiling, bgr_stab = rows[2], rows[3]
+    if bgr_stab.seconds and stab.seconds and bgr_ceiling.seconds:
+        lines.append(f"  planar YUV path vs BGR path: stabcli {bgr_stab.seconds / stab.seconds:.2f}x faster by wall"
+                     f" time, {bgr_stab.cpu_s / stab.cpu_s:.2f}x by CPU time; the BGR path is"
+                     f" {bgr_ceiling.seconds / bgr_stab.seconds:.2f}x its own (BGR) ceiling")
+    for push, what in zip(pushes, ("planar YUV frames, the default path", "BGR frames")):
+        if push.measured:
+            r = push.measured.report
+            lines.append(f"  stabilization only (Stabilizer.push on pre-decoded {what}): p50 {r['p50_ms']:.1f} ms,"
+                         f" p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.1f} ms per frame;"
+                         f" {r['frames'] / r['seconds']:.1f} fps; {r['seconds']:.2f} s wall,"
+                         f" {r['cpu_s']:.2f} CPU s in all")
+        else:
+            lines.append(f"  stabilization only ({what}): {push.note}")
     if stab.measured:
         lines.append(f"  stabcli trace: {stab.report('fallbacks')} fallback frames,"
                      f" {stab.report('limited')} crop-limited frames")

@@ -245,8 +245,10 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
             raise click.BadParameter(str(e), param_hint="--codec") from None
     if input_format == "rawvideo" and not (size and pix_fmt and fps):
         raise click.UsageError("--input-format rawvideo needs --size WxH, --pix-fmt and --fps")
-    if (live or realtime) and smoother == "gaussian":
-        raise click.UsageError("--live/--realtime need a causal smoother (kalman or none), not gaussian")
+    if (live or realtime) and smoother in ("gaussian", "lag", "l1"):
+        raise click.UsageError(f"--live/--realtime need a causal smoother (kalman, tripod or none), not {smoother}")
+    if (live or realtime) and crop == "auto":
+        raise click.UsageError("--live/--realtime cannot use --crop auto (it reads the input twice)")
     config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom)
     from . import batch
 

@@ -19,6 +19,10 @@ class MotionModel(str, enum.Enum):
     RIGID = "rigid"  # dx, dy, angle
     SIMILARITY = "similarity"  # dx, dy, angle, scale (zoom)
     AFFINE = "affine"  # full 2x3; shear is measured but only its similarity part smoothed
+    # Perspective 3x3 for a plane seen at an angle (a drone over the ground): RANSAC
+    # keeps every point of the plane, where a similarity would keep one band of it;
+    # the path is the similarity fitted to those inliers.
+    HOMOGRAPHY = "homography"
 
 
 class Border(str, enum.Enum):
@@ -82,6 +86,8 @@ class MotionConfig:
     # Beyond these a fit is a mis-registration, not a camera move.
     max_scale_change: float = 0.15
     max_shear: float = 0.1
+    # Homography: the perspective may change the scale at a corner by at most this share.
+    max_perspective: float = 0.1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model", MotionModel(self.model))

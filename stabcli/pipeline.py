@@ -15,6 +15,7 @@ import numpy as np
 from .config import StabilizerConfig
 from .geometry import limit_correction
 from .motion import MotionEstimate, MotionEstimator, analysis_gray
+from .picture import YUV420
 from .render import Renderer
 from .render.budget import BudgetLimiter
 from .smoothing import Smoothed, is_offline, make_smoother
@@ -100,7 +101,8 @@ class Stabilizer:
         return self._smoother
 
     def process(self, frame: np.ndarray, time_s: float | None = None) -> np.ndarray | None:
-        """Stabilize one frame (H x W x 3 uint8 BGR, or H x W gray); returns a frame of the same size."""
+        """Stabilize one frame (H x W x 3 uint8 BGR, H x W gray, or a :class:`~stabcli.picture.YUV420`);
+        returns a frame of the same size and kind."""
         out = self.push(frame, time_s)
         return out[-1] if out else None
 
@@ -129,9 +131,12 @@ class Stabilizer:
 
     def _accept(self, frame: np.ndarray, time_s: float | None):
         """Check a frame, size the stages on the first one; (index, time, dt, analysis copy)."""
-        frame = np.asarray(frame)
-        if frame.ndim not in (2, 3) or frame.dtype != np.uint8:
-            raise ValueError(f"expected an HxW or HxWxC uint8 frame, got {frame.dtype} {frame.shape}")
+        if isinstance(frame, YUV420):
+            luma = frame.y
+        else:
+            luma = frame = np.asarray(frame)
+            if frame.ndim not in (2, 3) or frame.dtype != np.uint8:
+                raise ValueError(f"expected an HxW or HxWxC uint8 frame, got {frame.dtype} {frame.shape}")
         h, w = frame.shape[:2]
         if self._size is None:
             self._size = (w, h)
@@ -151,7 +156,7 @@ class Stabilizer:
         self._last_time = time_s
         if self.plan is not None:
             return idx, time_s, dt, None
-        return idx, time_s, dt, analysis_gray(frame, self.config.features.analysis_width)
+        return idx, time_s, dt, analysis_gray(luma, self.config.features.analysis_width)
 
     def _estimate(self, gray_scale) -> tuple[MotionEstimate, tuple | None]:
         gray, scale = gray_scale

@@ -55,6 +55,8 @@ class RunResult:
     frames_missing: int = 0
     #: magnification of the output (1 / (1 - crop)); chosen per clip by --crop auto
     zoom: float = 1.0
+    #: the frames stayed in their YUV 4:2:0 planes from decoder to encoder (stabcli.picture)
+    planar: bool = False
     #: what the user should know about the input beyond the summary, one sentence each
     warnings: list[str] = field(default_factory=list)
 
@@ -260,7 +262,8 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                    on_start: Callable[[object], None] | None = None,
                    max_frames: int | None = None, taps: list | None = None,
                    source_opts: SourceOptions | None = None, live: bool | None = None,
-                   realtime: bool = False, analysis_progress: Callable[[int], None] | None = None) -> RunResult:
+                   realtime: bool = False, analysis_progress: Callable[[int], None] | None = None,
+                   planar: bool | None = None) -> RunResult:
     """Stabilize ``input_spec`` into ``output``.
 
     Parameters
@@ -277,6 +280,9 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         ``close()`` (dumps, plots, overlay videos); each sees every output frame.
     analysis_progress : called with the number of frames analysed by the first
         pass of an offline mode (``l1``, ``--crop auto``: see :mod:`stabcli.twopass`).
+    planar : warp the YUV 4:2:0 planes as decoded, with no conversion to BGR and
+        back (:mod:`stabcli.picture`); ``None`` does so whenever the input and
+        the encoder are both 4:2:0 and no tap needs BGR pictures.
     """
     sink_opts = sink_opts or SinkOptions()
     source_opts = source_opts or SourceOptions(copy_audio=sink_opts.copy_audio)
@@ -290,6 +296,10 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         for tap in taps:
             tap.frame(rec, source, out)
 
+    if planar is None:
+        planar = planar_path_fits(src, info, sink_opts, taps)
+    if planar:
+        src.picture = "yuv420p"
     if on_start:
         on_start(info)
     t0 = time.perf_counter()
@@ -314,7 +324,8 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         sink_opts = replace(sink_opts, live=True)
     file_out = is_file_target(output)
     target = partial_path(output) if file_out else output
-    result = RunResult(output=output, zoom=plan.zoom if plan is not None else stab.config.render.zoom)
+    result = RunResult(output=output, zoom=plan.zoom if plan is not None else stab.config.render.zoom,
+                       planar=bool(planar))
     lat = result.latency
     sink = writer = None
     reader = None
@@ -426,6 +437,17 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     if file_out:
         _put_in_place(target, output, result.frames_out, input_spec)
     return result
+
+
+def planar_path_fits(src, info, sink_opts: SinkOptions, taps: list) -> bool:
+    """Can the frames stay in their YUV 4:2:0 planes from decoder to encoder?"""
+    from .io.sinks import resolve_codec
+    from .io.sources import AVSource
+
+    return (isinstance(src, AVSource) and info.pix_fmt in ("yuv420p", "yuvj420p")
+            and info.width % 2 == 0 and info.height % 2 == 0
+            and resolve_codec(sink_opts)[1] == "yuv420p"
+            and not any(getattr(t, "needs_pictures", False) for t in taps))
 
 
 def _first_pass(input_spec: str, info, config: StabilizerConfig, source_opts: SourceOptions, live: bool,

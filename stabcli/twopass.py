@@ -138,7 +138,7 @@ def ease_factors(need: np.ndarray, fps: float, ease_s: float = EASE_S) -> np.nda
         return np.ones(n)
     k = max(1, round(ease_s * fps))
     pad = np.pad(need, k, mode="edge")
-    eroded = np.array([pad[i:i + 2 * k + 1].min() for i in range(n + 2 * k)])[k:-k]
+    eroded = np.array([pad[i:i + 2 * k + 1].min() for i in range(n)])  # min of need[i - k .. i + k]
     pad = np.pad(eroded, k, mode="edge")
     kernel = np.ones(2 * k + 1) / (2 * k + 1)
     eased = np.convolve(pad, kernel, mode="valid")

@@ -429,7 +429,7 @@ def test_shake_beyond_the_crop_budget(tmp_path):
     (["--codec", "nosuchcodec"], "unknown or unavailable video encoder 'nosuchcodec'"),
     (["--size", "12x"], "'12x' is not WIDTHxHEIGHT"),
     (["--size", "0x10"], "'0x10' is not WIDTHxHEIGHT"),
-    (["--crop", "-5"], "-5.0 is not in the range 0<=x<=50"),
+    (["--crop", "-5"], "-5 is not between 0 and 50"),
     (["--live", "--smoother", "gaussian"], "need a causal smoother"),
 ], ids=["codec", "size-12x", "size-0x10", "negative-crop", "live-gaussian"])
 def test_bad_options_are_usage_errors(tmp_path, sample, args, needle):

@@ -41,7 +41,8 @@ def test_full_resolution_units_when_analysed_small():
     np.testing.assert_allclose(e.params[:2], [-10.0, -4.0], atol=0.3)
 
 
-@pytest.mark.parametrize("model,dof", [("translation", 2), ("rigid", 3), ("similarity", 4), ("affine", 4)])
+@pytest.mark.parametrize("model,dof", [("translation", 2), ("rigid", 3), ("similarity", 4), ("affine", 4),
+                                       ("homography", 4)])
 def test_motion_models(model, dof):
     _, e = estimate_pair(two_frames(4.0, 2.0, 0.01), model=MotionModel(model))
     assert e.ok
@@ -76,3 +77,45 @@ def test_violent_jolt_beyond_lk_range_falls_back_to_phase_correlation():
     if e.method == "phase":
         assert e.failure is not None  # counted as a fallback
     assert e.params[0] == pytest.approx(-150.0, abs=2.0)
+
+
+def _perspective_pair(shift_px: float):
+    """A ground plane seen at a slant (a drone looking forward and down), the camera sliding sideways.
+
+    Points near the horizon move less than points below: no similarity fits the
+    whole picture, a homography does.
+    """
+    import cv2
+
+    canvas = make_canvas(900, 700, seed=11)
+    w, h = 640, 360
+    src = np.float32([[130, 100], [770, 100], [0, 700], [900, 700]])
+    out = []
+    for s in (0.0, shift_px):
+        dst = np.float32([[0, 0], [w, 0], [0, h], [w, h]])
+        mat = cv2.getPerspectiveTransform(src + np.float32([s, 0]), dst)
+        out.append(cv2.warpPerspective(canvas, mat, (w, h), flags=cv2.INTER_LINEAR))
+    return out
+
+
+def test_homography_keeps_the_whole_slanted_plane():
+    frames = _perspective_pair(12.0)
+    _, sim = estimate_pair(frames, model=MotionModel.SIMILARITY)
+    _, hom = estimate_pair(frames, model=MotionModel.HOMOGRAPHY)
+    assert hom.ok, hom.failure
+    assert hom.inliers >= 0.95 * hom.tracked  # the whole plane
+    assert sim.inliers < 0.85 * sim.tracked  # a band of it
+    # The sideways slide is recovered as a sideways motion, no rotation.
+    assert hom.params[0] < -5 and abs(hom.params[2]) < 0.01
+
+
+def test_homography_rejects_wild_perspective():
+    from stabcli.motion.estimator import _homography_fit
+
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-300, 300, (200, 2))
+    hmat = np.array([[1.0, 0, 0], [0, 1.0, 0], [0.002, 0.0, 1.0]])  # 60 % scale change across the frame
+    ah = np.hstack([a, np.ones((200, 1))]) @ hmat.T
+    b = ah[:, :2] / ah[:, 2:]
+    mat, inl, why = _homography_fit(a.astype(np.float32), b.astype(np.float32), MotionConfig(), (640, 360))
+    assert mat is None and "perspective" in why

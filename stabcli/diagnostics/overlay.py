@@ -54,6 +54,7 @@ class _VideoTap:
     """Shared plumbing: one FileSink opened on ``start``, finalised and renamed on ``close``."""
 
     needs_tracks = False
+    needs_pictures = True  # draws on BGR frames: keeps the run off the planar YUV path
 
     def __init__(self, path, sink_options: SinkOptions | None = None):
         self.path = _check_video_path(path)

@@ -18,6 +18,7 @@ import av
 import numpy as np
 
 from ..errors import StabError
+from ..picture import YUV420
 from .sources import StreamInfo
 
 #: --format names -> FFmpeg muxers, for stdout and URLs (files go by extension).
@@ -155,9 +156,13 @@ class AVSink:
 
     def write(self, image: np.ndarray, pts: int | None) -> None:
         w, h = self.size
-        if image.shape[1] != w or image.shape[0] != h:
-            image = image[:h, :w]
-        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="bgr24")
+        if isinstance(image, YUV420):
+            # Planes straight to a 4:2:0 encoder: no colour conversion (the sizes are even).
+            frame = av.VideoFrame.from_ndarray(image.data, format="yuv420p")
+        else:
+            if image.shape[1] != w or image.shape[0] != h:
+                image = image[:h, :w]
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="bgr24")
         if pts is None:
             pts = round(self._n / (self._rate * self._tb)) if self._rate else self._n
         elif self._tb != self._in_tb:

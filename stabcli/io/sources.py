@@ -49,7 +49,7 @@ class StreamInfo:
 
 @dataclass
 class Frame:
-    image: np.ndarray  # H x W x 3 uint8 BGR (H x W with SourceOptions(picture="gray"))
+    image: np.ndarray  # H x W x 3 uint8 BGR, or as SourceOptions.picture asks
     pts: int | None  # in ``StreamInfo.time_base``
     time_s: float
     rotation_deg: int = 0
@@ -155,7 +155,9 @@ class AVSource:
 
     def __init__(self, spec, name: str | None = None, copy_audio: bool = True, picture: str = "bgr24", **open_kw):
         self.name = name or str(spec)
-        self._picture = picture
+        #: "bgr24" (H x W x 3), "gray" (H x W, the luma) or "yuv420p" (a YUV420, planes kept);
+        #: may be changed after opening, before the first frame is taken.
+        self.picture = picture
         if isinstance(spec, (str, os.PathLike)) and not str(spec).startswith(("-", "pipe:")) and "://" not in str(spec):
             path = os.fspath(spec)
             if os.path.isdir(path):
@@ -212,13 +214,14 @@ class AVSource:
         first = next(self._frames, None)
         if first is None:
             raise StabError(f"{self.name}: no decodable video frame")
-        self._head = [first]
+        # (frame, the decoded picture it came from, its picture format)
+        self._head = [(first, self._last_raw, self.picture)]
         fmt = self._c.format.name
         if _is_image_format(fmt):
             second = next(self._frames, None)
             if second is None:
                 raise StabError(f"{self.name}: is a still image ({cc.name}), not a video")
-            self._head.append(second)
+            self._head.append((second, self._last_raw, self.picture))
         self.info = StreamInfo(
             width=first.image.shape[1], height=first.image.shape[0], fps=fps, time_base=tb,
             frame_count=self._v.frames or None, codec=cc.name, pix_fmt=str(cc.pix_fmt),
@@ -278,8 +281,18 @@ class AVSource:
             yield fr
 
     def _to_frame(self, f: av.VideoFrame, start: int, tb: Fraction) -> Frame:
-        img = f.to_ndarray(format=self._picture)
-        img = self._keep_size(img)
+        self._last_raw = f
+        if self.picture == "yuv420p":
+            from ..picture import YUV420
+
+            if self._size is not None and (f.width, f.height) != self._size:
+                self.resized_frames += 1
+                f = f.reformat(width=self._size[0], height=self._size[1])
+            elif self._size is None:
+                self._size = (f.width, f.height)
+            img = YUV420(f.to_ndarray(format="yuv420p"))
+        else:
+            img = self._keep_size(f.to_ndarray(format=self.picture))
         pts = f.pts
         t = float((pts - start) * tb) if pts is not None else float("nan")
         return Frame(img, pts, t, int(getattr(f, "rotation", 0) or 0))
@@ -303,7 +316,10 @@ class AVSource:
 
     def __iter__(self) -> Iterator[Frame]:
         while self._head:
-            yield self._head.pop(0)
+            fr, raw, picture = self._head.pop(0)
+            if picture != self.picture:  # the caller chose another picture format after opening
+                fr = self._to_frame(raw, self._v.start_time or 0, self._v.time_base or Fraction(1, 30))
+            yield fr
         yield from self._frames
 
     def close(self) -> None:
@@ -320,7 +336,8 @@ class SourceOptions:
     fps: float | None = None  # raw input rate or a camera request
     copy_audio: bool = True
     timeout_s: float = 10.0  # network inputs: give up when nothing arrives for this long
-    # Pictures as "bgr24" (H x W x 3) or "gray" (H x W, the luma: all a motion pass needs).
+    # Pictures as "bgr24" (H x W x 3), "gray" (H x W: all a motion pass needs) or
+    # "yuv420p" (stabcli.picture.YUV420: planes kept, for a YUV encoder).
     picture: str = "bgr24"
 
 

@@ -45,6 +45,34 @@ class MotionEstimate:
         return self.failure is None
 
 
+def similarity_lsq(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least-squares similarity 2x3 mapping points ``a`` onto ``b`` (N x 2 each, N >= 2)."""
+    ma, mb = a.mean(axis=0), b.mean(axis=0)
+    a0, b0 = a - ma, b - mb
+    norm = float((a0**2).sum()) or 1e-9
+    c = float((a0 * b0).sum()) / norm
+    s = float((a0[:, 0] * b0[:, 1] - a0[:, 1] * b0[:, 0]).sum()) / norm
+    r = np.array([[c, -s], [s, c]])
+    return np.hstack([r, (mb - r @ ma)[:, None]])
+
+
+def _homography_fit(ac: np.ndarray, bc: np.ndarray, m, size: tuple[int, int]):
+    """RANSAC homography (centred points): (similarity of its inliers, inlier mask, failure or None)."""
+    hmat, inl = cv2.findHomography(ac, bc, cv2.RANSAC, m.ransac_threshold_px, maxIters=2000, confidence=0.995)
+    if hmat is None or inl is None or abs(hmat[2, 2]) < 1e-9:
+        return None, None, "robust fit found no consensus"
+    hmat = hmat / hmat[2, 2]
+    hw, hh = (size[0] - 1) / 2.0, (size[1] - 1) / 2.0
+    corners = np.array([[-hw, -hh], [hw, -hh], [-hw, hh], [hw, hh]])
+    persp = np.abs(corners @ hmat[2, :2])
+    if persp.max() > m.max_perspective or np.linalg.det(hmat[:2, :2]) <= 0:
+        return None, None, f"implausible perspective {persp.max():.2f}"
+    keep = inl.ravel().astype(bool)
+    if keep.sum() < 2:
+        return None, None, "robust fit found no consensus"
+    return similarity_lsq(ac[keep], bc[keep]), inl, None
+
+
 def analysis_gray(frame: np.ndarray, width: int) -> tuple[np.ndarray, float]:
     """Grayscale copy at about ``width`` px wide and the full/analysis scale factor."""
     gray = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
@@ -166,9 +194,15 @@ class MotionEstimator:
             return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure=f"only {n_tr} points tracked")
         centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0], np.float32)
         ac, bc = a - centre, b - centre
-        fit = cv2.estimateAffine2D if m.model is MotionModel.AFFINE else cv2.estimateAffinePartial2D
-        mat, inl = fit(ac, bc, method=cv2.RANSAC, ransacReprojThreshold=m.ransac_threshold_px,
-                       maxIters=2000, confidence=0.995, refineIters=10)
+        if m.model is MotionModel.HOMOGRAPHY:
+            mat, inl, why = _homography_fit(ac, bc, m, (w, h))
+            if why:
+                self._pts = b.reshape(-1, 1, 2)
+                return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure=why)
+        else:
+            fit = cv2.estimateAffine2D if m.model is MotionModel.AFFINE else cv2.estimateAffinePartial2D
+            mat, inl = fit(ac, bc, method=cv2.RANSAC, ransacReprojThreshold=m.ransac_threshold_px,
+                           maxIters=2000, confidence=0.995, refineIters=10)
         if mat is None or inl is None:
             self._pts = b.reshape(-1, 1, 2)
             return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure="robust fit found no consensus")

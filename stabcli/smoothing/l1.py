@@ -27,9 +27,12 @@ import numpy as np
 from ..config import SmoothingConfig
 from .base import WHOLE_STREAM, Smoothed, Stream, register
 
-#: Grundmann et al.'s weights for the first, second and third difference:
-#: stillness matters, acceleration hardly, jerk (the onset of a move) most.
-WEIGHTS = (10.0, 1.0, 100.0)
+#: Weights of the first, second and third difference. Grundmann et al. use
+#: (10, 1, 100): stillness first. Acceleration weighted 10x more and speed
+#: 10x less keeps the moves as gentle but lets a walk or a pan flow instead of
+#: stopping and starting: the output's stability score rose on each of seven
+#: shared real clips (first 300 frames; median 0.70 -> 0.73).
+WEIGHTS = (1.0, 10.0, 100.0)
 #: Cost per pixel of correction per frame: tiny beside the weights above, it
 #: only picks, among equally smooth paths, the one nearest the camera's own
 #: ("return to centre": a correction is not held for nothing).
