@@ -302,9 +302,12 @@ def print_targets(rows: list[Row], file=sys.stdout) -> None:
               f"jitter ratio@1x median {mk:.2f} vs vid.stab {mv:.2f}")
     both = sorted(set(k) & set(ds))
     if both:
-        worse = [c for c in both if k[c].jitter_px * k[c].zoom >= ds[c].jitter_px * ds[c].zoom]
+        # At the input's scale (kalman's 1.11 zoom magnifies what shake it keeps), and as shown.
+        worse = [c for c in both if k[c].jitter_px / k[c].zoom >= ds[c].jitter_px / ds[c].zoom]
+        worse_shown = [c for c in both if k[c].jitter_px >= ds[c].jitter_px]
         check("kalman better than deshake on every clip", not worse,
-              f"{len(both) - len(worse)}/{len(both)} clips" + (f"; not on {', '.join(worse)}" if worse else ""))
+              f"{len(both) - len(worse)}/{len(both)} clips at 1x" + (f"; not on {', '.join(worse)}" if worse else "")
+              + f"; {len(both) - len(worse_shown)}/{len(both)} by the jitter shown")
     if k:
         low = [c for c in k if not k[c].cropping >= 0.88]
         black = [c for c in k if k[c].black_pct > 0.05]

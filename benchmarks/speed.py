@@ -3,12 +3,15 @@
 For each clip (synthetic 720p and 1080p shaky clips, plus the largest real
 clip in ``../shared/videos`` when that folder exists) this measures:
 
-* the *ceiling*: PyAV decode to BGR and re-encode with stabcli's encoder
-  settings. stabcli does the same decode and encode around its own work, so
-  it cannot be faster than this;
-* stabcli end to end (``stabcli.run.stabilize_file``, default configuration);
+* the *ceiling*: PyAV decode and re-encode with stabcli's encoder settings,
+  the decoded pictures handed to the encoder as they are. stabcli does the
+  same decode and encode around its own work, so it cannot be faster;
+* stabcli end to end (``stabcli.run.stabilize_file``, default configuration:
+  the planar YUV path for a 4:2:0 input);
+* the same two through BGR ndarrays (the ceiling converting to BGR and back,
+  stabcli with ``planar=False``), to show what the planar path saves;
 * the stabilization work alone: ``Stabilizer.push`` per frame on frames
-  decoded beforehand (p50/p99 ms);
+  decoded beforehand, as planes and as BGR (p50/p99 ms);
 * peers: FFmpeg's two-pass vid.stab and one-pass deshake (when ``ffmpeg`` is
   on PATH), and the Python ``vidstab`` package (only when it is importable).
 
@@ -58,6 +61,8 @@ SYNTH_FPS = 30
 # stabcli's FileSink defaults. Every writer here uses them, so what is compared
 # is the stabilizers, not the encoders.
 CODEC, CRF, PRESET, PIX_FMT = "libx264", 20, "veryfast", "yuv420p"
+#: interpreter for the python vidstab peer (--vidstab-python), when not this one
+VIDSTAB_PYTHON: str | None = None
 X264_ARGS = ["-c:v", CODEC, "-crf", str(CRF), "-preset", PRESET, "-pix_fmt", PIX_FMT]
 
 
@@ -279,9 +284,16 @@ def child_push(inp: str, picture: str = "yuv420p") -> dict:
 
 def child_vidstab_py(inp: str, out: str) -> dict:
     """The ``vidstab`` package with its defaults (it writes through cv2.VideoWriter)."""
+    import cv2
     from vidstab import VidStab
 
-    VidStab().stabilize(input_path=inp, output_path=out)
+    try:
+        VidStab().stabilize(input_path=inp, output_path=out)
+    except cv2.error:
+        # Its last act is cv2.destroyAllWindows(), which headless OpenCV builds refuse;
+        # the video is written by then.
+        if not os.path.exists(out) or os.path.getsize(out) == 0:
+            raise
     return {}
 
 
@@ -294,7 +306,8 @@ def child_main(kind: str, args: list[str]) -> None:
     job = {"render": child_render, "largest": child_largest, "env": child_env, "ceiling": child_ceiling,
            "stabcli": child_stabcli, "push": child_push, "vidstab_py": child_vidstab_py}[kind]
     # Import before the clock starts; the jobs' own imports are then mere look-ups.
-    for name in CHILD_IMPORTS + (["vidstab"] if kind == "vidstab_py" else []):
+    # (python vidstab may run in an interpreter of its own, without stabcli's packages.)
+    for name in ["cv2", "vidstab"] if kind == "vidstab_py" else CHILD_IMPORTS:
         importlib.import_module(name)
     t0, c0 = time.perf_counter(), time.process_time()
     report = job(*args)
@@ -376,10 +389,16 @@ def peer_rows(clip: Clip, tmp: str, filters: set[str] | None) -> list[Row]:
         rows.append(measured_row("ffmpeg deshake", ffmpeg(clip, tmp, "deshake", *X264_ARGS, "-c:a", "copy",
                                                           f"{clip.name}.deshake.mp4"))
                     if "deshake" in filters else Row("ffmpeg deshake", note="skipped: this ffmpeg has no deshake"))
-    if importlib.util.find_spec("vidstab") is not None:
-        rows.append(python_row("python vidstab", "vidstab_py", clip.path, os.path.join(tmp, f"{clip.name}.vs.avi")))
+    out = os.path.join(tmp, f"{clip.name}.vs.avi")
+    if VIDSTAB_PYTHON:
+        label = f"python vidstab ({VIDSTAB_PYTHON})"
+        rows.append(measured_row(label, run_measured([VIDSTAB_PYTHON, os.path.abspath(__file__), "--child",
+                                                      "vidstab_py", clip.path, out])))
+    elif importlib.util.find_spec("vidstab") is not None:
+        rows.append(python_row("python vidstab", "vidstab_py", clip.path, out))
     else:
-        rows.append(Row("python vidstab", note="skipped: package not importable"))
+        rows.append(Row("python vidstab", note="skipped: not importable here (it needs OpenCV < 5); give an"
+                                               " interpreter that has it with --vidstab-python"))
     return rows
 
 
@@ -454,10 +473,10 @@ def clip_from(m: Measured, what: str) -> Clip | None:
     return Clip(**desc) if desc else None
 
 
-def prepare_clips(tmp: str, seconds: float) -> list[Clip]:
+def prepare_clips(tmp: str, seconds: float, uhd: bool = False) -> list[Clip]:
     """The synthetic clips, rendered now, plus the largest shared clip if there is one."""
     clips = []
-    for w, h in SYNTH_SIZES:
+    for w, h in SYNTH_SIZES + ([(3840, 2160)] if uhd else []):
         m = run_child("render", str(w), str(h), str(seconds), os.path.join(tmp, f"synth_{w}x{h}.mp4"))
         clip = clip_from(m, f"rendering {w}x{h}")
         if clip:
@@ -494,6 +513,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="3 s synthetic clips instead of 8 s")
     p.add_argument("--seconds", type=float, help="length of the synthetic clips in seconds (overrides --quick)")
+    p.add_argument("--vidstab-python", metavar="PYTHON", default=os.environ.get("STABCLI_VIDSTAB_PYTHON"),
+                   help="interpreter with the vidstab package (python vidstab 1.7 needs OpenCV < 5, which may not"
+                        " sit beside stabcli's), e.g. a venv with opencv-contrib-python-headless<5 vidstab")
+    p.add_argument("--4k", dest="uhd", action="store_true", help="also a synthetic 3840x2160 clip (slow: the peers too)")
     p.add_argument("--child", nargs="+", metavar="ARG", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.seconds is not None and args.seconds <= 0:
@@ -506,13 +529,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.child:
         child_main(args.child[0], args.child[1:])
         return 0
+    global VIDSTAB_PYTHON
+    VIDSTAB_PYTHON = args.vidstab_python
     t_start = time.perf_counter()
     seconds = args.seconds or (3.0 if args.quick else 8.0)
     filters = ffmpeg_filters()
     fingerprint = source_fingerprint(str(ROOT / "stabcli"))
     print_preamble(filters, fingerprint)
     with tempfile.TemporaryDirectory(prefix="stabcli-speed-") as tmp:
-        for clip in prepare_clips(tmp, seconds):
+        for clip in prepare_clips(tmp, seconds, args.uhd):
             rows, push = measure_clip(clip, tmp, filters)
             print()
             print(clip_block(clip, rows, push), flush=True)

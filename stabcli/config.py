@@ -116,11 +116,14 @@ class SmoothingConfig:
     # kept correcting estimation noise on a tripod feed).
     steady_jitter_px: float = 0.25
     lag_frames: int = 15  # used by look-ahead smoothers only
+    # Time constant of the lag smoother; None: half its look-ahead (see smoothing/lag.py).
+    lag_time_constant_s: float | None = None
 
     def __post_init__(self) -> None:
         _check(self.time_constant_s > 0, "smoothing time constant must be > 0 s")
         _check(self.steady_jitter_px >= 0, "steady threshold must be >= 0")
         _check(self.lag_frames >= 0, "lag must be >= 0 frames")
+        _check(self.lag_time_constant_s is None or self.lag_time_constant_s > 0, "lag time constant must be > 0 s")
 
 
 @dataclass(frozen=True)

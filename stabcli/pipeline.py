@@ -77,6 +77,8 @@ class Stabilizer:
         self._raw = np.zeros(4)
         self._last_time: float | None = None
         self._n_in = 0
+        #: frames finished so far; output k is input k
+        self.frames_out = 0
         # Frames waiting for the smoother's look-ahead: (index, time, frame, estimate, raw path)
         self._pending: deque = deque()
 
@@ -186,6 +188,7 @@ class Stabilizer:
             corr, factor, usage = self._limiter.apply(wanted)
             self._smoother.applied(idx, raw + corr, usage)
         out = self._renderer.warp(frame, corr, zoom=self._limiter.zoom)
+        self.frames_out += 1
         rec = FrameRecord(idx, time_s, est.params, raw, sm.path, corr, factor, sm.gain, sm.innovation,
                           est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut, tracks)
         self.stats.add(rec)

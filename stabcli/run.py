@@ -19,7 +19,6 @@ import errno
 import os
 import signal
 import time
-from collections import deque
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -338,12 +337,17 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         for tap in taps:
             tap.start(info)
         result.stats = stab.stats
-        pending: deque = deque()  # (pts, read_at) of frames inside the stabilizer
+        # (pts, read_at) of the frames inside the stabilizer, by input index: output k is
+        # input k, and an interrupt inside push() may lose outputs it had finished.
+        pending: dict[int, tuple] = {}
         span = TimeSpan()
 
         def emit(images):
-            for img in images:
-                pts, read_at = pending.popleft()
+            first = stab.frames_out - len(images)
+            for k in [k for k in pending if k < first]:
+                del pending[k]  # finished inside an interrupted push, never returned
+            for i, img in enumerate(images):
+                pts, read_at = pending.pop(first + i)
                 lat.to_encoder.add((time.perf_counter() - read_at) * 1e3)
                 with _writing(output):
                     writer.write(img, pts, read_at)
@@ -375,7 +379,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                 fr = item.frame
                 result.frames_in += 1
                 span.add(fr.time_s)
-                pending.append((fr.pts, item.read_at))
+                pending[result.frames_in - 1] = (fr.pts, item.read_at)
                 t = fr.time_s if fr.time_s == fr.time_s else None  # NaN -> use fps
                 w0 = time.perf_counter()
                 outs = stab.push(fr.image, t)
@@ -425,9 +429,10 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         for name, old in shielded or ():
             if old is not None:
                 signal.signal(getattr(signal, name), old)
-        if reader is not None:
-            reader.stop()
-        src.close()
+        # A reader still blocked in a read (a silent network source) keeps its
+        # container: the process is ending that run, and closing it under the read could crash.
+        if reader is None or reader.stop():
+            src.close()
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
         if old_xfsz is not None:

@@ -36,7 +36,9 @@ cropping_ratio (1.0 = nothing cropped, 0.9 = 10 % zoom)
     pixel positions to input pixel positions (ECC, ``MOTION_AFFINE``,
     coarse to fine, on every ``sample_every``-th frame pair), i.e.
     ``1 / zoom`` of the input -> output transform; mean over the sampled
-    frames.
+    frames whose fit registered them (final ECC correlation >= 0.95: a
+    dark or blank frame can end in a wild fit that is no property of the
+    video; ``pairs_fitted`` counts the fits kept).
 distortion (1.0 = none)
     Ratio of the smaller to the larger singular value of that ``A``'s
     2x2 part (anisotropic scale or shear; a similarity gives 1.0); the
@@ -77,6 +79,9 @@ from .metrics import align, highpass_residual
 #: Pixels whose largest channel is below this count as black (H.264 lifts pure black to ~1-4).
 BLACK_MAX = 12
 RING_SHARE = 0.02
+#: A fit whose ECC correlation ends below this did not register the frames (a dark
+#: or blank frame, a scene the crop moved out of): it says nothing about crop or distortion.
+MIN_FIT_CC = 0.95
 LOW_BINS = 5  # bins 1..5 (the 2nd to 6th, counting DC)
 PSNR_CAP_DB = 100.0
 CUTOFF_S = 0.2  # as stabcli.metrics.jitter_px
@@ -182,7 +187,8 @@ def fit_affine(output_img: np.ndarray, input_img: np.ndarray, width: int = 320, 
     ECC (``MOTION_AFFINE``) coarse to fine over ``levels`` halvings of a
     ``width``-pixel copy; pixels of the output that are black (a border
     the stabilizer added) are left out of the fit. Returns ``None`` when
-    ECC does not converge. Translations are in pixels of the ``width`` copy
+    ECC does not converge, or ends with a correlation below ``MIN_FIT_CC``
+    (the frames were not registered). Translations are in pixels of the ``width`` copy
     (only the 2x2 part is used by the scores, and it has no unit).
     """
     def gray(img):
@@ -205,11 +211,13 @@ def fit_affine(output_img: np.ndarray, input_img: np.ndarray, width: int = 320, 
         w = warp.copy()
         w[:, 2] *= f
         try:
-            _, w = cv2.findTransformECC(t, i, w, cv2.MOTION_AFFINE, criteria, m, 3)
+            cc, w = cv2.findTransformECC(t, i, w, cv2.MOTION_AFFINE, criteria, m, 3)
         except cv2.error:
             return None
         w[:, 2] /= f
         warp = w
+    if cc < MIN_FIT_CC:
+        return None
     return warp.astype(np.float64)
 
 

@@ -116,3 +116,10 @@ def test_adaptive_zoom_grows_under_violent_shake_and_relaxes_after():
     for f in out:
         ring = np.concatenate([f[0], f[-1], f[:, 0], f[:, -1]])
         assert ring.max(axis=1).min() >= 20
+
+
+@pytest.mark.parametrize("method", ["lag", "l1"])
+def test_look_ahead_modes_are_visibly_steadier_than_the_live_filter(handheld, handheld_out, method):
+    out, _ = stabilize(handheld[0], method=method)
+    live = jitter_px(handheld_out[0], FPS)
+    assert jitter_px(out, FPS) < 0.6 * live, f"{method} {jitter_px(out, FPS):.2f} px vs kalman {live:.2f} px"

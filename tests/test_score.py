@@ -129,3 +129,15 @@ def test_psnr_definition():
     assert psnr_db(a, a) == 100.0
     b = a + np.uint8(1)  # MSE 1
     assert psnr_db(a, b) == pytest.approx(10 * np.log10(255**2), abs=1e-9)
+
+
+def test_a_fit_that_does_not_register_the_frames_is_left_out(handheld):
+    """A dark or unrelated frame can end ECC in a wild affine; it must not count as distortion."""
+    from stabcli.score import fit_affine
+
+    frame = handheld[0][0]
+    rng = np.random.default_rng(1)
+    noise = rng.integers(0, 256, frame.shape, dtype=np.uint8)
+    assert fit_affine(noise, frame) is None
+    good = fit_affine(frame, frame)
+    assert good is not None and np.allclose(good[:, :2], np.eye(2), atol=1e-3)

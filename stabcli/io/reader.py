@@ -123,9 +123,14 @@ class ThreadedReader:
                 raise item.error
             yield item
 
-    def stop(self) -> None:
-        """Ask the thread to stop and wait briefly (it may be blocked in a read)."""
+    def stop(self) -> bool:
+        """Ask the thread to stop and wait briefly; False if it is still blocked in a read.
+
+        The caller must then leave the source open: closing a container under a
+        read in progress on another thread can crash FFmpeg.
+        """
         with self._cv:
             self._stop = True
             self._cv.notify_all()
         self._thread.join(timeout=2.0)
+        return not self._thread.is_alive()

@@ -25,6 +25,13 @@ class FixedLagSmoother:
         # At least one frame: with none the window would be empty between pushes (and
         # a zero-lag RTS smoother is just the causal filter: use "kalman").
         self.lag_frames = max(1, cfg.lag_frames)
+        # Smoothing strength from the look-ahead: a fixed-lag RTS pass matches the
+        # full smoother only for time constants up to about half its window; a
+        # stronger filter asks for corrections its window cannot see coming, which the
+        # crop budget then cuts back. Half the window (0.25 s for 15 frames at 30 fps)
+        # gave the steadiest output on the shared real clips (0.4 s: stability median
+        # 0.37, 0.25 s: 0.49, first 300 frames of 11 clips).
+        self.tau = cfg.lag_time_constant_s or 0.5 * self.lag_frames / fps
         self._n = 0
         self._next_out = 0
         self._x: np.ndarray | None = None
@@ -44,11 +51,11 @@ class FixedLagSmoother:
         if self._x is None or self._pending_cut:
             # A cut: the old shot's frames are final now, smoothed with what they have.
             out += self._emit(len(self._win))
-            self._x, self._P = initial_state(raw, self.cfg.time_constant_s)
+            self._x, self._P = initial_state(raw, self.tau)
             self._pending_cut = False
             self._win.append([self._x.copy(), self._P.copy(), None, None, None, np.ones(4), np.zeros(4)])
         else:
-            F = cv_predict(self._x, self._P, dt, dt / self.cfg.time_constant_s**4)
+            F = cv_predict(self._x, self._P, dt, dt / self.tau**4)
             last = self._win[-1]
             last[2], last[3], last[4] = F, self._x.copy(), self._P.copy()
             nu, _, K = cv_update(self._x, self._P, raw)
