@@ -178,9 +178,9 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
               help="Camera-path smoother: kalman (causal, live), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), l1 (offline optimal path, two passes over a file), tripod (lock the view), none (baseline).")
 @click.option("--smoothing", "smoothing_s", type=click.FloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
-              metavar="SECONDS", help="Smoothing time constant of the kalman smoother.")
+              metavar="SECONDS", help="Smoothing time constant of the kalman smoother (lag uses half its look-ahead).")
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
-              help="Look-ahead of the lag and gaussian smoothers.")
+              help="Look-ahead of the lag and gaussian smoothers; lag smooths with a time constant of half of it.")
 @click.option("--motion", type=click.Choice([m.value for m in MotionModel]), default="similarity", show_default=True,
               help="Motion model fitted between frames.")
 @click.option("--crop", callback=parse_crop, default=None, metavar="PERCENT|auto",
