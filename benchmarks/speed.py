@@ -263,8 +263,12 @@ def child_push(inp: str, picture: str = "yuv420p") -> dict:
     from stabcli.pipeline import Stabilizer
 
     src = open_source(inp, SourceOptions(copy_audio=False))
-    if picture == "yuv420p" and src.info.width % 2 == 0 and src.info.height % 2 == 0:
-        src.picture = "yuv420p"  # as stabilize_file does for a 4:2:0 input and encoder
+    if picture == "yuv420p":
+        from stabcli.io.sinks import SinkOptions
+        from stabcli.run import planar_path_fits
+
+        if planar_path_fits(src, src.info, SinkOptions(), []):
+            src.picture = "yuv420p"  # as stabilize_file does for a 4:2:0 input and encoder
     fps = src.info.fps
     frames = [(f.image, f.time_s if f.time_s == f.time_s else None) for f in src]
     src.close()
@@ -449,7 +453,11 @@ def clip_block(clip: Clip, rows: list[Row], pushes: list[Row]) -> str:
         lines.append(f"  planar YUV path vs BGR path: stabcli {bgr_stab.seconds / stab.seconds:.2f}x faster by wall"
                      f" time, {bgr_stab.cpu_s / stab.cpu_s:.2f}x by CPU time; the BGR path is"
                      f" {bgr_ceiling.seconds / bgr_stab.seconds:.2f}x its own (BGR) ceiling")
-    for push, what in zip(pushes, ("planar YUV frames, the default path", "BGR frames")):
+    planar = clip.pix_fmt in ("yuv420p", "yuvj420p")
+    if not planar:
+        lines.append(f"  ({clip.pix_fmt} is not 4:2:0: both stabcli rows take the BGR path)")
+    for push, what in zip(pushes, ("frames as the default path takes them" + (" (planar YUV)" if planar else " (BGR)"),
+                                   "BGR frames")):
         if push.measured:
             r = push.measured.report
             lines.append(f"  stabilization only (Stabilizer.push on pre-decoded {what}): p50 {r['p50_ms']:.1f} ms,"
