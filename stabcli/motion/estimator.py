@@ -120,6 +120,7 @@ class MotionEstimator:
         #: Points of the last estimate in analysis pixels, for overlays:
         #: (previous (N, 2), current (N, 2), inlier mask (N,)), or None.
         self.last_tracks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._prev_std = 0.0
 
     @property
     def points(self) -> np.ndarray:
@@ -128,6 +129,7 @@ class MotionEstimator:
 
     def reset(self) -> None:
         self._prev = None
+        self._prev_std = 0.0
         self._pts = np.empty((0, 1, 2), np.float32)
 
     def estimate(self, gray: np.ndarray, scale: float = 1.0) -> MotionEstimate:
@@ -139,16 +141,20 @@ class MotionEstimator:
         self.last_tracks = None
         hist = _hist(gray)
         prev_hist, self._prev_hist = self._prev_hist, hist
+        # Once per frame, by OpenCV: numpy's std() converts the picture to float64 first
+        # (two of them cost 10 % of a 1080p frame's work).
+        std = float(cv2.meanStdDev(gray)[1][0, 0])
+        prev_std, self._prev_std = self._prev_std, std
         if prev is None:
             self._reseed(gray, keep=False)
             return MotionEstimate(ZERO, "first", features=len(self._pts))
         if gray.shape != prev.shape:
             self._reseed(gray, keep=False)
             return MotionEstimate(ZERO, "hold", failure="frame size changed", scene_cut=True)
-        if float(gray.std()) < self.BLANK_STD:
+        if std < self.BLANK_STD:
             self._pts = np.empty((0, 1, 2), np.float32)
             return MotionEstimate(ZERO, "hold", failure="blank or featureless frame")
-        if float(prev.std()) < self.BLANK_STD:
+        if prev_std < self.BLANK_STD:
             self._reseed(gray, keep=False)
             return MotionEstimate(ZERO, "hold", failure="previous frame blank")
         is_cut = float(cv2.compareHist(prev_hist, hist, cv2.HISTCMP_CORREL)) < self.CUT_HIST_CORR
