@@ -16,17 +16,26 @@ from .conftest import FPS, read_frames
 
 
 def yuv_of(bgr):
-    return YUV420(cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV_I420))
+    return YUV420.from_packed(cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV_I420))
 
 
-def test_planes_are_views_even_when_half_the_height_is_odd():
-    f = YUV420.empty(160, 90)  # 45 chroma rows: the U plane ends mid-row of the packed array
+def test_planes_are_views_of_the_encoder_frame_even_with_padded_rows():
+    f = YUV420.empty(1000, 750)  # PyAV pads each row of 1000 to 1008 bytes; 375 chroma rows
     u, v = f.chroma()
-    assert u.shape == v.shape == (45, 80)
+    assert u.shape == v.shape == (375, 500)
+    f.y[:] = 50
     u[:] = 7
     v[:] = 9
-    assert (f.data.reshape(-1)[160 * 90:160 * 90 + 3600] == 7).all()
-    assert (f.data.reshape(-1)[-3600:] == 9).all()
+    packed = f.to_av().to_ndarray(format="yuv420p")
+    assert (packed[:750] == 50).all()
+    np.testing.assert_array_equal(YUV420.from_packed(packed).packed(), f.packed())
+    assert (YUV420.from_packed(packed).u == 7).all() and (YUV420.from_packed(packed).v == 9).all()
+
+
+def test_warp_writes_into_the_frame_the_encoder_takes():
+    src = YUV420.from_packed(np.full((270, 320), 90, np.uint8))
+    out = warp_yuv420(src, np.array([[1.0, 0, 0], [0, 1.0, 0]]), cv2.INTER_LINEAR, cv2.BORDER_REPLICATE)
+    assert out.frame is not None and (out.to_av().to_ndarray(format="yuv420p") == 90).all()
 
 
 def test_whole_pixel_shift_moves_chroma_by_half():

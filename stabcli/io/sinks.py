@@ -157,8 +157,10 @@ class AVSink:
     def write(self, image: np.ndarray, pts: int | None) -> None:
         w, h = self.size
         if isinstance(image, YUV420):
-            # Planes straight to a 4:2:0 encoder: no colour conversion (the sizes are even).
-            frame = av.VideoFrame.from_ndarray(image.data, format="yuv420p")
+            # Planes straight to a 4:2:0 encoder: no colour conversion, and no copy when the
+            # warp wrote into a frame of its own (the sizes are even).
+            frame = image.to_av()
+            frame.pict_type = av.video.frame.PictureType.NONE  # a passed-through decoded frame keeps its I/P mark
         else:
             if image.shape[1] != w or image.shape[0] != h:
                 image = image[:h, :w]

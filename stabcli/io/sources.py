@@ -290,7 +290,7 @@ class AVSource:
                 f = f.reformat(width=self._size[0], height=self._size[1])
             elif self._size is None:
                 self._size = (f.width, f.height)
-            img = YUV420(f.to_ndarray(format="yuv420p"))
+            img = YUV420.from_av(f)  # views of the decoded planes: no copy
         else:
             img = self._keep_size(f.to_ndarray(format=self.picture))
         pts = f.pts
