@@ -135,13 +135,21 @@ def soak_library(frames, fps: float, seconds: float, sample_s: float, on_sample)
     return push_ms
 
 
-def soak_cli(frames, fps: float, seconds: float, sample_s: float, on_sample) -> int:
-    """Pipe raw frames into ``python -m stabcli -`` for ``seconds``; its exit status."""
+def soak_cli(frames, fps: float, seconds: float, sample_s: float, on_sample, pix_fmt: str = "yuv420p") -> int:
+    """Pipe raw frames into ``python -m stabcli -`` for ``seconds``; its exit status.
+
+    ``yuv420p`` frames take stabcli's planar path (decoder planes to encoder), ``bgr24`` the BGR one.
+    """
+    import cv2
+
     h, w = frames[0].shape[:2]
     cmd = [sys.executable, "-m", "stabcli", "-", "--input-format", "rawvideo", "--size", f"{w}x{h}",
-           "--pix-fmt", "bgr24", "--fps", f"{fps:g}", "-o", "/dev/null", "--format", "mpegts", "-q"]
+           "--pix-fmt", pix_fmt, "--fps", f"{fps:g}", "-o", "/dev/null", "--format", "mpegts", "-q"]
     proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
-    data = [np.ascontiguousarray(f).tobytes() for f in frames]
+    if pix_fmt == "yuv420p":
+        data = [cv2.cvtColor(f, cv2.COLOR_BGR2YUV_I420).tobytes() for f in frames]
+    else:
+        data = [np.ascontiguousarray(f).tobytes() for f in frames]
     t0 = time.perf_counter()
     next_sample = t0
     i = 0
@@ -214,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loop-seconds", type=float, default=3.0, help="length of the synthetic loop [3]")
     ap.add_argument("--sample", type=float, default=10.0, help="seconds between samples [10]")
     ap.add_argument("--report", type=float, default=60.0, help="seconds between printed lines [60]")
+    ap.add_argument("--pix-fmt", choices=["yuv420p", "bgr24"], default="yuv420p",
+                    help="--via cli: raw pictures fed (yuv420p takes the planar path) [yuv420p]")
     ap.add_argument("--json", metavar="FILE", help="also write samples, intervals and verdict as JSON")
     args = ap.parse_args(argv)
     w, h = (int(v) for v in args.size.lower().split("x"))
@@ -245,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         soak_library(frames, args.fps, seconds, args.sample, on_sample)
         code = 0
     else:
-        code = soak_cli(frames, args.fps, seconds, args.sample, on_sample)
+        code = soak_cli(frames, args.fps, seconds, args.sample, on_sample, args.pix_fmt)
     v = judge(samples, args.report, warmup_s)
     v.intervals = [asdict(iv) for iv in intervals]
     print(f"RSS after warm-up {v.rss_start_mb:.1f} MiB -> end {v.rss_end_mb:.1f} MiB; slope "
