@@ -16,7 +16,7 @@ from .config import Border, FeatureConfig, MotionConfig, MotionModel, RenderConf
 from .errors import StabError
 from .io.sinks import FORMATS, SinkOptions, check_codec
 from .io.sources import RAW_PIX_FMTS, SourceOptions
-from .smoothing import REGISTRY
+from .smoothing import REGISTRY, is_offline
 
 EPILOG = """\b
 Examples:
@@ -89,8 +89,18 @@ def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: f
                                  param_hint="--max-zoom")
     if auto and max_zoom is not None:
         # The bound of the automatic crop is --max-zoom itself, even when below the default crop's.
+        if max_zoom > 2.0:
+            raise click.BadParameter(f"{max_zoom:g}: with --crop auto the zoom is at most 2 (a 50 % crop)",
+                                     param_hint="--max-zoom")
         percent = 100.0 * (1.0 - 1.0 / max_zoom)
         max_zoom = None
+    if is_offline(smoother) and not auto:
+        if percent <= 0:
+            raise click.BadParameter(f"the {smoother} smoother needs a crop budget: --crop above 0, or auto",
+                                     param_hint="--crop")
+        if max_zoom is not None:
+            raise click.BadParameter(f"with {smoother} the zoom is planned for the whole clip: use --crop auto "
+                                     f"--max-zoom {max_zoom:g} (its bound) or a fixed --crop", param_hint="--max-zoom")
     return StabilizerConfig(
         features=FeatureConfig(analysis_width=analysis_width),
         motion=MotionConfig(model=MotionModel(motion)),
@@ -250,6 +260,10 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     if (live or realtime) and crop == "auto":
         raise click.UsageError("--live/--realtime cannot use --crop auto (it reads the input twice)")
     config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom)
+    from .twopass import needs_two_passes
+
+    if show_tracks and needs_two_passes(config):
+        raise click.UsageError("--show-tracks draws what a one-pass run tracks; not available with l1 or --crop auto")
     from . import batch
 
     if batch.is_batch(list(inputs), output):
@@ -303,8 +317,6 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
             if n == 1:
                 bar.set_description(f"{name} pass 1/2 (motion)")
             bar.update(n - bar.n)
-
-    from .twopass import needs_two_passes
 
     two_pass = needs_two_passes(config)
 

@@ -36,6 +36,10 @@ class YUV420:
     """
 
     def __init__(self, y: np.ndarray, u: np.ndarray, v: np.ndarray, frame: av.VideoFrame | None = None):
+        h, w = y.shape
+        if h % 2 or w % 2 or u.shape != (h // 2, w // 2) or v.shape != u.shape:
+            raise ValueError(f"YUV420 needs even sides and half-size chroma, got Y {w}x{h}, "
+                             f"U {u.shape[1]}x{u.shape[0]}, V {v.shape[1]}x{v.shape[0]}")
         self.y, self.u, self.v, self.frame = y, u, v, frame
 
     @classmethod
@@ -54,6 +58,8 @@ class YUV420:
     def from_packed(cls, data: np.ndarray) -> YUV420:
         """From one ``(3 h / 2) x w`` array (OpenCV's I420, PyAV's ``yuv420p`` ndarray layout)."""
         h, w = data.shape[0] * 2 // 3, data.shape[1]
+        if data.shape[0] != h * 3 // 2 or h % 2 or w % 2:
+            raise ValueError(f"a packed I420 picture has 3/2 h rows of w with h and w even, got {data.shape}")
         flat = np.ascontiguousarray(data).reshape(-1)
         n = (h // 2) * (w // 2)
         return cls(flat[:h * w].reshape(h, w), flat[h * w:h * w + n].reshape(h // 2, w // 2),

@@ -176,7 +176,14 @@ class Stabilizer:
         return [self._finish(s) for s in self._smoother.flush()]
 
     def _finish(self, sm: Smoothed) -> np.ndarray:
+        # Counted as soon as taken, so an interrupt inside the warp below still leaves
+        # frames_out = the index of the next output (run.py maps outputs to pts by it).
+        while self._pending and self._pending[0][0] < sm.index:
+            # Released by the smoother inside a push() an interrupt cut short: lost, skipped.
+            self._pending.popleft()
+            self.frames_out += 1
         idx, time_s, frame, est, raw, tracks = self._pending.popleft()
+        self.frames_out += 1
         assert idx == sm.index, "smoother broke its ordering contract"
         wanted = sm.path - raw
         if self.plan is not None:
@@ -188,7 +195,6 @@ class Stabilizer:
             corr, factor, usage = self._limiter.apply(wanted)
             self._smoother.applied(idx, raw + corr, usage)
         out = self._renderer.warp(frame, corr, zoom=self._limiter.zoom)
-        self.frames_out += 1
         rec = FrameRecord(idx, time_s, est.params, raw, sm.path, corr, factor, sm.gain, sm.innovation,
                           est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut, tracks)
         self.stats.add(rec)

@@ -341,6 +341,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         # input k, and an interrupt inside push() may lose outputs it had finished.
         pending: dict[int, tuple] = {}
         span = TimeSpan()
+        plan_cut = False
 
         def emit(images):
             first = stab.frames_out - len(images)
@@ -370,13 +371,14 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                     with _writing(output):
                         writer.copy_packet(item.packet)
                     continue
-                if plan is not None and result.frames_in >= len(plan):
-                    # Decoded more than the first pass did (a damaged file read differently):
-                    # the frames beyond have no motion, so they are not invented.
-                    result.warnings.append(f"{info.name or 'input'}: decoded past the {len(plan)} frames of "
-                                           f"the first pass; the rest was left out")
-                    break
                 fr = item.frame
+                if plan is not None and not plan.matches(result.frames_in, fr.time_s):
+                    # The file decoded differently the second time (damage read otherwise): a
+                    # frame past this point could get another frame's correction, so stop here.
+                    result.warnings.append(f"{info.name or 'input'}: frame {result.frames_in} did not decode as in "
+                                           f"the first pass; the output stops there")
+                    plan_cut = True
+                    break
                 result.frames_in += 1
                 span.add(fr.time_s)
                 pending[result.frames_in - 1] = (fr.pts, item.read_at)
@@ -399,9 +401,9 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         result.dropped = lat.dropped = reader.dropped
         result.decode_errors = src.decode_errors
         if not (result.interrupted or result.downstream_closed):
-            stopped = max_frames is not None and result.frames_in + result.dropped >= max_frames
-            result.frames_missing, result.warnings = input_warnings(info, src, result.frames_in + result.dropped,
-                                                                    span, stopped)
+            stopped = (max_frames is not None and result.frames_in + result.dropped >= max_frames) or plan_cut
+            result.frames_missing, said = input_warnings(info, src, result.frames_in + result.dropped, span, stopped)
+            result.warnings += said
         try:
             with _writing(output):
                 writer.close()
@@ -449,18 +451,25 @@ def planar_path_fits(src, info, sink_opts: SinkOptions, taps: list) -> bool:
     from .io.sinks import resolve_codec
     from .io.sources import AVSource
 
-    return (isinstance(src, AVSource) and info.pix_fmt in ("yuv420p", "yuvj420p")
+    # Full-range input (yuvj420p, or color_range JPEG) stays on the BGR path: its planes would
+    # reach an encoder that marks them limited range (washed-out blacks, clipped highlights).
+    # A tap must say it needs no pictures (needs_pictures = False): an unknown one gets BGR.
+    return (isinstance(src, AVSource) and info.pix_fmt == "yuv420p" and not getattr(src, "full_range", True)
             and info.width % 2 == 0 and info.height % 2 == 0
             and resolve_codec(sink_opts)[1] == "yuv420p"
-            and not any(getattr(t, "needs_pictures", False) for t in taps))
+            and all(getattr(t, "needs_pictures", True) is False for t in taps))
 
 
 def _first_pass(input_spec: str, info, config: StabilizerConfig, source_opts: SourceOptions, live: bool,
                 max_frames: int | None, progress: Callable[[int], None] | None):
     """Offline modes: read the whole file once for its motion, and plan every frame's correction."""
-    from .smoothing import is_offline
+    from .smoothing import is_offline, make_smoother
 
     mode = f"the {config.smoothing.method} smoother" if is_offline(config.smoothing.method) else "--crop auto"
+    try:  # a bad setting (l1 without a crop) fails now, not after a pass over the whole file
+        make_smoother(config.smoothing, info.fps, (info.width, info.height), config.render.zoom)
+    except ValueError as e:
+        raise StabError(str(e)) from None
     if live or input_spec == "-" or not os.path.isfile(input_spec):
         raise StabError(f"{info.name or input_spec}: {mode} reads the input twice; give it a file "
                         f"(not a pipe, camera or stream), or use a one-pass smoother (kalman, lag)")

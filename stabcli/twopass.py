@@ -40,6 +40,7 @@ class MotionPass:
     size: tuple[int, int]
     estimates: list[MotionEstimate]
     dts: list[float]
+    times: list[float | None]  # each frame's timestamp (s) as pass 1 read it
 
     def __len__(self) -> int:
         return len(self.estimates)
@@ -63,9 +64,19 @@ class Plan:
     zoom: float
     #: zoom the whole clip would have needed with nothing eased off (>= ``zoom`` when eased)
     zoom_needed: float
+    times: list[float | None]  # pass 1's timestamps, to check pass 2 reads the same frames
 
     def __len__(self) -> int:
         return len(self.estimates)
+
+    def matches(self, index: int, time_s: float | None) -> bool:
+        """Is frame ``index`` of pass 2 (at ``time_s``) the frame pass 1 saw there?"""
+        if index >= len(self.estimates):
+            return False
+        t = self.times[index]
+        seen = t is not None and t == t
+        now = time_s is not None and time_s == time_s
+        return (not seen and not now) or (seen and now and abs(t - time_s) < 1e-6)
 
 
 def needs_two_passes(config: StabilizerConfig) -> bool:
@@ -79,15 +90,16 @@ def detect_motion(frames: Iterable[tuple[np.ndarray, float | None]], config: Sta
     from .pipeline import Stabilizer
 
     stab = Stabilizer(config, fps)
-    estimates, dts = [], []
+    estimates, dts, times = [], [], []
     for image, t in frames:
         est, dt = stab.analyze(image, t)
         estimates.append(est)
         dts.append(dt)
+        times.append(t)
         if progress:
             progress(len(estimates))
     size = stab._size or (0, 0)
-    return MotionPass(fps, size, estimates, dts)
+    return MotionPass(fps, size, estimates, dts, times)
 
 
 def stabilize_two_pass(read: Callable[[], Iterable[np.ndarray]], config: StabilizerConfig | None = None,
@@ -167,4 +179,4 @@ def plan_path(motion: MotionPass, config: StabilizerConfig) -> Plan:
     need = np.array([limit_correction(c, zoom, motion.size)[1] for c in wanted]) if n else np.ones(0)
     factor = ease_factors(need, motion.fps)
     path = raw + factor[:, None] * wanted
-    return Plan(motion.estimates, raw, path, factor, float(zoom), float(needed))
+    return Plan(motion.estimates, raw, path, factor, float(zoom), float(needed), list(motion.times))

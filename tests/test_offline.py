@@ -12,7 +12,7 @@ from stabcli.cli import main
 from stabcli.geometry import frame_warp, window_inside
 from stabcli.metrics import jitter_px
 from stabcli.smoothing import Stream
-from stabcli.smoothing.l1 import L1Smoother, solve_path, solve_window
+from stabcli.smoothing.l1 import WEIGHTS, L1Smoother, solve_path, solve_window
 from stabcli.synth import shaky_clip
 from stabcli.twopass import detect_motion, ease_factors, plan_path, stabilize_two_pass
 
@@ -36,7 +36,7 @@ def shaky_path(n=300, seed=0, pan_px_per_frame=0.0):
 
 def l1_cost(p, stream=STREAM):
     px = p * stream.axis_px
-    return sum(w * np.abs(np.diff(px, k, axis=0)).sum() for k, w in zip((1, 2, 3), (10, 1, 100)))
+    return sum(w * np.abs(np.diff(px, k, axis=0)).sum() for k, w in zip((1, 2, 3), WEIGHTS))
 
 
 def test_l1_path_holds_still_or_moves_at_constant_speed():
@@ -58,6 +58,17 @@ def test_l1_keeps_the_crop_window_inside_every_frame():
         assert window_inside(frame_warp(corr, STREAM.zoom, STREAM.size), STREAM.size)
     # The budget is used: the correction is not trivially small.
     assert np.abs(p - raw)[:, 0].max() > 5
+
+
+def test_l1_works_with_a_small_crop():
+    """A 1 % crop is a small budget, not none: the margin kept for linearisation scales with it."""
+    raw = shaky_path(seed=7)
+    small = Stream(FPS, (640, 360), 1 / 0.99)
+    p = solve_path(raw, small)
+    corr = p - raw
+    assert np.abs(corr[:, 0]).max() > 1.5  # about 3 px of budget a side
+    for c in corr:
+        assert window_inside(frame_warp(c, small.zoom, small.size), small.size)
 
 
 def test_l1_zoom_cannot_buy_translation():
@@ -154,6 +165,13 @@ def test_auto_crop_zooms_less_for_less_shake():
         assert f[0].max() > 0 and f[-1].max() > 0 and f[:, 0].max() > 0 and f[:, -1].max() > 0
 
 
+def test_plan_knows_which_frame_it_was_made_for(handheld):
+    frames = handheld[0][:20]
+    motion = detect_motion(((f, i / FPS) for i, f in enumerate(frames)), L1, FPS)
+    plan = plan_path(motion, L1)
+    assert plan.matches(5, 5 / FPS) and not plan.matches(5, 6 / FPS) and not plan.matches(20, 20 / FPS)
+
+
 def test_offline_easing_never_exceeds_what_fits():
     need = np.ones(100)
     need[50] = 0.3
@@ -189,12 +207,16 @@ def test_cli_l1_with_a_fixed_crop(tmp_path, clip_with_audio):
 
 
 @pytest.mark.parametrize("args, needle", [
-    (["--smoother", "l1", "--crop", "0"], "crop budget"),
+    (["--smoother", "l1", "--crop", "0"], "needs a crop budget"),
     (["--crop", "wide"], "not a percentage or auto"),
+    (["--crop", "auto", "--max-zoom", "3"], "at most 2"),
+    (["--smoother", "l1", "--crop", "5", "--max-zoom", "1.2"], "use --crop auto"),
+    (["--smoother", "l1", "--show-tracks", "t.mp4"], "not available with l1"),
 ])
-def test_cli_offline_errors(tmp_path, clip_with_audio, args, needle):
+def test_cli_offline_usage_errors_come_before_any_work(tmp_path, clip_with_audio, args, needle):
     code, text = run_cli(clip_with_audio, "-o", tmp_path / "x.mp4", *args)
-    assert code != 0 and needle in text and "Traceback" not in text
+    assert code == 2 and needle in text and "Traceback" not in text
+    assert not (tmp_path / "x.mp4").exists()
 
 
 @pytest.mark.parametrize("args", [["--smoother", "l1"], ["--crop", "auto"]])

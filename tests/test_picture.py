@@ -7,7 +7,7 @@ import pytest
 from stabcli import RenderConfig, Stabilizer
 from stabcli.geometry import frame_warp
 from stabcli.metrics import jitter_px
-from stabcli.picture import YUV420, warp_yuv420
+from stabcli.picture import YUV420, chroma_warp, warp_yuv420
 from stabcli.render import Renderer
 from stabcli.run import stabilize_file
 from stabcli.synth import make_canvas, write_clip
@@ -73,6 +73,9 @@ def test_stabilizer_gives_the_same_picture_from_planes(handheld):
     assert len(a) == len(b) == 30 and all(isinstance(x, YUV420) for x in a)
     luma = [np.abs(x.y.astype(int) - yuv_of(y).y).mean() for x, y in zip(a, b)]
     assert max(luma) < 0.6  # the same motion, the same warp: only rounding apart
+    for i in (0, 1):  # U with U, V with V: swapped or misplaced planes differ by tens of levels
+        chroma = [np.abs(x.chroma()[i].astype(int) - yuv_of(y).chroma()[i]).mean() for x, y in zip(a, b)]
+        assert max(chroma) < 1.5, (i, max(chroma))
 
 
 def test_file_runs_take_the_planar_path(tmp_path, yuv_clip):
@@ -91,3 +94,66 @@ def test_taps_that_draw_keep_the_bgr_path(tmp_path, yuv_clip):
     res = stabilize_file(str(yuv_clip), str(tmp_path / "o.mp4"), taps=[CompareTap(str(tmp_path / "cmp.mp4"))])
     assert not res.planar
     assert len(read_frames(tmp_path / "cmp.mp4")) == 90
+
+
+def test_chroma_follows_the_luma_with_centred_siting():
+    """Warping the half-size planes must land where warping full-size chroma would."""
+    rng = np.random.default_rng(0)
+    u = cv2.GaussianBlur(rng.integers(0, 255, (90, 160)).astype(np.uint8), (0, 0), 1.2)
+    m = frame_warp(np.array([3.0, -2.0, 0.03, 0.0]), 1.3, (320, 180))
+
+    def warp(c, mm, size):
+        return cv2.warpAffine(c, mm, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(float)
+
+    up = cv2.resize(u, (320, 180), interpolation=cv2.INTER_LINEAR)  # centred siting, as decoders upsample
+    ref = cv2.resize(warp(up, m, (320, 180)), (160, 90), interpolation=cv2.INTER_AREA)
+    inner = (slice(8, -8), slice(8, -8))
+    ours = np.abs(warp(u, chroma_warp(m), (160, 90)) - ref)[inner].mean()
+    naive = np.abs(warp(u, np.hstack([m[:, :2], m[:, 2:] / 2]), (160, 90)) - ref)[inner].mean()
+    assert ours < 0.85 * naive and ours < 1.0, (ours, naive)
+
+
+def test_odd_sizes_are_refused():
+    with pytest.raises(ValueError, match="even"):
+        YUV420.from_packed(np.zeros((271, 321), np.uint8))
+    with pytest.raises(ValueError, match="even"):
+        YUV420(np.zeros((181, 320), np.uint8), np.zeros((90, 160), np.uint8), np.zeros((90, 160), np.uint8))
+
+
+def test_full_range_input_keeps_the_bgr_path(tmp_path, handheld):
+    """yuvj420p planes would reach an encoder that marks them limited range: washed out."""
+    import av
+
+    path = tmp_path / "full.mp4"
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = 320, 180, "yuvj420p"
+        for i, f in enumerate(handheld[0][:30]):
+            vf = av.VideoFrame.from_ndarray(f, format="bgr24").reformat(format="yuvj420p")
+            vf.pts = i
+            c.mux(s.encode(vf))
+        c.mux(s.encode(None))
+    from stabcli.io import open_source
+
+    src = open_source(str(path))
+    assert src.full_range
+    src.close()
+    res = stabilize_file(str(path), str(tmp_path / "o.mp4"))
+    assert not res.planar and len(read_frames(tmp_path / "o.mp4")) == 30
+
+
+def test_unknown_taps_get_bgr_pictures(tmp_path, yuv_clip):
+    seen = []
+
+    class MyTap:  # written against the documented tap API, before the planar path existed
+        def start(self, info):
+            pass
+
+        def frame(self, record, source, output):
+            seen.append(type(output))
+
+        def close(self):
+            pass
+
+    res = stabilize_file(str(yuv_clip), str(tmp_path / "o.mp4"), taps=[MyTap()])
+    assert not res.planar and set(seen) == {np.ndarray}

@@ -64,3 +64,33 @@ def test_odd_frame_size_is_encoded(tmp_path):
     p = probe(out)
     # H.264 4:2:0 needs even sides: one column and one row are dropped, nothing else.
     assert (p["width"], p["height"], p["frames"]) == (320, 180, 20)
+
+
+def test_an_interrupt_inside_push_keeps_outputs_aligned_with_inputs(handheld):
+    """run.py maps output k to input k through frames_out; a frame lost mid-warp must not shift the rest."""
+    from stabcli import SmoothingConfig
+
+    recs = []
+    st = Stabilizer(StabilizerConfig().with_(smoothing=SmoothingConfig(method="lag", lag_frames=5)), fps=30,
+                    on_frame=recs.append)
+    frames = handheld[0][:40]
+    for f in frames[:20]:
+        st.push(f)
+    warp, calls = st._renderer.warp, []
+
+    def interrupted(*a, **k):
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        return warp(*a, **k)
+
+    st._renderer.warp = interrupted
+    try:
+        st.push(frames[20])
+    except KeyboardInterrupt:
+        pass
+    outs = st.flush()
+    first = st.frames_out - len(outs)
+    # The flushed outputs are the frames right after the lost one, in order, and counted so.
+    assert [r.index for r in recs[-len(outs):]] == list(range(first, first + len(outs)))
+    assert first == 16 and len(outs) == 5  # frame 15 was lost inside the interrupted warp

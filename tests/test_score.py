@@ -134,10 +134,10 @@ def test_psnr_definition():
 def test_a_fit_that_does_not_register_the_frames_is_left_out(handheld):
     """A dark or unrelated frame can end ECC in a wild affine; it must not count as distortion."""
     from stabcli.score import fit_affine
+    from stabcli.synth import make_canvas
 
     frame = handheld[0][0]
-    rng = np.random.default_rng(1)
-    noise = rng.integers(0, 256, frame.shape, dtype=np.uint8)
-    assert fit_affine(noise, frame) is None
+    other = make_canvas(frame.shape[1], frame.shape[0], seed=7)  # ECC ends in a wild affine here
+    assert fit_affine(other, frame) is None
     good = fit_affine(frame, frame)
     assert good is not None and np.allclose(good[:, :2], np.eye(2), atol=1e-3)

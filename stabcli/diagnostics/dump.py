@@ -115,6 +115,7 @@ class TraceRecorder:
     """
 
     needs_tracks = False
+    needs_pictures = False  # numbers only: the run may stay on the planar YUV path
 
     def __init__(self) -> None:
         self.records: list[FrameRecord] = []
@@ -151,6 +152,7 @@ class TraceWriter:
     """
 
     needs_tracks = False
+    needs_pictures = False  # numbers only: the run may stay on the planar YUV path
 
     def __init__(self, path) -> None:
         self.path = os.fspath(path)

@@ -311,6 +311,7 @@ class PlotTap:
     """
 
     needs_tracks = False
+    needs_pictures = False  # numbers only: the run may stay on the planar YUV path
 
     def __init__(self, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
                  size: tuple[int, int] | None = None, stem: str | None = None, dump=None):

@@ -216,6 +216,9 @@ class AVSource:
             raise StabError(f"{self.name}: no decodable video frame")
         # (frame, the decoded picture it came from, its picture format)
         self._head = [(first, self._last_raw, self.picture)]
+        #: the pictures use the full 0-255 range (JPEG), not video range
+        self.full_range = (str(cc.pix_fmt).startswith("yuvj")
+                           or int(getattr(self._last_raw, "color_range", 0) or 0) == 2)
         fmt = self._c.format.name
         if _is_image_format(fmt):
             second = next(self._frames, None)

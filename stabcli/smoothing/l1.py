@@ -43,9 +43,11 @@ OVERLAP = 60
 #: Frames of the previous window held fixed at the start of the next one:
 #: three pin the position and the first two differences.
 HEAD = 3
-#: Share of each half side kept free of the linearised constraint, for the
-#: second-order terms of rotation and scale.
+#: Kept free of the linearised constraint for its second-order terms (rotation,
+#: scale): 1 % of each half side, but never more than a tenth of the crop's margin,
+#: so that a small crop keeps most of its budget (and a zero correction stays feasible).
 SAFETY = 0.01
+SAFETY_OF_MARGIN = 0.1
 #: Largest angle (rad) and log-scale correction. The linearised crop
 #: constraint would otherwise buy translation with zoom (a zoomed-in frame
 #: "fits" whatever its offset); these also keep its error inside ``SAFETY``.
@@ -65,7 +67,8 @@ def crop_constraints(size: tuple[int, int], zoom: float) -> tuple[np.ndarray, np
     """
     w, h = size
     hw, hh = (w - 1) / 2.0, (h - 1) / 2.0
-    mx, my = hw * (1 - SAFETY), hh * (1 - SAFETY)
+    reserve = min(SAFETY, SAFETY_OF_MARGIN * (1 - 1 / zoom))
+    mx, my = hw * (1 - reserve), hh * (1 - reserve)
     rows, bounds = [], []
     for qx0, qy0 in ((-hw, -hh), (hw, -hh), (-hw, hh), (hw, hh)):
         qx, qy = qx0 / zoom, qy0 / zoom
