@@ -61,8 +61,6 @@ SYNTH_FPS = 30
 # stabcli's FileSink defaults. Every writer here uses them, so what is compared
 # is the stabilizers, not the encoders.
 CODEC, CRF, PRESET, PIX_FMT = "libx264", 20, "veryfast", "yuv420p"
-#: interpreter for the python vidstab peer (--vidstab-python), when not this one
-VIDSTAB_PYTHON: str | None = None
 X264_ARGS = ["-c:v", CODEC, "-crf", str(CRF), "-preset", PRESET, "-pix_fmt", PIX_FMT]
 
 
@@ -382,7 +380,7 @@ def vidstab_row(clip: Clip, tmp: str) -> Row:
                                    Row("  pass 2 vidstabtransform", transform, part=True)])
 
 
-def peer_rows(clip: Clip, tmp: str, filters: set[str] | None) -> list[Row]:
+def peer_rows(clip: Clip, tmp: str, filters: set[str] | None, vidstab_python: str | None) -> list[Row]:
     """Every peer that can run here, or a row saying why it was skipped."""
     rows = []
     if filters is None:
@@ -394,9 +392,9 @@ def peer_rows(clip: Clip, tmp: str, filters: set[str] | None) -> list[Row]:
                                                           f"{clip.name}.deshake.mp4"))
                     if "deshake" in filters else Row("ffmpeg deshake", note="skipped: this ffmpeg has no deshake"))
     out = os.path.join(tmp, f"{clip.name}.vs.avi")
-    if VIDSTAB_PYTHON:
-        label = f"python vidstab ({VIDSTAB_PYTHON})"
-        rows.append(measured_row(label, run_measured([VIDSTAB_PYTHON, os.path.abspath(__file__), "--child",
+    if vidstab_python:
+        label = f"python vidstab ({vidstab_python})"
+        rows.append(measured_row(label, run_measured([vidstab_python, os.path.abspath(__file__), "--child",
                                                       "vidstab_py", clip.path, out])))
     elif importlib.util.find_spec("vidstab") is not None:
         rows.append(python_row("python vidstab", "vidstab_py", clip.path, out))
@@ -406,7 +404,8 @@ def peer_rows(clip: Clip, tmp: str, filters: set[str] | None) -> list[Row]:
     return rows
 
 
-def measure_clip(clip: Clip, tmp: str, filters: set[str] | None) -> tuple[list[Row], Row]:
+def measure_clip(clip: Clip, tmp: str, filters: set[str] | None,
+                 vidstab_python: str | None = None) -> tuple[list[Row], list[Row]]:
     """The end-to-end rows for ``clip`` (ceiling first, stabcli second) and the push-only row."""
     out = os.path.join(tmp, clip.name)
     rows = [python_row("ceiling: PyAV decode+encode", "ceiling", clip.path, out + ".ceiling.mp4"),
@@ -415,7 +414,7 @@ def measure_clip(clip: Clip, tmp: str, filters: set[str] | None) -> tuple[list[R
             python_row("  stabcli, BGR path", "stabcli", clip.path, out + ".stabcli_bgr.mp4", "bgr")]
     push = [python_row("Stabilizer.push only", "push", clip.path),
             python_row("Stabilizer.push only, BGR frames", "push", clip.path, "bgr24")]
-    return rows + peer_rows(clip, tmp, filters), push
+    return rows + peer_rows(clip, tmp, filters, vidstab_python), push
 
 
 def fmt(x: float | None, spec: str) -> str:
@@ -537,8 +536,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.child:
         child_main(args.child[0], args.child[1:])
         return 0
-    global VIDSTAB_PYTHON
-    VIDSTAB_PYTHON = args.vidstab_python
     t_start = time.perf_counter()
     seconds = args.seconds or (3.0 if args.quick else 8.0)
     filters = ffmpeg_filters()
@@ -546,7 +543,7 @@ def main(argv: list[str] | None = None) -> int:
     print_preamble(filters, fingerprint)
     with tempfile.TemporaryDirectory(prefix="stabcli-speed-") as tmp:
         for clip in prepare_clips(tmp, seconds, args.uhd):
-            rows, push = measure_clip(clip, tmp, filters)
+            rows, push = measure_clip(clip, tmp, filters, args.vidstab_python)
             print()
             print(clip_block(clip, rows, push), flush=True)
     print()

@@ -41,7 +41,7 @@ class Stabilizer:
         output frame (side-by-side and track overlays).
     plan : stabcli.twopass.Plan, optional
         The second pass of a two-pass run: motion, smooth path and zoom of
-        every frame are already known (from :func:`stabcli.twopass.plan_file`),
+        every frame are already known (from :func:`stabcli.twopass.plan_path`),
         so each frame is only warped, with no look-ahead.
 
     Examples

@@ -25,6 +25,7 @@ import av
 import numpy as np
 
 from ..errors import StabError
+from ..picture import YUV420
 
 
 @dataclass(frozen=True)
@@ -286,8 +287,6 @@ class AVSource:
     def _to_frame(self, f: av.VideoFrame, start: int, tb: Fraction) -> Frame:
         self._last_raw = f
         if self.picture == "yuv420p":
-            from ..picture import YUV420
-
             if self._size is not None and (f.width, f.height) != self._size:
                 self.resized_frames += 1
                 f = f.reformat(width=self._size[0], height=self._size[1])
