@@ -7,8 +7,9 @@ the whole clip in view, and the second pass warps each frame as it is
 decoded again. This is what the offline modes need:
 
 * the ``l1`` smoother, whose optimal path depends on every frame;
-* the automatic crop (``--crop auto``): the smallest zoom that keeps every
-  frame of the clip border-free, which is known only once every correction is.
+* the automatic crop (``--crop auto``): the smallest zoom that holds the
+  corrections of 99 % of the frames in full (the rest are eased off, so every
+  frame stays border-free), known only once every correction is.
 
 A correction that does not fit even the largest zoom allowed is eased off
 with the whole clip in view: the share of it that is kept dips smoothly
@@ -30,6 +31,11 @@ from .smoothing import is_offline, make_smoother
 
 #: Easing of the offline limiter: the kept share of a correction moves over this long.
 EASE_S = 0.25
+#: The automatic crop holds this share of the frames' corrections in full; the few
+#: beyond it (a jolt, a bump) are eased off instead of setting the crop for the whole
+#: clip. On the first 300 frames of 11 real clips l1's median crop went 0.907 -> 0.909
+#: for a stability change of -0.001.
+AUTO_CROP_QUANTILE = 0.99
 
 
 @dataclass
@@ -120,10 +126,10 @@ def stabilize_two_pass(read: Callable[[], Iterable[np.ndarray]], config: Stabili
         yield from stab.push(f)
 
 
-def zoom_needed(corrections: np.ndarray, size: tuple[int, int], hi: float, steps: int = 16) -> float:
-    """Smallest zoom in ``[1, hi]`` that keeps every correction's crop inside its frame (``hi`` if none does)."""
+def zoom_needed(correction: np.ndarray, size: tuple[int, int], hi: float, steps: int = 16) -> float:
+    """Smallest zoom in ``[1, hi]`` that keeps the crop of ``correction`` inside the frame (``hi`` if none does)."""
     def fits(z: float) -> bool:
-        return all(window_inside(frame_warp(c, z, size), size) for c in corrections)
+        return window_inside(frame_warp(correction, z, size), size)
 
     if fits(1.0):
         return 1.0
@@ -173,8 +179,9 @@ def plan_path(motion: MotionPass, config: StabilizerConfig) -> Plan:
     out += smoother.flush()
     smooth = np.array([s.path for s in out]).reshape(n, 4)
     wanted = smooth - raw
-    needed = zoom_needed(wanted, motion.size, budget) if n else 1.0
-    zoom = needed if render.auto_crop else render.zoom
+    per_frame = np.array([zoom_needed(c, motion.size, budget) for c in wanted]) if n else np.ones(1)
+    needed = float(per_frame.max())
+    zoom = float(np.quantile(per_frame, AUTO_CROP_QUANTILE)) if render.auto_crop else render.zoom
     # Share of each frame's correction that fits the chosen zoom (1 for nearly every frame).
     need = np.array([limit_correction(c, zoom, motion.size)[1] for c in wanted]) if n else np.ones(0)
     factor = ease_factors(need, motion.fps)

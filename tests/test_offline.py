@@ -232,3 +232,25 @@ def test_cli_offline_modes_refuse_a_pipe_in_one_line(tmp_path, handheld, args):
     assert res.returncode == 1 and len(lines) == 1, res.stderr
     assert "reads the input twice" in lines[0]
     assert not (tmp_path / "x.mp4").exists()
+
+
+def test_one_jolt_does_not_set_the_crop_of_the_whole_clip():
+    from stabcli.motion import MotionEstimate
+    from stabcli.twopass import MotionPass
+
+    def plan_for(motion):
+        est = [MotionEstimate(m, "lk") for m in motion]
+        return plan_path(MotionPass(FPS, (640, 360), est, [1 / FPS] * len(est), [None] * len(est)), AUTO)
+
+    # 50 s of calm hand-held shake with one bump: the camera jumps and comes back.
+    calm = np.diff(shaky_path(1500, seed=9) * [0.4, 0.4, 0.3, 0.3], axis=0, prepend=0)
+    jolt = calm.copy()
+    jolt[750] += [45.0, 30.0, 0, 0]
+    jolt[752] -= [45.0, 30.0, 0, 0]
+    quiet, bumped = plan_for(calm), plan_for(jolt)
+    assert bumped.zoom_needed > quiet.zoom_needed + 0.02  # the bump alone would need a bigger crop
+    assert bumped.zoom < quiet.zoom + 0.01  # ... but does not get it
+    assert bumped.factor[740:770].min() < 1.0  # it is eased off there instead
+    size = (640, 360)
+    for corr in bumped.path - bumped.raw:  # and no frame shows a border
+        assert window_inside(frame_warp(corr, bumped.zoom, size), size, margin_px=0.5)
