@@ -194,7 +194,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.option("--motion", type=click.Choice([m.value for m in MotionModel]), default="similarity", show_default=True,
               help="Motion model fitted between frames.")
 @click.option("--crop", callback=parse_crop, default=None, metavar="PERCENT|auto",
-              help=f"Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame. auto (files only, two passes): the smallest crop that keeps every frame border-free, at most --max-zoom or {RenderConfig.crop_percent:g} %.  [default: {RenderConfig.crop_percent:g}; auto for l1]")
+              help=f"Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame. auto (files only, two passes): the smallest crop that holds 99 % of the frames' corrections (the rest eased off, no border), at most --max-zoom or {RenderConfig.crop_percent:g} %.  [default: {RenderConfig.crop_percent:g}; auto for l1]")
 @click.option("--max-zoom", type=click.FloatRange(min=1.0, max=4.0), default=None, metavar="FACTOR",
               help="Let the crop grow (0.1x per second at most) up to this zoom while shake exceeds it, then relax back; e.g. 1.25. With --crop auto: the largest zoom it may choose.")
 @click.option("--border", type=click.Choice([b.value for b in Border]), default="replicate", show_default=True,

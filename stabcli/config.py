@@ -138,9 +138,9 @@ class RenderConfig:
     # Adaptive crop for violent shake: the zoom may grow (at 0.1x per second)
     # up to this factor and relaxes back; None keeps the crop fixed.
     max_zoom: float | None = None
-    # Offline (two passes over a file): the smallest zoom that keeps every frame
-    # border-free, at most max_zoom (or the crop's zoom); a calm clip keeps more
-    # of its picture than a fixed crop would leave it.
+    # Offline (two passes over a file): the smallest zoom that holds 99 % of the
+    # frames' corrections (the rest eased off), at most the crop's zoom; a calm
+    # clip keeps more of its picture than a fixed crop would leave it.
     auto_crop: bool = False
 
     def __post_init__(self) -> None:
