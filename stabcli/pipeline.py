@@ -83,6 +83,11 @@ class Stabilizer:
         self._pending: deque = deque()
 
     @property
+    def frame_size(self) -> tuple[int, int] | None:
+        """(width, height) of the stream, once the first frame is in."""
+        return self._size
+
+    @property
     def lag_frames(self) -> int:
         """Frames held back before output (0 for the live smoothers and for a planned second pass)."""
         if self.plan is not None:

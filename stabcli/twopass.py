@@ -104,7 +104,7 @@ def detect_motion(frames: Iterable[tuple[np.ndarray, float | None]], config: Sta
         times.append(t)
         if progress:
             progress(len(estimates))
-    size = stab._size or (0, 0)
+    size = stab.frame_size or (0, 0)
     return MotionPass(fps, size, estimates, dts, times)
 
 
@@ -183,7 +183,11 @@ def plan_path(motion: MotionPass, config: StabilizerConfig) -> Plan:
     needed = float(per_frame.max())
     zoom = float(np.quantile(per_frame, AUTO_CROP_QUANTILE)) if render.auto_crop else render.zoom
     # Share of each frame's correction that fits the chosen zoom (1 for nearly every frame).
-    need = np.array([limit_correction(c, zoom, motion.size)[1] for c in wanted]) if n else np.ones(0)
+    # A frame whose own zoom fits inside the chosen one keeps all of its correction; only
+    # the few beyond it need the (bisecting) limit.
+    need = np.ones(n)
+    for i in np.flatnonzero(per_frame[:n] > zoom):
+        need[i] = limit_correction(wanted[i], zoom, motion.size)[1]
     factor = ease_factors(need, motion.fps)
     path = raw + factor[:, None] * wanted
     return Plan(motion.estimates, raw, path, factor, float(zoom), float(needed), list(motion.times))
