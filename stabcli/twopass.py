@@ -183,10 +183,10 @@ def plan_path(motion: MotionPass, config: StabilizerConfig) -> Plan:
     needed = float(per_frame.max())
     zoom = float(np.quantile(per_frame, AUTO_CROP_QUANTILE)) if render.auto_crop else render.zoom
     # Share of each frame's correction that fits the chosen zoom (1 for nearly every frame).
-    # A frame whose own zoom fits inside the chosen one keeps all of its correction; only
+    # A frame whose own zoom is below the chosen one keeps all of its correction; only
     # the few beyond it need the (bisecting) limit.
     need = np.ones(n)
-    for i in np.flatnonzero(per_frame[:n] > zoom):
+    for i in np.flatnonzero(per_frame[:n] >= zoom):  # ">=": zoom_needed says hi also when nothing fits
         need[i] = limit_correction(wanted[i], zoom, motion.size)[1]
     factor = ease_factors(need, motion.fps)
     path = raw + factor[:, None] * wanted

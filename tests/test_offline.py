@@ -254,3 +254,16 @@ def test_one_jolt_does_not_set_the_crop_of_the_whole_clip():
     size = (640, 360)
     for corr in bumped.path - bumped.raw:  # and no frame shows a border
         assert window_inside(frame_warp(corr, bumped.zoom, size), size, margin_px=0.5)
+
+
+def test_shake_beyond_the_budget_is_eased_and_never_shows_a_border():
+    from stabcli.motion import MotionEstimate
+    from stabcli.twopass import MotionPass
+
+    rough = np.diff(shaky_path(300, seed=10) * [6.0, 6.0, 3.0, 3.0], axis=0, prepend=0)  # ~40 px shake
+    est = [MotionEstimate(m, "lk") for m in rough]
+    plan = plan_path(MotionPass(FPS, (640, 360), est, [1 / FPS] * 300, [None] * 300), AUTO)
+    assert plan.zoom == pytest.approx(RenderConfig().zoom, abs=1e-3)  # the whole budget is used
+    assert (plan.factor < 1).sum() > 10
+    for corr in plan.path - plan.raw:
+        assert window_inside(frame_warp(corr, plan.zoom, (640, 360)), (640, 360), margin_px=0.5)
