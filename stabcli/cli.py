@@ -6,6 +6,7 @@ Exit codes: 0 done; 1 runtime error (one line on stderr); 2 usage error;
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 
@@ -29,6 +30,86 @@ Examples:
   stabilize rtsp://robot/cam -o udp://127.0.0.1:5000 --format mpegts
   stabilize a.mp4 b.mov clips/ -o steady/ --jobs 2 --skip-existing
 """
+
+
+class FiniteFloatRange(click.FloatRange):
+    """A FloatRange that also refuses nan: NaN compares false with both bounds, so FloatRange lets it in."""
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
+
+
+#: What an FFmpeg user types, and the stabcli spelling of it (an option, or a sentence).
+FFMPEG_HABITS = {
+    "-c:v": "--codec", "-vcodec": "--codec", "-codec:v": "--codec", "-c": "--codec", "-codec": "--codec",
+    "-r": "--fps", "-s": "--size", "-pix_fmt": "--pix-fmt", "-an": "--no-audio", "-f": "--format",
+    "-vframes": "--max-frames", "-frames:v": "--max-frames",
+    **dict.fromkeys(("-q:v", "-qscale:v", "-qscale"), "stabilize's quality setting is --crf (0-63, lower is better)"),
+    "-b:v": "stabilize encodes at a constant quality, not a bitrate: use --crf (lower is better)",
+    "-c:a": "audio is copied as it is; --no-audio drops it", "-acodec": "audio is copied as it is; --no-audio drops it",
+}
+
+
+FLAGS = ("--no-audio",)
+
+
+def ffmpeg_habit(token: str, next_token: str | None, known: set[str]) -> str | None:
+    """The stabcli spelling of an FFmpeg-style option ``token`` (``-crf``), or None if it is not one."""
+    value = f" {next_token}" if next_token and not next_token.startswith("-") else ""
+    if token == "-i":
+        return f"-i: stabilize takes its input without -i: stabilize{value or ' IN'} -o OUT"
+    if "--" + token[1:] in known:
+        return f"{token}: stabilize's long options take two dashes: --{token[1:]}{value}"
+    hint = FFMPEG_HABITS.get(token)
+    if hint is None:
+        return None
+    if hint.startswith("--"):
+        return f"{token} is FFmpeg's spelling; stabilize's is {hint}{'' if hint in FLAGS else value}"
+    return f"{token}: {hint}"
+
+
+class OneLineUsageError(click.UsageError):
+    """A usage error shown as the one line a script reads, with where to look."""
+
+    def show(self, file=None) -> None:
+        line = " ".join(self.format_message().split())
+        click.echo(f"stabilize: error: {line} (stabilize --help lists the options)", err=True)
+
+
+class StabCommand(click.Command):
+    """The stabilize command: every usage error in one line; FFmpeg spellings answered with ours."""
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        args = list(args)
+        try:
+            return super().make_context(info_name, list(args), parent=parent, **extra)
+        except click.NoSuchOption as e:
+            raise OneLineUsageError(self._habit(args, e.option_name) or e.format_message()) from None
+        except click.UsageError as e:
+            raise OneLineUsageError(e.format_message()) from None
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except OneLineUsageError:
+            raise
+        except click.UsageError as e:
+            raise OneLineUsageError(e.format_message()) from None
+
+    def _habit(self, args: list[str], option: str) -> str | None:
+        """What the user meant by the token that Click read as the unknown ``option``."""
+        known = {name for p in self.params for name in getattr(p, "opts", ())}
+        for i, token in enumerate(args):
+            if token == "--":
+                break
+            # Click reads -crf as -c -r -f and -q:v as -q -: -v: the token holds the unknown letter.
+            single = token.startswith("-") and not token.startswith("--") and token not in known
+            if single and (token == option or (len(token) > 2 and option[1:] in token[1:])):
+                return ffmpeg_habit(token.split("=")[0], args[i + 1] if i + 1 < len(args) else None, known)
+        return None
 
 
 def parse_size(ctx, param, value):
@@ -167,7 +248,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
     return taps
 
 
-@click.command(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=StabCommand, epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
 @click.option("-o", "--output", required=True, metavar="OUT",
               help="Output: a file (.mp4, .mkv, .mov, ...), - for stdout, or an URL (udp://, srt://, rtmp://); "
@@ -178,7 +259,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Force the input container (needed for raw frames on stdin).")
 @click.option("--size", callback=parse_size, metavar="WxH", help="Raw input size, or the size to ask a camera for.")
 @click.option("--pix-fmt", type=click.Choice(RAW_PIX_FMTS), default=None, help="Raw input pixel format.")
-@click.option("--fps", type=click.FloatRange(min=0.1, max=1000), default=None, help="Raw input rate, or a camera request.")
+@click.option("--fps", type=FiniteFloatRange(min=0.1, max=1000), default=None, help="Raw input rate, or a camera request.")
 @click.option("--live", is_flag=True, help="Treat the input as live: zero look-ahead, low-latency encoding, stale frames dropped (on by default for cameras and network URLs; a stdin pipe is paced by its writer).")
 @click.option("--realtime", is_flag=True, help="Read a file at its own frame rate, to rehearse a live feed (implies --live).")
 @click.option("--stats", "show_stats", is_flag=True, help="Print achieved fps and per-frame latency percentiles at the end.")
@@ -187,7 +268,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
               help="Camera-path smoother: kalman (causal, live), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), l1 (offline optimal path, two passes over a file), tripod (lock the view), none (baseline).")
-@click.option("--smoothing", "smoothing_s", type=click.FloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
+@click.option("--smoothing", "smoothing_s", type=FiniteFloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
               metavar="SECONDS", help="Smoothing time constant of the kalman smoother (lag uses half its look-ahead).")
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
               help="Look-ahead of the lag and gaussian smoothers; lag smooths with a time constant of half of it.")
@@ -195,7 +276,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Motion model fitted between frames.")
 @click.option("--crop", callback=parse_crop, default=None, metavar="PERCENT|auto",
               help=f"Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame. auto (files only, two passes): the smallest crop that holds 99 % of the frames' corrections (the rest eased off, no border), at most --max-zoom or {RenderConfig.crop_percent:g} %.  [default: {RenderConfig.crop_percent:g}; auto for l1]")
-@click.option("--max-zoom", type=click.FloatRange(min=1.0, max=4.0), default=None, metavar="FACTOR",
+@click.option("--max-zoom", type=FiniteFloatRange(min=1.0, max=4.0), default=None, metavar="FACTOR",
               help="Let the crop grow (0.1x per second at most) up to this zoom while shake exceeds it, then relax back; e.g. 1.25. With --crop auto: the largest zoom it may choose.")
 @click.option("--border", type=click.Choice([b.value for b in Border]), default="replicate", show_default=True,
               help="Fill for uncovered pixels (visible only with --crop 0).")
@@ -259,7 +340,10 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         raise click.UsageError(f"--live/--realtime need a causal smoother (kalman, tripod or none), not {smoother}")
     if (live or realtime) and crop == "auto":
         raise click.UsageError("--live/--realtime cannot use --crop auto (it reads the input twice)")
-    config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom)
+    try:
+        config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom)
+    except ValueError as e:  # the config's own checks (every stage validates itself)
+        raise click.UsageError(str(e)) from None
     from .twopass import needs_two_passes
 
     if show_tracks and needs_two_passes(config):

@@ -9,7 +9,8 @@ reason.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field, replace
+import math
+from dataclasses import dataclass, field, fields, replace
 
 
 class MotionModel(str, enum.Enum):
@@ -38,6 +39,19 @@ def _check(cond: bool, message: str) -> None:
         raise ValueError(message)
 
 
+def _check_finite(config) -> None:
+    """Refuse NaN and infinity in any number of ``config``, with a message that says so.
+
+    A range check is a comparison, and NaN compares false with everything: it
+    passes a check written as a refusal (``if x > limit``) and fails one written
+    as a requirement with a misleading "must be > 0". Checked first, by name.
+    """
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{f.name.replace('_', ' ')} must be a finite number, not {value}")
+
+
 @dataclass(frozen=True)
 class FeatureConfig:
     """Shi-Tomasi corner detection on the analysis copy of each frame."""
@@ -60,6 +74,7 @@ class FeatureConfig:
     reseed_ratio: float = 0.6
 
     def __post_init__(self) -> None:
+        _check_finite(self)
         _check(self.analysis_width >= 64, "analysis width must be >= 64 px")
         _check(self.max_corners >= 8, "max corners must be >= 8")
         _check(self.grid_cols >= 1 and self.grid_rows >= 1, "feature grid must be >= 1x1")
@@ -90,6 +105,7 @@ class MotionConfig:
     max_perspective: float = 0.1
 
     def __post_init__(self) -> None:
+        _check_finite(self)
         object.__setattr__(self, "model", MotionModel(self.model))
         _check(self.lk_window_px >= 5, "LK window must be >= 5 px")
         _check(0 <= self.lk_levels <= 8, "LK pyramid levels must be in 0..8")
@@ -120,6 +136,7 @@ class SmoothingConfig:
     lag_time_constant_s: float | None = None
 
     def __post_init__(self) -> None:
+        _check_finite(self)
         _check(self.time_constant_s > 0, "smoothing time constant must be > 0 s")
         _check(self.steady_jitter_px >= 0, "steady threshold must be >= 0")
         _check(self.lag_frames >= 0, "lag must be >= 0 frames")
@@ -144,6 +161,7 @@ class RenderConfig:
     auto_crop: bool = False
 
     def __post_init__(self) -> None:
+        _check_finite(self)
         object.__setattr__(self, "border", Border(self.border))
         _check(0 <= self.crop_percent <= 50, "crop must be between 0 and 50 percent")
         _check(self.interpolation in ("nearest", "linear", "cubic"), "interpolation must be nearest, linear or cubic")

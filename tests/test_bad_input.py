@@ -436,9 +436,8 @@ def test_bad_options_are_usage_errors(tmp_path, sample, args, needle):
     out = tmp_path / "out.mp4"
     code, text = run_cli(sample, "-o", out, *args)
     assert code == 2
-    assert "Traceback" not in text
-    errors = [ln for ln in text.splitlines() if ln.startswith("Error:")]
-    assert len(errors) == 1 and needle in errors[0], text
+    line = one_line_error(text)  # no usage block: the one line a script reads, with where to look
+    assert line.startswith("stabilize: error: ") and needle in line and "stabilize --help" in line, text
     assert not out.exists()
 
 
@@ -566,3 +565,67 @@ def test_fifo_receives_the_stream(tmp_path, sample):
     assert code == 0, text
     assert got.get("frames") == 60  # NUT by default, as for stdout
     assert stat.S_ISFIFO(os.stat(fifo).st_mode) and leftovers(tmp_path) == []
+
+
+# --- every setting checked before the first frame ------------------------------------------------
+
+def stab(*args, timeout=60, **kw) -> subprocess.CompletedProcess:
+    """``stabilize ARGS`` as a user runs it: its own process, stderr as text, bounded in time."""
+    return subprocess.run([sys.executable, "-m", "stabcli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, **kw)
+
+
+def refused(res: subprocess.CompletedProcess, code: int = 2) -> str:
+    """The one error line of a run that must have been refused with ``code``."""
+    assert res.returncode == code, (res.returncode, res.stderr)
+    line = one_line_error(res.stderr)
+    assert line.startswith("stabilize: error: "), line
+    return line
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--smoothing", "nan"], "'--smoothing': 'nan' is not a finite number"),
+    (["--max-zoom", "nan"], "'--max-zoom': 'nan' is not a finite number"),
+    (["--fps", "nan"], "'--fps': 'nan' is not a finite number"),
+    (["--smoothing", "inf"], "'--smoothing': inf is not in the range"),
+    (["--crop", "nan"], "nan is not between 0 and 50"),
+], ids=["smoothing-nan", "max-zoom-nan", "fps-nan", "smoothing-inf", "crop-nan"])
+def test_non_finite_numbers_are_refused(tmp_path, sample, args, needle):
+    before = sha(sample)
+    out = tmp_path / "out.mp4"
+    line = refused(stab(sample, "-o", out, *args))
+    assert needle in line and "stabilize --help" in line
+    assert sha(sample) == before and not out.exists() and leftovers(tmp_path) == []
+
+
+def test_the_library_config_refuses_nan_by_name():
+    from stabcli.config import FeatureConfig, RenderConfig, SmoothingConfig
+
+    for make, needle in [(lambda: SmoothingConfig(time_constant_s=float("nan")), "time constant s must be finite"),
+                         (lambda: RenderConfig(max_zoom=float("nan")), "max zoom must be finite"),
+                         (lambda: RenderConfig(crop_percent=float("inf")), "crop percent must be finite"),
+                         (lambda: FeatureConfig(quality_level=float("nan")), "quality level must be finite")]:
+        with pytest.raises(ValueError, match=needle.replace("must be", "must be a")):
+            make()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["-crf", "18"], "-crf: stabilize's long options take two dashes: --crf 18"),
+    (["-preset", "fast"], "--preset fast"),
+    (["-c:v", "libx265"], "-c:v is FFmpeg's spelling; stabilize's is --codec libx265"),
+    (["-an"], "stabilize's is --no-audio"),
+    (["-q:v", "2"], "stabilize's quality setting is --crf"),
+    (["-b:v", "2M"], "not a bitrate: use --crf"),
+], ids=["crf", "preset", "c:v", "an", "q:v", "b:v"])
+def test_ffmpeg_spellings_get_the_stabcli_one(tmp_path, sample, args, needle):
+    out = tmp_path / "out.mp4"
+    line = refused(stab(sample, "-o", out, *args))
+    assert needle in line, line
+    assert not out.exists()
+
+
+def test_dash_i_gets_the_stabcli_spelling(tmp_path, sample):
+    out = tmp_path / "out.mp4"
+    line = refused(stab("-i", sample, "-o", out))
+    assert f"-i: stabilize takes its input without -i: stabilize {sample} -o OUT" in line
+    assert not out.exists()
