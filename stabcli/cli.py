@@ -190,6 +190,35 @@ def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: f
     )
 
 
+def given_settings(ctx: click.Context) -> frozenset[str]:
+    """The encoder settings typed on the command line: an encoder that cannot honour one is refused, not silent."""
+    from click.core import ParameterSource
+
+    return frozenset(name for name in ("crf", "preset")
+                     if ctx.get_parameter_source(name) not in (None, ParameterSource.DEFAULT))
+
+
+def check_outputs(outputs, sink_opts: SinkOptions, given, quiet: bool) -> None:
+    """Try the container and encoder of every video output in memory; exit 2 with one line if one cannot work.
+
+    ``outputs`` holds ``(label, path, options or None)``: how the user named it
+    (``-o x.mp4``), where it goes, and its own options (None: ``sink_opts``).
+    """
+    from .errors import SettingError
+    from .io.encoding import check_output
+
+    for label, path, opts in outputs:
+        try:
+            plan = check_output(path, opts or sink_opts, given, label)
+        except SettingError as e:
+            _fail(str(e), 2)
+        for warning in plan.warnings:  # about the user's own setting: said even with -q
+            click.echo(f"stabilize: warning: {warning}", err=True)
+        if not quiet:
+            for note in plan.notes:
+                click.echo(f"stabilize: note: {note}", err=True)
+
+
 def summary_line(result, auto_crop: bool = False) -> str:
     st = result.stats
     parts = [f"{result.frames_out} frames in {result.seconds:.1f} s ({result.fps:.1f} fps)",
@@ -371,6 +400,11 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         raise click.BadParameter(f"File {transforms!r} is a directory.", param_hint="'--transforms'")
     fmt = FORMATS[out_format] if out_format else None
     sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt)
+    diag_opts = SinkOptions(copy_audio=False)  # what the overlay videos are written with
+    check_outputs([(f"-o {output}", output, None)]
+                  + [(f"{flag} {path}", path, diag_opts) for flag, path in (("--show-tracks", show_tracks),
+                                                                            ("--compare", compare)) if path],
+                  sink_opts, given_settings(click.get_current_context()), quiet)
     demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
     taps = build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare)
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,

@@ -3,3 +3,10 @@
 
 class StabError(Exception):
     """A problem the user can act on (bad input, unwritable output, ...)."""
+
+
+class SettingError(StabError):
+    """A setting that cannot work (a container, encoder or option refused): found before the first frame.
+
+    The CLI exits 2 for it, as for any usage error.
+    """

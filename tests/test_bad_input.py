@@ -629,3 +629,122 @@ def test_dash_i_gets_the_stabcli_spelling(tmp_path, sample):
     line = refused(stab("-i", sample, "-o", out))
     assert f"-i: stabilize takes its input without -i: stabilize {sample} -o OUT" in line
     assert not out.exists()
+
+
+def has_encoder(name: str) -> bool:
+    return name in av.codecs_available
+
+
+@pytest.mark.parametrize("out,args,needle", [
+    ("x.xyz", [], "-o {out}: no video container is known for the extension .xyz; use .mp4"),
+    ("noext", [], "-o {out}: no extension to choose the container by; add one (.mp4"),
+    ("x.jpg", [], "-o {out}: the image2 muxer writes pictures or segments, not one video file"),
+    ("x.mp4", ["--preset", "turbo"], "--preset turbo: libx264 has no such preset (its presets: ultrafast,"),
+    ("x.mp4", ["--codec", "libvpx-vp9", "--preset", "fast"], "--preset fast: libvpx-vp9 has no presets"),
+    ("x.webm", ["--codec", "libx264"], "the webm container cannot hold libx264; leave --codec out (libvpx-vp9"),
+    ("x.mkv", ["--codec", "ffv1", "--crf", "3"], "--crf 3: ffv1 has no quality setting to map it to"),
+    ("x.mp4", ["--crf", "60"], "--crf 60: libx264 takes 0 to 51"),
+    ("x.mp4", ["--compare", "c.xyz"], "--compare c.xyz: no video container is known for the extension .xyz"),
+    ("x.mp4", ["--smoother", "l1", "--preset", "turbo"], "--preset turbo: libx264 has no such preset"),
+], ids=["unknown-ext", "no-ext", "image", "preset", "preset-vp9", "webm-h264", "crf-lossless", "crf-range",
+        "compare-ext", "two-pass"])
+def test_outputs_that_cannot_work_are_refused_before_the_first_frame(tmp_path, sample, monkeypatch, out, args,
+                                                                       needle):
+    monkeypatch.chdir(tmp_path)
+    before = sha(sample)
+    line = refused(stab(sample, "-o", out, *args))
+    assert needle.format(out=out) in line, line
+    assert sha(sample) == before and sorted(os.listdir(tmp_path)) == []  # nothing written, not even a partial file
+
+
+@pytest.mark.skipif(not has_encoder("libx265"), reason="no libx265 in this FFmpeg")
+def test_x265_preset_is_checked_too(tmp_path, sample):
+    line = refused(stab(sample, "-o", tmp_path / "x.mp4", "--codec", "libx265", "--preset", "turbo"))
+    assert "--preset turbo: libx265 has no such preset" in line
+    assert os.listdir(tmp_path) == []
+
+
+def test_raw_stdout_refuses_a_crf_it_would_ignore(sample):
+    line = refused(stab(sample, "-o", "-", "--crf", "18"))
+    assert line.endswith("--crf 18: rawvideo stores pictures uncompressed (add --codec libx264 to encode)")
+
+
+def test_mp4_on_stdout_is_written_fragmented(sample):
+    import io
+
+    res = subprocess.run([sys.executable, "-m", "stabcli", str(sample), "-o", "-", "--format", "mp4", "-q"],
+                         capture_output=True, timeout=60)
+    assert res.returncode == 0 and res.stderr == b"", res.stderr
+    with av.open(io.BytesIO(res.stdout)) as c:  # what `| ffplay -` reads
+        assert sum(1 for _ in c.decode(video=0)) == 60
+        assert [s.codec_context.name for s in c.streams.audio] == ["aac"]
+
+
+def test_an_encoder_without_crf_gets_it_as_a_quantiser_and_says_so(tmp_path, sample):
+    sizes = {}
+    for crf in (5, 40):
+        out = tmp_path / f"q{crf}.mp4"
+        res = stab(sample, "-o", out, "--codec", "mpeg4", "--crf", crf, "-q")
+        assert res.returncode == 0, res.stderr
+        q = 1 if crf == 5 else 31
+        assert one_line_error(res.stderr) == (f"stabilize: warning: --crf {crf}: mpeg4 has no crf; mapped to its "
+                                              f"quantiser -q:v {q} (1 best, 31 worst)")
+        assert probe(out)["frames"] == 60
+        sizes[crf] = os.path.getsize(out)
+    assert sizes[5] > 3 * sizes[40]  # the setting is obeyed, not ignored
+
+
+def test_crf_to_quantiser_follows_the_h264_step_size():
+    from stabcli.io.encoding import crf_to_qscale
+
+    assert [crf_to_qscale(c) for c in (0, 12, 18, 20, 30, 40, 51)] == [1, 1, 2, 3, 10, 31, 31]
+
+
+@pytest.mark.skipif(not has_encoder("libvpx-vp9"), reason="no libvpx-vp9 in this FFmpeg")
+def test_webm_gets_vp9_and_says_so(tmp_path, sample):
+    out = tmp_path / "out.webm"
+    res = stab(sample, "-o", out, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert (f"stabilize: note: -o {out}: webm holds no H.264; encoding libvpx-vp9 (--codec changes it)"
+            in res.stderr.splitlines())
+    with av.open(str(out)) as c:
+        assert c.streams.video[0].codec_context.name == "vp9"
+        assert sum(1 for _ in c.decode(video=0)) == 60
+
+
+def test_rtmp_output_is_flv_as_ffmpeg_sends_it(sample):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    url = f"rtmp://127.0.0.1:{port}/live/test"
+    got: dict = {}
+
+    def server():  # what an RTMP ingest (nginx-rtmp, a streaming service) receives
+        try:
+            with av.open(url, format="flv", options={"listen": "1"}, timeout=20) as c:
+                v = c.streams.video[0]
+                got["codec"], got["frames"] = v.codec_context.name, 0
+                try:
+                    for packet in c.demux(v):
+                        got["frames"] += len(packet.decode())
+                except av.error.FFmpegError:
+                    pass  # the sender hung up: what it sent is in
+                got["frames"] += len(v.codec_context.decode(None))
+        except Exception as e:  # reported by the assertion below
+            got["error"] = repr(e)
+
+    t = threading.Thread(target=server, daemon=True)
+    t.start()
+    res = None
+    for _ in range(50):  # until the listener is up
+        res = stab(sample, "-o", url, "-q")
+        if "Connection refused" not in res.stderr:
+            break
+        import time
+
+        time.sleep(0.1)
+    t.join(timeout=30)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert got == {"codec": "h264", "frames": 60}

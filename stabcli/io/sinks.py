@@ -19,13 +19,12 @@ import numpy as np
 
 from ..errors import StabError
 from ..picture import YUV420
+from .encoding import RAW_FORMATS, plan_output, resolve_codec  # noqa: F401 (resolve_codec: used from here)
 from .sources import StreamInfo
 
 #: --format names -> FFmpeg muxers, for stdout and URLs (files go by extension).
 FORMATS = {"nut": "nut", "y4m": "yuv4mpegpipe", "mpegts": "mpegts", "matroska": "matroska",
            "rawvideo": "rawvideo", "mp4": "mp4", "flv": "flv", "rtp": "rtp", "rtsp": "rtsp"}
-#: Formats that carry pictures uncompressed by default: no encode cost, no latency.
-RAW_FORMATS = {"yuv4mpegpipe", "rawvideo"}
 #: What ``-o -`` writes when no --format is given: NUT is self-describing (size,
 #: rate, timestamps), carries the copied audio, and ffplay/ffmpeg read it from
 #: a pipe; raw pictures inside cost no encoding time and lose nothing.
@@ -78,25 +77,16 @@ def even_size(width: int, height: int, pix_fmt: str) -> tuple[int, int]:
     return width, height
 
 
-def resolve_codec(opts: SinkOptions) -> tuple[str, str]:
-    """(codec, pix_fmt) the sink will use for these options."""
-    raw = opts.format in RAW_FORMATS or (opts.format == "nut" and opts.codec is None)
-    codec = opts.codec or ("rawvideo" if raw else "libx264")
-    pix_fmt = opts.pix_fmt or ("bgr24" if opts.format == "rawvideo" else "yuv420p")
-    return codec, pix_fmt
-
-
 class AVSink:
     """Encode to a container: a file, ``pipe:1`` (stdout) or a network URL."""
 
     def __init__(self, target, info: StreamInfo, opts: SinkOptions):
         self.opts = opts
         self.dropped_streams: list[str] = []
-        codec, pix_fmt = resolve_codec(opts)
-        check_codec(codec)
-        copts = {"flush_packets": "1"} if opts.live else None
+        plan = plan_output(target, opts)
+        codec, pix_fmt = plan.codec, plan.pix_fmt
         try:
-            self._c = av.open(target, mode="w", format=opts.format, options=copts)
+            self._c = av.open(target, mode="w", format=plan.muxer, options=dict(plan.container_options) or None)
         except av.error.FFmpegError as e:
             raise StabError(f"{target}: cannot create output ({e.strerror or e})") from None
         except OSError as e:
@@ -122,20 +112,21 @@ class AVSink:
             self._tb = 1 / rate
         self._v.time_base = self._tb
         self._v.codec_context.time_base = self._tb
-        options = {}
-        if opts.crf is not None and codec in ("libx264", "libx265", "libvpx-vp9", "libaom-av1", "libsvtav1"):
-            options["crf"] = str(opts.crf)
-        if opts.preset and codec in ("libx264", "libx265"):
-            options["preset"] = opts.preset
+        options = dict(plan.options)
         if opts.live and codec == "libx264":
             options.update(tune="zerolatency", bf="0", g=str(max(1, round(info.fps or 30))))
         options.update(opts.extra)
+        if "x265-params" in plan.options:  # the plan's holds the user's, and x265's log level
+            options["x265-params"] = plan.options["x265-params"]
         self._v.options = options
+        if plan.qscale is not None:  # no crf: a fixed quantiser (FFmpeg's -q:v)
+            self._v.codec_context.qscale = True
+            self._v.codec_context.global_quality = plan.qscale
         self._v.thread_type = "AUTO"
         if info.rotation_deg:
             self._v.set_display_rotation(info.rotation_deg)
         self._copy = {}
-        if opts.copy_audio and opts.format in RAW_FORMATS:
+        if opts.copy_audio and plan.muxer in RAW_FORMATS:
             # A raw picture stream has nowhere to put audio (rawvideo would interleave it).
             self.dropped_streams += [f"{s.type} {s.codec_context.name}" for s in info.copy_streams]
         elif opts.copy_audio:
