@@ -748,3 +748,36 @@ def test_rtmp_output_is_flv_as_ffmpeg_sends_it(sample):
     t.join(timeout=30)
     assert res.returncode == 0 and res.stderr == "", res.stderr
     assert got == {"codec": "h264", "frames": 60}
+
+
+def _raw_nut(path, width: int, height: int, n: int = 10):
+    """A NUT file of raw BGR pictures of any size: H.264 cannot even hold 1x1."""
+    rng = np.random.default_rng(5)
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("rawvideo", rate=30)
+        s.width, s.height, s.pix_fmt = width, height, "bgr24"
+        for i in range(n):
+            vf = av.VideoFrame.from_ndarray(rng.integers(0, 255, (height, width, 3), np.uint8), format="bgr24")
+            vf.pts, vf.time_base = i, Fraction(1, 30)
+            for p in s.encode(vf):
+                c.mux(p)
+    return path
+
+
+@pytest.mark.parametrize("size", [(1, 1), (1, 100), (100, 1)], ids=["1x1", "1x100", "100x1"])
+def test_pictures_too_small_to_measure_are_refused(tmp_path, size):
+    src = _raw_nut(tmp_path / "thin.nut", *size)
+    before = sha(src)
+    out = tmp_path / "out.mp4"
+    line = refused(stab(src, "-o", out), code=1)  # the input, not a setting: exit 1 as for other bad inputs
+    w, h = size
+    assert line == f"stabilize: error: {src}: the picture is {w}x{h} pixels, too small to stabilize (at least 2x2)"
+    assert sha(src) == before and not out.exists() and leftovers(tmp_path) == []
+
+
+def test_the_smallest_picture_is_stabilized(tmp_path):
+    src = _raw_nut(tmp_path / "two.nut", 2, 2)
+    out = tmp_path / "out.mp4"
+    res = stab(src, "-o", out, "-q")
+    assert res.returncode == 0, res.stderr
+    assert probe(out)["frames"] == 10

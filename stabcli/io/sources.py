@@ -151,6 +151,18 @@ def _declared_duration_s(c, v) -> float | None:
     return c.duration / 1e6 if c.duration else None
 
 
+#: Smallest picture side stabilized: motion needs two pixels each way to be measured (the phase
+#: correlation fallback and the 4:2:0 encoders' chroma both need 2), and --size asks for as much.
+MIN_SIDE_PX = 2
+
+
+def check_picture_size(name: str, width: int, height: int) -> None:
+    """Refuse a picture too small to measure motion in (a 1x1 or 1xN video), before the first frame is worked on."""
+    if width < MIN_SIDE_PX or height < MIN_SIDE_PX:
+        raise StabError(f"{name}: the picture is {width}x{height} pixels, too small to stabilize "
+                        f"(at least {MIN_SIDE_PX}x{MIN_SIDE_PX})")
+
+
 class AVSource:
     """Frames decoded by PyAV from a file, URL or file-like object."""
 
@@ -215,6 +227,7 @@ class AVSource:
         first = next(self._frames, None)
         if first is None:
             raise StabError(f"{self.name}: no decodable video frame")
+        check_picture_size(self.name, first.image.shape[1], first.image.shape[0])
         # (frame, the decoded picture it came from, its picture format)
         self._head = [(first, self._last_raw, self.picture)]
         #: the pictures use the full 0-255 range (JPEG), not video range
@@ -382,6 +395,11 @@ class CameraSource:
         if not ok or first is None:
             self._cap.release()
             raise StabError(f"{self.name}: opened but delivers no frames")
+        try:
+            check_picture_size(self.name, first.shape[1], first.shape[0])
+        except StabError:
+            self._cap.release()
+            raise
         fps = float(self._cap.get(cv2.CAP_PROP_FPS) or 0) or (opts.fps or 30.0)
         self._t0 = time.monotonic()
         self._first = Frame(first, 0, 0.0)
