@@ -37,7 +37,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from .config import StabilizerConfig
-from .errors import StabError
+from .errors import SettingError, StabError
 from .io.sinks import SinkOptions
 
 #: Extensions a folder input is scanned for (lower case, compared case-insensitively).
@@ -171,9 +171,14 @@ def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | 
     batch's outputs (``stabilize in/ -o in/`` run a second time) is left out
     rather than stabilized again; a file named explicitly is never left out.
     """
+    check_output_folder(out_dir)
     inputs = expand_inputs(specs)
     planned = [(path, explicit, os.path.abspath(os.path.join(out_dir, output_name(path, suffix, ext))))
                for path, explicit in inputs]
+    for path, _, out in planned:
+        if out == os.path.abspath(path):
+            raise SettingError(f"{path}: its output would be the file itself (--suffix {suffix!r} into its own "
+                               f"folder); give a --suffix or another -o folder")
     outputs = {out for _, _, out in planned}
     jobs: list[Job] = []
     claimed: dict[str, str] = {}
@@ -189,7 +194,23 @@ def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | 
                                 f"rename one or run them separately")
             claimed[name] = path
         jobs.append(Job(len(jobs), os.path.abspath(path), out, path, trace, plots))
+    if not jobs:
+        raise StabError(f"{', '.join(specs)}: nothing to stabilize (every video found is an output of this batch)")
     return jobs
+
+
+def check_output_folder(out_dir: str) -> None:
+    """Refuse a file name as a batch's output folder: several inputs into ``-o out.mp4`` would make a folder of it."""
+    from .io.encoding import guess_muxer
+
+    if os.path.isdir(out_dir) or out_dir.endswith(("/", os.sep)):
+        return
+    if os.path.exists(out_dir):
+        raise SettingError(f"-o {out_dir}: several inputs need an output folder, and this is a file; "
+                           f"give a folder (-o steady/)")
+    if os.path.splitext(out_dir)[1] and guess_muxer(out_dir):
+        raise SettingError(f"-o {out_dir}: several inputs need an output folder, not a video file name; "
+                           f"give a folder (-o steady/), or one input")
 
 
 # --------------------------------------------------------------------------- resuming

@@ -390,7 +390,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         settings = batch.BatchSettings(config=config, sink_opts=sink_opts, overwrite=overwrite,
                                        skip_existing=skip_existing, max_frames=max_frames, plot_format=plot_format)
         sys.exit(run_batch(list(inputs), output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster,
-                           quiet))
+                           quiet, given_settings(click.get_current_context())))
     batch_only = {"--jobs": n_jobs, "--ext": out_ext, "--skip-existing": skip_existing, "--cluster": cluster}
     if any(batch_only.values()):
         names = ", ".join(k for k, v in batch_only.items() if v)
@@ -488,17 +488,28 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         sys.exit(130)
 
 
-def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster, quiet) -> int:
+def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster, quiet,
+              given=frozenset()) -> int:
     """Batch mode: plan, run (here or on a cluster), print the table; the exit code.
 
-    0 all done or skipped; 1 any file failed; 130 interrupted.
+    0 all done or skipped; 1 any file failed; 2 a setting that cannot work; 130 interrupted.
     """
     import time
 
     from . import batch
+    from .errors import SettingError
 
     try:
         jobs = batch.plan_jobs(inputs, output, suffix, out_ext, transforms, plot_dir)
+    except SettingError as e:
+        _fail(str(e), 2)
+    except StabError as e:
+        _fail(str(e))
+    # One try per container the batch writes (the inputs' own extensions, or --ext).
+    by_ext = {os.path.splitext(j.output)[1].lower(): j.output for j in jobs}
+    check_outputs([(f"--ext {out_ext}" if out_ext else f"{path}", path, None) for path in by_ext.values()],
+                  settings.sink_opts, given, quiet)
+    try:
         for folder in filter(None, (output, transforms, plot_dir)):
             os.makedirs(folder, exist_ok=True)
     except StabError as e:

@@ -781,3 +781,52 @@ def test_the_smallest_picture_is_stabilized(tmp_path):
     res = stab(src, "-o", out, "-q")
     assert res.returncode == 0, res.stderr
     assert probe(out)["frames"] == 10
+
+
+@pytest.fixture()
+def clips(tmp_path, sample):
+    d = tmp_path / "clips"
+    d.mkdir()
+    for name in ("a.mp4", "b.mp4"):
+        shutil.copy(sample, d / name)
+    return d
+
+
+def test_several_inputs_into_a_file_name_are_refused(tmp_path, clips, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    line = refused(stab(clips / "a.mp4", clips / "b.mp4", "-o", "out.mp4"))
+    assert line.startswith("stabilize: error: -o out.mp4: several inputs need an output folder, not a video file")
+    assert not (tmp_path / "out.mp4").exists()  # no folder called out.mp4 either
+
+
+def test_empty_suffix_into_the_inputs_folder_is_refused(clips):
+    before = {n: sha(clips / n) for n in os.listdir(clips)}
+    for spec in (clips, clips / "a.mp4"):
+        line = refused(stab(spec, "-o", f"{clips}/", "--suffix", ""))
+        assert f"{clips / 'a.mp4'}: its output would be the file itself" in line and "--suffix" in line
+    assert {n: sha(clips / n) for n in os.listdir(clips)} == before  # and nothing else appeared
+
+
+def test_batch_extension_is_checked_before_any_file(tmp_path, clips):
+    out = tmp_path / "out"
+    line = refused(stab(clips, "-o", f"{out}/", "--ext", "xyz"))
+    assert "--ext xyz: no video container is known for the extension .xyz" in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("codec", ["libx265", "libsvtav1"])
+def test_quiet_means_quiet_with_any_encoder(tmp_path, sample, codec):
+    if not has_encoder(codec):
+        pytest.skip(f"no {codec} in this FFmpeg")
+    env = {k: v for k, v in os.environ.items() if k != "SVT_LOG"}
+    res = stab(sample, "-o", tmp_path / "out.mkv", "--codec", codec, "-q", env=env, timeout=180)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(tmp_path / "out.mkv")["frames"] == 60
+
+
+@pytest.mark.skipif(not has_encoder("libx265"), reason="no libx265 in this FFmpeg")
+def test_quiet_batch_workers_are_quiet_too(tmp_path, clips):
+    env = {k: v for k, v in os.environ.items() if k != "SVT_LOG"}
+    res = stab(clips, "-o", f"{tmp_path}/out/", "--codec", "libx265", "--jobs", "2", "-q", env=env, timeout=180)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert sorted(os.listdir(tmp_path / "out")) == ["a_stab.mp4", "b_stab.mp4"]

@@ -101,13 +101,9 @@ def _muxer(target: str, fmt: str | None, label: str) -> str:
         scheme = target.split(":", 1)[0].lower()
         if scheme in SCHEME_FORMATS:
             return SCHEME_FORMATS[scheme]
-    named = _NoSeek()
-    named.name = target if _is_url(target) else os.path.basename(target)  # FFmpeg guesses from the name
-    try:
-        with av.open(named, "w") as c:
-            return c.format.name
-    except ValueError:
-        pass
+    guessed = guess_muxer(target)  # FFmpeg goes by the extension (of an URL's path too)
+    if guessed:
+        return guessed
     if _is_url(target):
         raise SettingError(f"{label}: cannot tell the container from the URL; name it with --format "
                            f"(mpegts, flv, nut, matroska, ...)")
@@ -117,6 +113,17 @@ def _muxer(target: str, fmt: str | None, label: str) -> str:
                            f"or name it with --format")
     raise SettingError(f"{label}: no video container is known for the extension {ext}; use {HINT_EXTENSIONS}, "
                        f"or name one with --format")
+
+
+def guess_muxer(name: str) -> str | None:
+    """The muxer FFmpeg picks for a file called ``name`` (from its extension), or None."""
+    named = _NoSeek()
+    named.name = os.path.basename(name)
+    try:
+        with av.open(named, "w") as c:
+            return c.format.name
+    except ValueError:
+        return None
 
 
 def _holds(muxer: str, codec: str) -> bool:
