@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from .config import StabilizerConfig
 from .errors import SettingError, StabError
 from .io.sinks import SinkOptions
+from .progress import advance, bar_label
 
 #: Extensions a folder input is scanned for (lower case, compared case-insensitively).
 VIDEO_EXTS = (".mp4", ".mkv", ".mov", ".avi", ".ts", ".webm", ".m4v")
@@ -541,7 +542,7 @@ class BatchDisplay:
 
         self._tqdm = tqdm
         self._file = file or sys.stderr
-        self._labels = {j.index: os.path.basename(j.label)[:30] for j in jobs}
+        self._labels = {j.index: bar_label(j.label) for j in jobs}
         self._bars: dict[int, object] = {}
         self._free: list[int] = []
         self.overall = tqdm(total=len(jobs), unit="file", desc="batch", position=0, file=self._file,
@@ -562,14 +563,14 @@ class BatchDisplay:
     def advanced(self, index: int, frames_done: int) -> None:
         bar = self._bars.get(index)
         if bar is not None:
-            bar.update(frames_done - bar.n)
+            advance(bar, frames_done)
 
     def finished(self, index: int, result: JobResult) -> None:
         bar = self._bars.pop(index, None)
         if bar is not None:
             self._free.append(bar.pos if bar.pos >= 0 else -bar.pos)
             bar.close()
-        self.overall.update(1)
+        advance(self.overall, self.overall.n + 1)  # the last file's step is drawn once, by close()
 
     def close(self) -> None:
         for bar in self._bars.values():

@@ -410,31 +410,38 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
                                 copy_audio=not no_audio)
 
+    from .progress import advance, bar_label
+
     bar = None
-    name = os.path.basename(str(input))[:30]
+    name = bar_label(input)
+    total = None
 
     def on_start(info):
-        nonlocal bar
-        if quiet:
-            return
-        from tqdm import tqdm
-
+        nonlocal total
         total = min(info.frame_count, max_frames) if info.frame_count and max_frames else info.frame_count or max_frames
-        bar = tqdm(total=total, unit="frame", desc=name,
-                   file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
+
+    def start_bar(desc: str):
+        # Made at the first frame, not when the input opens: a run refused before any frame
+        # (a pipe for two passes, an output that cannot open) leaves no 0 % bar above its error.
+        nonlocal bar
+        if bar is None and not quiet:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, unit="frame", desc=desc, file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
+        return bar
 
     def progress(n):
-        if bar is not None:
-            if n == 1 and two_pass:  # the second pass of an offline mode starts over
-                bar.reset()
-                bar.set_description(f"{name} pass 2/2 (warp)")
-            bar.update(n - bar.n)
+        nonlocal bar
+        if n == 1 and two_pass and bar is not None:  # pass 1 done: its bar stays, complete, above pass 2's
+            advance(bar, bar.total or bar.n)
+            bar.close()
+            bar = None
+        if start_bar(f"{name} pass 2/2 (warp)" if two_pass else name) is not None:
+            advance(bar, n)
 
     def analysis_progress(n):
-        if bar is not None:
-            if n == 1:
-                bar.set_description(f"{name} pass 1/2 (motion)")
-            bar.update(n - bar.n)
+        if start_bar(f"{name} pass 1/2 (motion)") is not None:
+            advance(bar, n)
 
     two_pass = needs_two_passes(config)
 

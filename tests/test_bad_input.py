@@ -830,3 +830,117 @@ def test_quiet_batch_workers_are_quiet_too(tmp_path, clips):
     res = stab(clips, "-o", f"{tmp_path}/out/", "--codec", "libx265", "--jobs", "2", "-q", env=env, timeout=180)
     assert res.returncode == 0 and res.stderr == "", res.stderr
     assert sorted(os.listdir(tmp_path / "out")) == ["a_stab.mp4", "b_stab.mp4"]
+
+
+@pytest.mark.parametrize("name", ["pipe:0", "file:take1.mp4", "rtsp:cam.mp4"])
+def test_local_names_that_look_like_protocols_are_files(tmp_path, sample, monkeypatch, name):
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(sample, tmp_path / name)
+    res = stab(name, "-o", "out.mp4", "-q", stdin=subprocess.DEVNULL)  # pipe:0 must not read stdin
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(tmp_path / "out.mp4")["frames"] == 60
+    assert sha(tmp_path / name) == sha(sample)
+
+
+def test_a_file_url_is_answered_with_the_path(tmp_path, sample):
+    out = tmp_path / "out.mp4"
+    line = refused(stab(f"file:{sample}", "-o", out), code=1)
+    assert line.endswith(f"file:{sample}: no such file (for a local file give its path itself, without file:)")
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def streamable(tmp_path_factory, small):
+    """The sample as Matroska: what is piped (an MP4 with its index at the end cannot be read from a pipe)."""
+    path = tmp_path_factory.mktemp("streamable") / "clip.mkv"
+    write_clip(str(path), small, FPS, audio=True)
+    return path
+
+
+def test_fifo_input_is_read_as_a_stream(tmp_path, streamable):
+    sample = streamable
+    fifo = tmp_path / "feed.fifo"
+    os.mkfifo(fifo)
+
+    def feed():
+        with open(fifo, "wb") as f:
+            f.write(Path(sample).read_bytes())
+
+    t = threading.Thread(target=feed, daemon=True)
+    t.start()
+    out = tmp_path / "out.mp4"
+    res = stab(fifo, "-o", out, "-q")
+    t.join(timeout=10)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(out)["frames"] == 60
+
+
+def test_dev_stdin_from_a_pipe(tmp_path, streamable):
+    sample = streamable
+    out = tmp_path / "out.mp4"
+    with open(sample, "rb") as f:
+        cat = subprocess.Popen(["cat"], stdin=f, stdout=subprocess.PIPE)
+        res = stab("/dev/stdin", "-o", out, "-q", stdin=cat.stdout)
+        cat.stdout.close()
+        cat.wait(timeout=10)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(out)["frames"] == 60
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="process substitution is bash's")
+def test_process_substitution_input(tmp_path, streamable):
+    sample = streamable
+    out = tmp_path / "out.mp4"
+    cmd = f"{sys.executable} -m stabcli <(cat {sample}) -o {out} -q"
+    res = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(out)["frames"] == 60
+
+
+def test_two_passes_over_a_fifo_are_refused(tmp_path, streamable):
+    sample = streamable
+    fifo = tmp_path / "feed.fifo"
+    os.mkfifo(fifo)
+    t = threading.Thread(target=lambda: open(fifo, "wb").write(Path(sample).read_bytes()), daemon=True)
+    t.start()
+    res = stab(fifo, "-o", tmp_path / "out.mp4", "--smoother", "l1")
+    line = refused(res, code=1)
+    assert "reads the input twice; give it a file" in line
+    if t.is_alive():  # let the writer finish, whatever was read
+        with open(fifo, "rb") as f:
+            f.read()
+    t.join(timeout=10)
+
+
+# --- progress: one bar per pass, each drawn complete once ----------------------------------------
+
+def bar_states(stderr: str) -> list[str]:
+    """Every state a progress bar was drawn in (tqdm separates them with carriage returns)."""
+    return [s.strip() for s in re.split(r"[\r\n]", stderr) if "frame/s]" in s or "file/s]" in s or "s/file]" in s]
+
+
+def test_two_pass_bars_name_their_pass_and_end_once_each(tmp_path, sample):
+    res = stab(sample, "-o", tmp_path / "out.mp4", "--smoother", "l1", timeout=120)
+    assert res.returncode == 0, res.stderr
+    states = bar_states(res.stderr)
+    assert states and all("pass 1/2 (motion)" in s or "pass 2/2 (warp)" in s for s in states), states
+    done = [s for s in states if "100%" in s]
+    assert len(done) == 2 and "pass 1/2" in done[0] and "pass 2/2" in done[1], done
+
+
+def test_batch_bar_ends_once(tmp_path, clips):
+    res = stab(clips, "-o", f"{tmp_path}/out/", "--jobs", "1", timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert len([s for s in bar_states(res.stderr) if s.startswith("batch: 100%")]) == 1, res.stderr
+
+
+def test_long_names_keep_the_end_that_tells_them_apart(tmp_path, sample):
+    from stabcli.progress import bar_label
+
+    a, b = "drone_flight_2024_05_12_morning_session_take_1.mp4", "drone_flight_2024_05_12_morning_session_take_2.mp4"
+    assert bar_label(a) != bar_label(b) and len(bar_label(a)) == 40 and bar_label(a).endswith("take_1.mp4")
+    src = tmp_path / a
+    shutil.copy(sample, src)
+    res = stab(src, "-o", tmp_path / "out.mp4")
+    assert res.returncode == 0, res.stderr
+    assert all(s.startswith(bar_label(a) + ":") for s in bar_states(res.stderr))

@@ -67,24 +67,40 @@ class Source(Protocol):
     def close(self) -> None: ...
 
 
-def _open_container(spec, **kw):
+def _open_container(spec, name=None, path=None, **kw):
+    """Open ``spec`` for reading; errors name the input as ``name`` (default: ``spec``).
+
+    ``path`` is the local file behind ``spec`` when there is one (for the MP4 check).
+    """
+    name = name or spec
+    path = path if path is not None else spec
     # metadata_errors="replace": a damaged or foreign-encoded tag (title, handler
     # name) must not stop a video from opening; PyAV raises UnicodeDecodeError otherwise.
     try:
         return av.open(spec, mode="r", metadata_errors="replace", **kw)
     except FileNotFoundError:
-        raise StabError(f"{spec}: no such file") from None
+        raise StabError(f"{name}: no such file") from None
     except IsADirectoryError:
-        raise StabError(f"{spec}: is a directory, not a video") from None
+        raise StabError(f"{name}: is a directory, not a video") from None
     except PermissionError:
-        raise StabError(f"{spec}: permission denied") from None
+        raise StabError(f"{name}: permission denied") from None
     except av.error.FFmpegError as e:
-        if _mp4_without_index(spec):
-            raise StabError(f"{spec}: MP4 index (moov box) not found: the recording was cut off before it "
+        if _mp4_without_index(path):
+            raise StabError(f"{name}: MP4 index (moov box) not found: the recording was cut off before it "
                             f"was finished, or the file is damaged; its frames cannot be located") from None
-        raise StabError(f"{spec}: cannot open as video ({_ff_reason(e)})") from None
+        raise StabError(f"{name}: cannot open as video ({_ff_reason(e)})") from None
     except (UnicodeError, ValueError) as e:
-        raise StabError(f"{spec}: cannot open as video (damaged header: {e})") from None
+        raise StabError(f"{name}: cannot open as video (damaged header: {e})") from None
+
+
+def local_path(spec: str) -> str | None:
+    """The local file ``spec`` names, or None when it names none (stdin, a camera index, an URL).
+
+    Local paths are paths, whatever they look like: a file called ``pipe:0``
+    or ``file:take1.mp4`` is that file (FFmpeg would read stdin, or strip the
+    prefix and open another file).
+    """
+    return spec if spec != "-" and os.path.lexists(spec) else None
 
 
 def _mp4_without_index(spec) -> bool:
@@ -166,19 +182,24 @@ def check_picture_size(name: str, width: int, height: int) -> None:
 class AVSource:
     """Frames decoded by PyAV from a file, URL or file-like object."""
 
-    def __init__(self, spec, name: str | None = None, copy_audio: bool = True, picture: str = "bgr24", **open_kw):
+    def __init__(self, spec, name: str | None = None, copy_audio: bool = True, picture: str = "bgr24",
+                 path: str | None = None, **open_kw):
+        """``path``: the local file ``spec`` opens, when it is one (``spec`` is then FFmpeg's spelling of it)."""
         self.name = name or str(spec)
         #: "bgr24" (H x W x 3), "gray" (H x W, the luma) or "yuv420p" (a YUV420, planes kept);
         #: may be changed after opening, before the first frame is taken.
         self.picture = picture
-        if isinstance(spec, (str, os.PathLike)) and not str(spec).startswith(("-", "pipe:")) and "://" not in str(spec):
+        if path is None and isinstance(spec, (str, os.PathLike)) and not str(spec).startswith(("-", "pipe:")) \
+                and "://" not in str(spec):
             path = os.fspath(spec)
+        if path is not None:
             if os.path.isdir(path):
-                raise StabError(f"{path}: is a directory, not a video")
-            if os.path.exists(path) and os.path.getsize(path) == 0:
-                raise StabError(f"{path}: empty file (0 bytes)")
+                raise StabError(f"{self.name}: is a directory, not a video")
+            # A FIFO, /dev/stdin or <(...) has no size to go by: only a regular file is "empty".
+            if os.path.isfile(path) and os.path.getsize(path) == 0:
+                raise StabError(f"{self.name}: empty file (0 bytes)")
         self._copy_audio = copy_audio
-        self._c = _open_container(spec, **open_kw)
+        self._c = _open_container(spec, self.name, path, **open_kw)
         try:
             self._v = self._video_stream()
             self._open_stream()
@@ -450,7 +471,19 @@ def open_source(spec: str, opts: SourceOptions | None = None):
     cam = camera_index(spec)
     if cam is not None and not os.path.exists(spec):
         return CameraSource(cam, opts)
-    if is_url(spec) and not spec.startswith("file:"):
+    path = local_path(spec)
+    if path is not None:
+        if not os.path.exists(path):
+            raise StabError(f"{spec}: no such file")
+        if os.path.isfile(path) and not os.access(path, os.R_OK):
+            raise StabError(f"{spec}: permission denied")
+        # FFmpeg's file protocol, so that no name is read as another protocol (pipe:0, a colon in it).
+        return AVSource("file:" + path, name=spec, path=path, copy_audio=opts.copy_audio, picture=opts.picture,
+                        options=options or None, **open_kw)
+    if spec.startswith("file:"):
+        # FFmpeg's spelling of a local file: given the path itself, the output checks know it is the input.
+        raise StabError(f"{spec}: no such file (for a local file give its path itself, without file:)")
+    if is_url(spec):
         # Network inputs: do not wait forever for a sender that never comes.
         us = str(int(opts.timeout_s * 1e6))
         options.setdefault("timeout", us)
@@ -463,11 +496,7 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         scheme = spec.split(":", 1)[0].lower()
         src.info = _with(src.info, live=scheme in LIVE_SCHEMES)
         return src
-    if not os.path.exists(spec):
-        raise StabError(f"{spec}: no such file")
-    if os.path.isfile(spec) and not os.access(spec, os.R_OK):
-        raise StabError(f"{spec}: permission denied")
-    return AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options or None, **open_kw)
+    raise StabError(f"{spec}: no such file")
 
 
 def _with(info: StreamInfo, **changes) -> StreamInfo:
