@@ -1,3 +1,3 @@
-from .cli import main
+from .entry import stabilize
 
-main(prog_name="stabilize")
+stabilize()

@@ -241,22 +241,32 @@ def output_is_complete(input_path: str, output_path: str, max_frames: int | None
 
 # --------------------------------------------------------------------------- one job
 
-def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> list:
-    if not (job.transforms or job.plot_dir):
-        return []
-    from .diagnostics import PlotTap, TraceWriter
-    from .run import check_paths
+def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> tuple:
+    """The job's video target and its taps, every file checked together (:func:`stabcli.io.target.plan_targets`)."""
+    from .diagnostics.plots import figure_paths
+    from .io.target import plan_targets
 
+    wanted = [("-o", job.output)]
+    if job.transforms:
+        wanted.append(("--transforms", job.transforms))
+    if job.plot_dir:
+        os.makedirs(job.plot_dir, exist_ok=True)
+        wanted += [("--plot", p) for p in figure_paths(job.plot_dir, settings.plot_format)]
+    targets = plan_targets(job.input, wanted, overwrite)
     taps: list = []
     writer = None
     if job.transforms:
-        check_paths(job.input, job.transforms, overwrite)
-        writer = TraceWriter(job.transforms)
+        from .diagnostics import TraceWriter
+
+        writer = TraceWriter(targets[1])
         taps.append(writer)
     if job.plot_dir:
+        from .diagnostics import PlotTap
+
         taps.append(PlotTap(job.plot_dir, title=os.path.basename(job.input), ext=settings.plot_format,
-                            crop_percent=settings.config.render.crop_percent, dump=writer))
-    return taps
+                            crop_percent=settings.config.render.crop_percent, dump=writer,
+                            targets=[t for t in targets if t.role == "--plot"]))
+    return targets[0], taps
 
 
 def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int], None] | None = None,
@@ -290,7 +300,6 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
         cv2.setNumThreads(settings.cv_threads)
 
     last = [0.0]
-    stopped = [False]
 
     def progress(n: int) -> None:
         now = time.monotonic()
@@ -299,11 +308,6 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
         last[0] = now
         if report:
             report(job.index, "frames", n)
-        # Raised once only: stabilize_file catches it, flushes and finalises the
-        # output, and calls back here while flushing.
-        if should_stop and not stopped[0] and should_stop():
-            stopped[0] = True
-            raise KeyboardInterrupt
 
     def on_start(info) -> None:
         if report:
@@ -311,10 +315,10 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
             report(job.index, "start", min(total, settings.max_frames) if settings.max_frames and total else total)
 
     try:
-        taps = _build_taps(job, settings, overwrite)
-        run = stabilize_file(job.input, job.output, settings.config, settings.sink_opts, overwrite=overwrite,
+        target, taps = _build_taps(job, settings, overwrite)
+        run = stabilize_file(job.input, target, settings.config, settings.sink_opts, overwrite=overwrite,
                              progress=progress, on_start=on_start, max_frames=settings.max_frames, taps=taps,
-                             live=False)
+                             live=False, should_stop=should_stop)
     except StabError as e:
         return _failed(result, str(e), job)
     except MemoryError:
@@ -326,6 +330,8 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
     result.frames, result.seconds, result.warnings = run.frames_out, run.seconds, list(run.warnings)
     if run.interrupted:
         result.status = "interrupted"
+    elif run.tap_errors:  # the video is complete; a trace or a figure is not
+        _failed(result, "; ".join(run.tap_errors), job)
     if report:
         report(job.index, "frames", run.frames_out)
     return result
@@ -358,15 +364,40 @@ _STOP = None
 _QUEUE = None
 
 
+def _die_with_parent() -> None:
+    """Linux: the kernel sends this worker SIGTERM when the batch process dies, even by SIGKILL.
+
+    The worker's run turns SIGTERM into a clean stop (its file finalised and
+    kept), so no orphan goes on to start queued files and then idles for ever.
+    """
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def _init_worker(stop, queue) -> None:
     import signal
 
     global _STOP, _QUEUE
     _STOP, _QUEUE = stop, queue
-    # Ctrl-C reaches the whole process group; the parent turns it into the stop
-    # flag, so an idle worker is not killed mid-handshake and a busy one
-    # finalises its file instead of dying.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Ctrl-C, a closed terminal (SIGHUP) and Ctrl-\ reach the whole process group; the parent
+    # turns them into the stop flag, so an idle worker is not killed mid-handshake and a busy
+    # one finalises its file instead of dying. SIGTERM stays: it is how the parent's death
+    # reaches a worker (_die_with_parent), and a run treats it as a clean stop.
+    for name in ("SIGINT", "SIGHUP", "SIGQUIT"):
+        signal.signal(getattr(signal, name), signal.SIG_IGN)
+    _die_with_parent()
 
 
 def _pool_task(job: Job, settings: BatchSettings) -> JobResult:
@@ -406,8 +437,19 @@ def run_local(jobs: list[Job], settings: BatchSettings, n_jobs: int | None = Non
     stop, queue = ctx.Event(), ctx.Queue()
     results: dict[int, JobResult] = {}
     interrupted = False
-    with cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_init_worker, initargs=(stop, queue)) as pool:
-        pending = {pool.submit(_pool_task, job, settings): job for job in jobs}
+    from .signals import stop_on_signals
+
+    # SIGTERM and SIGHUP to the batch stop it as Ctrl-C does (stabcli.signals): the flag is set,
+    # queued files are cancelled, running ones finalise, and the pool is waited for.
+    with stop_on_signals(), cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_init_worker,
+                                                   initargs=(stop, queue)) as pool:
+        pending = {}
+        try:
+            for job in jobs:
+                pending[pool.submit(_pool_task, job, settings)] = job
+        except KeyboardInterrupt:
+            interrupted = True
+            stop.set()
         while pending:
             try:
                 _drain(queue, observer, 0.1)

@@ -13,9 +13,11 @@ import click
 
 from . import __version__
 from .config import Border, FeatureConfig, MotionConfig, MotionModel, RenderConfig, SmoothingConfig, StabilizerConfig
+from .entry import CLOSED_STD_FDS, say
 from .errors import StabError
 from .io.sinks import FORMATS, SinkOptions, check_codec
 from .io.sources import RAW_PIX_FMTS, SourceOptions
+from .io.writer import STALL_TIMEOUT_S
 from .smoothing import REGISTRY, is_offline
 
 EPILOG = """\b
@@ -52,10 +54,46 @@ def _fail(message: str, code: int = 1, bar=None) -> None:
     """
     if bar is not None:
         bar.leave = False
-        bar.close()
+        try:
+            bar.close()
+        except (OSError, ValueError):
+            pass
     line = " ".join(str(message).split())
-    click.echo(f"stabilize: error: {line}", err=True)
+    say(f"stabilize: error: {line}")
     sys.exit(code)
+
+
+class _Stderr:
+    """stderr for progress bars: once a write fails (closed, full, | head gone) the bar goes quiet.
+
+    Progress is chatter: it must never fail a run, nor be taken for the
+    video's reader leaving (which a failed write to stdout means).
+    """
+
+    def __init__(self):
+        self.broken = False
+
+    def write(self, text: str) -> None:
+        if self.broken or sys.stderr is None:
+            return
+        try:
+            sys.stderr.write(text)
+        except (OSError, ValueError):
+            self.broken = True
+
+    def flush(self) -> None:
+        if self.broken or sys.stderr is None:
+            return
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            self.broken = True
+
+    def isatty(self) -> bool:
+        try:
+            return bool(sys.stderr) and sys.stderr.isatty()
+        except (OSError, ValueError):
+            return False
 
 
 def parse_crop(ctx, param, value):
@@ -129,42 +167,78 @@ def summary_line(result, auto_crop: bool = False) -> str:
     return "; ".join(parts)
 
 
-def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare) -> list:
-    """The diagnostics asked for, as taps; their files obey the same rules as -o."""
-    from .run import check_paths
+def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir, plot_format, show_tracks,
+                 compare):
+    """Every file this run writes, checked together before any work; the video's target and the taps.
 
-    extra = [p for p in (transforms, show_tracks, compare) if p]
-    if len(set(map(os.path.abspath, extra + [output]))) != len(extra) + 1:
-        raise click.UsageError("-o, --transforms, --show-tracks and --compare need different files")
-    taps: list = []
-    if not extra and not plot_dir:
-        return taps
-    from .diagnostics import CompareTap, PlotTap, TraceWriter, TrackOverlayTap
-    from .diagnostics.dump import trace_format
+    One rule for all (:mod:`stabcli.io.target`): never the input, never each
+    other, never an existing file without -y, partial then put in place.
+    Returns ``(video target, stats target or None, taps)``.
+    """
+    from .diagnostics.plots import figure_paths
+    from .io.target import plan_targets
 
+    if transforms:
+        from .diagnostics.dump import trace_format
+
+        try:
+            trace_format(transforms)
+        except StabError as e:
+            raise click.BadParameter(str(e), param_hint="--transforms") from None
+    wanted = [("-o", output), ("--stats-json", stats_json), ("--transforms", transforms),
+              ("--show-tracks", show_tracks), ("--compare", compare)]
+    if plot_dir:
+        wanted += [("--plot", p) for p in figure_paths(plot_dir, plot_format)]
+    wanted = [(role, path) for role, path in wanted if path]
     try:
-        for path in extra:
-            check_paths(input, path, overwrite)
-        writer = None
-        if transforms:
-            try:
-                trace_format(transforms)
-            except StabError as e:
-                raise click.BadParameter(str(e), param_hint="--transforms") from None
-            writer = TraceWriter(transforms)
-            taps.append(writer)
         if plot_dir:
             os.makedirs(plot_dir, exist_ok=True)
-            title = "camera" if input.isdigit() else os.path.basename(input)
-            taps.append(PlotTap(plot_dir, title=title, ext=plot_format,
-                                crop_percent=config.render.crop_percent, dump=writer))
-        if show_tracks:
-            taps.append(TrackOverlayTap(show_tracks))
-        if compare:
-            taps.append(CompareTap(compare))
-    except (StabError, OSError) as e:
+        targets = plan_targets(input, wanted, overwrite)
+    except StabError as e:
         _fail(str(e))
-    return taps
+    except OSError as e:
+        _fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
+    by_role = {}
+    for t in targets:
+        by_role.setdefault(t.role, []).append(t)
+    taps: list = []
+    from .diagnostics import CompareTap, PlotTap, TraceWriter, TrackOverlayTap
+
+    try:
+        writer = None
+        if transforms:
+            writer = TraceWriter(by_role["--transforms"][0])
+            taps.append(writer)
+        if plot_dir:
+            title = "camera" if input.isdigit() else os.path.basename(input)
+            taps.append(PlotTap(plot_dir, title=title, ext=plot_format, crop_percent=config.render.crop_percent,
+                                dump=writer, targets=by_role["--plot"]))
+        if show_tracks:
+            taps.append(TrackOverlayTap(by_role["--show-tracks"][0]))
+        if compare:
+            taps.append(CompareTap(by_role["--compare"][0]))
+    except (StabError, OSError) as e:
+        for tap in taps:
+            tap.abort()
+        _fail(str(e))
+    stats = by_role.get("--stats-json", [None])[0]
+    return by_role["-o"][0], stats, taps
+
+
+def write_stats_json(target, latency) -> None:
+    """``--stats-json``: the figures of ``--stats``, as JSON, through the run's output rule."""
+    import json
+
+    from .io.target import write_reason
+
+    try:
+        with open(target.write_path, "w") as f:
+            json.dump(latency.as_dict(), f, indent=2)
+            f.write("\n")
+        target.commit()
+    except OSError as e:
+        target.discard()
+        raise StabError(f"{target.path} (--stats-json): write failed ({write_reason(e)})") from None
 
 
 @click.command(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
@@ -182,8 +256,10 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.option("--live", is_flag=True, help="Treat the input as live: zero look-ahead, low-latency encoding, stale frames dropped (on by default for cameras and network URLs; a stdin pipe is paced by its writer).")
 @click.option("--realtime", is_flag=True, help="Read a file at its own frame rate, to rehearse a live feed (implies --live).")
 @click.option("--stats", "show_stats", is_flag=True, help="Print achieved fps and per-frame latency percentiles at the end.")
-@click.option("--stats-json", type=click.Path(dir_okay=False, writable=True), default=None, metavar="FILE",
+@click.option("--stats-json", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Write the --stats figures as JSON.")
+@click.option("--stall-timeout", type=click.FloatRange(min=0, max=86400), default=STALL_TIMEOUT_S, show_default=True,
+              metavar="SECONDS", help="Give up on a pipe, device or network output whose reader takes no data for this long (0: wait for ever).")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
               help="Camera-path smoother: kalman (causal, live), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), l1 (offline optimal path, two passes over a file), tripod (lock the view), none (baseline).")
@@ -234,7 +310,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
                    "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
 def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
-         overwrite, smoother, smoothing_s, lag, motion, crop, max_zoom, border, analysis_width,
+         stall_timeout, overwrite, smoother, smoothing_s, lag, motion, crop, max_zoom, border, analysis_width,
          codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
          n_jobs, suffix, out_ext, skip_existing, cluster):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
@@ -288,7 +364,12 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     fmt = FORMATS[out_format] if out_format else None
     sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt)
     demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
-    taps = build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare)
+    if input == "-" and 0 in CLOSED_STD_FDS:
+        _fail("stdin is closed; pipe a video into it (ffmpeg -i in.mp4 -f nut - | stabilize - -o out.mp4)", 2)
+    if output == "-" and 1 in CLOSED_STD_FDS:
+        _fail("stdout is closed; redirect it to a file or a pipe", 2)
+    target, stats_target, taps = plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir,
+                                              plot_format, show_tracks, compare)
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
                                 copy_audio=not no_audio)
 
@@ -303,7 +384,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
 
         total = min(info.frame_count, max_frames) if info.frame_count and max_frames else info.frame_count or max_frames
         bar = tqdm(total=total, unit="frame", desc=name,
-                   file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
+                   file=_Stderr(), dynamic_ncols=True, mininterval=0.5)
 
     def progress(n):
         if bar is not None:
@@ -321,29 +402,34 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     two_pass = needs_two_passes(config)
 
     try:
-        result = stabilize_file(input, output, config, sink_opts, overwrite=overwrite,
+        result = stabilize_file(input, target, config, sink_opts, overwrite=overwrite,
                                 progress=progress, on_start=on_start, max_frames=max_frames,
                                 source_opts=source_opts, live=True if live else None, realtime=realtime,
-                                taps=taps, analysis_progress=analysis_progress)
+                                taps=taps, analysis_progress=analysis_progress,
+                                stall_timeout_s=stall_timeout or None)
         if bar is not None:
             bar.close()
         # Said even with -q: frames lost from a damaged input are not progress chatter.
         for warning in result.warnings:
-            click.echo(f"stabilize: warning: {warning}", err=True)
+            say(f"stabilize: warning: {warning}")
     except StabError as e:
+        _discard(stats_target, *taps)
         _fail(str(e), bar=bar)
-    except KeyboardInterrupt:
-        _fail("interrupted", 130, bar=bar)
+    except KeyboardInterrupt as e:
+        _discard(stats_target, *taps)
+        what = "interrupted" if getattr(e, "signame", "SIGINT") == "SIGINT" else f"stopped by {e.signame}"
+        _fail(f"{what}; nothing written", 130, bar=bar)
     except MemoryError:
+        _discard(stats_target, *taps)
         _fail("out of memory", bar=bar)
     except OSError as e:
-        from .io.sinks import partial_path
-
+        _discard(stats_target, *taps)
         # The user named the output, not the hidden file it is written to first.
         name = getattr(e, "filename", None)
-        where = output if name is None or name == partial_path(output) else name
+        where = output if name is None or name == target.write_path else name
         _fail(f"{where}: {e.strerror or e}", bar=bar)
     except Exception as e:  # never a traceback for the user; STABCLI_DEBUG=1 shows it
+        _discard(stats_target, *taps)
         if os.environ.get("STABCLI_DEBUG"):
             raise
         _fail(f"internal error (please report it): {type(e).__name__}: {e}; STABCLI_DEBUG=1 shows the traceback",
@@ -351,23 +437,47 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     if bar is not None:
         bar.close()
     if result.dropped_streams:
-        click.echo(f"stabilize: warning: not copied (container cannot hold them): {', '.join(result.dropped_streams)}", err=True)
+        say(f"stabilize: warning: not copied (container cannot hold them): {', '.join(result.dropped_streams)}")
+    errors = list(result.tap_errors)
+    if stats_target is not None:
+        try:
+            write_stats_json(stats_target, result.latency)
+        except StabError as e:
+            errors.append(str(e))
     if result.downstream_closed:
-        sys.exit(0)  # the reader went away (| head, a closed player): nothing to report
+        for line in errors:
+            say(f"stabilize: error: {line}")
+        sys.exit(1 if errors else 0)  # the reader went away (| head, a closed player): nothing to report
     if not quiet:
         where = "stdout" if output == "-" else output
-        click.echo(f"stabilize: {summary_line(result, config.render.auto_crop)}; wrote {where}", err=True)
+        say(f"stabilize: {summary_line(result, config.render.auto_crop)}; wrote {where}")
     if show_stats:
         for line in result.latency.lines():
-            click.echo(f"stabilize: {line}", err=True)
-    if stats_json:
-        import json
-
-        with open(stats_json, "w") as f:
-            json.dump(result.latency.as_dict(), f, indent=2)
+            say(f"stabilize: {line}")
     if result.interrupted:
-        click.echo(f"stabilize: interrupted: {output} holds the {result.frames_out} frames done", err=True)
+        how = "interrupted" if result.signal in (None, "SIGINT") else f"stopped by {result.signal}"
+        if result.stalled:
+            how += " (the output was taking no data)"
+        for line in errors:
+            say(f"stabilize: error: {line}")
+        say(f"stabilize: {how}: {output} holds the {result.frames_out} frames done")
         sys.exit(130)
+    if errors:
+        # The video is complete and in place; a diagnostics output is not.
+        for line in errors:
+            say(f"stabilize: error: {line}")
+        sys.exit(1)
+
+
+def _discard(*targets) -> None:
+    """The run failed before its outputs were finished: remove their partial files."""
+    for t in targets:
+        if t is None:
+            continue
+        try:
+            (getattr(t, "abort", None) or t.discard)()
+        except Exception:
+            pass
 
 
 def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster, quiet) -> int:

@@ -1,12 +1,17 @@
 """Stabilize one input into one output: the library call behind the CLI.
 
-Output safety for files: frames go to a hidden ``.NAME.partial.EXT`` beside
-the target. On success, and on an interrupt (Ctrl-C, SIGTERM, end of
-input), the container is finalised and renamed onto the target, so the
+Output safety: every file is a :class:`~stabcli.io.target.Target` (one rule
+for the video and every diagnostics file: never the input, never an existing
+file without ``-y``, a hidden partial file unique to the run, put in place
+when complete). On success, and on an interrupt (Ctrl-C or any catchable stop
+signal, end of input), the container is finalised and put in place, so the
 target is always either absent, the previous file, or a complete playable
 video. On a real failure (encoder error, disk full) the partial file is
-removed and the target is left as it was. Stdout and network outputs are
-written directly; a reader that goes away (closed pipe) ends the run quietly.
+removed and the target is left as it was. Diagnostics are finished only after
+the video is in place: a failing one is reported, never costs the video.
+Stdout, devices and network outputs are written directly; a reader that goes
+away (closed pipe) ends the run quietly, one that stops reading ends it after
+``stall_timeout_s``.
 
 A damaged or truncated input is stabilized as far as it decodes; what was
 lost (frames the container declares but that never decoded, pictures whose
@@ -26,13 +31,16 @@ from dataclasses import dataclass, field
 import av
 
 from .config import StabilizerConfig
+from .diagnostics.taps import TapSet
 from .errors import StabError
 from .io.reader import ThreadedReader
-from .io.sinks import SinkOptions, is_stream_path, open_sink, partial_path
-from .io.sources import SourceOptions, is_url, open_source
-from .io.writer import ThreadedWriter
+from .io.sinks import SinkOptions, open_sink
+from .io.sources import SourceOptions, open_source
+from .io.target import Target, plan_targets, write_reason, written_in_place
+from .io.writer import STALL_TIMEOUT_S, OutputStalled, ThreadedWriter
 from .latency import LatencyStats
 from .pipeline import Stabilizer
+from .signals import deferred_signals, stop_on_signals
 from .trace import FrameRecord, RunStats
 from .twopass import detect_motion, needs_two_passes, plan_path
 
@@ -47,6 +55,12 @@ class RunResult:
     decode_errors: int = 0
     dropped: int = 0  # live frames skipped because processing fell behind
     interrupted: bool = False
+    #: the stop signal that ended the run (SIGINT for Ctrl-C), if one did
+    signal: str | None = None
+    #: the output took no data for the stall limit (its reader stopped reading)
+    stalled: bool = False
+    #: one line per diagnostics output that failed ("PATH: reason"); the video was kept
+    tap_errors: list[str] = field(default_factory=list)
     downstream_closed: bool = False
     dropped_streams: list[str] = field(default_factory=list)
     output: str = ""
@@ -64,90 +78,35 @@ class RunResult:
         return self.frames_out / self.seconds if self.seconds > 0 else 0.0
 
 
-def _same_file(a: str, b: str) -> bool:
-    try:
-        return os.path.exists(b) and os.path.samefile(a, b)
-    except OSError:
-        return os.path.realpath(a) == os.path.realpath(b)
-
-
 def is_file_target(output: str) -> bool:
-    """A regular file (existing or to be made): written to a partial file, then renamed onto it."""
-    return output != "-" and not is_url(output) and not is_stream_path(output)
+    """A regular file (existing or to be made): written to a partial file, then put in place."""
+    return not written_in_place(output)
 
 
-def check_paths(input_spec: str, output: str, overwrite: bool) -> None:
-    """Refuse to clobber the input or an existing output (without ``overwrite``).
-
-    The input is recognised by its inode, so another spelling (``./a/../x.mp4``),
-    a symbolic or a hard link is refused too; so is an input that happens to be
-    the hidden partial file the output is written to first.
-    """
-    if not is_file_target(output):
-        return
-    if os.path.exists(input_spec):
-        if _same_file(input_spec, output):
-            raise StabError(f"{output}: output is the input file; choose another name")
-        if _same_file(input_spec, partial_path(output)):
-            raise StabError(f"{input_spec}: is the temporary file {output} is written to first; rename it")
-    if os.path.isdir(output):
-        raise StabError(f"{output}: is a directory; give an output file name")
-    if os.path.exists(output) and not overwrite:
-        raise StabError(f"{output}: already exists (use -y to overwrite)")
-    # The folder as the kernel resolves it: ``nodir/../x.mp4`` has no folder even
-    # though abspath() would tidy ``nodir/..`` away.
-    parent = os.path.dirname(output) or "."
-    if not os.path.isdir(parent):
-        raise StabError(f"{parent}: output folder does not exist")
-    if not os.access(parent, os.W_OK):
-        raise StabError(f"{os.path.abspath(parent)}: output folder is not writable")
-    _probe_create(partial_path(output))
+def check_paths(input_spec: str, output: str, overwrite: bool) -> Target:
+    """Check one output on its own (see :func:`stabcli.io.target.plan_targets`); its :class:`Target`."""
+    return plan_targets(input_spec, [("-o", output)], overwrite)[0]
 
 
-def _probe_create(path: str) -> None:
-    """Create and remove ``path`` now, so an output that cannot be written fails before any work.
-
-    ``os.access`` says yes to root everywhere, and says nothing about file
-    systems that refuse new files (/proc, some network shares); PyAV opens the
-    file only when the first frame is muxed.
-    """
-    existed = os.path.exists(path)
-    try:
-        os.close(os.open(path, os.O_WRONLY | os.O_CREAT, 0o644))
-    except OSError as e:
-        raise StabError(f"{os.path.dirname(path)}: cannot create the output there "
-                        f"({_WRITE_REASONS.get(e.errno) or e.strerror})") from None
-    if not existed:
-        os.remove(path)
-
-
-#: errno -> what a user can do about a failed write.
-_WRITE_REASONS = {
-    errno.EFBIG: "file too large: a file-size limit (ulimit -f) or the file system's maximum",
-    errno.ENOSPC: "no space left on device",
-    getattr(errno, "EDQUOT", -1): "disk quota exceeded",  # not in every errno module
-    errno.EROFS: "read-only file system",
-    errno.EACCES: "permission denied",
-    errno.EIO: "input/output error (failing disk or lost network share?)",
-}
+class DownstreamClosed(Exception):
+    """The video's reader went away (a closed pipe or connection): the run ends quietly."""
 
 
 @contextmanager
 def _writing(output: str):
     """Turn a failed encode or write into one StabError that names the output, not its temporary file.
 
-    A closed pipe passes through unchanged: it ends the run quietly instead.
+    A closed pipe becomes :class:`DownstreamClosed`: only the video's own
+    writes can say its reader left (a failing progress line on stderr cannot).
     """
     try:
         yield
     except (OSError, av.error.FFmpegError) as e:
         if _is_broken_pipe(e):
-            raise
-        code = getattr(e, "errno", None)
-        reason = _WRITE_REASONS.get(code) or getattr(e, "strerror", None) or str(e) or type(e).__name__
+            raise DownstreamClosed() from e
         where = "stdout" if output == "-" else output
         kept = f"; {output} left as it was" if is_file_target(output) else ""
-        raise StabError(f"{where}: write failed ({reason}){kept}") from e
+        raise StabError(f"{where}: write failed ({write_reason(e)}){kept}") from e
 
 
 def _set_signal(sig_name: str, handler):
@@ -231,22 +190,6 @@ def input_warnings(info, src, frames_read: int, span: TimeSpan, stopped_early: b
     return missing, warnings
 
 
-class _Terminate(Exception):
-    pass
-
-
-def _finishing(result: RunResult) -> list:
-    """From here on the output is being finalised: a further Ctrl-C or SIGTERM is noted, not obeyed.
-
-    Obeyed, it would land in the failure path and delete the partial file with
-    every frame done so far. Returns the previous handlers, to restore.
-    """
-    def note(signum, frame):
-        result.interrupted = True
-
-    return [(name, _set_signal(name, note)) for name in ("SIGINT", "SIGTERM")]
-
-
 def _is_broken_pipe(e: BaseException) -> bool:
     if isinstance(e, BrokenPipeError):
         return True
@@ -254,7 +197,7 @@ def _is_broken_pipe(e: BaseException) -> bool:
                                                                                           errno.ECONNRESET)
 
 
-def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None = None,
+def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConfig | None = None,
                    sink_opts: SinkOptions | None = None, overwrite: bool = False,
                    on_frame: Callable[[FrameRecord], None] | None = None,
                    progress: Callable[[int], None] | None = None,
@@ -262,13 +205,15 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                    max_frames: int | None = None, taps: list | None = None,
                    source_opts: SourceOptions | None = None, live: bool | None = None,
                    realtime: bool = False, analysis_progress: Callable[[int], None] | None = None,
-                   planar: bool | None = None) -> RunResult:
+                   planar: bool | None = None, stall_timeout_s: float | None = STALL_TIMEOUT_S,
+                   should_stop: Callable[[], bool] | None = None) -> RunResult:
     """Stabilize ``input_spec`` into ``output``.
 
     Parameters
     ----------
     input_spec : a file, ``-`` (stdin), a camera (``0``, ``/dev/video0``) or an URL.
-    output : a file, ``-`` (stdout) or an URL.
+    output : a file, ``-`` (stdout) or an URL; or a :class:`~stabcli.io.target.Target`
+        already checked with the run's other outputs (:func:`~stabcli.io.target.plan_targets`).
     live : zero look-ahead, low-latency encoding, stale frames dropped; ``None``
         decides from the input (cameras and streaming URLs are live; stdin and http are not).
     realtime : pace a file at its own frame rate (rehearse a live feed); implies live.
@@ -277,42 +222,53 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     max_frames : stop after that many input frames (a preview).
     taps : objects with ``start(info)``, ``frame(record, source, output)`` and
         ``close()`` (dumps, plots, overlay videos); each sees every output frame.
+        A tap that fails is dropped and named in ``RunResult.tap_errors``; the video goes on.
     analysis_progress : called with the number of frames analysed by the first
         pass of an offline mode (``l1``, ``--crop auto``: see :mod:`stabcli.twopass`).
     planar : warp the YUV 4:2:0 planes as decoded, with no conversion to BGR and
         back (:mod:`stabcli.picture`); ``None`` does so whenever the input and
         the encoder are both 4:2:0 and no tap needs BGR pictures.
+    stall_timeout_s : seconds the output may take no data (a reader that stopped
+        reading) before the run gives up on it; None waits for ever.
+    should_stop : polled once per frame; once it says yes the run stops as on
+        Ctrl-C (output finalised and kept).
+
+    Every catchable stop signal (SIGINT, SIGTERM, SIGHUP, SIGQUIT, ...: see
+    :mod:`stabcli.signals`) ends the run as Ctrl-C does: the output is
+    finalised and kept, ``RunResult.interrupted`` is set.
     """
-    sink_opts = sink_opts or SinkOptions()
+    target = output if isinstance(output, Target) else plan_targets(input_spec, [("-o", output)], overwrite)[0]
+    with stop_on_signals():
+        return _stabilize(input_spec, target, config or StabilizerConfig(), sink_opts or SinkOptions(), on_frame,
+                          progress, on_start, max_frames, TapSet(taps), source_opts, live, realtime,
+                          analysis_progress, planar, stall_timeout_s, should_stop)
+
+
+def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress, on_start, max_frames,
+               taps: TapSet, source_opts, live, realtime, analysis_progress, planar, stall_timeout_s,
+               should_stop) -> RunResult:
+    output = target.path
     source_opts = source_opts or SourceOptions(copy_audio=sink_opts.copy_audio)
-    check_paths(input_spec, output, overwrite)
     src = open_source(input_spec, source_opts)
     info = src.info
     live = bool(info.live or realtime) if live is None else (live or realtime)
-    taps = list(taps or [])
-
-    def on_output(rec, source, out):
-        for tap in taps:
-            tap.frame(rec, source, out)
-
     if planar is None:
-        planar = planar_path_fits(src, info, sink_opts, taps)
+        planar = planar_path_fits(src, info, sink_opts, taps.taps)
     if planar:
         src.picture = "yuv420p"
     if on_start:
         on_start(info)
     t0 = time.perf_counter()
     plan = None
-    if needs_two_passes(config or StabilizerConfig()):
+    if needs_two_passes(config):
         try:
-            plan = _first_pass(input_spec, info, config or StabilizerConfig(), source_opts, live, max_frames,
-                               analysis_progress)
+            plan = _first_pass(input_spec, info, config, source_opts, live, max_frames, analysis_progress)
         except BaseException:
             src.close()
             raise
     stab = Stabilizer(config, fps=info.fps, on_frame=on_frame,
-                      record_tracks=any(getattr(t, "needs_tracks", False) for t in taps),
-                      on_output=on_output if taps else None, plan=plan)
+                      record_tracks=any(getattr(t, "needs_tracks", False) for t in taps.taps),
+                      on_output=taps.frame if taps else None, plan=plan)
     if live and stab.lag_frames:
         src.close()
         raise StabError(f"live input needs a causal smoother (kalman or none); "
@@ -321,21 +277,25 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         from dataclasses import replace
 
         sink_opts = replace(sink_opts, live=True)
-    file_out = is_file_target(output)
-    target = partial_path(output) if file_out else output
     result = RunResult(output=output, zoom=plan.zoom if plan is not None else stab.config.render.zoom,
                        planar=bool(planar))
     lat = result.latency
     sink = writer = None
     reader = None
-    old_term = old_xfsz = None
-    shielded = None
+    old_xfsz = None
+
+    def note_signal(name):
+        result.interrupted = True
+        result.signal = result.signal or name
+        if writer is not None:
+            writer.hurry()
+
     try:
-        sink = open_sink(target, info, sink_opts)
-        writer = ThreadedWriter(sink, on_written=lambda s: lat.to_written.add(s * 1e3))
+        sink = open_sink(target.write_path, info, sink_opts)
+        writer = ThreadedWriter(sink, on_written=lambda s: lat.to_written.add(s * 1e3),
+                                stall_timeout_s=stall_timeout_s if target.in_place else None)
         result.dropped_streams = list(sink.dropped_streams)
-        for tap in taps:
-            tap.start(info)
+        taps.start(info)
         result.stats = stab.stats
         # (pts, read_at) of the frames inside the stabilizer, by input index: output k is
         # input k, and an interrupt inside push() may lose outputs it had finished.
@@ -356,93 +316,99 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                 if progress:
                     progress(result.frames_out)
 
-        def on_term(signum, frame):
-            raise _Terminate()
-
-        old_term = _set_signal("SIGTERM", on_term)
         # A file-size limit (ulimit -f) must fail the write with EFBIG, reported
         # and cleaned up, not kill the process and leave a corrupt partial file.
         # CPython ignores SIGXFSZ already; an embedding application may not.
         old_xfsz = _set_signal("SIGXFSZ", signal.SIG_IGN)
         reader = ThreadedReader(src, live=live, realtime=realtime, max_frames=max_frames).start()
         try:
-            for item in reader:
-                if item.packet is not None:
+            try:
+                for item in reader:
+                    if item.packet is not None:
+                        with _writing(output):
+                            writer.copy_packet(item.packet)
+                        continue
+                    fr = item.frame
+                    if plan is not None and not plan.matches(result.frames_in, fr.time_s):
+                        # The file decoded differently the second time (damage read otherwise): a
+                        # frame past this point could get another frame's correction, so stop here.
+                        result.warnings.append(f"{info.name or 'input'}: frame {result.frames_in} did not decode "
+                                               f"as in the first pass; the output stops there")
+                        plan_cut = True
+                        break
+                    if should_stop is not None and should_stop():
+                        raise KeyboardInterrupt
+                    result.frames_in += 1
+                    span.add(fr.time_s)
+                    pending[result.frames_in - 1] = (fr.pts, item.read_at)
+                    t = fr.time_s if fr.time_s == fr.time_s else None  # NaN -> use fps
+                    w0 = time.perf_counter()
+                    outs = stab.push(fr.image, t)
+                    lat.work.add((time.perf_counter() - w0) * 1e3)
+                    emit(outs)
+                emit(stab.flush())
+            except KeyboardInterrupt as e:
+                note_signal(getattr(e, "signame", "SIGINT"))
+                with deferred_signals(note_signal):
+                    emit(stab.flush())
+        except DownstreamClosed:
+            result.downstream_closed = True
+        except OutputStalled:
+            result.stalled = True
+        with deferred_signals(note_signal):
+            result.dropped = lat.dropped = reader.dropped
+            result.decode_errors = src.decode_errors
+            if not (result.interrupted or result.downstream_closed or result.stalled):
+                stopped = (max_frames is not None and result.frames_in + result.dropped >= max_frames) or plan_cut
+                result.frames_missing, said = input_warnings(info, src, result.frames_in + result.dropped, span,
+                                                             stopped)
+                result.warnings += said
+            if not result.stalled:
+                try:
                     with _writing(output):
-                        writer.copy_packet(item.packet)
-                    continue
-                fr = item.frame
-                if plan is not None and not plan.matches(result.frames_in, fr.time_s):
-                    # The file decoded differently the second time (damage read otherwise): a
-                    # frame past this point could get another frame's correction, so stop here.
-                    result.warnings.append(f"{info.name or 'input'}: frame {result.frames_in} did not decode as in "
-                                           f"the first pass; the output stops there")
-                    plan_cut = True
-                    break
-                result.frames_in += 1
-                span.add(fr.time_s)
-                pending[result.frames_in - 1] = (fr.pts, item.read_at)
-                t = fr.time_s if fr.time_s == fr.time_s else None  # NaN -> use fps
-                w0 = time.perf_counter()
-                outs = stab.push(fr.image, t)
-                lat.work.add((time.perf_counter() - w0) * 1e3)
-                emit(outs)
-            emit(stab.flush())
-        except (KeyboardInterrupt, _Terminate):
-            result.interrupted = True
-            shielded = _finishing(result)
-            emit(stab.flush())
-        except BaseException as e:
-            if not _is_broken_pipe(e):
-                raise
-            result.downstream_closed = True
-        if shielded is None:
-            shielded = _finishing(result)
-        result.dropped = lat.dropped = reader.dropped
-        result.decode_errors = src.decode_errors
-        if not (result.interrupted or result.downstream_closed):
-            stopped = (max_frames is not None and result.frames_in + result.dropped >= max_frames) or plan_cut
-            result.frames_missing, said = input_warnings(info, src, result.frames_in + result.dropped, span, stopped)
-            result.warnings += said
-        try:
-            with _writing(output):
-                writer.close()
-        except BaseException as e:
-            if not _is_broken_pipe(e):
-                raise
-            result.downstream_closed = True
-        if not (result.interrupted or result.downstream_closed) and getattr(sink, "timestamps_repaired", 0):
-            result.warnings.append(f"{info.name or 'input'}: {sink.timestamps_repaired} damaged or "
-                                   f"discontinuous timestamps replaced to keep the output playable")
-        for tap in taps:
-            tap.close()
-    except BaseException:
+                        writer.close()
+                except DownstreamClosed:
+                    result.downstream_closed = True
+                except OutputStalled:
+                    result.stalled = True
+            if result.stalled:
+                raise OutputStalled(writer.stall_timeout_s)
+            if not (result.interrupted or result.downstream_closed) and getattr(sink, "timestamps_repaired", 0):
+                result.warnings.append(f"{info.name or 'input'}: {sink.timestamps_repaired} damaged or "
+                                       f"discontinuous timestamps replaced to keep the output playable")
+            result.seconds = lat.seconds = time.perf_counter() - t0
+            lat.frames = result.frames_out
+            if target.is_file:
+                _put_in_place(target, result.frames_out, input_spec)
+            # The video is safe; diagnostics come after it, so none of theirs can cost it.
+            taps.close()
+            result.tap_errors = taps.errors
+    except BaseException as e:
         if writer is not None:
             writer.abort()
-        if sink is not None:
+        if sink is not None and not (writer is not None and writer.blocked):
             try:
                 sink.close()
             except BaseException:
                 pass
-        if file_out and os.path.exists(target):
-            os.remove(target)
+        target.discard()
+        taps.abort()
+        if isinstance(e, OutputStalled):
+            if result.interrupted:  # asked to stop, and the output could not even take the last frames
+                result.seconds = lat.seconds = time.perf_counter() - t0
+                result.tap_errors = taps.errors
+                return result
+            where = "stdout" if output == "-" else output
+            raise StabError(f"{where}: the reader took no data for {e.seconds:g} s; stopped after "
+                            f"{result.frames_out} frames (--stall-timeout sets the limit)") from None
         raise
     finally:
-        for name, old in shielded or ():
-            if old is not None:
-                signal.signal(getattr(signal, name), old)
         # A reader still blocked in a read (a silent network source) keeps its
         # container: the process is ending that run, and closing it under the read could crash.
         if reader is None or reader.stop():
             src.close()
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
         if old_xfsz is not None:
             signal.signal(signal.SIGXFSZ, old_xfsz)
-    result.seconds = lat.seconds = time.perf_counter() - t0
-    lat.frames = result.frames_out
-    if file_out:
-        _put_in_place(target, output, result.frames_out, input_spec)
     return result
 
 
@@ -488,13 +454,9 @@ def _first_pass(input_spec: str, info, config: StabilizerConfig, source_opts: So
     return plan_path(motion, config)
 
 
-def _put_in_place(partial: str, output: str, frames_out: int, input_spec: str) -> None:
-    """Rename the finished partial file onto ``output``; remove it if there is nothing to keep."""
+def _put_in_place(target: Target, frames_out: int, input_spec: str) -> None:
+    """Put the finished partial file in place; remove it if there is nothing to keep."""
     if frames_out == 0:
-        os.remove(partial)
+        target.discard()
         raise StabError(f"{input_spec}: no frame could be stabilized")
-    try:
-        os.replace(partial, output)
-    except OSError as e:
-        os.remove(partial)
-        raise StabError(f"{output}: cannot put the finished file in place ({e.strerror or e})") from None
+    target.commit()

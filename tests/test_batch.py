@@ -156,9 +156,11 @@ def test_ctrl_c_stops_the_batch_and_keeps_what_was_written(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--jobs", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=default_sigint)
-    partial = out / ".x_stab.partial.mp4"
+    def partial():  # x's hidden file, named with the pid of the worker writing it
+        return max(out.glob(".x_stab.partial.*.mp4"), key=lambda p: p.stat().st_size, default=None)
+
     deadline = time.time() + 60
-    while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 30_000):
+    while time.time() < deadline and not ((p := partial()) and p.stat().st_size > 30_000):
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
     _, err = proc.communicate(timeout=60)

@@ -154,7 +154,7 @@ def test_sigint_mid_run_leaves_a_playable_file(tmp_path):
     out = tmp_path / "partial.mp4"
     proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", str(out), "-q"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
-    partial = tmp_path / ".partial.partial.mp4"
+    partial = tmp_path / f".partial.partial.{proc.pid}.mp4"  # the run's own hidden file (pid: one per run)
     deadline = time.time() + 60
     while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 50_000):
         time.sleep(0.05)

@@ -1,6 +1,7 @@
 """Diagnostics of a run: the trace file, the figures drawn from it and the overlay videos."""
 
 import json
+import os
 import sys
 from dataclasses import replace
 from fractions import Fraction
@@ -106,12 +107,15 @@ def _record(i: int, gain=np.nan, failure=None) -> FrameRecord:
 
 def test_json_trace_is_valid_after_every_frame_even_unclosed(tmp_path):
     w = TraceWriter(tmp_path / "t.json")
-    assert json.loads((tmp_path / "t.json").read_text()) == []
+    partial = w.target.write_path  # rows go to the hidden partial file until close() puts it in place
+    assert json.loads(open(partial).read()) == []
     for i in range(3):
         w.add(_record(i, failure="only 7 inliers" if i == 1 else None))
-        rows = json.loads((tmp_path / "t.json").read_text())  # a crash now would leave this file
+        rows = json.loads(open(partial).read())  # a crash now would leave this file
         assert [r["frame"] for r in rows] == list(range(i + 1))
+    assert not (tmp_path / "t.json").exists()
     w.close()
+    assert not os.path.exists(partial)
     t = read_trace(tmp_path / "t.json")
     assert list(t["fallback"]) == ["", "only 7 inliers", ""]
     # No Kalman gain (another smoother): null in JSON, NaN when read back, never the text "NaN".

@@ -24,7 +24,9 @@ budget). Columns, in file order:
 CSV writes a missing number as ``nan``; JSON (a list of objects, one per
 frame) writes it as ``null``. Both are written row by row and flushed, so
 memory stays flat over any length of run and the file on disk is complete
-and valid after every frame, even when the run dies before :meth:`close`.
+and valid after every frame. Like every file stabcli writes, the trace is a
+:class:`~stabcli.io.target.Target`: rows go to a hidden partial file that
+:meth:`TraceWriter.close` puts in place.
 """
 
 from __future__ import annotations
@@ -142,25 +144,32 @@ class TraceRecorder:
 class TraceWriter:
     """Tap that streams one trace row per frame to ``path`` (``.csv`` or ``.json``).
 
-    The file is created at once, so an unwritable path fails before the
-    run starts. Each row is flushed as it is written.
+    The (partial) file is created at once, so an unwritable path fails before
+    the run starts. Each row is flushed as it is written; :meth:`close` puts
+    the file in place, :meth:`abort` removes it.
 
     Parameters
     ----------
-    path : str
-        Output file; the extension picks the format.
+    path : str or Target
+        Output file; the extension picks the format. A bare path replaces an
+        existing file (library use); the CLI passes a Target checked with the
+        run's other outputs.
     """
 
     needs_tracks = False
     needs_pictures = False  # numbers only: the run may stay on the planar YUV path
 
     def __init__(self, path) -> None:
-        self.path = os.fspath(path)
+        from ..io.target import Target
+
+        self.target = path if isinstance(path, Target) else Target.single(os.fspath(path), "--transforms")
+        self.path = self.target.path
         self.format = trace_format(self.path)
         self.rows = 0
+        where = self.target.write_path
         try:
             # Binary for JSON: its closing bracket is overwritten by each new row (seek needs bytes).
-            self._f = open(self.path, "wb") if self.format == "json" else open(self.path, "w", newline="")
+            self._f = open(where, "wb") if self.format == "json" else open(where, "w", newline="")
         except OSError as e:
             raise StabError(f"{self.path}: cannot create trace ({e.strerror or e})") from None
         if self.format == "csv":
@@ -196,9 +205,19 @@ class TraceWriter:
         self.add(record)
 
     def close(self) -> None:
-        """Close the file (it is already complete); safe to call twice."""
+        """Close the file (it is already complete) and put it in place; safe to call twice."""
         if not self._f.closed:
             self._f.close()
+            self.target.commit()
+
+    def abort(self) -> None:
+        """Close and remove the partial file (the run failed); the target is left as it was."""
+        if not self._f.closed:
+            try:
+                self._f.close()
+            except OSError:
+                pass
+        self.target.discard()
 
     def __enter__(self) -> TraceWriter:
         return self

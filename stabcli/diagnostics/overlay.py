@@ -1,9 +1,10 @@
 """Diagnostic videos: tracked features over the source, and source beside output.
 
 Both are taps for :func:`stabcli.run.stabilize_file`. Like the main output,
-each video is written to a hidden ``.NAME.partial.EXT`` beside the target
-and renamed when the tap is closed (end of input or interrupt), so the
-target is either absent or a playable video. Audio is never copied.
+each video is a :class:`~stabcli.io.target.Target`: written to a hidden
+partial file beside it and put in place when the tap is closed (end of input
+or interrupt), so the target is either absent or a playable video. Audio is
+never copied.
 """
 
 from __future__ import annotations
@@ -15,20 +16,11 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from ..errors import StabError
-from ..io.sinks import FileSink, SinkOptions, partial_path
+from ..io.sinks import FileSink, SinkOptions
+from ..io.target import Target
 
 OUTLIER_BGR = (0, 0, 255)
 TEXT_BGR = (255, 255, 255)
-
-
-def _check_video_path(path: str) -> str:
-    """The folder must exist now; the container (from the extension) is checked when the sink opens."""
-    path = os.fspath(path)
-    parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(parent):
-        raise StabError(f"{parent}: output folder does not exist")
-    return path
 
 
 def _palette(n: int = 48) -> list[tuple[int, int, int]]:
@@ -56,18 +48,19 @@ class _VideoTap:
     needs_tracks = False
     needs_pictures = True  # draws on BGR frames: keeps the run off the planar YUV path
 
-    def __init__(self, path, sink_options: SinkOptions | None = None):
-        self.path = _check_video_path(path)
+    def __init__(self, path: str | Target, sink_options: SinkOptions | None = None):
+        # A bare path is checked on its own (library use); the CLI plans it with the run's other outputs.
+        self.target = path if isinstance(path, Target) else Target.single(os.fspath(path), "overlay")
+        self.path = self.target.path
         self.opts = sink_options or SinkOptions(copy_audio=False)
         if self.opts.copy_audio:
             self.opts = replace(self.opts, copy_audio=False)
         self._sink: FileSink | None = None
-        self._tmp = partial_path(self.path)
         self.frames_written = 0
 
     def _open(self, info) -> None:
         self._tb = info.time_base
-        self._sink = FileSink(self._tmp, replace(info, copy_streams=()), self.opts)
+        self._sink = FileSink(self.target.write_path, replace(info, copy_streams=()), self.opts)
 
     def _write(self, image: np.ndarray, time_s: float) -> None:
         pts = int(round(time_s / float(self._tb))) if self._tb else None
@@ -81,9 +74,9 @@ class _VideoTap:
         sink, self._sink = self._sink, None
         sink.close()
         if self.frames_written:
-            os.replace(self._tmp, self.path)
-        elif os.path.exists(self._tmp):
-            os.remove(self._tmp)
+            self.target.commit()
+        else:
+            self.target.discard()
 
     def abort(self) -> None:
         """Drop the partial file (the run failed); the target is left as it was."""
@@ -93,8 +86,7 @@ class _VideoTap:
                 sink.close()
             except Exception:
                 pass
-        if os.path.exists(self._tmp):
-            os.remove(self._tmp)
+        self.target.discard()
 
 
 class TrackOverlayTap(_VideoTap):

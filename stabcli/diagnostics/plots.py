@@ -261,14 +261,27 @@ def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0
     return fig
 
 
+def figure_paths(out_dir, ext: str = "png", stem: str | None = None) -> list[str]:
+    """The files :func:`plot_all` writes into ``out_dir``, in :data:`FIGURES` order."""
+    ext = ext.lower().lstrip(".")
+    return [os.path.join(os.fspath(out_dir), f"{stem}_{name}.{ext}" if stem else f"{name}.{ext}")
+            for name in FIGURES]
+
+
 def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
-             size: tuple[int, int] | None = None, stem: str | None = None, dpi: int = 100) -> list[str]:
+             size: tuple[int, int] | None = None, stem: str | None = None, dpi: int = 100,
+             targets: list | None = None) -> list[str]:
     """Write every figure to ``out_dir`` (made if missing) and return the paths.
 
     Files are ``motion``, ``path``, ``gain``, ``features`` and ``summary``
     with extension ``ext`` (``png``, ``svg`` or ``pdf``), prefixed by
-    ``stem + "_"`` when given (several clips in one folder).
+    ``stem + "_"`` when given (several clips in one folder). ``targets``
+    (:class:`~stabcli.io.target.Target` for :func:`figure_paths`, checked
+    with a run's other outputs) says how each is written; without them an
+    existing figure is replaced. Each figure goes to a partial file first.
     """
+    from ..io.target import Target
+
     ext = ext.lower().lstrip(".")
     if ext not in ("png", "svg", "pdf"):
         raise ValueError(f"plot format must be png, svg or pdf, not {ext!r}")
@@ -282,12 +295,16 @@ def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_perce
         "features": lambda: plot_features(trace, title),
         "summary": lambda: plot_summary(trace, title, crop_percent, size),
     }
-    paths = []
-    for name in FIGURES:
-        path = os.path.join(out_dir, f"{stem}_{name}.{ext}" if stem else f"{name}.{ext}")
-        figures[name]().savefig(path, format=ext, dpi=dpi)
-        paths.append(path)
-    return paths
+    if targets is None:
+        targets = [Target.single(p, "--plot") for p in figure_paths(out_dir, ext, stem)]
+    for name, target in zip(FIGURES, targets):
+        try:
+            figures[name]().savefig(target.write_path, format=ext, dpi=dpi)
+        except BaseException:
+            target.discard()
+            raise
+        target.commit()
+    return [t.path for t in targets]
 
 
 class PlotTap:
@@ -314,7 +331,8 @@ class PlotTap:
     needs_pictures = False  # numbers only: the run may stay on the planar YUV path
 
     def __init__(self, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
-                 size: tuple[int, int] | None = None, stem: str | None = None, dump=None):
+                 size: tuple[int, int] | None = None, stem: str | None = None, dump=None,
+                 targets: list | None = None):
         from .dump import TraceRecorder
 
         self.out_dir = os.fspath(out_dir)
@@ -324,6 +342,7 @@ class PlotTap:
             raise StabError(f"{self.out_dir}: cannot create plot folder ({e.strerror or e})") from None
         self.title, self.ext, self.crop_percent, self.size, self.stem = title, ext, crop_percent, size, stem
         self.dump = dump
+        self.targets = targets
         self._recorder = None if dump is not None else TraceRecorder()
         self.paths: list[str] = []
 
@@ -344,4 +363,5 @@ class PlotTap:
         else:
             trace = self._recorder.columns()
         if len(trace["frame"]):
-            self.paths = plot_all(trace, self.out_dir, self.title, self.ext, self.crop_percent, self.size, self.stem)
+            self.paths = plot_all(trace, self.out_dir, self.title, self.ext, self.crop_percent, self.size, self.stem,
+                                  targets=self.targets)

@@ -7,8 +7,6 @@ rate and audio sync survive; packets of copied streams arrive through
 
 from __future__ import annotations
 
-import os
-import stat
 import time
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -226,31 +224,6 @@ class AVSink:
             self._c.close()
 
 
-def is_stream_path(path: str) -> bool:
-    """An existing path that is neither a regular file nor a folder: a device (/dev/null), a FIFO, a socket.
-
-    Such a target is written like stdout: directly, never through a partial
-    file renamed onto it (that would replace /dev/null with a regular file).
-    """
-    try:
-        mode = os.stat(path).st_mode
-    except (OSError, ValueError):
-        return False
-    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
-
-
-def partial_path(target: str) -> str:
-    """Where a file output is written until it is complete (same folder, same extension).
-
-    The folder is resolved as the kernel will resolve the target's (symbolic
-    links followed, ``..`` after them), so the final rename never crosses file
-    systems.
-    """
-    d, name = os.path.split(target)
-    stem, ext = os.path.splitext(name)
-    return os.path.join(os.path.realpath(d or "."), f".{stem}.partial{ext}")
-
-
 #: A file is one target among others; the name reads better where it is one.
 FileSink = AVSink
 
@@ -260,12 +233,13 @@ def open_sink(target: str, info: StreamInfo, opts: SinkOptions) -> AVSink:
     from dataclasses import replace
 
     from .sources import is_url
+    from .target import written_in_place
 
     if target == "-":
         return AVSink("pipe:1", info, replace(opts, format=opts.format or STDOUT_FORMAT))
     if is_url(target):
         fmt = opts.format or ("mpegts" if target.startswith(("udp:", "srt:", "tcp:")) else None)
         return AVSink(target, info, replace(opts, format=fmt))
-    if is_stream_path(target):  # /dev/null, a FIFO: no extension to go by, a stream like stdout
+    if written_in_place(target):  # /dev/null, /dev/stdout, a FIFO: no extension to go by, a stream like stdout
         return AVSink(target, info, replace(opts, format=opts.format or STDOUT_FORMAT))
     return AVSink(target, info, opts)

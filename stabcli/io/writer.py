@@ -5,8 +5,16 @@ about as long as stabilizing it at 1080p; on a second thread (PyAV and
 libswscale release the GIL) they overlap with the work on the next frame.
 The queue is short, so memory stays flat and a slow output slows the run
 down instead of piling frames up. Every sink call happens on this one
-thread, in order, so frames and copied audio packets interleave as given.
-An error on the worker is raised, as it was, by the caller's next call.
+thread, in order, so frames and copied audio packets interleave as given,
+and so does the final ``close`` (encoder flush, container trailer).
+
+A receiver that stops reading (a paused ``| ffplay``, a FIFO, a TCP peer)
+blocks the worker inside a write the kernel will not complete. The caller
+never waits on that without a limit: once one sink call has been blocked for
+``stall_timeout_s`` the caller gets :class:`OutputStalled`, and after an
+interrupt the limit drops to :data:`INTERRUPT_PATIENCE_S`, so Ctrl-C and
+SIGTERM end the run within a second or two. An error on the worker is raised,
+as it was, by the caller's next call.
 """
 
 from __future__ import annotations
@@ -15,35 +23,73 @@ import threading
 import time
 from collections import deque
 
+#: Seconds a blocked sink call is waited for once the run has been told to stop.
+INTERRUPT_PATIENCE_S = 1.5
+#: Default seconds a receiver may take no data before the run gives up on it.
+STALL_TIMEOUT_S = 10.0
+
+
+class OutputStalled(Exception):
+    """The output took no data for ``seconds``: its reader stopped reading."""
+
+    def __init__(self, seconds: float):
+        super().__init__(f"the output took no data for {seconds:g} s")
+        self.seconds = seconds
+
 
 class ThreadedWriter:
     """Front ``sink`` (``write``, ``copy_packet``, ``close``) with a worker thread.
 
-    ``on_written(read_at)`` is called on the worker after each frame has been
-    encoded and muxed, with the ``perf_counter()`` time its source frame was read.
+    Parameters
+    ----------
+    sink : the sink every call is made on, from the worker thread.
+    max_queued : items waiting at most.
+    on_written : called on the worker as ``on_written(seconds since read)``
+        after each frame has been encoded and muxed.
+    stall_timeout_s : seconds one sink call may block before the caller gets
+        :class:`OutputStalled`; None waits for ever.
     """
 
-    def __init__(self, sink, max_queued: int = 2, on_written=None):
+    def __init__(self, sink, max_queued: int = 2, on_written=None, stall_timeout_s: float | None = None):
         self.sink = sink
         self.max_queued = max(1, max_queued)
         self.on_written = on_written
+        self.stall_timeout_s = stall_timeout_s
+        self.stalled = False
         self._q: deque = deque()
         self._cv = threading.Condition()
         self._error: BaseException | None = None
         self._stop = False
+        self._closed = False
+        self._busy_since: float | None = None  # monotonic time the current sink call began
         self._thread = threading.Thread(target=self._run, name="stabcli-writer", daemon=True)
         self._thread.start()
 
     def write(self, image, pts, read_at: float | None = None) -> None:
-        self._put((True, image, pts, read_at))
+        self._put(("frame", image, pts, read_at))
 
     def copy_packet(self, packet) -> None:
-        self._put((False, packet, None, None))
+        self._put(("packet", packet, None, None))
+
+    def hurry(self) -> None:
+        """The run was told to stop: wait at most :data:`INTERRUPT_PATIENCE_S` for a blocked output from now on."""
+        with self._cv:
+            limit = self.stall_timeout_s
+            self.stall_timeout_s = INTERRUPT_PATIENCE_S if limit is None else min(limit, INTERRUPT_PATIENCE_S)
+            self._cv.notify_all()
+
+    def _wait(self) -> None:
+        """One bounded wait on the condition (held); raises OutputStalled once the worker is stuck too long."""
+        self._cv.wait(0.1)
+        limit = self.stall_timeout_s
+        if limit is not None and self._busy_since is not None and time.monotonic() - self._busy_since > limit:
+            self.stalled = True
+            raise OutputStalled(limit)
 
     def _put(self, item) -> None:
         with self._cv:
             while len(self._q) >= self.max_queued and self._error is None:
-                self._cv.wait(0.5)
+                self._wait()
             self._raise()
             self._q.append(item)
             self._cv.notify_all()
@@ -60,36 +106,46 @@ class ThreadedWriter:
                     self._cv.wait()
                 if not self._q:
                     return
-                is_frame, payload, pts, read_at = self._q[0]
+                kind, payload, pts, read_at = self._q[0]
+                self._busy_since = time.monotonic()
             try:
-                if is_frame:
+                if kind == "frame":
                     self.sink.write(payload, pts)
                     if self.on_written is not None and read_at is not None:
                         self.on_written(time.perf_counter() - read_at)
-                else:
+                elif kind == "packet":
                     self.sink.copy_packet(payload)
+                else:
+                    self.sink.close()
             except BaseException as e:  # handed to the caller's thread
                 with self._cv:
+                    self._busy_since = None
                     self._error = e
                     self._q.clear()
                     self._cv.notify_all()
                 return
             with self._cv:
+                self._busy_since = None
                 if self._q:  # abort() may have emptied it meanwhile
                     self._q.popleft()
                 self._cv.notify_all()
+                if kind == "close":
+                    self._closed = True
+                    return
 
     def close(self) -> None:
-        """Write everything queued, stop the worker, then close the sink (flush, index)."""
+        """Write everything queued, then close the sink (flush, index) on the worker; wait for both.
+
+        Raises :class:`OutputStalled` if the output blocks longer than the
+        stall limit; the worker is then abandoned (a daemon thread blocked in
+        a write the process is about to leave behind).
+        """
         with self._cv:
-            while self._q and self._error is None:
-                self._cv.wait(0.5)
-            self._stop = True
+            self._q.append(("close", None, None, None))
             self._cv.notify_all()
-        self._thread.join()
-        with self._cv:
+            while not self._closed and self._error is None and self._thread.is_alive():
+                self._wait()
             self._raise()
-        self.sink.close()
 
     def abort(self) -> None:
         """Drop what is queued and stop the worker (the run failed); the sink stays open."""
@@ -97,4 +153,9 @@ class ThreadedWriter:
             self._q.clear()
             self._stop = True
             self._cv.notify_all()
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=INTERRUPT_PATIENCE_S)
+
+    @property
+    def blocked(self) -> bool:
+        """The worker is inside a sink call right now (after :meth:`abort`: it could not be stopped)."""
+        return self._thread.is_alive() and self._busy_since is not None

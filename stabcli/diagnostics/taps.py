@@ -1,0 +1,74 @@
+"""The taps of one run, kept apart from the video's fate.
+
+A tap (trace dump, plots, overlay video) observes: when one fails (a full
+disk under ``--transforms``, a read-only ``--plot`` folder) it is aborted (its
+partial file removed), dropped for the rest of the run and reported with its
+own path; the video goes on and is kept. A tap has ``start(info)``,
+``frame(record, source_image, output_image)``, ``close()`` and optionally
+``abort()`` (drop what it wrote) and ``path`` (named in messages).
+"""
+
+from __future__ import annotations
+
+from ..io.target import write_reason
+
+
+def tap_name(tap) -> str:
+    """What a message calls ``tap``: the file or folder it writes, else its type."""
+    for attr in ("path", "out_dir"):
+        value = getattr(tap, attr, None)
+        if value:
+            return str(value)
+    return type(tap).__name__
+
+
+def _reason(e: BaseException) -> str:
+    if isinstance(e, OSError):
+        return write_reason(e)
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def abort_tap(tap) -> None:
+    """Drop what ``tap`` wrote, whatever state it is in."""
+    try:
+        (getattr(tap, "abort", None) or tap.close)()
+    except Exception:
+        pass
+
+
+class TapSet:
+    """Fan a run's frames out to its taps; a failing tap is aborted and reported, never fatal."""
+
+    def __init__(self, taps):
+        self.taps = list(taps or [])
+        #: one line per tap that failed: "PATH: what went wrong"
+        self.errors: list[str] = []
+
+    def __bool__(self) -> bool:
+        return bool(self.taps)
+
+    def _call(self, method: str, *args) -> None:
+        for tap in list(self.taps):
+            try:
+                getattr(tap, method)(*args)
+            except Exception as e:
+                self.taps.remove(tap)
+                abort_tap(tap)
+                self.errors.append(f"{tap_name(tap)}: {_reason(e)}")
+
+    def start(self, info) -> None:
+        self._call("start", info)
+
+    def frame(self, record, source_image, output_image) -> None:
+        self._call("frame", record, source_image, output_image)
+
+    def close(self) -> None:
+        """Finish every tap (files put in place); failures are collected in :attr:`errors`."""
+        self._call("close")
+        self.taps = []
+
+    def abort(self) -> None:
+        """The run failed: drop every tap's partial file."""
+        for tap in self.taps:
+            abort_tap(tap)
+        self.taps = []

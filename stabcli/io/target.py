@@ -1,0 +1,260 @@
+"""Every file a run writes, under one rule.
+
+The video, ``--stats-json``, ``--transforms``, the ``--plot`` figures and the
+overlay videos are all :class:`Target` objects, planned together by
+:func:`plan_targets` before the first frame is read:
+
+* a target is never the input, nor another target of the same run, whatever
+  the spelling (``./a/../x.mp4``, a symbolic or a hard link);
+* an existing file is replaced only with ``overwrite`` (``-y``);
+* a regular file is written to a hidden partial file beside it, unique to this
+  run (``.NAME.partial.PID.EXT``: two runs writing the same name never share
+  one), and put in place by :meth:`Target.commit` only when complete;
+* the commit never replaces a file another program put there after this run's
+  checks: with no file there at the check, the partial file is *linked* onto
+  the name, which fails if one appeared meanwhile; with ``-y``, the file
+  replaced must still be the one that was checked. Otherwise this run's file
+  is kept beside it under a visible name, and the error says where;
+* devices, FIFOs, sockets, anything under ``/dev`` or ``/proc`` and links to
+  them (``/dev/stdout``, a link to ``/proc/self/fd/1``) are written in place,
+  never replaced: renaming onto ``/dev/stdout`` would replace the link itself
+  with a regular file.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import stat
+from dataclasses import dataclass
+
+from ..errors import StabError
+
+#: errno -> what a user can do about a failed write.
+WRITE_REASONS = {
+    errno.EFBIG: "file too large: a file-size limit (ulimit -f) or the file system's maximum",
+    errno.ENOSPC: "no space left on device",
+    getattr(errno, "EDQUOT", -1): "disk quota exceeded",  # not in every errno module
+    errno.EROFS: "read-only file system",
+    errno.EACCES: "permission denied",
+    errno.EIO: "input/output error (failing disk or lost network share?)",
+}
+
+#: Folders whose entries are kernel objects, written as they are and never renamed onto.
+_KERNEL_DIRS = ("/dev/", "/proc/", "/sys/")
+
+
+def write_reason(e: BaseException) -> str:
+    """The reason a write failed, in words a user can act on."""
+    return WRITE_REASONS.get(getattr(e, "errno", None)) or getattr(e, "strerror", None) or str(e) or type(e).__name__
+
+
+def is_url(spec: str) -> bool:
+    from .sources import is_url as _is_url
+
+    return _is_url(spec)
+
+
+def _link_chain(path: str, max_hops: int = 40) -> list[str]:
+    """``path`` and every path its symbolic links lead to, as absolute paths (magic /proc links included)."""
+    chain = [os.path.abspath(path)]
+    for _ in range(max_hops):
+        try:
+            link = os.readlink(chain[-1])
+        except OSError:
+            break
+        chain.append(os.path.abspath(os.path.join(os.path.dirname(chain[-1]), link)))
+    return chain
+
+
+def written_in_place(path: str) -> bool:
+    """Stdout, an URL, or a path that must be written as it is, never through a partial file renamed onto it.
+
+    That is a device, a FIFO or a socket (``/dev/null``, ``mkfifo`` pipes), or
+    a path that is, or leads through links to, ``/dev``, ``/proc`` or ``/sys``
+    (``/dev/stdout`` redirected to a file is a link to one; replacing it would
+    replace the link).
+    """
+    if path == "-" or is_url(path):
+        return True
+    if os.path.exists(path) and any(p.startswith(_KERNEL_DIRS) for p in _link_chain(path)):
+        return True
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def partial_name(path: str) -> str:
+    """The hidden file ``path`` is written to until it is complete: same folder, same extension, this run's pid.
+
+    The folder is resolved as the kernel will resolve the target's (symbolic
+    links followed, ``..`` after them), so the final rename never crosses file systems.
+    """
+    d, name = os.path.split(path)
+    stem, ext = os.path.splitext(name)
+    return os.path.join(os.path.realpath(d or "."), f".{stem}.partial.{os.getpid()}{ext}")
+
+
+def _identity(path: str) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _same_file(a: str, b: str) -> bool:
+    ia, ib = _identity(a), _identity(b)
+    if ia is not None and ib is not None:
+        return ia == ib
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+@dataclass
+class Target:
+    """One file (or stream) a run writes.
+
+    ``path`` is what the user named; ``role`` names it in messages (``-o``,
+    ``--stats-json``); ``write_path`` is where bytes go: the partial file, or
+    ``path`` itself when it is written in place.
+    """
+
+    path: str
+    role: str = "-o"
+    in_place: bool = False
+    overwrite: bool = False
+    #: (st_dev, st_ino) of the file at ``path`` when it was checked; None when there was none
+    checked: tuple[int, int] | None = None
+    committed: bool = False
+
+    @property
+    def write_path(self) -> str:
+        return self.path if self.in_place else partial_name(self.path)
+
+    @property
+    def is_file(self) -> bool:
+        """A regular file written through a partial file (not stdout, an URL or a device)."""
+        return not self.in_place
+
+    def commit(self) -> str:
+        """Put the finished partial file in place; returns the path it ended up at."""
+        self.committed = True
+        if self.in_place:
+            return self.path
+        partial = self.write_path
+        now = _identity(self.path)
+        if now is not None and now != self.checked:
+            # Another program put a file there after our checks: keep both.
+            return self._keep_beside(partial, "appeared while this run was writing")
+        if now is None:
+            try:
+                os.link(partial, self.path)  # fails with EEXIST if a file appeared since the stat
+            except FileExistsError:
+                return self._keep_beside(partial, "appeared while this run was writing")
+            except OSError:  # no hard links here (FAT, some shares): a rename, checked just before
+                if os.path.lexists(self.path):
+                    return self._keep_beside(partial, "appeared while this run was writing")
+                self._rename(partial, self.path)
+                return self.path
+            os.remove(partial)
+            return self.path
+        self._rename(partial, self.path)
+        return self.path
+
+    def _rename(self, partial: str, path: str) -> None:
+        try:
+            os.replace(partial, path)
+        except OSError as e:
+            self.discard()
+            raise StabError(f"{path}: cannot put the finished file in place ({write_reason(e)})") from None
+
+    def _keep_beside(self, partial: str, why: str) -> str:
+        stem, ext = os.path.splitext(self.path)
+        aside = f"{stem}.{os.getpid()}{ext}"
+        self._rename(partial, aside)
+        raise StabError(f"{self.path}: {why}; left it alone and kept this run's file as {aside}")
+
+    def discard(self) -> None:
+        """Remove the partial file (nothing worth keeping); the target is left as it was."""
+        if self.in_place or self.committed:
+            return
+        try:
+            os.remove(self.write_path)
+        except FileNotFoundError:
+            pass
+
+    @classmethod
+    def single(cls, path: str, role: str = "-o", overwrite: bool = True) -> Target:
+        """One target checked on its own (library use: a tap given a bare path)."""
+        return plan_targets(None, [(role, path)], overwrite)[0]
+
+
+def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwrite: bool) -> list[Target]:
+    """Check every file a run will write, together, before any work; one :class:`Target` each.
+
+    Parameters
+    ----------
+    input_spec : the run's input (a path, ``-``, a camera, an URL), or None.
+    outputs : ``(role, path)`` pairs, e.g. ``("-o", "out.mp4")``, ``("--stats-json", "s.json")``.
+    overwrite : replace existing files (``-y``).
+
+    Raises
+    ------
+    StabError : one line naming the path and the option it came from.
+    """
+    targets: list[Target] = []
+    for role, path in outputs:
+        path = os.fspath(path)
+        where = f"{path} ({role})" if role != "-o" else path
+        in_place = written_in_place(path)
+        for other in targets:
+            if path == other.path or (not is_url(path) and path != "-" and _same_file(path, other.path)):
+                raise StabError(f"{path}: named for both {other.role} and {role}; give each its own file")
+        if input_spec is not None and path != "-" and not is_url(path) and input_spec != "-" and \
+                not is_url(input_spec) and os.path.exists(input_spec) and _same_file(input_spec, path):
+            raise StabError(f"{where}: output is the input file; choose another name")
+        target = Target(path, role, in_place=in_place, overwrite=overwrite)
+        if not in_place:
+            _check_file(target, where)
+            target.checked = _identity(path)
+        targets.append(target)
+    return targets
+
+
+def _check_file(target: Target, where: str) -> None:
+    path = target.path
+    if os.path.isdir(path):
+        raise StabError(f"{where}: is a directory; give a file name")
+    if os.path.lexists(path) and not target.overwrite:
+        raise StabError(f"{where}: already exists (use -y to overwrite)")
+    # The folder as the kernel resolves it: ``nodir/../x.mp4`` has no folder even
+    # though abspath() would tidy ``nodir/..`` away.
+    parent = os.path.dirname(path) or "."
+    if not os.path.isdir(parent):
+        role = f" ({role_text(target)})" if target.role != "-o" else ""
+        raise StabError(f"{parent}: output folder does not exist{role}")
+    probe_create(target.write_path, target)
+
+
+def role_text(target: Target) -> str:
+    return f"for {target.role}"
+
+
+def probe_create(path: str, target: Target | None = None) -> None:
+    """Create and remove ``path`` now, so an output that cannot be written fails before any work.
+
+    ``os.access`` says yes to root everywhere, and says nothing about file
+    systems that refuse new files (/proc, some network shares); PyAV opens the
+    file only when the first frame is muxed.
+    """
+    existed = os.path.exists(path)
+    try:
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT, 0o644))
+    except OSError as e:
+        folder = os.path.dirname(path)
+        role = f" ({role_text(target)})" if target is not None and target.role != "-o" else ""
+        raise StabError(f"{folder}: cannot create the output there{role} ({write_reason(e)})") from None
+    if not existed:
+        os.remove(path)
