@@ -362,35 +362,60 @@ class NullObserver:
 # Worker-process globals, set once per process by _init_worker.
 _STOP = None
 _QUEUE = None
+_ORPHANED = None  # threading.Event: the batch process died (see _die_with_parent)
+_BUSY = None  # threading.Event: a file is being stabilized
+_PPID = 0  # the batch process
+#: Seconds an orphaned worker lets its running file finalise before it exits.
+ORPHAN_GRACE_S = 30.0
 
 
 def _die_with_parent() -> None:
-    """Linux: the kernel sends this worker SIGTERM when the batch process dies, even by SIGKILL.
+    """A worker never outlives the batch process, however that process ends (SIGKILL included).
 
-    The worker's run turns SIGTERM into a clean stop (its file finalised and
-    kept), so no orphan goes on to start queued files and then idles for ever.
+    Linux sends the worker SIGTERM the moment its parent dies (PR_SET_PDEATHSIG),
+    which a running file takes as a clean stop (finalised and kept). A worker
+    left waiting for its next task would then wait for ever (other workers hold
+    the task pipe open), so a watchdog thread also notices the new parent:
+    it stops the running file as the batch's stop flag would, lets it finish
+    (at most :data:`ORPHAN_GRACE_S`), and ends the process.
     """
     import signal
     import sys
+    import threading
 
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        import ctypes
+    ppid = os.getppid()
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
 
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        return
-    if os.getppid() == 1:  # the parent died before prctl took effect
-        os.kill(os.getpid(), signal.SIGTERM)
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == ppid:
+            time.sleep(0.2)
+        _ORPHANED.set()
+        deadline = time.monotonic() + ORPHAN_GRACE_S
+        while _BUSY.is_set() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="stabcli-orphan-watch", daemon=True).start()
+
+
+def _orphaned() -> bool:
+    """The batch process is gone (asked directly too: the watchdog looks only every 0.2 s)."""
+    return _ORPHANED.is_set() or os.getppid() != _PPID
 
 
 def _init_worker(stop, queue) -> None:
     import signal
+    import threading
 
-    global _STOP, _QUEUE
-    _STOP, _QUEUE = stop, queue
+    global _STOP, _QUEUE, _ORPHANED, _BUSY, _PPID
+    _STOP, _QUEUE, _PPID = stop, queue, os.getppid()
+    _ORPHANED, _BUSY = threading.Event(), threading.Event()
     # Ctrl-C, a closed terminal (SIGHUP) and Ctrl-\ reach the whole process group; the parent
     # turns them into the stop flag, so an idle worker is not killed mid-handshake and a busy
     # one finalises its file instead of dying. SIGTERM stays: it is how the parent's death
@@ -401,8 +426,12 @@ def _init_worker(stop, queue) -> None:
 
 
 def _pool_task(job: Job, settings: BatchSettings) -> JobResult:
-    return run_job(job, settings, report=lambda i, kind, n: _QUEUE.put((i, kind, n)),
-                   should_stop=_STOP.is_set)
+    _BUSY.set()
+    try:
+        return run_job(job, settings, report=lambda i, kind, n: _QUEUE.put((i, kind, n)),
+                       should_stop=lambda: _STOP.is_set() or _orphaned())
+    finally:
+        _BUSY.clear()
 
 
 def _drain(queue, observer, timeout: float) -> None:

@@ -394,6 +394,7 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
         target.discard()
         taps.abort()
         if isinstance(e, OutputStalled):
+            result.frames_out = getattr(sink, "frames_written", result.frames_out)  # what the reader was given
             if result.interrupted:  # asked to stop, and the output could not even take the last frames
                 result.seconds = lat.seconds = time.perf_counter() - t0
                 result.tap_errors = taps.errors

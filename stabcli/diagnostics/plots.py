@@ -300,6 +300,11 @@ def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_perce
     for name, target in zip(FIGURES, targets):
         try:
             figures[name]().savefig(target.write_path, format=ext, dpi=dpi)
+        except OSError as e:
+            target.discard()
+            from ..io.target import write_reason
+
+            raise StabError(f"{target.path}: cannot write the figure ({write_reason(e)})") from None
         except BaseException:
             target.discard()
             raise
@@ -354,7 +359,14 @@ class PlotTap:
         if self._recorder is not None:
             self._recorder.add(record)
 
+    def abort(self) -> None:
+        """The run failed, or this tap did: draw nothing (figures are written only by :meth:`close`)."""
+        self._recorder = None
+        self.dump = None
+
     def close(self) -> None:
+        if self._recorder is None and self.dump is None:
+            return
         if self.dump is not None:
             from .dump import read_trace
 
@@ -365,3 +377,4 @@ class PlotTap:
         if len(trace["frame"]):
             self.paths = plot_all(trace, self.out_dir, self.title, self.ext, self.crop_percent, self.size, self.stem,
                                   targets=self.targets)
+        self._recorder = self.dump = None  # drawn once

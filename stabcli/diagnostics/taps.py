@@ -10,6 +10,7 @@ own path; the video goes on and is kept. A tap has ``start(info)``,
 
 from __future__ import annotations
 
+from ..errors import StabError
 from ..io.target import write_reason
 
 
@@ -54,7 +55,8 @@ class TapSet:
             except Exception as e:
                 self.taps.remove(tap)
                 abort_tap(tap)
-                self.errors.append(f"{tap_name(tap)}: {_reason(e)}")
+                # A StabError names its own file already (e.g. one figure of a --plot folder).
+                self.errors.append(str(e) if isinstance(e, StabError) else f"{tap_name(tap)}: {_reason(e)}")
 
     def start(self, info) -> None:
         self._call("start", info)

@@ -89,6 +89,8 @@ class AVSink:
 
     def __init__(self, target, info: StreamInfo, opts: SinkOptions):
         self.opts = opts
+        #: a Python file object given as ``target`` (stdout, a FIFO, a device): closed with the sink
+        self._file = None if isinstance(target, str) else target
         self.dropped_streams: list[str] = []
         codec, pix_fmt = resolve_codec(opts)
         check_codec(codec)
@@ -221,7 +223,26 @@ class AVSink:
             for packet in self._v.encode(None):
                 self._c.mux(packet)
         finally:
-            self._c.close()
+            try:
+                self._c.close()
+            finally:
+                if self._file is not None:
+                    self._file.close()
+
+
+def _stream_file(where):
+    """A pipe, FIFO or device opened by Python, for FFmpeg to write through.
+
+    FFmpeg's own file protocol writes the container header with the GIL held
+    (PyAV calls ``avformat_write_header`` without releasing it), so a reader
+    that has stopped reading froze the whole process: no signal handler, no
+    stall timeout could run. Python's writes release the GIL in the system
+    call, so a blocked write blocks only the writer thread. Opening a FIFO
+    waits for its reader in the same interruptible way.
+    """
+    if isinstance(where, int):
+        return open(where, "wb", buffering=0, closefd=False)
+    return open(where, "wb", buffering=0)
 
 
 #: A file is one target among others; the name reads better where it is one.
@@ -236,10 +257,10 @@ def open_sink(target: str, info: StreamInfo, opts: SinkOptions) -> AVSink:
     from .target import written_in_place
 
     if target == "-":
-        return AVSink("pipe:1", info, replace(opts, format=opts.format or STDOUT_FORMAT))
+        return AVSink(_stream_file(1), info, replace(opts, format=opts.format or STDOUT_FORMAT))
     if is_url(target):
         fmt = opts.format or ("mpegts" if target.startswith(("udp:", "srt:", "tcp:")) else None)
         return AVSink(target, info, replace(opts, format=fmt))
     if written_in_place(target):  # /dev/null, /dev/stdout, a FIFO: no extension to go by, a stream like stdout
-        return AVSink(target, info, replace(opts, format=opts.format or STDOUT_FORMAT))
+        return AVSink(_stream_file(target), info, replace(opts, format=opts.format or STDOUT_FORMAT))
     return AVSink(target, info, opts)

@@ -97,18 +97,19 @@ def partial_name(path: str) -> str:
     return os.path.join(os.path.realpath(d or "."), f".{stem}.partial.{os.getpid()}{ext}")
 
 
-def _identity(path: str) -> tuple[int, int] | None:
+def _identity(path: str) -> tuple[int, int, int] | None:
+    """Which file is at ``path``: device, inode and change time (a freed inode is soon reused)."""
     try:
         st = os.stat(path)
     except OSError:
         return None
-    return st.st_dev, st.st_ino
+    return st.st_dev, st.st_ino, st.st_ctime_ns
 
 
 def _same_file(a: str, b: str) -> bool:
     ia, ib = _identity(a), _identity(b)
     if ia is not None and ib is not None:
-        return ia == ib
+        return ia[:2] == ib[:2]
     return os.path.realpath(a) == os.path.realpath(b)
 
 
@@ -125,8 +126,8 @@ class Target:
     role: str = "-o"
     in_place: bool = False
     overwrite: bool = False
-    #: (st_dev, st_ino) of the file at ``path`` when it was checked; None when there was none
-    checked: tuple[int, int] | None = None
+    #: (st_dev, st_ino, st_ctime_ns) of the file at ``path`` when it was checked; None when there was none
+    checked: tuple[int, int, int] | None = None
     committed: bool = False
 
     @property

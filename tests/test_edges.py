@@ -1,0 +1,428 @@
+"""The edges where work used to be lost: every file a run writes, every signal, every stalled peer.
+
+Each case is run as the process a user starts (``python -m stabcli``), with
+the signal, the closed stream or the stalled reader it names, and bounded in
+time. What is checked is what the user relies on: the exit code, one line on
+stderr and no traceback, the input untouched, no hidden partial file left,
+and for a stopped run, a playable output holding the frames it reports.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from stabcli.errors import StabError
+from stabcli.io.target import Target, plan_targets, written_in_place
+from stabcli.synth import shaky_clip, write_clip
+
+from .conftest import FPS, default_sigint, probe, read_frames
+
+N = 60
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """60 frames of 160x90 H.264 + AAC: short runs."""
+    path = tmp_path_factory.mktemp("edges") / "in.mp4"
+    frames, _ = shaky_clip(N, (160, 90), FPS, shake_px=2.0, seed=5)
+    write_clip(str(path), frames, FPS, audio=True)
+    return path
+
+
+@pytest.fixture(scope="module")
+def long_clip(tmp_path_factory):
+    """20 s at 320x180: still running when a signal lands."""
+    path = tmp_path_factory.mktemp("edges_long") / "long.mp4"
+    frames, _ = shaky_clip(600, (320, 180), FPS, shake_px=3.0, seed=6)
+    write_clip(str(path), frames, FPS)
+    return path
+
+
+def sha(path) -> str:
+    return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+def leftovers(folder) -> list[str]:
+    return [n for n in os.listdir(folder) if ".partial." in n]
+
+
+def cli(*args, timeout=120, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "stabcli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, **kw)
+
+
+def start(*args, **kw) -> subprocess.Popen:
+    kw.setdefault("stdout", subprocess.DEVNULL)
+    kw.setdefault("stderr", subprocess.PIPE)
+    return subprocess.Popen([sys.executable, "-m", "stabcli", *map(str, args)], text=True,
+                            preexec_fn=default_sigint, **kw)
+
+
+def one_error(stderr: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    return lines[0]
+
+
+def wait_for_partial(folder, stem: str, min_bytes: int = 20_000, timeout: float = 60) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        for name in os.listdir(folder):
+            if name.startswith(f".{stem}.partial.") and os.path.getsize(os.path.join(folder, name)) >= min_bytes:
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"no partial file of {stem} in {folder}")
+
+
+# --- 1. one output rule for every file -----------------------------------------------------------
+
+@pytest.mark.parametrize("option", ["--stats-json", "--transforms", "--compare", "--show-tracks"])
+def test_no_output_may_be_the_input_or_the_video(tmp_path, clip, option):
+    before = sha(clip)
+    # A trace must end in .csv: its link to the input does (a .mp4 is refused for its name first).
+    link = tmp_path / ("link.csv" if option == "--transforms" else "link.mp4")
+    os.symlink(clip, link)
+    out = tmp_path / "out.mp4"
+    for path in ([link] if option == "--transforms" else [clip, link]):
+        res = cli(clip, "-o", out, option, path, "-y")
+        assert res.returncode == 1 and "is the input file" in one_error(res.stderr)
+    twin = tmp_path / "twin.csv"
+    os.symlink(out, twin)
+    res = cli(clip, "-o", out, option, twin if option == "--transforms" else out, "-y")
+    assert res.returncode == 1 and "named for both" in one_error(res.stderr)
+    assert sha(clip) == before
+    assert sorted(os.listdir(tmp_path)) == sorted([link.name, "twin.csv"])
+
+
+def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
+    stats = tmp_path / "s.json"
+    stats.write_text("earlier")
+    res = cli(clip, "-o", tmp_path / "out.mp4", "--stats-json", stats, "-q")
+    assert res.returncode == 1 and "already exists (use -y" in one_error(res.stderr)
+    assert stats.read_text() == "earlier" and not (tmp_path / "out.mp4").exists()
+    res = cli(clip, "-o", tmp_path / "out.mp4", "--stats-json", tmp_path / "nodir" / "s.json", "-q")
+    assert res.returncode == 1 and "output folder does not exist" in one_error(res.stderr)
+    res = cli(clip, "-o", tmp_path / "out.mp4", "--stats-json", stats, "-q", "-y")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(stats.read_text())["frames"] == N
+    assert leftovers(tmp_path) == []
+
+
+def test_existing_figures_are_not_replaced_without_y(tmp_path, clip):
+    plots = tmp_path / "plots"
+    plots.mkdir()
+    (plots / "gain.png").write_bytes(b"an earlier figure")
+    res = cli(clip, "-o", tmp_path / "out.mp4", "--plot", plots, "-q")
+    assert res.returncode == 1 and "gain.png (--plot): already exists" in one_error(res.stderr)
+    assert (plots / "gain.png").read_bytes() == b"an earlier figure"
+    res = cli(clip, "-o", tmp_path / "out.mp4", "--plot", plots, "-q", "-y")
+    assert res.returncode == 0, res.stderr
+    assert (plots / "gain.png").read_bytes()[:4] == b"\x89PNG"
+    assert leftovers(plots) == [] and leftovers(tmp_path) == []
+
+
+# --- 2. stderr going away never decides the video's fate ----------------------------------------
+
+@pytest.mark.parametrize("stderr", ["full", "closed", "reader_gone"])
+def test_a_failing_stderr_does_not_cut_the_video(tmp_path, clip, stderr):
+    out = tmp_path / "out.mp4"
+    write_clip(str(out), read_frames(clip)[:5], FPS)  # a complete earlier output, replaced with -y
+    args = [sys.executable, "-m", "stabcli", str(clip), "-o", str(out), "-y"]
+    if stderr == "full":
+        with open("/dev/full", "w") as full:
+            res = subprocess.run(args, stderr=full, timeout=120)
+    elif stderr == "closed":
+        res = subprocess.run(["sh", "-c", '"$@" 2>&-', "sh", *args], timeout=120)
+    else:
+        r, w = os.pipe()
+        os.close(r)  # as `2>&1 | head` once head has left
+        res = subprocess.run(args, stderr=w, timeout=120)
+        os.close(w)
+    assert res.returncode == 0
+    assert probe(out)["frames"] == N
+    assert leftovers(tmp_path) == []
+
+
+# --- 3. two runs, one name -----------------------------------------------------------------------
+
+def test_partial_names_are_unique_per_run(tmp_path):
+    a = plan_targets(None, [("-o", str(tmp_path / "x.mp4"))], False)[0]
+    assert a.write_path.endswith(f".x.partial.{os.getpid()}.mp4")
+
+
+def test_a_file_that_appears_meanwhile_is_not_replaced(tmp_path):
+    out = tmp_path / "x.mp4"
+    target = plan_targets(None, [("-o", str(out))], False)[0]
+    with open(target.write_path, "wb") as f:
+        f.write(b"this run")
+    out.write_bytes(b"another run")  # after our checks
+    with pytest.raises(StabError, match="appeared while this run was writing"):
+        target.commit()
+    assert out.read_bytes() == b"another run"
+    assert (tmp_path / f"x.{os.getpid()}.mp4").read_bytes() == b"this run"
+    assert leftovers(tmp_path) == []
+    # With -y the file replaced must still be the one that was checked.
+    target = plan_targets(None, [("-o", str(out))], True)[0]
+    with open(target.write_path, "wb") as f:
+        f.write(b"third")
+    os.remove(out)
+    out.write_bytes(b"a fourth program")
+    with pytest.raises(StabError):
+        target.commit()
+    assert out.read_bytes() == b"a fourth program"
+
+
+def test_two_concurrent_runs_on_one_output_never_corrupt_it(tmp_path, long_clip):
+    out = tmp_path / "out.mp4"
+    procs = [start(long_clip, "-o", out, "-q", "--max-frames", 300) for _ in range(2)]
+    errs = [p.communicate(timeout=180)[1] for p in procs]
+    codes = sorted(p.returncode for p in procs)
+    assert codes == [0, 1], errs
+    loser = errs[[p.returncode for p in procs].index(1)]
+    assert "appeared while this run was writing" in one_error(loser)
+    assert probe(out)["frames"] == 300
+    kept = [n for n in os.listdir(tmp_path) if n.startswith("out.") and n != "out.mp4"]
+    assert len(kept) == 1 and probe(tmp_path / kept[0])["frames"] == 300
+    assert leftovers(tmp_path) == []
+
+
+# --- 4. devices and /dev links are written in place ----------------------------------------------
+
+def test_dev_stdout_redirected_to_a_file_is_written_in_place(tmp_path, clip):
+    dest = tmp_path / "stream.nut"
+    link = tmp_path / "mine.nut"
+    os.symlink("/proc/self/fd/1", link)  # a user's own link to stdout
+    for target in ("/dev/stdout", str(link)):
+        with open(dest, "wb") as f:
+            res = subprocess.run([sys.executable, "-m", "stabcli", str(clip), "-o", target, "--format", "nut",
+                                  "-y", "-q"], stdout=f, stderr=subprocess.PIPE, text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        assert probe(dest)["frames"] == N
+    assert os.path.islink("/dev/stdout") and os.path.islink(link)
+    assert written_in_place("/dev/stdout") and written_in_place(str(link)) and written_in_place("/dev/null")
+    assert not written_in_place(str(tmp_path / "plain.mp4"))
+
+
+# --- 5. a failing diagnostics output never costs the video ---------------------------------------
+
+def test_a_failing_figure_is_named_and_the_video_stays(tmp_path, clip):
+    plots = tmp_path / "plots"
+    plots.mkdir()
+    os.symlink("/dev/full", plots / "path.png")  # every write there fails: a full disk
+    out = tmp_path / "out.mp4"
+    res = cli(clip, "-o", out, "--plot", plots, "-y", "-q")
+    assert res.returncode == 1
+    assert one_error(res.stderr) == f"stabilize: error: {plots / 'path.png'}: cannot write the figure " \
+                                    f"(no space left on device)"
+    assert probe(out)["frames"] == N
+    assert (plots / "motion.png").exists()
+    assert leftovers(tmp_path) == [] and leftovers(plots) == []
+
+
+def test_a_tap_failing_mid_run_is_dropped_and_the_video_kept(tmp_path, clip):
+    from stabcli.run import stabilize_file
+
+    class Breaks:
+        needs_tracks = False
+        needs_pictures = False
+        path = str(tmp_path / "trace.bin")
+        aborted = False
+
+        def start(self, info):
+            pass
+
+        def frame(self, record, source, output):
+            if record.index == 10:
+                raise OSError(28, "No space left on device")
+
+        def close(self):
+            raise AssertionError("a failed tap is not closed")
+
+        def abort(self):
+            Breaks.aborted = True
+
+    out = tmp_path / "out.mp4"
+    result = stabilize_file(str(clip), str(out), taps=[Breaks()])
+    assert result.tap_errors == [f"{Breaks.path}: no space left on device"]
+    assert Breaks.aborted and probe(out)["frames"] == N
+
+
+# --- 6. a receiver that stops reading ------------------------------------------------------------
+
+@pytest.fixture
+def stalled_fifo(tmp_path):
+    """A FIFO whose reader is there but never reads, its buffer already full."""
+    path = tmp_path / "pipe"
+    os.mkfifo(path)
+    r = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    w = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+    try:
+        while True:
+            os.write(w, b"\0" * 4096)
+    except BlockingIOError:
+        pass
+    os.close(w)
+    yield path
+    os.close(r)
+
+
+def test_a_stalled_output_times_out(stalled_fifo, long_clip):
+    t0 = time.monotonic()
+    res = cli(long_clip, "-o", stalled_fifo, "--format", "nut", "-q", "--stall-timeout", "1", timeout=60)
+    assert res.returncode == 1
+    assert "the reader took no data for 1 s" in one_error(res.stderr)
+    assert time.monotonic() - t0 < 30
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupt_ends_a_run_blocked_on_its_output(stalled_fifo, long_clip, sig):
+    proc = start(long_clip, "-o", stalled_fifo, "--format", "nut", "-q")  # default timeout: 10 s
+    time.sleep(3)
+    assert proc.poll() is None
+    proc.send_signal(sig)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=30)
+    assert time.monotonic() - t0 < 4, err
+    assert proc.returncode == 130 and "Traceback" not in err and "taking no data" in err
+
+
+def test_a_tcp_peer_that_stops_reading(long_clip):
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    held = []
+    threading.Thread(target=lambda: held.append(server.accept()), daemon=True).start()
+    port = server.getsockname()[1]
+    try:
+        res = cli(long_clip, "-o", f"tcp://127.0.0.1:{port}", "--format", "nut", "--stall-timeout", "1", "-q",
+                  timeout=60)
+    finally:
+        server.close()
+    assert res.returncode == 1 and "took no data for 1 s" in one_error(res.stderr)
+
+
+# --- 7. every catchable signal, and a batch's workers ----------------------------------------------
+
+@pytest.mark.parametrize("sig", ["SIGHUP", "SIGQUIT", "SIGUSR1", "SIGALRM", "SIGTERM"])
+def test_every_stop_signal_keeps_a_playable_file(tmp_path, long_clip, sig):
+    out = tmp_path / "out.mp4"
+    proc = start(long_clip, "-o", out, "-q")
+    wait_for_partial(tmp_path, "out")
+    proc.send_signal(getattr(signal, sig))
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    line = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(line) == 1 and f"stopped by {sig}" in line[0] and "Traceback" not in err
+    n = int(line[0].split("holds the ")[1].split()[0])
+    assert 0 < n < 600 and probe(out)["frames"] == n
+    assert leftovers(tmp_path) == []
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        kids.append(int(entry))
+            except (OSError, IndexError, ValueError):
+                pass
+    return kids
+
+
+def _alive(pids) -> list[int]:
+    alive = []
+    for p in pids:
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] != "Z":
+                    alive.append(p)
+        except OSError:
+            pass
+    return alive
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG are Linux")
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP", "SIGKILL"])
+def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, long_clip, sig):
+    src = tmp_path / "in"
+    src.mkdir()
+    for name in ("x.mp4", "y.mp4", "z.mp4"):
+        os.link(long_clip, src / name)
+    out = tmp_path / "out"
+    proc = start(src, "-o", f"{out}/", "--jobs", "2", "-q", start_new_session=True)
+    deadline = time.time() + 60
+    while not (out.is_dir() and any(n.startswith(".x_stab.partial.") for n in os.listdir(out))):
+        assert time.time() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    wait_for_partial(out, "x_stab")
+    workers = _children(proc.pid)
+    assert workers
+    proc.send_signal(getattr(signal, sig))  # the batch process alone, not its group
+    proc.communicate(timeout=60)
+    if sig != "SIGKILL":
+        assert proc.returncode == 130
+    deadline = time.time() + 30
+    while _alive(workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert _alive(workers) == []
+    assert leftovers(out) == []
+    assert not (out / "z_stab.mp4").exists()  # never started
+    assert 0 < probe(out / "x_stab.mp4")["frames"] < 600
+
+
+# --- 8. stopped early: before the first frame, or during pass 1 ----------------------------------
+
+def _loading_ffmpeg(pid: int) -> bool:
+    """The process has got past the interpreter's own start-up into stabcli's imports."""
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            maps = f.read()
+        return "libavformat" in maps or "cv2" in maps
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/maps")
+@pytest.mark.parametrize("delay", [0.0, 0.1, 0.3])
+def test_ctrl_c_at_start_up_is_one_line(tmp_path, clip, delay):
+    proc = start(clip, "-o", tmp_path / "out.mp4")
+    deadline = time.time() + 30
+    while not _loading_ffmpeg(proc.pid) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.002)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    if proc.returncode == 0:  # finished before the signal came: nothing to check
+        return
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert [ln for ln in err.splitlines() if "error" in ln][-1].startswith("stabilize: error: interrupted")
+    assert leftovers(tmp_path) == []
+
+
+def test_sigterm_during_the_first_pass_says_so(tmp_path, long_clip):
+    proc = start(long_clip, "-o", tmp_path / "out.mp4", "--smoother", "l1")
+    time.sleep(2.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    lines = [ln for ln in err.splitlines() if "error" in ln]
+    assert lines == ["stabilize: error: stopped by SIGTERM; nothing written"], err
+    assert os.listdir(tmp_path) == []
+
+
+def test_target_single_is_the_library_default():
+    t = Target.single(os.devnull, "--transforms")
+    assert t.in_place and t.write_path == os.devnull
