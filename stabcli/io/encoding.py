@@ -79,8 +79,13 @@ def _is_url(target: str) -> bool:
     return is_url(target)
 
 
-def seekable(target: str) -> bool:
-    """Can the muxer seek back in ``target`` (a regular file, existing or to be made)?"""
+def seekable(target) -> bool:
+    """Can the muxer seek back in ``target`` (a regular file, existing or to be made)?
+
+    ``target`` may be a Python file object (stdout, a FIFO or a device written through Python): it cannot.
+    """
+    if not isinstance(target, str):
+        return False
     if target in ("-", "pipe:1", "pipe:") or target.startswith("pipe:") or _is_url(target):
         return False
     try:
@@ -95,7 +100,7 @@ def _muxer(target: str, fmt: str | None, label: str) -> str:
 
     if fmt:
         return fmt
-    if target in ("-", "pipe:1") or (not _is_url(target) and not seekable(target)):
+    if not isinstance(target, str) or target in ("-", "pipe:1") or (not _is_url(target) and not seekable(target)):
         return STDOUT_FORMAT  # stdout, a device, a FIFO: no extension to go by
     if _is_url(target):
         scheme = target.split(":", 1)[0].lower()
@@ -183,6 +188,10 @@ def plan_output(target: str, opts, given=(), label: str | None = None) -> Output
         instead of leaving it out silently.
     label : how the user named the target, for messages (default: ``target``).
     """
+    if not isinstance(target, str):  # a file object (stdout, a FIFO, a device): written as a stream
+        name = getattr(target, "name", None)
+        label = label or (name if isinstance(name, str) else "output")
+        target = "pipe:1"
     label = label or target
     muxer = _muxer(target, opts.format, label)
     if muxer in _MANY_FILES and not _is_url(target):

@@ -7,8 +7,6 @@ rate and audio sync survive; packets of copied streams arrive through
 
 from __future__ import annotations
 
-import os
-import stat
 import time
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -82,6 +80,8 @@ class AVSink:
 
     def __init__(self, target, info: StreamInfo, opts: SinkOptions):
         self.opts = opts
+        #: a Python file object given as ``target`` (stdout, a FIFO, a device): closed with the sink
+        self._file = None if isinstance(target, str) else target
         self.dropped_streams: list[str] = []
         plan = plan_output(target, opts)
         codec, pix_fmt = plan.codec, plan.pix_fmt
@@ -214,32 +214,26 @@ class AVSink:
             for packet in self._v.encode(None):
                 self._c.mux(packet)
         finally:
-            self._c.close()
+            try:
+                self._c.close()
+            finally:
+                if self._file is not None:
+                    self._file.close()
 
 
-def is_stream_path(path: str) -> bool:
-    """An existing path that is neither a regular file nor a folder: a device (/dev/null), a FIFO, a socket.
+def _stream_file(where):
+    """A pipe, FIFO or device opened by Python, for FFmpeg to write through.
 
-    Such a target is written like stdout: directly, never through a partial
-    file renamed onto it (that would replace /dev/null with a regular file).
+    FFmpeg's own file protocol writes the container header with the GIL held
+    (PyAV calls ``avformat_write_header`` without releasing it), so a reader
+    that has stopped reading froze the whole process: no signal handler, no
+    stall timeout could run. Python's writes release the GIL in the system
+    call, so a blocked write blocks only the writer thread. Opening a FIFO
+    waits for its reader in the same interruptible way.
     """
-    try:
-        mode = os.stat(path).st_mode
-    except (OSError, ValueError):
-        return False
-    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
-
-
-def partial_path(target: str) -> str:
-    """Where a file output is written until it is complete (same folder, same extension).
-
-    The folder is resolved as the kernel will resolve the target's (symbolic
-    links followed, ``..`` after them), so the final rename never crosses file
-    systems.
-    """
-    d, name = os.path.split(target)
-    stem, ext = os.path.splitext(name)
-    return os.path.join(os.path.realpath(d or "."), f".{stem}.partial{ext}")
+    if isinstance(where, int):
+        return open(where, "wb", buffering=0, closefd=False)
+    return open(where, "wb", buffering=0)
 
 
 #: A file is one target among others; the name reads better where it is one.
@@ -251,12 +245,13 @@ def open_sink(target: str, info: StreamInfo, opts: SinkOptions) -> AVSink:
     from dataclasses import replace
 
     from .sources import is_url
+    from .target import written_in_place
 
     if target == "-":
-        return AVSink("pipe:1", info, replace(opts, format=opts.format or STDOUT_FORMAT))
+        return AVSink(_stream_file(1), info, replace(opts, format=opts.format or STDOUT_FORMAT))
     if is_url(target):
         fmt = opts.format or ("mpegts" if target.startswith(("udp:", "srt:", "tcp:")) else None)
         return AVSink(target, info, replace(opts, format=fmt))
-    if is_stream_path(target):  # /dev/null, a FIFO: no extension to go by, a stream like stdout
-        return AVSink(target, info, replace(opts, format=opts.format or STDOUT_FORMAT))
+    if written_in_place(target):  # /dev/null, /dev/stdout, a FIFO: no extension to go by, a stream like stdout
+        return AVSink(_stream_file(target), info, replace(opts, format=opts.format or STDOUT_FORMAT))
     return AVSink(target, info, opts)
