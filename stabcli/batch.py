@@ -273,7 +273,8 @@ def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> tuple:
         wanted.append(("--transforms", job.transforms))
     if job.plot_dir:
         os.makedirs(job.plot_dir, exist_ok=True)
-        wanted += [("--plot", p) for p in figure_paths(job.plot_dir, settings.plot_format)]
+        wanted += [("--plot", p) for p in figure_paths(job.plot_dir, settings.plot_format,
+                                                        smoother=settings.config.smoothing.method)]
     targets = plan_targets(job.input, wanted, overwrite)
     taps: list = []
     writer = None
@@ -287,7 +288,8 @@ def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> tuple:
 
         taps.append(PlotTap(job.plot_dir, title=os.path.basename(job.input), ext=settings.plot_format,
                             crop_percent=settings.config.render.crop_percent, dump=writer,
-                            targets=[t for t in targets if t.role == "--plot"]))
+                            targets=[t for t in targets if t.role == "--plot"],
+                            smoother=settings.config.smoothing.method))
     return targets[0], taps
 
 

@@ -298,7 +298,7 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
     wanted = [("-o", output), ("--stats-json", stats_json), ("--transforms", transforms),
               ("--show-tracks", show_tracks), ("--compare", compare)]
     if plot_dir:
-        wanted += [("--plot", p) for p in figure_paths(plot_dir, plot_format)]
+        wanted += [("--plot", p) for p in figure_paths(plot_dir, plot_format, smoother=config.smoothing.method)]
     wanted = [(role, path) for role, path in wanted if path]
     try:
         if plot_dir:
@@ -322,7 +322,7 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
         if plot_dir:
             title = "camera" if input.isdigit() else os.path.basename(input)
             taps.append(PlotTap(plot_dir, title=title, ext=plot_format, crop_percent=config.render.crop_percent,
-                                dump=writer, targets=by_role["--plot"]))
+                                dump=writer, targets=by_role["--plot"], smoother=config.smoothing.method))
         if show_tracks:
             taps.append(TrackOverlayTap(by_role["--show-tracks"][0]))
         if compare:

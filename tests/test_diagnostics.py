@@ -219,8 +219,9 @@ def test_gain_and_feature_plots(run):
     t = read_trace(run["dir"] / "trace.csv")
     gain_ax = plot_gain(t, "clip").get_axes()[0]
     assert gain_ax.get_ylabel().startswith("Kalman gain")
-    assert {"gain x", "gain y", "gain angle", "gain scale"} <= _lines(gain_ax).keys()
-    g = _lines(gain_ax)["gain x"].get_ydata()
+    # One time constant for every axis: their gains coincide, drawn as the one curve they are.
+    assert [k for k in _lines(gain_ax) if not k.startswith("_")] == ["gain x, y, angle, scale (equal)"]
+    g = _lines(gain_ax)["gain x, y, angle, scale (equal)"].get_ydata()
     assert 0 < g[-1] < g[1] <= 1  # the filter settles from trusting each frame to averaging
     ax = plot_features(t, "clip").get_axes()[0]
     assert {"features", "tracked", "inliers"} <= _lines(ax).keys()
@@ -342,3 +343,63 @@ def test_trails_follow_points_and_mark_outliers(tmp_path):
     # A frame without tracks (fallback) clears the trails.
     tap.render(_record(16), img)
     assert tap.trails == []
+
+
+def _gain_trace(gains: dict) -> dict:
+    """A trace whose per-axis gains are ``gains`` (axis -> value per frame)."""
+    rec = TraceRecorder()
+    for i in range(10):
+        rec.add(_record(i))
+    t = rec.columns()
+    for key, g in gains.items():
+        t[f"gain_{key}"] = np.asarray(g, float)
+    return t
+
+
+def test_gains_are_drawn_once_each_distinct_curve():
+    same = np.linspace(1, 0.2, 10)
+    ax = plot_gain(_gain_trace({k: same for k in ("x", "y", "angle", "scale")})).get_axes()[0]
+    assert [ln.get_label() for ln in ax.get_lines()] == ["gain x, y, angle, scale (equal)"]
+    ax = plot_gain(_gain_trace({"x": same, "y": same, "angle": same / 2, "scale": same / 3})).get_axes()[0]
+    assert [ln.get_label() for ln in ax.get_lines()] == ["gain x, y (equal)", "gain angle", "gain scale"]
+
+
+def _overlaps(a, b) -> bool:
+    return a.x0 < b.x1 and b.x0 < a.x1 and a.y0 < b.y1 and b.y0 < a.y1
+
+
+def test_legends_sit_beside_the_data_not_on_it(run):
+    from stabcli.diagnostics.plots import plot_summary
+
+    t = read_trace(run["dir"] / "trace.csv")
+    figures = [plot_motion(t), plot_path(t, size=(320, 180)), plot_gain(t), plot_features(t),
+               plot_summary(t, size=(320, 180))]
+    for fig in figures:
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        panels = [ax.get_window_extent(renderer) for ax in fig.get_axes()]
+        legends = [ax.get_legend() for ax in fig.get_axes() if ax.get_legend() is not None]
+        assert legends, fig.get_suptitle()
+        for legend in legends:
+            box = legend.get_window_extent(renderer)
+            assert not any(_overlaps(box, p) for p in panels), fig.get_suptitle()
+            assert 0 <= box.x0 and box.x1 <= fig.bbox.x1 + 1  # and inside the page
+
+
+@pytest.mark.parametrize("smoother,gain", [("kalman", True), ("lag", True), ("l1", False), ("none", False)])
+def test_gain_figure_only_where_there_is_a_gain(tmp_path, handheld, smoother, gain):
+    from stabcli.diagnostics.plots import figure_paths
+
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), handheld[0][:30], FPS)
+    planned = figure_paths(tmp_path / "plots", smoother=smoother)
+    tap = PlotTap(tmp_path / "plots", smoother=smoother)
+    cfg = StabilizerConfig().with_(smoothing=SmoothingConfig(method=smoother))
+    if smoother == "l1":
+        from stabcli.cli import build_config
+
+        cfg = build_config("l1", 0.4, 15, "similarity", None, "replicate", 640)
+    stabilize_file(str(src), str(tmp_path / "out.mp4"), cfg, taps=[tap])
+    assert tap.paths == planned
+    assert any(p.endswith("gain.png") for p in tap.paths) == gain
+    assert sorted(os.listdir(tmp_path / "plots")) == sorted(os.path.basename(p) for p in planned)

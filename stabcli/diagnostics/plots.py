@@ -96,9 +96,9 @@ def _draw_correction(ax, t: dict, key: str, budget_px: float | None) -> None:
         for sign in (1, -1):
             ax.axhline(sign * budget_px, color=BUDGET_COLOR, linestyle="--", linewidth=1.0,
                        label=f"crop budget +-{budget_px:.0f} px" if sign > 0 else None)
-        # Head room above the budget line, so the legend never hides it.
+        # Room beyond the budget lines, so they show even when nothing comes near them.
         reach = max(budget_px, float(np.nanmax(np.abs(np.r_[t[col], wanted]), initial=0.0))) or 1.0
-        ax.set_ylim(-1.15 * reach, 1.4 * reach)
+        ax.set_ylim(-1.15 * reach, 1.15 * reach)
     _mark_cuts(ax, t)
     ax.set_ylabel(f"correction {key} (px)")
     ax.set_title(f"correction {key} against the crop budget", fontsize="medium")
@@ -111,14 +111,32 @@ def _draw_limit(ax, t: dict) -> None:
     ax.set_title("share of the wanted correction applied", fontsize="medium")
 
 
+def has_gain(t: dict) -> bool:
+    """Does the trace hold a Kalman gain (the kalman and lag smoothers record one)?"""
+    return any(np.isfinite(t[f"gain_{key}"]).any() for key in ("x", "y", "angle", "scale"))
+
+
 def _draw_gain(ax, t: dict) -> None:
-    have = False
+    """One curve per distinct gain: the four axes share one time constant, so their gains coincide.
+
+    Four identical curves drawn over each other would show only the last
+    colour and suggest that three axes are missing.
+    """
+    curves: list[tuple[list[str], np.ndarray]] = []
     for key in ("x", "y", "angle", "scale"):
         g = t[f"gain_{key}"]
-        if np.isfinite(g).any():
-            have = True
-            ax.plot(t["frame"], g, color=AXIS_COLORS[key], linewidth=1.2, label=f"gain {key}")
-    if not have:
+        if not np.isfinite(g).any():
+            continue
+        for keys, other in curves:
+            if np.allclose(g, other, rtol=0, atol=1e-9, equal_nan=True):
+                keys.append(key)
+                break
+        else:
+            curves.append(([key], g))
+    for keys, g in curves:
+        label = f"gain {', '.join(keys)}" + (" (equal)" if len(keys) > 1 else "")
+        ax.plot(t["frame"], g, color=AXIS_COLORS[keys[0]], linewidth=1.2, label=label)
+    if not curves:
         ax.text(0.5, 0.5, "no Kalman gain in this trace (smoother is not kalman)", transform=ax.transAxes,
                 ha="center", va="center", color="0.4")
     _mark_cuts(ax, t)
@@ -176,7 +194,9 @@ def _finish(axes) -> None:
     for ax in axes.flat:
         ax.grid(True, alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="upper right", fontsize="small")
+            # Beside the panel, not inside it: no corner of a panel is free of data on every clip.
+            ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize="small",
+                      frameon=False)
     for ax in axes[-1]:
         ax.set_xlabel("frame")
 
@@ -255,25 +275,44 @@ def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0
         _draw_correction(ax, trace, key, b)
     _draw_motion(axes[3, 0], trace, "angle")
     _draw_path(axes[3, 1], trace, "angle")
-    _draw_gain(axes[4, 0], trace)
+    if has_gain(trace):
+        _draw_gain(axes[4, 0], trace)
+    else:  # a smoother without a Kalman filter: the share of the correction applied instead
+        _draw_limit(axes[4, 0], trace)
     _draw_features(axes[4, 1], trace)
     _finish(axes)
     return fig
 
 
-def figure_paths(out_dir, ext: str = "png", stem: str | None = None) -> list[str]:
-    """The files :func:`plot_all` writes into ``out_dir``, in :data:`FIGURES` order."""
+#: Smoothers that record a Kalman gain: the others get no gain figure (it would be empty).
+GAIN_SMOOTHERS = ("kalman", "lag")
+
+
+def figure_names(smoother: str | None = None, trace: dict | None = None) -> tuple[str, ...]:
+    """The figures drawn for a run of ``smoother`` (or, without one, for ``trace`` by what it holds).
+
+    :data:`FIGURES`, less ``gain`` where there is no Kalman gain to draw (l1, gaussian, tripod, none).
+    """
+    if smoother is not None:
+        gain = smoother in GAIN_SMOOTHERS
+    else:
+        gain = trace is None or has_gain(trace)
+    return FIGURES if gain else tuple(n for n in FIGURES if n != "gain")
+
+
+def figure_paths(out_dir, ext: str = "png", stem: str | None = None, smoother: str | None = None) -> list[str]:
+    """The files :func:`plot_all` writes into ``out_dir`` for ``smoother``, in :data:`FIGURES` order."""
     ext = ext.lower().lstrip(".")
     return [os.path.join(os.fspath(out_dir), f"{stem}_{name}.{ext}" if stem else f"{name}.{ext}")
-            for name in FIGURES]
+            for name in figure_names(smoother)]
 
 
 def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
              size: tuple[int, int] | None = None, stem: str | None = None, dpi: int = 100,
-             targets: list | None = None) -> list[str]:
+             targets: list | None = None, smoother: str | None = None) -> list[str]:
     """Write every figure to ``out_dir`` (made if missing) and return the paths.
 
-    Files are ``motion``, ``path``, ``gain``, ``features`` and ``summary``
+    Files are ``motion``, ``path``, ``gain`` (where there is a Kalman gain), ``features`` and ``summary``
     with extension ``ext`` (``png``, ``svg`` or ``pdf``), prefixed by
     ``stem + "_"`` when given (several clips in one folder). ``targets``
     (:class:`~stabcli.io.target.Target` for :func:`figure_paths`, checked
@@ -295,9 +334,12 @@ def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_perce
         "features": lambda: plot_features(trace, title),
         "summary": lambda: plot_summary(trace, title, crop_percent, size),
     }
+    # The gain figure only where there is a gain (by the smoother the targets were planned for).
+    names = figure_names(smoother, trace)
     if targets is None:
-        targets = [Target.single(p, "--plot") for p in figure_paths(out_dir, ext, stem)]
-    for name, target in zip(FIGURES, targets):
+        targets = [Target.single(os.path.join(out_dir, f"{stem}_{n}.{ext}" if stem else f"{n}.{ext}"), "--plot")
+                   for n in names]
+    for name, target in zip(names, targets):
         try:
             figures[name]().savefig(target.write_path, format=ext, dpi=dpi)
         except OSError as e:
@@ -337,7 +379,7 @@ class PlotTap:
 
     def __init__(self, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
                  size: tuple[int, int] | None = None, stem: str | None = None, dump=None,
-                 targets: list | None = None):
+                 targets: list | None = None, smoother: str | None = None):
         from .dump import TraceRecorder
 
         self.out_dir = os.fspath(out_dir)
@@ -348,6 +390,7 @@ class PlotTap:
         self.title, self.ext, self.crop_percent, self.size, self.stem = title, ext, crop_percent, size, stem
         self.dump = dump
         self.targets = targets
+        self.smoother = smoother  # the figures drawn: those planned for it (see figure_paths)
         self._recorder = None if dump is not None else TraceRecorder()
         self.paths: list[str] = []
 
@@ -376,5 +419,5 @@ class PlotTap:
             trace = self._recorder.columns()
         if len(trace["frame"]):
             self.paths = plot_all(trace, self.out_dir, self.title, self.ext, self.crop_percent, self.size, self.stem,
-                                  targets=self.targets)
+                                  targets=self.targets, smoother=self.smoother)
         self._recorder = self.dump = None  # drawn once
