@@ -321,8 +321,10 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
             taps.append(writer)
         if plot_dir:
             title = "camera" if input.isdigit() else os.path.basename(input)
+            # A trace on stdout cannot be read back: the plots then keep their own copy.
+            dump = writer if transforms != "-" else None
             taps.append(PlotTap(plot_dir, title=title, ext=plot_format, crop_percent=config.render.crop_percent,
-                                dump=writer, targets=by_role["--plot"], smoother=config.smoothing.method))
+                                dump=dump, targets=by_role["--plot"], smoother=config.smoothing.method))
         if show_tracks:
             taps.append(TrackOverlayTap(by_role["--show-tracks"][0]))
         if compare:
@@ -395,7 +397,7 @@ def write_stats_json(target, latency) -> None:
               help="Stop after N frames (a quick preview).")
 # Not dir_okay=False: in batch mode --transforms names a folder; a single run checks that itself.
 @click.option("--transforms", type=click.Path(), default=None, metavar="FILE",
-              help="Write the per-frame motion trace (.csv or .json; columns in the README); "
+              help="Write the per-frame motion trace (.csv or .json, - for CSV on stdout; columns in the README); "
                    "in batch mode a folder, one DIR/NAME.csv per file.")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
               help="Draw motion, path, gain and feature plots into DIR at the end of the run; "
@@ -453,9 +455,20 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
 
     if show_tracks and needs_two_passes(config):
         raise click.UsageError("--show-tracks draws what a one-pass run tracks; not available with l1 or --crop auto")
+    from click.core import ParameterSource
+
     from . import batch
 
+    if plot_format and not plot_dir and \
+            click.get_current_context().get_parameter_source("plot_format") != ParameterSource.DEFAULT:
+        raise click.UsageError(f"--plot-format {plot_format}: figures are drawn only with --plot DIR; add it, "
+                               f"or leave --plot-format out")
+    if transforms == "-" and output == "-":
+        raise click.UsageError("--transforms - and -o -: the video and the trace cannot share stdout; "
+                               "give one of them a file")
     if batch.is_batch(list(inputs), output):
+        if transforms == "-":
+            raise click.UsageError("--transforms -: a batch writes one trace per file; give a folder")
         batch_opts = {"--format": out_format, "--input-format": input_format, "--size": size, "--pix-fmt": pix_fmt,
                       "--fps": fps, "--live": live, "--realtime": realtime, "--stats": show_stats,
                       "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare}

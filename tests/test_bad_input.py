@@ -944,3 +944,40 @@ def test_long_names_keep_the_end_that_tells_them_apart(tmp_path, sample):
     res = stab(src, "-o", tmp_path / "out.mp4")
     assert res.returncode == 0, res.stderr
     assert all(s.startswith(bar_label(a) + ":") for s in bar_states(res.stderr))
+
+
+# --- diagnostics on the command line -------------------------------------------------------------
+
+def test_trace_to_stdout(tmp_path, sample):
+    import csv
+    import io
+
+    out, plots = tmp_path / "out.mp4", tmp_path / "plots"
+    res = stab(sample, "-o", out, "-q", "--transforms", "-", "--plot", plots, timeout=120)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    rows = list(csv.DictReader(io.StringIO(res.stdout)))
+    assert [int(r["frame"]) for r in rows] == list(range(60))
+    assert probe(out)["frames"] == 60
+    assert "summary.png" in os.listdir(plots)  # drawn from their own copy: stdout cannot be read back
+
+
+def test_trace_reader_leaving_is_not_the_videos_end(tmp_path, sample):
+    out = tmp_path / "out.mp4"
+    cmd = [sys.executable, "-m", "stabcli", str(sample), "-o", str(out), "-q", "--transforms", "-"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.readline()  # `| head -1`
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and err == "", err
+    assert probe(out)["frames"] == 60
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["-o", "-", "--transforms", "-"], "--transforms - and -o -: the video and the trace cannot share stdout"),
+    (["-o", "OUT", "--plot-format", "svg"], "--plot-format svg: figures are drawn only with --plot DIR"),
+], ids=["both-on-stdout", "plot-format-alone"])
+def test_diagnostics_options_that_cannot_work(tmp_path, sample, args, needle):
+    args = [str(tmp_path / "out.mp4") if a == "OUT" else a for a in args]
+    res = stab(sample, *args)
+    assert needle in refused(res) and res.stdout == ""
+    assert os.listdir(tmp_path) == []

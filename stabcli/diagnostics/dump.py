@@ -96,7 +96,9 @@ def _column(values: list, kind: str) -> np.ndarray:
 
 
 def trace_format(path: str) -> str:
-    """``"csv"`` or ``"json"`` from the file name; StabError for anything else."""
+    """``"csv"`` or ``"json"`` from the file name (``-``, stdout: CSV); StabError for anything else."""
+    if str(path) == "-":
+        return "csv"  # rows as they come: a JSON list is rewritten at its end, which a pipe cannot do
     ext = os.path.splitext(str(path))[1].lower()
     if ext not in (".csv", ".json"):
         raise StabError(f"{path}: a trace file must end in .csv or .json")
@@ -166,10 +168,17 @@ class TraceWriter:
         self.path = self.target.path
         self.format = trace_format(self.path)
         self.rows = 0
+        #: the trace went to stdout and its reader has gone (``| head``): no more rows, no error
+        self.reader_left = False
         where = self.target.write_path
         try:
+            if self.path == "-":  # stdout: ours to close, not the process's
+                self._f = open(1, "w", newline="", closefd=False)
             # Binary for JSON: its closing bracket is overwritten by each new row (seek needs bytes).
-            self._f = open(where, "wb") if self.format == "json" else open(where, "w", newline="")
+            elif self.format == "json":
+                self._f = open(where, "wb")
+            else:
+                self._f = open(where, "w", newline="")
         except OSError as e:
             raise StabError(f"{self.path}: cannot create trace ({e.strerror or e})") from None
         if self.format == "csv":
@@ -187,9 +196,20 @@ class TraceWriter:
         """Write one record's row; usable as ``Stabilizer(on_frame=writer.add)``."""
         if self._f.closed:
             raise ValueError(f"{self.path}: trace already closed")
+        if self.reader_left:
+            return
         row = record_row(record)
         if self.format == "csv":
-            self._csv.writerow([_csv_value(row[n]) for n in NAMES])
+            try:
+                self._csv.writerow([_csv_value(row[n]) for n in NAMES])
+                self._f.flush()
+            except BrokenPipeError:
+                if self.path != "-":
+                    raise
+                # `--transforms - | head`: the reader had what it wanted, as with `-o - | head`;
+                # the video goes on, and the trace is not an error.
+                self.reader_left = True
+                return
         else:
             text = json.dumps({k: _json_value(v) for k, v in row.items()}, allow_nan=False)
             # The new row replaces the closing "\n]\n" and a new one follows it, so the
@@ -207,7 +227,11 @@ class TraceWriter:
     def close(self) -> None:
         """Close the file (it is already complete) and put it in place; safe to call twice."""
         if not self._f.closed:
-            self._f.close()
+            try:
+                self._f.close()
+            except BrokenPipeError:
+                if self.path != "-":
+                    raise
             self.target.commit()
 
     def abort(self) -> None:
