@@ -981,3 +981,11 @@ def test_diagnostics_options_that_cannot_work(tmp_path, sample, args, needle):
     res = stab(sample, *args)
     assert needle in refused(res) and res.stdout == ""
     assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="/dev/full is Linux")
+def test_compare_into_a_full_device_is_a_write_error_not_an_internal_one(tmp_path, sample):
+    out = tmp_path / "out.mp4"
+    line = refused(stab(sample, "-o", out, "-q", "--compare", "/dev/full"), code=1)
+    assert line == "stabilize: error: /dev/full: no space left on device"
+    assert probe(out)["frames"] == 60 and leftovers(tmp_path) == []  # the video does not pay for it
