@@ -43,8 +43,9 @@ QSCALE_ENCODERS = {"mpeg4", "mpeg1video", "mpeg2video", "msmpeg4", "msmpeg4v2", 
 #: Highest --crf an encoder takes where it is not 63.
 CRF_MAX = {"libx264": 51, "libx265": 51}
 #: Encoder presets, for the hint when a --preset is refused.
-PRESETS = {name: "ultrafast superfast veryfast faster fast medium slow slower veryslow placebo"
-           for name in ("libx264", "libx265")}
+PRESETS = {**dict.fromkeys(("libx264", "libx265"), "ultrafast, superfast, veryfast, faster, fast, medium, slow, "
+                                                  "slower, veryslow, placebo"),
+           "libsvtav1": "0 (slowest) to 13 (fastest)"}
 #: MP4 and QuickTime write their index at the end by seeking back; on a pipe or a
 #: stream they are written fragmented (the index before each fragment) instead.
 FRAGMENTED_MOVFLAGS = "frag_keyframe+empty_moov+default_base_moof"
@@ -342,7 +343,7 @@ def _refusal(label: str, plan: OutputPlan, options: dict, error: Exception, logs
     if "preset" in options and "preset" in " ".join(reasons + [str(error)]).lower():
         known = PRESETS.get(plan.codec)
         return (f"--preset {options['preset']}: {plan.codec} has no such preset"
-                + (f" (its presets: {', '.join(known.split())})" if known else ""))
+                + (f" (its presets: {known})" if known else ""))
     if "preset" in options and plan.codec not in PRESETS:
         return (f"--preset {options['preset']}: {plan.codec} refused it ({reason}); "
                 f"leave --preset out or give one of its own")
