@@ -87,7 +87,7 @@ def seekable(target) -> bool:
     """
     if not isinstance(target, str):
         return False
-    if target in ("-", "pipe:1", "pipe:") or target.startswith("pipe:") or _is_url(target):
+    if target == "-" or target.startswith("pipe:") or _is_url(target):
         return False
     try:
         return stat.S_ISREG(os.stat(target).st_mode)
@@ -101,7 +101,7 @@ def _muxer(target: str, fmt: str | None, label: str) -> str:
 
     if fmt:
         return fmt
-    if not isinstance(target, str) or target in ("-", "pipe:1") or (not _is_url(target) and not seekable(target)):
+    if not _is_url(target) and not seekable(target):
         return STDOUT_FORMAT  # stdout, a device, a FIFO: no extension to go by
     if _is_url(target):
         scheme = target.split(":", 1)[0].lower()
