@@ -30,7 +30,9 @@ from .errors import StabError
 
 
 def _fail(message: str, code: int = 1) -> None:
-    click.echo(f"stabcli: error: {message}", err=True)
+    from .entry import say
+
+    say(f"stabcli: error: {message}")
     sys.exit(code)
 
 
@@ -141,7 +143,8 @@ def score(input, output, as_json, max_frames):
               help="Crop of the run, for the budget lines.")
 @click.option("--size", callback=_parse_size, default=None, metavar="WxH",
               help="Frame size of the run, for the budget lines (left out without it).")
-def plot(trace, out_dir, ext, title, crop, size):
+@click.option("-y", "--overwrite", is_flag=True, help="Replace figures already in DIR.")
+def plot(trace, out_dir, ext, title, crop, size, overwrite):
     """Draw figures from a saved trace (CSV or JSON).
 
     TRACE is the per-frame file a run wrote; nothing is re-run. Writes
@@ -149,12 +152,17 @@ def plot(trace, out_dir, ext, title, crop, size):
     their paths.
     """
     from .diagnostics.dump import read_trace
-    from .diagnostics.plots import plot_all
+    from .diagnostics.plots import figure_paths, plot_all
+    from .io.target import plan_targets
 
     columns = _guarded(read_trace, trace)
     if title is None:
         title = os.path.splitext(os.path.basename(trace))[0]
-    for path in _guarded(plot_all, columns, out_dir, title, ext=ext, crop_percent=crop, size=size):
+    _guarded(os.makedirs, out_dir, exist_ok=True)
+    # The same rule as every file stabilize writes: never the trace itself, -y to replace.
+    targets = _guarded(plan_targets, trace, [("-o", p) for p in figure_paths(out_dir, ext)], overwrite)
+    for path in _guarded(plot_all, columns, out_dir, title, ext=ext, crop_percent=crop, size=size,
+                         targets=targets):
         click.echo(path)
 
 

@@ -497,7 +497,7 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
         _fail(str(e))
     except OSError as e:
         _fail(f"{e.filename or output}: {e.strerror or e}")
-    display = None if quiet else batch.BatchDisplay(jobs)
+    display = None if quiet else batch.BatchDisplay(jobs, file=_Stderr())
     t0 = time.perf_counter()
     try:
         if cluster:
@@ -512,16 +512,16 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
     seconds = time.perf_counter() - t0
     for r in results:
         for warning in r.warnings:
-            click.echo(f"stabilize: warning: {warning}", err=True)
+            say(f"stabilize: warning: {warning}")
     if quiet:
         # Failures are not progress chatter: named even with -q.
         for r in results:
             if r.status == "failed":
-                click.echo(f"stabilize: error: {r.message}", err=True)
+                say(f"stabilize: error: {r.message}")
     else:
         for line in batch.summary_table(results):
-            click.echo(line, err=True)
-        click.echo(f"stabilize: {batch.totals_line(results, seconds)}; wrote {output}", err=True)
+            say(line)
+        say(f"stabilize: {batch.totals_line(results, seconds)}; wrote {output}")
     if interrupted:
         return 130
     return 1 if any(r.status == "failed" for r in results) else 0

@@ -111,3 +111,15 @@ def test_plot_usage_errors_exit_2(files, tmp_path, args):
     code, _, err = run_app("plot", files["trace"], *extra, *args)
     assert code == 2, err
     assert "Traceback" not in err
+
+
+def test_plot_keeps_existing_figures_unless_y(files, tmp_path):
+    out_dir = tmp_path / "figs"
+    assert run_app("plot", files["trace"], "-o", out_dir)[0] == 0
+    (out_dir / "gain.png").write_bytes(b"edited by hand")
+    code, _, err = run_app("plot", files["trace"], "-o", out_dir)
+    assert code == 1 and "motion.png: already exists (use -y" in one_line_error(err)
+    assert (out_dir / "gain.png").read_bytes() == b"edited by hand"
+    assert run_app("plot", files["trace"], "-o", out_dir, "-y")[0] == 0
+    assert (out_dir / "gain.png").read_bytes()[:4] == b"\x89PNG"
+    assert [n for n in out_dir.iterdir() if ".partial." in n.name] == []

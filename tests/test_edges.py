@@ -118,6 +118,16 @@ def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
     assert leftovers(tmp_path) == []
 
 
+def test_stats_json_on_a_full_disk_is_one_line_and_the_video_stays(tmp_path, clip):
+    stats = tmp_path / "s.json"
+    os.symlink("/dev/full", stats)  # every write fails with ENOSPC
+    out = tmp_path / "out.mp4"
+    res = cli(clip, "-o", out, "--stats-json", stats, "-q")
+    assert res.returncode == 1
+    assert one_error(res.stderr) == f"stabilize: error: {stats} (--stats-json): write failed (no space left on device)"
+    assert probe(out)["frames"] == N and os.path.islink(stats)
+
+
 def test_existing_figures_are_not_replaced_without_y(tmp_path, clip):
     plots = tmp_path / "plots"
     plots.mkdir()
@@ -151,6 +161,21 @@ def test_a_failing_stderr_does_not_cut_the_video(tmp_path, clip, stderr):
     assert res.returncode == 0
     assert probe(out)["frames"] == N
     assert leftovers(tmp_path) == []
+
+
+def test_a_batch_with_stderr_gone_still_finishes_every_file(tmp_path, clip):
+    src = tmp_path / "in"
+    src.mkdir()
+    for name in ("a.mp4", "b.mp4"):
+        os.link(clip, src / name)
+    out = tmp_path / "out"
+    r, w = os.pipe()
+    os.close(r)
+    res = subprocess.run([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--jobs", "2"], stderr=w,
+                         timeout=180)
+    os.close(w)
+    assert res.returncode == 0
+    assert [probe(out / n)["frames"] for n in ("a_stab.mp4", "b_stab.mp4")] == [N, N]
 
 
 # --- 3. two runs, one name -----------------------------------------------------------------------
