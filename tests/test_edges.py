@@ -48,6 +48,15 @@ def long_clip(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def batch_clip(tmp_path_factory):
+    """40 s at 320x180: a batch file is far from done when the signal lands, even on a loaded machine."""
+    path = tmp_path_factory.mktemp("edges_batch") / "long.mp4"
+    frames, _ = shaky_clip(1200, (320, 180), FPS, shake_px=3.0, seed=7)
+    write_clip(str(path), frames, FPS)
+    return path
+
+
 def sha(path) -> str:
     return hashlib.sha256(open(path, "rb").read()).hexdigest()
 
@@ -381,11 +390,11 @@ def _alive(pids) -> list[int]:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG are Linux")
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP", "SIGKILL"])
-def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, long_clip, sig):
+def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, batch_clip, sig):
     src = tmp_path / "in"
     src.mkdir()
     for name in ("x.mp4", "y.mp4", "z.mp4"):
-        os.link(long_clip, src / name)
+        os.link(batch_clip, src / name)
     out = tmp_path / "out"
     proc = start(src, "-o", f"{out}/", "--jobs", "2", "-q", start_new_session=True)
     deadline = time.time() + 60
@@ -405,7 +414,7 @@ def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, long_clip, sig):
     assert _alive(workers) == []
     assert leftovers(out) == []
     assert not (out / "z_stab.mp4").exists()  # never started
-    assert 0 < probe(out / "x_stab.mp4")["frames"] < 600
+    assert 0 < probe(out / "x_stab.mp4")["frames"] < 1200
 
 
 # --- 8. stopped early: before the first frame, or during pass 1 ----------------------------------
