@@ -265,7 +265,7 @@ def child_push(inp: str, picture: str = "yuv420p") -> dict:
         from stabcli.io.sinks import SinkOptions
         from stabcli.run import planar_path_fits
 
-        if planar_path_fits(src, src.info, SinkOptions(), []):
+        if planar_path_fits(src, src.info, SinkOptions()):
             src.picture = "yuv420p"  # as stabilize_file does for a 4:2:0 input and encoder
     fps = src.info.fps
     frames = [(f.image, f.time_s if f.time_s == f.time_s else None) for f in src]

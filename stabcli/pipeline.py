@@ -107,15 +107,22 @@ class Stabilizer:
                                  f"Stabilizer(plan=stabcli.twopass.plan_path(...)))")
         return self._smoother
 
-    def process(self, frame: np.ndarray, time_s: float | None = None) -> np.ndarray | None:
+    def process(self, frame: np.ndarray, time_s: float | None = None,
+                luma: np.ndarray | None = None) -> np.ndarray | None:
         """Stabilize one frame (H x W x 3 uint8 BGR, H x W gray, or a :class:`~stabcli.picture.YUV420`);
-        returns a frame of the same size and kind."""
-        out = self.push(frame, time_s)
+        returns a frame of the same size and kind.
+
+        ``luma`` (H x W uint8) is the picture the motion is measured on; by default the
+        Y plane of a YUV420 frame, else the gray of a BGR one. A caller that decodes YUV
+        and renders BGR passes the decoded Y plane, so the analysis is the same either way.
+        """
+        out = self.push(frame, time_s, luma)
         return out[-1] if out else None
 
-    def push(self, frame: np.ndarray, time_s: float | None = None) -> list[np.ndarray]:
-        """Feed one frame; return every frame that is now final, in order."""
-        idx, time_s, dt, gray_scale = self._accept(frame, time_s)
+    def push(self, frame: np.ndarray, time_s: float | None = None,
+             luma: np.ndarray | None = None) -> list[np.ndarray]:
+        """Feed one frame (see :meth:`process`); return every frame that is now final, in order."""
+        idx, time_s, dt, gray_scale = self._accept(frame, time_s, luma)
         if self.plan is not None:
             if idx >= len(self.plan):
                 raise ValueError(f"the plan covers {len(self.plan)} frames; frame {idx} is beyond it")
@@ -130,21 +137,26 @@ class Stabilizer:
         self._pending.append((idx, time_s, frame, est, self._raw.copy(), tracks))
         return [self._finish(s) for s in smoother.push(self._raw, dt)]
 
-    def analyze(self, frame: np.ndarray, time_s: float | None = None) -> tuple[MotionEstimate, float]:
+    def analyze(self, frame: np.ndarray, time_s: float | None = None,
+                luma: np.ndarray | None = None) -> tuple[MotionEstimate, float]:
         """First pass of a two-pass run: the motion into this frame and the time step, no picture out."""
-        _, _, dt, gray_scale = self._accept(frame, time_s)
+        _, _, dt, gray_scale = self._accept(frame, time_s, luma)
         est, _ = self._estimate(gray_scale)
         return est, dt
 
-    def _accept(self, frame: np.ndarray, time_s: float | None):
+    def _accept(self, frame: np.ndarray, time_s: float | None, luma: np.ndarray | None = None):
         """Check a frame, size the stages on the first one; (index, time, dt, analysis copy)."""
         if isinstance(frame, YUV420):
-            luma = frame.y
+            default_luma = frame.y
         else:
-            luma = frame = np.asarray(frame)
+            default_luma = frame = np.asarray(frame)
             if frame.ndim not in (2, 3) or frame.dtype != np.uint8:
                 raise ValueError(f"expected an HxW or HxWxC uint8 frame, got {frame.dtype} {frame.shape}")
         h, w = frame.shape[:2]
+        if luma is None:
+            luma = default_luma
+        elif luma.shape[:2] != (h, w):
+            raise ValueError(f"luma is {luma.shape[1]}x{luma.shape[0]}, the frame {w}x{h}")
         if self._size is None:
             self._size = (w, h)
             self._renderer = Renderer(self.config.render, self._size)

@@ -227,7 +227,7 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
         pass of an offline mode (``l1``, ``--crop auto``: see :mod:`stabcli.twopass`).
     planar : warp the YUV 4:2:0 planes as decoded, with no conversion to BGR and
         back (:mod:`stabcli.picture`); ``None`` does so whenever the input and
-        the encoder are both 4:2:0 and no tap needs BGR pictures.
+        the encoder are both 4:2:0 (taps that draw get BGR copies).
     stall_timeout_s : seconds the output may take no data (a reader that stopped
         reading) before the run gives up on it; None waits for ever.
     should_stop : polled once per frame; once it says yes the run stops as on
@@ -253,7 +253,7 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
     info = src.info
     live = bool(info.live or realtime) if live is None else (live or realtime)
     if planar is None:
-        planar = planar_path_fits(src, info, sink_opts, taps.taps)
+        planar = planar_path_fits(src, info, sink_opts)
     if planar:
         src.picture = "yuv420p"
     if on_start:
@@ -343,7 +343,7 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
                     pending[result.frames_in - 1] = (fr.pts, item.read_at)
                     t = fr.time_s if fr.time_s == fr.time_s else None  # NaN -> use fps
                     w0 = time.perf_counter()
-                    outs = stab.push(fr.image, t)
+                    outs = stab.push(fr.image, t, fr.luma)
                     lat.work.add((time.perf_counter() - w0) * 1e3)
                     emit(outs)
                 emit(stab.flush())
@@ -413,18 +413,18 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
     return result
 
 
-def planar_path_fits(src, info, sink_opts: SinkOptions, taps: list) -> bool:
+def planar_path_fits(src, info, sink_opts: SinkOptions) -> bool:
     """Can the frames stay in their YUV 4:2:0 planes from decoder to encoder?"""
     from .io.sinks import resolve_codec
     from .io.sources import AVSource
 
     # Full-range input (yuvj420p, or color_range JPEG) stays on the BGR path: its planes would
     # reach an encoder that marks them limited range (washed-out blacks, clipped highlights).
-    # A tap must say it needs no pictures (needs_pictures = False): an unknown one gets BGR.
+    # Taps do not decide it: diagnostics observe, they never change the result (a tap that
+    # draws gets BGR copies of the pictures, see stabcli.diagnostics.taps).
     return (isinstance(src, AVSource) and info.pix_fmt == "yuv420p" and not getattr(src, "full_range", True)
             and info.width % 2 == 0 and info.height % 2 == 0
-            and resolve_codec(sink_opts)[1] == "yuv420p"
-            and all(getattr(t, "needs_pictures", True) is False for t in taps))
+            and resolve_codec(sink_opts)[1] == "yuv420p")
 
 
 def _first_pass(input_spec: str, info, config: StabilizerConfig, source_opts: SourceOptions, live: bool,

@@ -88,14 +88,6 @@ def test_file_runs_take_the_planar_path(tmp_path, yuv_clip):
     assert abs(ja - jb) < 0.1 * jb + 0.05, (ja, jb)
 
 
-def test_taps_that_draw_keep_the_bgr_path(tmp_path, yuv_clip):
-    from stabcli.diagnostics.overlay import CompareTap
-
-    res = stabilize_file(str(yuv_clip), str(tmp_path / "o.mp4"), taps=[CompareTap(str(tmp_path / "cmp.mp4"))])
-    assert not res.planar
-    assert len(read_frames(tmp_path / "cmp.mp4")) == 90
-
-
 def test_chroma_follows_the_luma_with_centred_siting():
     """Warping the half-size planes must land where warping full-size chroma would."""
     rng = np.random.default_rng(0)
@@ -156,4 +148,5 @@ def test_unknown_taps_get_bgr_pictures(tmp_path, yuv_clip):
             pass
 
     res = stabilize_file(str(yuv_clip), str(tmp_path / "o.mp4"), taps=[MyTap()])
-    assert not res.planar and set(seen) == {np.ndarray}
+    # BGR copies for the tap; the video itself stays planar (a diagnostic never changes the result).
+    assert res.planar and set(seen) == {np.ndarray}

@@ -117,7 +117,7 @@ class TraceRecorder:
     """
 
     needs_tracks = False
-    needs_pictures = False  # numbers only: the run may stay on the planar YUV path
+    needs_pictures = False  # numbers only: given the pictures as they are (no BGR copy made for it)
 
     def __init__(self) -> None:
         self.records: list[FrameRecord] = []
@@ -157,7 +157,7 @@ class TraceWriter:
     """
 
     needs_tracks = False
-    needs_pictures = False  # numbers only: the run may stay on the planar YUV path
+    needs_pictures = False  # numbers only: given the pictures as they are (no BGR copy made for it)
 
     def __init__(self, path) -> None:
         from ..io.target import Target

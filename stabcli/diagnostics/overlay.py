@@ -46,7 +46,7 @@ class _VideoTap:
     """Shared plumbing: one FileSink opened on ``start``, finalised and renamed on ``close``."""
 
     needs_tracks = False
-    needs_pictures = True  # draws on BGR frames: keeps the run off the planar YUV path
+    needs_pictures = True  # draws on BGR frames: the run hands it BGR copies (stabcli.diagnostics.taps)
 
     def __init__(self, path: str | Target, sink_options: SinkOptions | None = None):
         # A bare path is checked on its own (library use); the CLI plans it with the run's other outputs.

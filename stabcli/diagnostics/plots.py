@@ -333,7 +333,7 @@ class PlotTap:
     """
 
     needs_tracks = False
-    needs_pictures = False  # numbers only: the run may stay on the planar YUV path
+    needs_pictures = False  # numbers only: given the pictures as they are (no BGR copy made for it)
 
     def __init__(self, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
                  size: tuple[int, int] | None = None, stem: str | None = None, dump=None,

@@ -6,12 +6,18 @@ partial file removed), dropped for the rest of the run and reported with its
 own path; the video goes on and is kept. A tap has ``start(info)``,
 ``frame(record, source_image, output_image)``, ``close()`` and optionally
 ``abort()`` (drop what it wrote) and ``path`` (named in messages).
+
+Taps never decide how the video is made: a run whose pictures stay in their
+YUV planes stays so with any tap on. A tap that draws (``needs_pictures``
+true, or not said) gets BGR copies, converted once per frame for all of them;
+one that declares ``needs_pictures = False`` gets the pictures as they are.
 """
 
 from __future__ import annotations
 
 from ..errors import StabError
 from ..io.target import write_reason
+from ..picture import YUV420
 
 
 def tap_name(tap) -> str:
@@ -50,18 +56,27 @@ class TapSet:
 
     def _call(self, method: str, *args) -> None:
         for tap in list(self.taps):
-            try:
-                getattr(tap, method)(*args)
-            except Exception as e:
-                self.taps.remove(tap)
-                abort_tap(tap)
-                # A StabError names its own file already (e.g. one figure of a --plot folder).
-                self.errors.append(str(e) if isinstance(e, StabError) else f"{tap_name(tap)}: {_reason(e)}")
+            self._one(tap, method, *args)
+
+    def _one(self, tap, method: str, *args) -> None:
+        try:
+            getattr(tap, method)(*args)
+        except Exception as e:
+            self.taps.remove(tap)
+            abort_tap(tap)
+            # A StabError names its own file already (e.g. one figure of a --plot folder).
+            self.errors.append(str(e) if isinstance(e, StabError) else f"{tap_name(tap)}: {_reason(e)}")
 
     def start(self, info) -> None:
         self._call("start", info)
 
     def frame(self, record, source_image, output_image) -> None:
+        if isinstance(source_image, YUV420) and any(getattr(t, "needs_pictures", True) for t in self.taps):
+            bgr = (source_image.to_bgr(), output_image.to_bgr())
+            for tap in list(self.taps):
+                pictures = bgr if getattr(tap, "needs_pictures", True) else (source_image, output_image)
+                self._one(tap, "frame", record, *pictures)
+            return
         self._call("frame", record, source_image, output_image)
 
     def close(self) -> None:

@@ -54,6 +54,29 @@ class Frame:
     pts: int | None  # in ``StreamInfo.time_base``
     time_s: float
     rotation_deg: int = 0
+    #: H x W uint8 picture the motion analysis sees (:func:`luma_of`), whatever ``image`` is;
+    #: None where the source has no decoded frame to take it from (then the analysis makes it from ``image``)
+    luma: np.ndarray | None = None
+
+
+#: Decoded formats whose first plane is an 8-bit luma, taken for the analysis as it is.
+Y_PLANE_FORMATS = frozenset({"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "yuv440p",
+                             "yuvj440p", "yuv411p", "yuv410p", "nv12", "nv21", "nv16", "gray"})
+
+
+def luma_of(frame: av.VideoFrame) -> np.ndarray:
+    """The picture the motion analysis sees: the decoded luma plane itself where there is one (a view).
+
+    Every way of running a file (its YUV planes warped as they are, through
+    BGR for an overlay, the first pass of a two-pass mode, the library fed
+    those pictures) must analyse the *same* pixels, or switching on a
+    diagnostic would change the stabilization. The decoded Y plane is what
+    they all have; other formats (RGB, 10-bit) are converted to gray once here.
+    """
+    if frame.format.name in Y_PLANE_FORMATS:
+        plane = frame.planes[0]
+        return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[:frame.height, :frame.width]
+    return frame.to_ndarray(format="gray")
 
 
 class Source(Protocol):
@@ -292,14 +315,18 @@ class AVSource:
                 f = f.reformat(width=self._size[0], height=self._size[1])
             elif self._size is None:
                 self._size = (f.width, f.height)
+            luma = luma_of(f)
             img = YUV420.from_av(f)  # views of the decoded planes: no copy
+        elif self.picture == "gray":
+            img = luma = self._keep_size(luma_of(f))
         else:
             img = self._keep_size(f.to_ndarray(format=self.picture))
+            luma = self._keep_size(luma_of(f), count=False)
         pts = f.pts
         t = float((pts - start) * tb) if pts is not None else float("nan")
-        return Frame(img, pts, t, int(getattr(f, "rotation", 0) or 0))
+        return Frame(img, pts, t, int(getattr(f, "rotation", 0) or 0), luma)
 
-    def _keep_size(self, img: np.ndarray) -> np.ndarray:
+    def _keep_size(self, img: np.ndarray, count: bool = True) -> np.ndarray:
         """Scale a picture whose size changed mid-stream back to the first one's.
 
         The output has one picture size, and the stabilizer tracks features
@@ -312,7 +339,7 @@ class AVSource:
         elif (w, h) != self._size:
             import cv2
 
-            self.resized_frames += 1
+            self.resized_frames += count
             img = cv2.resize(img, self._size, interpolation=cv2.INTER_AREA)
         return img
 
