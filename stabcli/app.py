@@ -166,5 +166,56 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite):
         click.echo(path)
 
 
+@main.command()
+@click.argument("input")
+@click.option("-o", "--output", required=True, metavar="FILE",
+              help="Motion file to write (.json, or .json.gz compressed).")
+@click.option("--motion", "model", type=click.Choice(["translation", "rigid", "similarity", "affine", "homography"]),
+              default="similarity", show_default=True, help="Motion model fitted between frames (as stabilize's).")
+@click.option("--analysis-width", type=click.IntRange(min=64, max=4096), default=640, show_default=True,
+              metavar="PX", help="Width of the grayscale copy the motion is measured on (as stabilize's).")
+@click.option("--max-frames", type=click.IntRange(min=1), default=None, metavar="N", help="Only the first N frames.")
+@click.option("-y", "--overwrite", is_flag=True, help="Replace an existing motion file.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
+    """Measure the motion of INPUT once and save it (the first pass of the offline modes).
+
+    Then `stabilize INPUT -o OUT --motion-file FILE --smoother l1` (or any
+    smoother, any crop) renders from it without tracking again. The format
+    is versioned JSON, described in stabcli/motionfile.py.
+    """
+    from .config import FeatureConfig, MotionConfig, MotionModel, StabilizerConfig
+    from .io.target import plan_targets
+    from .motionfile import motion_file_name, write_motion
+    from .run import detect_file
+
+    if not motion_file_name(output):
+        raise click.BadParameter(f"{output}: a motion file ends in .json or .json.gz", param_hint="-o")
+    config = StabilizerConfig(features=FeatureConfig(analysis_width=analysis_width),
+                              motion=MotionConfig(model=MotionModel(model)))
+    target = _guarded(plan_targets, input, [("-o", output)], overwrite)[0]
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+
+        from .cli import _Stderr
+
+        bar = tqdm(unit="frame", desc=f"{os.path.basename(input)} motion", file=_Stderr(), mininterval=0.5,
+                   total=max_frames)
+    try:
+        motion = _guarded(detect_file, input, config, max_frames=max_frames,
+                          progress=(lambda n: bar.update(n - bar.n)) if bar is not None else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    _guarded(write_motion, target, motion, config, input)
+    if not quiet:
+        from .entry import say
+
+        fell = sum(e.failure is not None for e in motion.estimates)
+        say(f"stabcli: {len(motion)} frames ({motion.size[0]}x{motion.size[1]}, {motion.fps:g} fps), "
+            f"{fell} fell back; wrote {output}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main(prog_name="stabcli")

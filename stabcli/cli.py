@@ -271,6 +271,8 @@ def write_stats_json(target, latency) -> None:
               help="Motion model fitted between frames.")
 @click.option("--crop", callback=parse_crop, default=None, metavar="PERCENT|auto",
               help=f"Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame. auto (files only, two passes): the smallest crop that holds 99 % of the frames' corrections (the rest eased off, no border), at most --max-zoom or {RenderConfig.crop_percent:g} %.  [default: {RenderConfig.crop_percent:g}; auto for l1]")
+@click.option("--motion-file", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="Plan from the motion `stabcli detect` measured (.json): no tracking, the input read once; try smoothers and crops on a long clip in seconds.")
 @click.option("--max-zoom", type=click.FloatRange(min=1.0, max=4.0), default=None, metavar="FACTOR",
               help="Let the crop grow (0.1x per second at most) up to this zoom while shake exceeds it, then relax back; e.g. 1.25. With --crop auto: the largest zoom it may choose.")
 @click.option("--border", type=click.Choice([b.value for b in Border]), default="replicate", show_default=True,
@@ -310,7 +312,8 @@ def write_stats_json(target, latency) -> None:
                    "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
 def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
-         stall_timeout, overwrite, smoother, smoothing_s, lag, motion, crop, max_zoom, border, analysis_width,
+         stall_timeout, overwrite, smoother, smoothing_s, lag, motion, crop, motion_file, max_zoom, border,
+         analysis_width,
          codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
          n_jobs, suffix, out_ext, skip_existing, cluster):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
@@ -338,14 +341,18 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom)
     from .twopass import needs_two_passes
 
-    if show_tracks and needs_two_passes(config):
-        raise click.UsageError("--show-tracks draws what a one-pass run tracks; not available with l1 or --crop auto")
+    if show_tracks and (needs_two_passes(config) or motion_file):
+        raise click.UsageError("--show-tracks draws what a one-pass run tracks; not available with l1, --crop auto "
+                               "or --motion-file")
+    if motion_file and (live or realtime):
+        raise click.UsageError("--motion-file plans the whole clip ahead; not available with --live/--realtime")
     from . import batch
 
     if batch.is_batch(list(inputs), output):
         batch_opts = {"--format": out_format, "--input-format": input_format, "--size": size, "--pix-fmt": pix_fmt,
                       "--fps": fps, "--live": live, "--realtime": realtime, "--stats": show_stats,
-                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare}
+                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare,
+                      "--motion-file": motion_file}
         refused = [name for name, value in batch_opts.items() if value]
         if refused:
             raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
@@ -399,14 +406,14 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
                 bar.set_description(f"{name} pass 1/2 (motion)")
             bar.update(n - bar.n)
 
-    two_pass = needs_two_passes(config)
+    two_pass = needs_two_passes(config) and motion_file is None
 
     try:
         result = stabilize_file(input, target, config, sink_opts, overwrite=overwrite,
                                 progress=progress, on_start=on_start, max_frames=max_frames,
                                 source_opts=source_opts, live=True if live else None, realtime=realtime,
                                 taps=taps, analysis_progress=analysis_progress,
-                                stall_timeout_s=stall_timeout or None)
+                                stall_timeout_s=stall_timeout or None, motion_file=motion_file)
         if bar is not None:
             bar.close()
         # Said even with -q: frames lost from a damaged input are not progress chatter.

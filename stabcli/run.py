@@ -42,7 +42,7 @@ from .latency import LatencyStats
 from .pipeline import Stabilizer
 from .signals import deferred_signals, stop_on_signals
 from .trace import FrameRecord, RunStats
-from .twopass import detect_motion, needs_two_passes, plan_path
+from .twopass import MotionPass, detect_motion, needs_two_passes, plan_path
 
 
 @dataclass
@@ -206,7 +206,7 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
                    source_opts: SourceOptions | None = None, live: bool | None = None,
                    realtime: bool = False, analysis_progress: Callable[[int], None] | None = None,
                    planar: bool | None = None, stall_timeout_s: float | None = STALL_TIMEOUT_S,
-                   should_stop: Callable[[], bool] | None = None) -> RunResult:
+                   should_stop: Callable[[], bool] | None = None, motion_file: str | None = None) -> RunResult:
     """Stabilize ``input_spec`` into ``output``.
 
     Parameters
@@ -232,6 +232,9 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
         reading) before the run gives up on it; None waits for ever.
     should_stop : polled once per frame; once it says yes the run stops as on
         Ctrl-C (output finalised and kept).
+    motion_file : a file of :func:`detect_file`'s motion (:mod:`stabcli.motionfile`,
+        ``stabcli detect``): the path is planned from it and the input is read once,
+        with no tracking; any smoother then runs as in the two-pass modes.
 
     Every catchable stop signal (SIGINT, SIGTERM, SIGHUP, SIGQUIT, ...: see
     :mod:`stabcli.signals`) ends the run as Ctrl-C does: the output is
@@ -241,12 +244,12 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
     with stop_on_signals():
         return _stabilize(input_spec, target, config or StabilizerConfig(), sink_opts or SinkOptions(), on_frame,
                           progress, on_start, max_frames, TapSet(taps), source_opts, live, realtime,
-                          analysis_progress, planar, stall_timeout_s, should_stop)
+                          analysis_progress, planar, stall_timeout_s, should_stop, motion_file)
 
 
 def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress, on_start, max_frames,
                taps: TapSet, source_opts, live, realtime, analysis_progress, planar, stall_timeout_s,
-               should_stop) -> RunResult:
+               should_stop, motion_file) -> RunResult:
     output = target.path
     source_opts = source_opts or SourceOptions(copy_audio=sink_opts.copy_audio)
     src = open_source(input_spec, source_opts)
@@ -260,9 +263,10 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
         on_start(info)
     t0 = time.perf_counter()
     plan = None
-    if needs_two_passes(config):
+    if needs_two_passes(config) or motion_file is not None:
         try:
-            plan = _first_pass(input_spec, info, config, source_opts, live, max_frames, analysis_progress)
+            plan = _first_pass(input_spec, info, config, source_opts, live, max_frames, analysis_progress,
+                               motion_file)
         except BaseException:
             src.close()
             raise
@@ -427,9 +431,31 @@ def planar_path_fits(src, info, sink_opts: SinkOptions) -> bool:
             and resolve_codec(sink_opts)[1] == "yuv420p")
 
 
+def detect_file(input_spec: str, config: StabilizerConfig | None = None, source_opts: SourceOptions | None = None,
+                max_frames: int | None = None, progress: Callable[[int], None] | None = None) -> MotionPass:
+    """The first pass on its own: the motion into every frame of ``input_spec`` (``stabcli detect``).
+
+    Only the luma is decoded, and only each frame's motion is kept (a few
+    numbers a frame, never a picture). :mod:`stabcli.motionfile` writes it.
+    """
+    from dataclasses import replace
+    from itertools import islice
+
+    config = config or StabilizerConfig()
+    src = open_source(input_spec, replace(source_opts or SourceOptions(), copy_audio=False, picture="gray"))
+    try:
+        frames = ((f.image, f.time_s if f.time_s == f.time_s else None) for f in src)
+        if max_frames is not None:
+            frames = islice(frames, max_frames)
+        return detect_motion(frames, config, src.info.fps, progress)
+    finally:
+        src.close()
+
+
 def _first_pass(input_spec: str, info, config: StabilizerConfig, source_opts: SourceOptions, live: bool,
-                max_frames: int | None, progress: Callable[[int], None] | None):
-    """Offline modes: read the whole file once for its motion, and plan every frame's correction."""
+                max_frames: int | None, progress: Callable[[int], None] | None, motion_file: str | None = None):
+    """Offline modes: the motion of the whole file (measured now, or read from ``motion_file``), then the plan."""
+    from . import motionfile
     from .smoothing import is_offline, make_smoother
 
     mode = f"the {config.smoothing.method} smoother" if is_offline(config.smoothing.method) else "--crop auto"
@@ -437,21 +463,16 @@ def _first_pass(input_spec: str, info, config: StabilizerConfig, source_opts: So
         make_smoother(config.smoothing, info.fps, (info.width, info.height), config.render.zoom)
     except ValueError as e:
         raise StabError(str(e)) from None
+    if motion_file is not None:  # the first pass was run before (stabcli detect): the input is read once
+        return plan_path(motionfile.read_motion(motion_file, config, info), config)
     if live or input_spec == "-" or not os.path.isfile(input_spec):
         raise StabError(f"{info.name or input_spec}: {mode} reads the input twice; give it a file "
-                        f"(not a pipe, camera or stream), or use a one-pass smoother (kalman, lag)")
-    from dataclasses import replace
-
-    src = open_source(input_spec, replace(source_opts, copy_audio=False, picture="gray"))
-    try:
-        frames = ((f.image, f.time_s if f.time_s == f.time_s else None) for f in src)
-        if max_frames is not None:
-            from itertools import islice
-
-            frames = islice(frames, max_frames)
-        motion = detect_motion(frames, config, info.fps, progress)
-    finally:
-        src.close()
+                        f"(not a pipe, camera or stream), a --motion-file from `stabcli detect`, or use a "
+                        f"one-pass smoother (kalman, lag)")
+    motion = detect_file(input_spec, config, source_opts, max_frames, progress)
+    # Through the motion file's own format, so this run and `stabcli detect` + --motion-file
+    # plan from the very same numbers.
+    motion, _ = motionfile.loads(motionfile.dumps(motion, config, info.name or input_spec))
     return plan_path(motion, config)
 
 

@@ -1,0 +1,137 @@
+"""The motion of a clip as a file: vid.stab's ``.trf``, for stabcli.
+
+``stabcli detect in.mp4 -o motion.json`` runs the first pass once (features,
+tracking, robust fit) and writes what it found; ``stabilize in.mp4 -o out.mp4
+--motion-file motion.json --smoother l1`` plans and renders from it without
+tracking again, so several smoothers or crops can be tried on a long clip in
+seconds. The one-command two-pass run goes through the same
+:func:`dumps` / :func:`loads` pair, so both ways render the same frames.
+
+Format (version 1): one JSON object (``.json``, or gzip-compressed ``.json.gz``)::
+
+    {"format": "stabcli-motion", "version": 1,
+     "stabcli": "0.1.0", "input": "in.mp4", "width": 1280, "height": 720, "fps": 29.97,
+     "frames": 3, "analysis": {"model": "similarity", "analysis_width": 640, ...},
+     "columns": ["dx_px", "dy_px", "da_rad", "ds_log", "dt_s", "time_s", "method", "features",
+                 "tracked", "inliers", "failure", "scene_cut"],
+     "rows": [[0.0, 0.0, 0.0, 0.0, 0.0333, 0.0, "first", 200, 0, 0, null, false], ...]}
+
+``dx_px dy_px da_rad ds_log`` is the motion *from the previous frame to this
+one*, in full-resolution centred coordinates (:mod:`stabcli.geometry`);
+``dt_s`` the time step the smoother used; ``time_s`` the frame's timestamp
+(``null`` when it had none), which the render pass checks frame by frame;
+``failure`` why the tracker fell back (``null`` when it did not). Numbers are
+written with Python's shortest round-trip repr, so reading gives back exactly
+what was measured. A reader refuses a file of another format or a newer version.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+from dataclasses import asdict
+
+import numpy as np
+
+from .errors import StabError
+from .motion import MotionEstimate
+
+FORMAT = "stabcli-motion"
+VERSION = 1
+COLUMNS = ("dx_px", "dy_px", "da_rad", "ds_log", "dt_s", "time_s", "method", "features", "tracked", "inliers",
+           "failure", "scene_cut")
+
+
+def _analysis(config) -> dict:
+    """The settings the motion depends on: a file measured with others is not this run's motion."""
+    motion = {k: (v.value if hasattr(v, "value") else v) for k, v in asdict(config.motion).items()}
+    return {**motion, **asdict(config.features)}
+
+
+def dumps(motion, config, input_name: str) -> bytes:
+    """A :class:`~stabcli.twopass.MotionPass` as the file's bytes (see the module docstring)."""
+    from . import __version__
+
+    rows = []
+    for est, dt, t in zip(motion.estimates, motion.dts, motion.times):
+        dx, dy, da, ds = (float(v) for v in est.params)
+        time_s = None if t is None or t != t else float(t)
+        rows.append([dx, dy, da, ds, float(dt), time_s, est.method, int(est.features), int(est.tracked),
+                     int(est.inliers), est.failure, bool(est.scene_cut)])
+    doc = {"format": FORMAT, "version": VERSION, "stabcli": __version__, "input": input_name,
+           "width": int(motion.size[0]), "height": int(motion.size[1]), "fps": float(motion.fps),
+           "frames": len(rows), "analysis": _analysis(config), "columns": list(COLUMNS), "rows": rows}
+    return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
+
+
+def loads(data: bytes, name: str = "motion file"):
+    """The :class:`~stabcli.twopass.MotionPass` and the header (everything but the rows) of a file's bytes."""
+    from .twopass import MotionPass
+
+    if data[:2] == b"\x1f\x8b":
+        data = gzip.decompress(data)
+    try:
+        doc = json.loads(data)
+    except (ValueError, UnicodeDecodeError):
+        raise StabError(f"{name}: not a stabcli motion file (not JSON)") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise StabError(f"{name}: not a stabcli motion file (made by `stabcli detect`)")
+    if not isinstance(doc.get("version"), int) or doc["version"] > VERSION:
+        raise StabError(f"{name}: motion file version {doc.get('version')} is newer than this stabcli reads "
+                        f"({VERSION}); upgrade stabcli or run `stabcli detect` again")
+    try:
+        cols = {c: i for i, c in enumerate(doc["columns"])}
+        estimates, dts, times = [], [], []
+        for r in doc["rows"]:
+            params = np.array([r[cols[c]] for c in COLUMNS[:4]], float)
+            estimates.append(MotionEstimate(params, r[cols["method"]], r[cols["features"]], r[cols["tracked"]],
+                                            r[cols["inliers"]], r[cols["failure"]], bool(r[cols["scene_cut"]])))
+            dts.append(float(r[cols["dt_s"]]))
+            t = r[cols["time_s"]]
+            times.append(None if t is None else float(t))
+        motion = MotionPass(float(doc["fps"]), (int(doc["width"]), int(doc["height"])), estimates, dts, times)
+    except (KeyError, IndexError, TypeError, ValueError):
+        raise StabError(f"{name}: damaged motion file (a row or a header field is missing)") from None
+    header = {k: v for k, v in doc.items() if k != "rows"}
+    return motion, header
+
+
+def write_motion(target, motion, config, input_name: str) -> None:
+    """Write the file through the output rule (``target``: a :class:`~stabcli.io.target.Target`)."""
+    from .io.target import write_reason
+
+    data = dumps(motion, config, input_name)
+    if target.path.endswith(".gz"):
+        data = gzip.compress(data, mtime=0)
+    try:
+        with open(target.write_path, "wb") as f:
+            f.write(data)
+        target.commit()
+    except OSError as e:
+        target.discard()
+        raise StabError(f"{target.path}: write failed ({write_reason(e)})") from None
+
+
+def read_motion(path: str, config, info) -> object:
+    """Load ``path`` for a run of ``config`` on an input described by ``info`` (a StreamInfo); refuse a mismatch."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise StabError(f"{path}: cannot read the motion file ({e.strerror or e})") from None
+    motion, header = loads(data, path)
+    if (header["width"], header["height"]) != (info.width, info.height):
+        raise StabError(f"{path}: measured on {header['width']}x{header['height']} pictures, the input is "
+                        f"{info.width}x{info.height}; run `stabcli detect` on this input")
+    differ = [k for k, v in _analysis(config).items() if header.get("analysis", {}).get(k, v) != v]
+    if differ:
+        raise StabError(f"{path}: measured with other motion settings ({', '.join(differ)}); give the same "
+                        f"--motion/--analysis-width as `stabcli detect` had, or detect again")
+    return motion
+
+
+def motion_file_name(path: str) -> bool:
+    """Does ``path`` name a motion file (``.json`` or ``.json.gz``)?"""
+    name = os.path.basename(path).lower()
+    return name.endswith(".json") or name.endswith(".json.gz")

@@ -1,0 +1,100 @@
+"""`stabcli detect` and `stabilize --motion-file`: the first pass kept as a file (vid.stab's .trf)."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from stabcli.app import main as app
+from stabcli.synth import shaky_clip, write_clip
+
+from .conftest import FPS, read_frames
+from .test_cli import one_line_error, run_cli
+
+
+def detect(*args):
+    res = CliRunner().invoke(app, ["detect", *map(str, args)], catch_exceptions=False)
+    return res.exit_code, res.stdout, res.stderr
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    d = tmp_path_factory.mktemp("motionfile")
+    frames, _ = shaky_clip(90, (320, 180), FPS, shake_px=3.0, shake_deg=0.3, seed=12)
+    path = d / "in.mkv"
+    write_clip(str(path), frames, FPS)
+    return path
+
+
+@pytest.fixture(scope="module")
+def motion(clip):
+    path = clip.parent / "motion.json"
+    code, _, err = detect(clip, "-o", path, "-q")
+    assert code == 0, err
+    return path
+
+
+def test_the_file_is_versioned_json_with_one_row_per_frame(motion):
+    doc = json.loads(motion.read_text())
+    assert doc["format"] == "stabcli-motion" and doc["version"] == 1
+    assert (doc["width"], doc["height"], doc["fps"], doc["frames"]) == (320, 180, FPS, 90)
+    assert len(doc["rows"]) == 90 and doc["columns"][:4] == ["dx_px", "dy_px", "da_rad", "ds_log"]
+    assert doc["rows"][0][doc["columns"].index("method")] == "first"
+
+
+@pytest.mark.parametrize("extra", [["--smoother", "l1"], ["--crop", "auto"],
+                                   ["--smoother", "kalman", "--crop", "auto"]])
+def test_detect_then_motion_file_renders_what_one_command_renders(clip, motion, tmp_path, extra):
+    one, two = tmp_path / "one.mp4", tmp_path / "two.mp4"
+    assert run_cli(clip, "-o", one, "-q", *extra)[0] == 0
+    code, text = run_cli(clip, "-o", two, "-q", "--motion-file", motion, *extra)
+    assert code == 0, text
+    a, b = read_frames(one), read_frames(two)
+    assert len(a) == len(b) == 90 and all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_a_motion_file_lets_a_pipe_take_an_offline_smoother(clip, motion, tmp_path):
+    out = tmp_path / "piped.mp4"
+    with open(clip, "rb") as f:
+        res = subprocess.run([sys.executable, "-m", "stabcli", "-", "-o", str(out), "-q", "--smoother", "l1",
+                              "--motion-file", str(motion)], stdin=f, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert len(read_frames(out)) == 90
+
+
+def test_gzip_motion_files(clip, tmp_path):
+    path = tmp_path / "m.json.gz"
+    assert detect(clip, "-o", path, "-q")[0] == 0
+    assert json.loads(gzip.decompress(path.read_bytes()))["frames"] == 90
+    assert run_cli(clip, "-o", tmp_path / "o.mp4", "-q", "--motion-file", path, "--smoother", "l1")[0] == 0
+
+
+def test_mismatched_or_damaged_motion_files_are_refused(clip, motion, tmp_path):
+    other = tmp_path / "other.mkv"
+    write_clip(str(other), shaky_clip(30, (160, 90), FPS, seed=1)[0], FPS)
+    code, text = run_cli(other, "-o", tmp_path / "a.mp4", "--motion-file", motion, "--smoother", "l1", "-q")
+    assert code == 1 and "measured on 320x180 pictures" in one_line_error(text)
+    code, text = run_cli(clip, "-o", tmp_path / "b.mp4", "--motion-file", motion, "--analysis-width", "320", "-q")
+    assert code == 1 and "other motion settings (analysis_width)" in one_line_error(text)
+    doc = json.loads(motion.read_text())
+    for name, change in (("newer.json", {"version": 99}), ("foreign.json", {"format": "trf"})):
+        (tmp_path / name).write_text(json.dumps({**doc, **change}))
+        code, text = run_cli(clip, "-o", tmp_path / "c.mp4", "--motion-file", tmp_path / name, "-q")
+        assert code == 1 and ("newer than this stabcli" in text or "not a stabcli motion file" in text)
+        assert not (tmp_path / "c.mp4").exists()
+    (tmp_path / "cut.json").write_text(motion.read_text()[:500])
+    code, text = run_cli(clip, "-o", tmp_path / "d.mp4", "--motion-file", tmp_path / "cut.json", "-q")
+    assert code == 1 and "not a stabcli motion file" in one_line_error(text)
+
+
+def test_detect_obeys_the_output_rule(clip, motion):
+    code, _, err = detect(clip, "-o", motion, "-q")
+    assert code == 1 and "already exists (use -y" in err
+    code, _, err = detect(clip, "-o", clip.parent / "m.txt", "-q")
+    assert code == 2 and "ends in .json" in err
