@@ -42,7 +42,7 @@ from .latency import LatencyStats
 from .pipeline import Stabilizer
 from .signals import deferred_signals, stop_on_signals
 from .trace import FrameRecord, RunStats
-from .twopass import detect_motion, needs_two_passes, plan_path
+from .twopass import MotionPass, detect_motion, needs_two_passes, plan_path
 
 
 @dataclass
@@ -206,7 +206,7 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
                    source_opts: SourceOptions | None = None, live: bool | None = None,
                    realtime: bool = False, analysis_progress: Callable[[int], None] | None = None,
                    planar: bool | None = None, stall_timeout_s: float | None = STALL_TIMEOUT_S,
-                   should_stop: Callable[[], bool] | None = None) -> RunResult:
+                   should_stop: Callable[[], bool] | None = None, motion_file: str | None = None) -> RunResult:
     """Stabilize ``input_spec`` into ``output``.
 
     Parameters
@@ -227,11 +227,14 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
         pass of an offline mode (``l1``, ``--crop auto``: see :mod:`stabcli.twopass`).
     planar : warp the YUV 4:2:0 planes as decoded, with no conversion to BGR and
         back (:mod:`stabcli.picture`); ``None`` does so whenever the input and
-        the encoder are both 4:2:0 and no tap needs BGR pictures.
+        the encoder are both 4:2:0 (taps that draw get BGR copies).
     stall_timeout_s : seconds the output may take no data (a reader that stopped
         reading) before the run gives up on it; None waits for ever.
     should_stop : polled once per frame; once it says yes the run stops as on
         Ctrl-C (output finalised and kept).
+    motion_file : a file of :func:`detect_file`'s motion (:mod:`stabcli.motionfile`,
+        ``stabcli detect``): the path is planned from it and the input is read once,
+        with no tracking; any smoother then runs as in the two-pass modes.
 
     Every catchable stop signal (SIGINT, SIGTERM, SIGHUP, SIGQUIT, ...: see
     :mod:`stabcli.signals`) ends the run as Ctrl-C does: the output is
@@ -241,28 +244,29 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
     with stop_on_signals():
         return _stabilize(input_spec, target, config or StabilizerConfig(), sink_opts or SinkOptions(), on_frame,
                           progress, on_start, max_frames, TapSet(taps), source_opts, live, realtime,
-                          analysis_progress, planar, stall_timeout_s, should_stop)
+                          analysis_progress, planar, stall_timeout_s, should_stop, motion_file)
 
 
 def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress, on_start, max_frames,
                taps: TapSet, source_opts, live, realtime, analysis_progress, planar, stall_timeout_s,
-               should_stop) -> RunResult:
+               should_stop, motion_file) -> RunResult:
     output = target.path
     source_opts = source_opts or SourceOptions(copy_audio=sink_opts.copy_audio)
     src = open_source(input_spec, source_opts)
     info = src.info
     live = bool(info.live or realtime) if live is None else (live or realtime)
     if planar is None:
-        planar = planar_path_fits(src, info, sink_opts, taps.taps)
+        planar = planar_path_fits(src, info, sink_opts)
     if planar:
         src.picture = "yuv420p"
     if on_start:
         on_start(info)
     t0 = time.perf_counter()
     plan = None
-    if needs_two_passes(config):
+    if needs_two_passes(config) or motion_file is not None:
         try:
-            plan = _first_pass(input_spec, info, config, source_opts, live, max_frames, analysis_progress)
+            plan = _first_pass(input_spec, info, config, source_opts, live, max_frames, analysis_progress,
+                               motion_file)
         except BaseException:
             src.close()
             raise
@@ -343,7 +347,7 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
                     pending[result.frames_in - 1] = (fr.pts, item.read_at)
                     t = fr.time_s if fr.time_s == fr.time_s else None  # NaN -> use fps
                     w0 = time.perf_counter()
-                    outs = stab.push(fr.image, t)
+                    outs = stab.push(fr.image, t, fr.luma)
                     lat.work.add((time.perf_counter() - w0) * 1e3)
                     emit(outs)
                 emit(stab.flush())
@@ -413,23 +417,45 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
     return result
 
 
-def planar_path_fits(src, info, sink_opts: SinkOptions, taps: list) -> bool:
+def planar_path_fits(src, info, sink_opts: SinkOptions) -> bool:
     """Can the frames stay in their YUV 4:2:0 planes from decoder to encoder?"""
     from .io.sinks import resolve_codec
     from .io.sources import AVSource
 
     # Full-range input (yuvj420p, or color_range JPEG) stays on the BGR path: its planes would
     # reach an encoder that marks them limited range (washed-out blacks, clipped highlights).
-    # A tap must say it needs no pictures (needs_pictures = False): an unknown one gets BGR.
+    # Taps do not decide it: diagnostics observe, they never change the result (a tap that
+    # draws gets BGR copies of the pictures, see stabcli.diagnostics.taps).
     return (isinstance(src, AVSource) and info.pix_fmt == "yuv420p" and not getattr(src, "full_range", True)
             and info.width % 2 == 0 and info.height % 2 == 0
-            and resolve_codec(sink_opts)[1] == "yuv420p"
-            and all(getattr(t, "needs_pictures", True) is False for t in taps))
+            and resolve_codec(sink_opts)[1] == "yuv420p")
+
+
+def detect_file(input_spec: str, config: StabilizerConfig | None = None, source_opts: SourceOptions | None = None,
+                max_frames: int | None = None, progress: Callable[[int], None] | None = None) -> MotionPass:
+    """The first pass on its own: the motion into every frame of ``input_spec`` (``stabcli detect``).
+
+    Only the luma is decoded, and only each frame's motion is kept (a few
+    numbers a frame, never a picture). :mod:`stabcli.motionfile` writes it.
+    """
+    from dataclasses import replace
+    from itertools import islice
+
+    config = config or StabilizerConfig()
+    src = open_source(input_spec, replace(source_opts or SourceOptions(), copy_audio=False, picture="gray"))
+    try:
+        frames = ((f.image, f.time_s if f.time_s == f.time_s else None) for f in src)
+        if max_frames is not None:
+            frames = islice(frames, max_frames)
+        return detect_motion(frames, config, src.info.fps, progress)
+    finally:
+        src.close()
 
 
 def _first_pass(input_spec: str, info, config: StabilizerConfig, source_opts: SourceOptions, live: bool,
-                max_frames: int | None, progress: Callable[[int], None] | None):
-    """Offline modes: read the whole file once for its motion, and plan every frame's correction."""
+                max_frames: int | None, progress: Callable[[int], None] | None, motion_file: str | None = None):
+    """Offline modes: the motion of the whole file (measured now, or read from ``motion_file``), then the plan."""
+    from . import motionfile
     from .smoothing import is_offline, make_smoother
 
     mode = f"the {config.smoothing.method} smoother" if is_offline(config.smoothing.method) else "--crop auto"
@@ -437,21 +463,16 @@ def _first_pass(input_spec: str, info, config: StabilizerConfig, source_opts: So
         make_smoother(config.smoothing, info.fps, (info.width, info.height), config.render.zoom)
     except ValueError as e:
         raise StabError(str(e)) from None
+    if motion_file is not None:  # the first pass was run before (stabcli detect): the input is read once
+        return plan_path(motionfile.read_motion(motion_file, config, info), config)
     if live or input_spec == "-" or not os.path.isfile(input_spec):
         raise StabError(f"{info.name or input_spec}: {mode} reads the input twice; give it a file "
-                        f"(not a pipe, camera or stream), or use a one-pass smoother (kalman, lag)")
-    from dataclasses import replace
-
-    src = open_source(input_spec, replace(source_opts, copy_audio=False, picture="gray"))
-    try:
-        frames = ((f.image, f.time_s if f.time_s == f.time_s else None) for f in src)
-        if max_frames is not None:
-            from itertools import islice
-
-            frames = islice(frames, max_frames)
-        motion = detect_motion(frames, config, info.fps, progress)
-    finally:
-        src.close()
+                        f"(not a pipe, camera or stream), a --motion-file from `stabcli detect`, or use a "
+                        f"one-pass smoother (kalman, lag)")
+    motion = detect_file(input_spec, config, source_opts, max_frames, progress)
+    # Through the motion file's own format, so this run and `stabcli detect` + --motion-file
+    # plan from the very same numbers.
+    motion, _ = motionfile.loads(motionfile.dumps(motion, config, info.name or input_spec))
     return plan_path(motion, config)
 
 

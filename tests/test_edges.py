@@ -48,6 +48,15 @@ def long_clip(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def batch_clip(tmp_path_factory):
+    """40 s at 320x180: a batch file is far from done when the signal lands, even on a loaded machine."""
+    path = tmp_path_factory.mktemp("edges_batch") / "long.mp4"
+    frames, _ = shaky_clip(1200, (320, 180), FPS, shake_px=3.0, seed=7)
+    write_clip(str(path), frames, FPS)
+    return path
+
+
 def sha(path) -> str:
     return hashlib.sha256(open(path, "rb").read()).hexdigest()
 
@@ -118,6 +127,16 @@ def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
     assert leftovers(tmp_path) == []
 
 
+def test_stats_json_on_a_full_disk_is_one_line_and_the_video_stays(tmp_path, clip):
+    stats = tmp_path / "s.json"
+    os.symlink("/dev/full", stats)  # every write fails with ENOSPC
+    out = tmp_path / "out.mp4"
+    res = cli(clip, "-o", out, "--stats-json", stats, "-q")
+    assert res.returncode == 1
+    assert one_error(res.stderr) == f"stabilize: error: {stats} (--stats-json): write failed (no space left on device)"
+    assert probe(out)["frames"] == N and os.path.islink(stats)
+
+
 def test_existing_figures_are_not_replaced_without_y(tmp_path, clip):
     plots = tmp_path / "plots"
     plots.mkdir()
@@ -151,6 +170,21 @@ def test_a_failing_stderr_does_not_cut_the_video(tmp_path, clip, stderr):
     assert res.returncode == 0
     assert probe(out)["frames"] == N
     assert leftovers(tmp_path) == []
+
+
+def test_a_batch_with_stderr_gone_still_finishes_every_file(tmp_path, clip):
+    src = tmp_path / "in"
+    src.mkdir()
+    for name in ("a.mp4", "b.mp4"):
+        os.link(clip, src / name)
+    out = tmp_path / "out"
+    r, w = os.pipe()
+    os.close(r)
+    res = subprocess.run([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--jobs", "2"], stderr=w,
+                         timeout=180)
+    os.close(w)
+    assert res.returncode == 0
+    assert [probe(out / n)["frames"] for n in ("a_stab.mp4", "b_stab.mp4")] == [N, N]
 
 
 # --- 3. two runs, one name -----------------------------------------------------------------------
@@ -356,11 +390,11 @@ def _alive(pids) -> list[int]:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG are Linux")
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP", "SIGKILL"])
-def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, long_clip, sig):
+def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, batch_clip, sig):
     src = tmp_path / "in"
     src.mkdir()
     for name in ("x.mp4", "y.mp4", "z.mp4"):
-        os.link(long_clip, src / name)
+        os.link(batch_clip, src / name)
     out = tmp_path / "out"
     proc = start(src, "-o", f"{out}/", "--jobs", "2", "-q", start_new_session=True)
     deadline = time.time() + 60
@@ -380,7 +414,7 @@ def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, long_clip, sig):
     assert _alive(workers) == []
     assert leftovers(out) == []
     assert not (out / "z_stab.mp4").exists()  # never started
-    assert 0 < probe(out / "x_stab.mp4")["frames"] < 600
+    assert 0 < probe(out / "x_stab.mp4")["frames"] < 1200
 
 
 # --- 8. stopped early: before the first frame, or during pass 1 ----------------------------------
