@@ -139,10 +139,12 @@ def score(input, output, as_json, max_frames):
 @click.option("--format", "ext", type=click.Choice(["png", "svg", "pdf"]), default="png", show_default=True,
               help="Image format.")
 @click.option("--title", default=None, help="Clip name in the figure titles (default: the trace's file name).")
-@click.option("--crop", type=click.FloatRange(min=0, max=50), default=10.0, show_default=True, metavar="PERCENT",
-              help="Crop of the run, for the budget lines.")
+@click.option("--crop", type=click.FloatRange(min=0, max=50), default=None, metavar="PERCENT",
+              help="Crop of the run, for the budget lines [default: the trace's own record of the zoom used, "
+                   "else 10].")
 @click.option("--size", callback=_parse_size, default=None, metavar="WxH",
-              help="Frame size of the run, for the budget lines (left out without it).")
+              help="Frame size of the run, for the budget lines [default: from the trace's header; left out "
+                   "for an older trace without it].")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace figures already in DIR.")
 def plot(trace, out_dir, ext, title, crop, size, overwrite):
     """Draw figures from a saved trace (CSV or JSON).
@@ -151,13 +153,19 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite):
     motion, path, gain, features and summary figures to DIR and prints
     their paths.
     """
-    from .diagnostics.dump import read_trace
+    from .diagnostics.dump import read_trace, read_trace_meta
     from .diagnostics.plots import figure_paths, plot_all
     from .io.target import plan_targets
 
     columns = _guarded(read_trace, trace)
+    # A trace says what made it (stabcli.diagnostics.dump.trace_meta): nothing to re-type.
+    meta = _guarded(read_trace_meta, trace)
+    if size is None and meta.get("width") and meta.get("height"):
+        size = (int(meta["width"]), int(meta["height"]))
+    if crop is None:
+        crop = float(meta.get("crop_percent", 10.0))
     if title is None:
-        title = os.path.splitext(os.path.basename(trace))[0]
+        title = meta.get("input") and os.path.basename(meta["input"]) or os.path.splitext(os.path.basename(trace))[0]
     _guarded(os.makedirs, out_dir, exist_ok=True)
     # The same rule as every file stabilize writes: never the trace itself, -y to replace.
     targets = _guarded(plan_targets, trace, [("-o", p) for p in figure_paths(out_dir, ext)], overwrite)

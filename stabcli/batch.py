@@ -281,7 +281,7 @@ def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> tuple:
     if job.transforms:
         from .diagnostics import TraceWriter
 
-        writer = TraceWriter(targets[1])
+        writer = TraceWriter(targets[1], settings.config)
         taps.append(writer)
     if job.plot_dir:
         from .diagnostics import PlotTap

@@ -317,7 +317,7 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
     try:
         writer = None
         if transforms:
-            writer = TraceWriter(by_role["--transforms"][0])
+            writer = TraceWriter(by_role["--transforms"][0], config)
             taps.append(writer)
         if plot_dir:
             title = "camera" if input.isdigit() else os.path.basename(input)

@@ -213,7 +213,8 @@ class Stabilizer:
             self._smoother.applied(idx, raw + corr, usage)
         out = self._renderer.warp(frame, corr, zoom=self._limiter.zoom)
         rec = FrameRecord(idx, time_s, est.params, raw, sm.path, corr, factor, sm.gain, sm.innovation,
-                          est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut, tracks)
+                          est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut, tracks,
+                          zoom=self._limiter.zoom)
         self.stats.add(rec)
         if self.on_frame is not None:
             self.on_frame(rec)

@@ -33,6 +33,9 @@ class FrameRecord:
     #: Only with ``Stabilizer(record_tracks=True)``: (previous (N, 2), current (N, 2),
     #: inlier mask (N,)) of the tracked points in full-resolution pixels.
     tracks: tuple | None = None
+    #: magnification this frame was rendered with (1 / (1 - crop)); varies with --max-zoom,
+    #: chosen per clip by --crop auto
+    zoom: float = float("nan")
 
 
 @dataclass

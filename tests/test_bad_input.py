@@ -955,7 +955,9 @@ def test_trace_to_stdout(tmp_path, sample):
     out, plots = tmp_path / "out.mp4", tmp_path / "plots"
     res = stab(sample, "-o", out, "-q", "--transforms", "-", "--plot", plots, timeout=120)
     assert res.returncode == 0 and res.stderr == "", res.stderr
-    rows = list(csv.DictReader(io.StringIO(res.stdout)))
+    head, body = res.stdout.split("\n", 1)
+    assert head.startswith("# stabcli-trace 1 {")  # what made it, then the rows
+    rows = list(csv.DictReader(io.StringIO(body)))
     assert [int(r["frame"]) for r in rows] == list(range(60))
     assert probe(out)["frames"] == 60
     assert "summary.png" in os.listdir(plots)  # drawn from their own copy: stdout cannot be read back

@@ -8,6 +8,7 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 from matplotlib.colors import to_rgb
 
 from stabcli import SmoothingConfig, StabilizerConfig
@@ -33,6 +34,7 @@ from stabcli.synth import shaky_clip, write_clip
 from stabcli.trace import FrameRecord
 
 from .conftest import FPS, probe, read_frames
+from .test_cli import run_cli
 
 BLANK = (30, 31)  # frames of the clip made black
 
@@ -82,7 +84,9 @@ def test_csv_and_json_traces_agree(run):
 
 
 def test_json_trace_is_a_list_of_objects_with_units_in_names(run):
-    rows = json.loads((run["dir"] / "trace.json").read_text())
+    doc = json.loads((run["dir"] / "trace.json").read_text())
+    assert doc["format"] == "stabcli-trace" and doc["version"] == 1
+    rows = doc["frames"]
     assert isinstance(rows, list) and len(rows) == 90
     assert {"frame", "time_s", "dx_px", "corr_x_px", "corr_angle_rad", "limit_factor", "gain_x",
             "innov_x_px", "features", "inliers", "method", "fallback", "scene_cut"} <= rows[0].keys()
@@ -108,10 +112,12 @@ def _record(i: int, gain=np.nan, failure=None) -> FrameRecord:
 def test_json_trace_is_valid_after_every_frame_even_unclosed(tmp_path):
     w = TraceWriter(tmp_path / "t.json")
     partial = w.target.write_path  # rows go to the hidden partial file until close() puts it in place
-    assert json.loads(open(partial).read()) == []
+    w.start(None)
+    doc = json.loads(open(partial).read())
+    assert doc["format"] == "stabcli-trace" and doc["frames"] == [] and "stabcli" in doc["meta"]
     for i in range(3):
         w.add(_record(i, failure="only 7 inliers" if i == 1 else None))
-        rows = json.loads(open(partial).read())  # a crash now would leave this file
+        rows = json.loads(open(partial).read())["frames"]  # a crash now would leave this file
         assert [r["frame"] for r in rows] == list(range(i + 1))
     assert not (tmp_path / "t.json").exists()
     w.close()
@@ -403,3 +409,36 @@ def test_gain_figure_only_where_there_is_a_gain(tmp_path, handheld, smoother, ga
     assert tap.paths == planned
     assert any(p.endswith("gain.png") for p in tap.paths) == gain
     assert sorted(os.listdir(tmp_path / "plots")) == sorted(os.path.basename(p) for p in planned)
+
+
+def test_traces_say_what_made_them_and_the_zoom_of_every_frame(tmp_path, handheld):
+    from stabcli.diagnostics.dump import read_trace_meta
+    from stabcli.diagnostics.plots import budget_from_trace
+
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), handheld[0][:45], FPS)
+    for name in ("t.csv", "t.json"):
+        code, text = run_cli(src, "-o", tmp_path / f"o_{name}.mp4", "--transforms", tmp_path / name,
+                             "--crop", "auto", "--max-zoom", "1.2", "-q")
+        assert code == 0, text
+        meta = read_trace_meta(tmp_path / name)
+        assert (meta["width"], meta["height"], meta["fps"], meta["frames"]) == (320, 180, FPS, 45)
+        assert meta["smoother"] == "kalman" and meta["auto_crop"] and meta["input"].endswith("in.mp4")
+        t = read_trace(tmp_path / name)
+        zoom = t["zoom"]
+        # --crop auto chose one zoom for the clip, recorded on every frame; the budget lines follow it.
+        assert np.isfinite(zoom).all() and np.ptp(zoom) == 0 and 1.0 <= zoom[0] <= 1.2
+        bx, by = budget_from_trace(t, 10.0, (320, 180))
+        assert bx == pytest.approx((1 - 1 / zoom[0]) * 160)
+    assert (tmp_path / "t.csv").read_text().startswith("# stabcli-trace 1 {")
+
+
+def test_plot_needs_no_retyped_size_or_crop(tmp_path, handheld):
+    from stabcli.app import main as app
+
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), handheld[0][:30], FPS)
+    assert run_cli(src, "-o", tmp_path / "o.mp4", "--transforms", tmp_path / "t.csv", "-q")[0] == 0
+    res = CliRunner().invoke(app, ["plot", str(tmp_path / "t.csv"), "-o", str(tmp_path / "figs")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "figs" / "path.png").stat().st_size > 10_000

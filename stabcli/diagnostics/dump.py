@@ -51,7 +51,7 @@ COLUMNS: tuple[tuple[str, str], ...] = (
     *((f"raw_{a}", "float") for a in _AXES),
     *((f"smooth_{a}", "float") for a in _AXES),
     *((f"corr_{a}", "float") for a in _AXES),
-    ("limit_factor", "float"),
+    ("limit_factor", "float"), ("zoom", "float"),
     ("gain_x", "float"), ("gain_y", "float"), ("gain_angle", "float"), ("gain_scale", "float"),
     *((f"innov_{a}", "float") for a in _AXES),
     ("features", "int"), ("tracked", "int"), ("inliers", "int"),
@@ -59,6 +59,35 @@ COLUMNS: tuple[tuple[str, str], ...] = (
 )
 NAMES: tuple[str, ...] = tuple(n for n, _ in COLUMNS)
 _KIND = dict(COLUMNS)
+#: Columns an older trace may lack (read back as NaN).
+OPTIONAL = frozenset({"zoom"})
+#: First word of a trace's header (the CSV comment line, the JSON object's ``format``).
+TRACE_FORMAT = "stabcli-trace"
+TRACE_VERSION = 1
+
+
+def trace_meta(config=None, info=None) -> dict:
+    """What made a trace: stabcli version, the input (name, size, fps, frames), smoother, crop, motion settings.
+
+    Written at the head of every ``--transforms`` file, so ``stabcli plot`` needs
+    no re-typed ``--size``/``--crop``. The zoom each frame was rendered with is the
+    ``zoom`` column.
+    """
+    from dataclasses import asdict
+
+    from .. import __version__
+
+    meta: dict = {"stabcli": __version__}
+    if info is not None:
+        meta.update(input=info.name, width=int(info.width), height=int(info.height), fps=float(info.fps or 0),
+                    frames=int(info.frame_count or 0))
+    if config is not None:
+        meta.update(smoother=config.smoothing.method, smoothing={k: _json_value(v) for k, v in
+                                                               asdict(config.smoothing).items()},
+                    crop_percent=float(config.render.crop_percent), auto_crop=bool(config.render.auto_crop),
+                    max_zoom=config.render.max_zoom, motion=config.motion.model.value,
+                    analysis_width=int(config.features.analysis_width))
+    return meta
 
 
 def record_row(rec: FrameRecord) -> dict:
@@ -69,6 +98,7 @@ def record_row(rec: FrameRecord) -> dict:
                         ("innov_", rec.innovation)):
         row.update(zip((prefix + a for a in _AXES), map(float, vec[:4])))
     row["limit_factor"] = float(rec.limit_factor)
+    row["zoom"] = float(rec.zoom)
     row.update(zip(("gain_x", "gain_y", "gain_angle", "gain_scale"), map(float, rec.gain[:4])))
     row.update(features=int(rec.features), tracked=int(rec.tracked), inliers=int(rec.inliers),
                method=str(rec.method), fallback=rec.failure or "", scene_cut=bool(rec.scene_cut))
@@ -161,7 +191,7 @@ class TraceWriter:
     needs_tracks = False
     needs_pictures = False  # numbers only: given the pictures as they are (no BGR copy made for it)
 
-    def __init__(self, path) -> None:
+    def __init__(self, path, config=None) -> None:
         from ..io.target import Target
 
         self.target = path if isinstance(path, Target) else Target.single(os.fspath(path), "--transforms")
@@ -181,16 +211,27 @@ class TraceWriter:
                 self._f = open(where, "w", newline="")
         except OSError as e:
             raise StabError(f"{self.path}: cannot create trace ({e.strerror or e})") from None
+        self.config = config
+        self._head_written = False
         if self.format == "csv":
             self._csv = csv.writer(self._f)
+
+    def _write_head(self, info=None) -> None:
+        """The header (what made the trace), then the column names: written once, before the first row."""
+        self._head_written = True
+        meta = json.dumps(trace_meta(self.config, info), allow_nan=False, separators=(",", ":"))
+        if self.format == "csv":
+            self._f.write(f"# {TRACE_FORMAT} {TRACE_VERSION} {meta}\n")
             self._csv.writerow(NAMES)
         else:
-            self._f.write(b"[]\n")
-            self._end = 1  # byte offset just after the last row (before the closing bracket)
+            head = f'{{"format":"{TRACE_FORMAT}","version":{TRACE_VERSION},"meta":{meta},"frames":['.encode()
+            self._f.write(head + b"]}\n")
+            self._end = len(head)  # byte offset just after the last row (before the closing brackets)
         self._f.flush()
 
     def start(self, info) -> None:
-        pass
+        if not self._head_written:
+            self._write_head(info)
 
     def add(self, record: FrameRecord) -> None:
         """Write one record's row; usable as ``Stabilizer(on_frame=writer.add)``."""
@@ -198,6 +239,8 @@ class TraceWriter:
             raise ValueError(f"{self.path}: trace already closed")
         if self.reader_left:
             return
+        if not self._head_written:  # used as Stabilizer(on_frame=writer.add), never started
+            self._write_head()
         row = record_row(record)
         if self.format == "csv":
             try:
@@ -212,12 +255,12 @@ class TraceWriter:
                 return
         else:
             text = json.dumps({k: _json_value(v) for k, v in row.items()}, allow_nan=False)
-            # The new row replaces the closing "\n]\n" and a new one follows it, so the
-            # file is a complete JSON list after every frame (never shorter: no stale bytes).
+            # The new row replaces the closing "\n]}\n" and a new one follows it, so the
+            # file is a complete JSON object after every frame (never shorter: no stale bytes).
             self._f.seek(self._end)
             self._f.write((b"\n" if self.rows == 0 else b",\n") + text.encode())
             self._end = self._f.tell()
-            self._f.write(b"\n]\n")
+            self._f.write(b"\n]}\n")
         self.rows += 1
         self._f.flush()
 
@@ -226,6 +269,8 @@ class TraceWriter:
 
     def close(self) -> None:
         """Close the file (it is already complete) and put it in place; safe to call twice."""
+        if not self._f.closed and not self._head_written and not self.reader_left:
+            self._write_head()  # no frame at all: still a valid, self-describing trace
         if not self._f.closed:
             try:
                 self._f.close()
@@ -264,26 +309,34 @@ def _json_value(v):
     return v
 
 
-def read_trace(path) -> dict[str, np.ndarray]:
-    """Load a trace written by :class:`TraceWriter` as columns (see :func:`trace_columns`).
-
-    A CSV cut off in the middle of its last line (a killed run) loses that
-    line only. Raises :class:`~stabcli.errors.StabError` for a missing file, an
-    unknown extension or a file that is not a stabcli trace.
-    """
+def _open_trace(path):
+    """(format, rows, header columns, meta) of a trace file; StabError for anything that is not one."""
     path = os.fspath(path)
     fmt = trace_format(path)
+    meta: dict = {}
     try:
         with open(path, newline="", encoding="utf-8") as f:
             if fmt == "csv":
+                first = f.readline()
+                if first.startswith(f"# {TRACE_FORMAT} "):
+                    try:
+                        meta = json.loads(first.split(" ", 3)[3])
+                    except (IndexError, ValueError):
+                        meta = {}
+                else:
+                    f.seek(0)  # a trace of an older stabcli: no header line
                 reader = csv.DictReader(f)
                 header = reader.fieldnames or []
                 rows = [r for r in reader if None not in r.values()]
             else:
                 try:
-                    rows = json.load(f)
+                    doc = json.load(f)
                 except json.JSONDecodeError as e:
                     raise StabError(f"{path}: not a JSON trace ({e.msg} at line {e.lineno})") from None
+                if isinstance(doc, dict) and doc.get("format") == TRACE_FORMAT:
+                    meta, rows = doc.get("meta") or {}, doc.get("frames")
+                else:
+                    rows = doc  # an older stabcli's trace: a bare list of rows
                 if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
                     raise StabError(f"{path}: not a stabcli trace (expected a JSON list of objects)")
                 header = list(rows[0]) if rows else list(NAMES)
@@ -295,11 +348,28 @@ def read_trace(path) -> dict[str, np.ndarray]:
         raise StabError(f"{path}: not a stabcli trace (binary data)") from None
     except OSError as e:
         raise StabError(f"{path}: cannot read ({e.strerror or e})") from None
-    missing = [n for n in NAMES if n not in header]
+    return rows, header, meta
+
+
+def read_trace_meta(path) -> dict:
+    """The header of a trace (:func:`trace_meta`): what made it; empty for a trace of an older stabcli."""
+    return _open_trace(path)[2]
+
+
+def read_trace(path) -> dict[str, np.ndarray]:
+    """Load a trace written by :class:`TraceWriter` as columns (see :func:`trace_columns`).
+
+    A CSV cut off in the middle of its last line (a killed run) loses that
+    line only. Raises :class:`~stabcli.errors.StabError` for a missing file, an
+    unknown extension or a file that is not a stabcli trace. Its header is
+    :func:`read_trace_meta`'s.
+    """
+    rows, header, _ = _open_trace(path)
+    missing = [n for n in NAMES if n not in header and n not in OPTIONAL]
     if missing:
         shown = ", ".join(missing[:4]) + (" ..." if len(missing) > 4 else "")
         raise StabError(f"{path}: not a stabcli trace (missing columns: {shown})")
     try:
-        return {name: _column([r[name] for r in rows], kind) for name, kind in COLUMNS}
+        return {name: _column([r.get(name) for r in rows], kind) for name, kind in COLUMNS}
     except (TypeError, ValueError) as e:
         raise StabError(f"{path}: not a stabcli trace (bad value: {e})") from None

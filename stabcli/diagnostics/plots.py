@@ -87,17 +87,40 @@ def _draw_path(ax, t: dict, key: str) -> None:
     ax.set_title(f"camera path, {key}", fontsize="medium")
 
 
-def _draw_correction(ax, t: dict, key: str, budget_px: float | None) -> None:
+def budget_from_trace(t: dict, crop_percent: float | None, size: tuple[int, int] | None):
+    """The crop budget (x, y) in pixels per frame, from the zoom each frame was rendered with.
+
+    Traces of an older stabcli have no ``zoom`` column: then the budget of
+    ``crop_percent`` (one figure for every frame). None without a frame size.
+    """
+    if size is None:
+        return None
+    zoom = t.get("zoom")
+    if zoom is not None and len(zoom) and np.isfinite(zoom).all():
+        share = 1.0 - 1.0 / np.maximum(zoom, 1.0)
+        if np.ptp(share) < 1e-9:  # one zoom for the whole run: one figure, a straight line
+            return crop_budget_px(100.0 * float(share[0]), size)
+        return share * size[0] / 2.0, share * size[1] / 2.0
+    return crop_budget_px(crop_percent, size) if crop_percent else None
+
+
+def _draw_correction(ax, t: dict, key: str, budget_px) -> None:
     col = {"x": "corr_x_px", "y": "corr_y_px"}[key]
     wanted = t[_PATH[key][1]] - t[_PATH[key][0]]
     ax.plot(t["frame"], wanted, color="0.6", linewidth=0.9, label="wanted (smoothed - raw)")
     ax.plot(t["frame"], t[col], color=AXIS_COLORS[key], linewidth=1.3, label="applied")
     if budget_px is not None:
+        varies = np.ndim(budget_px) > 0
         for sign in (1, -1):
-            ax.axhline(sign * budget_px, color=BUDGET_COLOR, linestyle="--", linewidth=1.0,
-                       label=f"crop budget +-{budget_px:.0f} px" if sign > 0 else None)
+            label = None if sign < 0 else (f"crop budget (zoom used) up to +-{np.max(budget_px):.0f} px" if varies
+                                            else f"crop budget +-{budget_px:.0f} px")
+            if varies:  # --max-zoom: the budget follows the zoom each frame had
+                ax.plot(t["frame"], sign * np.asarray(budget_px), color=BUDGET_COLOR, linestyle="--",
+                        linewidth=1.0, label=label)
+            else:
+                ax.axhline(sign * budget_px, color=BUDGET_COLOR, linestyle="--", linewidth=1.0, label=label)
         # Room beyond the budget lines, so they show even when nothing comes near them.
-        reach = max(budget_px, float(np.nanmax(np.abs(np.r_[t[col], wanted]), initial=0.0))) or 1.0
+        reach = max(float(np.max(budget_px)), float(np.nanmax(np.abs(np.r_[t[col], wanted]), initial=0.0))) or 1.0
         ax.set_ylim(-1.15 * reach, 1.15 * reach)
     _mark_cuts(ax, t)
     ax.set_ylabel(f"correction {key} (px)")
@@ -234,13 +257,14 @@ def plot_path(trace: dict, title: str = "", crop_percent: float | None = 10.0,
               size: tuple[int, int] | None = None, budget_px: tuple[float, float] | None = None):
     """Camera path x, y, angle (raw red, smoothed green) and the correction against the crop budget.
 
-    The budget is ``budget_px`` (x, y) if given, else computed from
-    ``crop_percent`` and the frame ``size`` (w, h) by :func:`crop_budget_px`;
-    with neither, the budget lines are left out.
+    The budget is ``budget_px`` (x, y) if given, else the one of the zoom each
+    frame was rendered with (the trace's ``zoom`` column), or of ``crop_percent``
+    for an older trace, for frames of ``size`` (w, h) (:func:`budget_from_trace`);
+    with no size, the budget lines are left out.
     """
     _check(trace)
-    if budget_px is None and size is not None and crop_percent:
-        budget_px = crop_budget_px(crop_percent, size)
+    if budget_px is None:
+        budget_px = budget_from_trace(trace, crop_percent, size)
     fig, axes = _figure(3, 2, (14, 8.5), title, "camera path and correction")
     for ax, key in zip(axes[:, 0], ("x", "y", "angle")):
         _draw_path(ax, trace, key)
@@ -264,8 +288,8 @@ def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0
                  size: tuple[int, int] | None = None, budget_px: tuple[float, float] | None = None):
     """One page with every panel: motion, path, correction, gain and features."""
     _check(trace)
-    if budget_px is None and size is not None and crop_percent:
-        budget_px = crop_budget_px(crop_percent, size)
+    if budget_px is None:
+        budget_px = budget_from_trace(trace, crop_percent, size)
     fig, axes = _figure(5, 2, (15, 17), title, "stabilization summary")
     _draw_motion(axes[0, 0], trace, "x")
     _draw_motion(axes[0, 1], trace, "y")
