@@ -30,31 +30,28 @@ from .conftest import FPS, default_sigint, probe, read_frames
 N = 60
 
 
+def _render(factory, name: str, frames: int, size: tuple[int, int], seed: int, audio: bool = False):
+    path = factory.mktemp(name) / "in.mp4"
+    write_clip(str(path), shaky_clip(frames, size, FPS, shake_px=size[0] / 100, seed=seed)[0], FPS, audio=audio)
+    return path
+
+
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
     """60 frames of 160x90 H.264 + AAC: short runs."""
-    path = tmp_path_factory.mktemp("edges") / "in.mp4"
-    frames, _ = shaky_clip(N, (160, 90), FPS, shake_px=2.0, seed=5)
-    write_clip(str(path), frames, FPS, audio=True)
-    return path
+    return _render(tmp_path_factory, "edges", N, (160, 90), 5, audio=True)
 
 
 @pytest.fixture(scope="module")
 def long_clip(tmp_path_factory):
     """20 s at 320x180: still running when a signal lands."""
-    path = tmp_path_factory.mktemp("edges_long") / "long.mp4"
-    frames, _ = shaky_clip(600, (320, 180), FPS, shake_px=3.0, seed=6)
-    write_clip(str(path), frames, FPS)
-    return path
+    return _render(tmp_path_factory, "edges_long", 600, (320, 180), 6)
 
 
 @pytest.fixture(scope="module")
 def batch_clip(tmp_path_factory):
     """40 s at 320x180: a batch file is far from done when the signal lands, even on a loaded machine."""
-    path = tmp_path_factory.mktemp("edges_batch") / "long.mp4"
-    frames, _ = shaky_clip(1200, (320, 180), FPS, shake_px=3.0, seed=7)
-    write_clip(str(path), frames, FPS)
-    return path
+    return _render(tmp_path_factory, "edges_batch", 1200, (320, 180), 7)
 
 
 def sha(path) -> str:
