@@ -137,6 +137,9 @@ class SmoothingConfig:
 
     def __post_init__(self) -> None:
         _check_finite(self)
+        from .smoothing import REGISTRY  # the registry sits above the configs; its names are the rule
+
+        _check(self.method in REGISTRY, f"unknown smoother {self.method!r} (choose from {', '.join(sorted(REGISTRY))})")
         _check(self.time_constant_s > 0, "smoothing time constant must be > 0 s")
         _check(self.steady_jitter_px >= 0, "steady threshold must be >= 0")
         _check(self.lag_frames >= 0, "lag must be >= 0 frames")

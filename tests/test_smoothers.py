@@ -74,9 +74,10 @@ def test_none_is_the_identity():
     np.testing.assert_array_equal([s.path for s in out], path)
 
 
-def test_unknown_smoother_is_rejected_by_name():
-    with pytest.raises(ValueError, match="unknown smoother 'wobble'"):
-        make_smoother(SmoothingConfig(method="wobble"), FPS)
+def test_unknown_smoother_is_rejected_by_name_when_the_config_is_built():
+    # Not at the first frame of a run: the config itself refuses the name.
+    with pytest.raises(ValueError, match="unknown smoother 'wobble' \\(choose from .*kalman"):
+        SmoothingConfig(method="wobble")
 
 
 def test_kalman_follows_a_steady_pan_without_lag():
