@@ -495,7 +495,8 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     if transforms and os.path.isdir(transforms):
         raise click.BadParameter(f"File {transforms!r} is a directory.", param_hint="'--transforms'")
     fmt = FORMATS[out_format] if out_format else None
-    sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt)
+    sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt,
+                            live_preset=preset if "preset" in given_settings(click.get_current_context()) else "auto")
     diag_opts = SinkOptions(copy_audio=False)  # what the overlay videos are written with
     demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
     if input == "-" and 0 in CLOSED_STD_FDS:
@@ -557,6 +558,9 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         # Said even with -q: frames lost from a damaged input are not progress chatter.
         for warning in result.warnings:
             say(f"stabilize: warning: {warning}")
+        if not quiet:
+            for note in result.notes:
+                say(f"stabilize: {note}")
     except StabError as e:
         _discard(stats_target, *taps)
         _fail(str(e), bar=bar)

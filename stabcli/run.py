@@ -61,6 +61,8 @@ class RunResult:
     stalled: bool = False
     #: one line per diagnostics output that failed ("PATH: reason"); the video was kept
     tap_errors: list[str] = field(default_factory=list)
+    #: what was chosen for the user (a live encoder preset), one sentence each
+    notes: list[str] = field(default_factory=list)
     downstream_closed: bool = False
     dropped_streams: list[str] = field(default_factory=list)
     output: str = ""
@@ -277,12 +279,22 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
         src.close()
         raise StabError(f"live input needs a causal smoother (kalman or none); "
                         f"{stab.config.smoothing.method} looks {stab.lag_frames} frames ahead")
+    notes: list[str] = []
     if live:
         from dataclasses import replace
 
+        from .io.sinks import live_preset
+
         sink_opts = replace(sink_opts, live=True)
+        if sink_opts.live_preset and (sink_opts.codec or "libx264") == "libx264":
+            preset = sink_opts.live_preset
+            if preset == "auto":
+                preset = live_preset(info.width, info.height, info.fps)
+                notes.append(f"live: x264 preset {preset} for {info.width}x{info.height} at {info.fps:g} fps "
+                             f"(--preset chooses another)")
+            sink_opts = replace(sink_opts, preset=preset)
     result = RunResult(output=output, zoom=plan.zoom if plan is not None else stab.config.render.zoom,
-                       planar=bool(planar))
+                       planar=bool(planar), notes=notes)
     lat = result.latency
     sink = writer = None
     reader = None

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from stabcli import SmoothingConfig, Stabilizer, StabilizerConfig
-from stabcli.synth import shaky_clip
+from stabcli.synth import shaky_clip, write_clip
 
 from .conftest import FPS, SIZE, probe
 from .test_cli import one_line_error, run_cli
@@ -263,3 +263,33 @@ def test_aborting_the_writer_mid_frame_leaves_no_thread_traceback():
     finally:
         threading.excepthook = old
     assert errors == []
+
+
+def _x264_subme(path) -> int:
+    """x264 writes its settings into the stream (an SEI): subme is 0 for ultrafast, 1 superfast, 2 veryfast."""
+    import re
+
+    m = re.search(rb"subme=(\d+)", open(path, "rb").read())
+    assert m, "no x264 settings in the stream"
+    return int(m.group(1))
+
+
+def test_live_runs_pick_an_x264_preset_the_machine_can_hold(tmp_path):
+    from stabcli.io.sinks import live_preset
+
+    src = tmp_path / "hd.mkv"
+    frames, _ = shaky_clip(20, (1280, 720), FPS, shake_px=4.0, seed=2)
+    write_clip(str(src), frames, FPS)
+    subme = {"ultrafast": 0, "superfast": 1, "veryfast": 2}
+    chosen = live_preset(1280, 720, FPS)
+    res = subprocess.run([sys.executable, "-m", "stabcli", str(src), "-o", str(tmp_path / "live.mp4"), "--realtime"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert f"live: x264 preset {chosen} for 1280x720 at 30 fps" in res.stderr
+    assert _x264_subme(tmp_path / "live.mp4") == subme[chosen]
+    # A preset typed on the command line is obeyed, live or not; a file run keeps veryfast.
+    res = subprocess.run([sys.executable, "-m", "stabcli", str(src), "-o", str(tmp_path / "mine.mp4"), "--realtime",
+                          "--preset", "ultrafast", "-q"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert _x264_subme(tmp_path / "mine.mp4") == 0
+    assert run_cli(src, "-o", tmp_path / "file.mp4", "-q")[0] == 0 and _x264_subme(tmp_path / "file.mp4") == 2

@@ -7,6 +7,7 @@ rate and audio sync survive; packets of copied streams arrive through
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -50,6 +51,37 @@ class SinkOptions:
     # every packet flushed to the output as soon as it is muxed.
     live: bool = False
     extra: dict = field(default_factory=dict)  # further encoder options
+    # x264 preset of a live run: "auto" picks the best-compressing one whose measured cost fits
+    # the machine (live_preset()); a name is used as given (--preset on the command line).
+    live_preset: str | None = "auto"
+
+
+#: CPU time x264 (zerolatency, crf 20) spends per pixel, ns, by preset, measured on this
+#: project's 2-core machine at 640x360, 1280x720 and 1920x1080 (the larger figure of the three
+#: sizes above 640x360; see the closing note of issue 14). Faster presets cost bitrate:
+#: superfast +57 %, ultrafast +130 % at 1080p on the synthetic hand-held clip.
+X264_NS_PER_PIXEL = {"veryfast": 19.0, "superfast": 14.0, "ultrafast": 7.5}
+#: Share of the machine's CPU a live encoder may take: decoding, the stabilization and the
+#: frame hand-overs need the rest, with head room so a slow frame does not start a queue.
+LIVE_ENCODER_SHARE = 0.25
+
+
+def live_preset(width: int, height: int, fps: float, cores: int | None = None) -> str:
+    """The x264 preset of a live run: the best-compressing one whose cost fits :data:`LIVE_ENCODER_SHARE`.
+
+    >>> live_preset(1920, 1080, 30, cores=2), live_preset(640, 360, 60, cores=2)
+    ('ultrafast', 'veryfast')
+    """
+    if cores is None:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            cores = os.cpu_count() or 1
+    pixel_rate = width * height * (fps or 30.0)
+    for preset, ns in X264_NS_PER_PIXEL.items():  # slowest (smallest files) first
+        if ns * pixel_rate / (cores * 1e9) <= LIVE_ENCODER_SHARE:
+            return preset
+    return "ultrafast"
 
 
 class Sink(Protocol):
