@@ -126,7 +126,9 @@ def test_transforms_and_plots_per_file(tmp_path, clips):
     assert code == 0, text
     assert sorted(os.listdir(tr)) == ["a.csv", "b.csv"]
     for stem in ("a", "b"):
-        assert len((tr / f"{stem}.csv").read_text().strip().splitlines()) == N + 1  # header + a row per frame
+        lines = (tr / f"{stem}.csv").read_text().strip().splitlines()
+        assert lines[0].startswith("# stabcli-trace 1 ") and f"{stem}." in lines[0]  # what made it
+        assert len(lines) == N + 2  # that line, the column names, a row per frame
         assert "summary.png" in os.listdir(pl / stem)
 
 

@@ -34,22 +34,25 @@ def runs(tmp_path_factory):
     traces = {}
     for name, extra in variants.items():
         trace = d / f"{name}.csv"
-        code, text = run_cli(src, "-o", d / f"{name}.mp4", "--transforms", trace, "-q", *extra)
+        # FFV1 (lossless, deterministic) so the frames compared are the stabilizer's own: x264 itself
+        # gives a slightly different stream now and then for the very same input in one process.
+        code, text = run_cli(src, "-o", d / f"{name}.mkv", "--codec", "ffv1", "--transforms", trace, "-q", *extra)
         assert code == 0, text
         traces[name] = trace
     return d, src, traces
 
 
 def rows(path) -> list[list[str]]:
+    """The trace's rows, without its header line (which names the input and the run's settings)."""
     with open(path, newline="") as f:
-        return list(csv.reader(f))
+        return [r for r in csv.reader(f) if not r[0].startswith("#")]
 
 
 @pytest.mark.parametrize("name", ["transforms", "compare", "tracks"])
 def test_taps_do_not_change_the_trace_or_the_frames(runs, name):
     d, _, traces = runs
     assert rows(traces[name]) == rows(traces["plain"])
-    a, b = read_frames(d / "plain.mp4"), read_frames(d / f"{name}.mp4")
+    a, b = read_frames(d / "plain.mkv"), read_frames(d / f"{name}.mkv")
     assert len(a) == len(b) == 60
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
 
