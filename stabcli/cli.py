@@ -176,6 +176,9 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Container for - and URLs [default: nut for -, mpegts for udp/srt/tcp].")
 @click.option("--input-format", type=click.Choice(["rawvideo", "nut", "y4m", "matroska", "mpegts"]), default=None,
               help="Force the input container (needed for raw frames on stdin).")
+@click.option("--stream", "stream_index", type=click.IntRange(min=0), default=None, metavar="N",
+              help="Video stream to stabilize, by its index as ffprobe lists it (#0:N) [default: the one FFmpeg "
+                   "picks: the largest picture, cover art last].")
 @click.option("--size", callback=parse_size, metavar="WxH", help="Raw input size, or the size to ask a camera for.")
 @click.option("--pix-fmt", type=click.Choice(RAW_PIX_FMTS), default=None, help="Raw input pixel format.")
 @click.option("--fps", type=click.FloatRange(min=0.1, max=1000), default=None, help="Raw input rate, or a camera request.")
@@ -233,7 +236,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Batch: run each file as a task on a Dask scheduler (tcp://host:8786); paths must be on "
                    "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
-def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
+def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
          overwrite, smoother, smoothing_s, lag, motion, crop, max_zoom, border, analysis_width,
          codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
          n_jobs, suffix, out_ext, skip_existing, cluster):
@@ -269,7 +272,8 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     if batch.is_batch(list(inputs), output):
         batch_opts = {"--format": out_format, "--input-format": input_format, "--size": size, "--pix-fmt": pix_fmt,
                       "--fps": fps, "--live": live, "--realtime": realtime, "--stats": show_stats,
-                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare}
+                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare,
+                      "--stream": stream_index is not None}
         refused = [name for name, value in batch_opts.items() if value]
         if refused:
             raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
@@ -290,7 +294,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
     taps = build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare)
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
-                                copy_audio=not no_audio)
+                                copy_audio=not no_audio, stream=stream_index)
 
     bar = None
     name = os.path.basename(str(input))[:30]
@@ -331,7 +335,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         for warning in result.warnings:
             click.echo(f"stabilize: warning: {warning}", err=True)
     except StabError as e:
-        _fail(str(e), bar=bar)
+        _fail(str(e), getattr(e, "exit_code", 1), bar=bar)
     except KeyboardInterrupt:
         _fail("interrupted", 130, bar=bar)
     except MemoryError:

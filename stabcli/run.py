@@ -334,6 +334,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         sink = open_sink(target, info, sink_opts)
         writer = ThreadedWriter(sink, on_written=lambda s: lat.to_written.add(s * 1e3))
         result.dropped_streams = list(sink.dropped_streams)
+        result.warnings += getattr(src, "notes", []) + getattr(sink, "notes", [])
         for tap in taps:
             tap.start(info)
         result.stats = stab.stats

@@ -56,6 +56,26 @@ class SinkOptions:
 
 
 class Sink(Protocol):
+    def _add_audio(self, streams) -> None:
+        """Copy each audio stream the container plays well, encode the others (see stabcli.io.audio)."""
+        from .audio import AudioEncoder, plan_audio
+
+        fmt = self._c.format.name.split(",")[0]
+        for plan in plan_audio(fmt, fmt.upper(), streams):
+            s = plan.stream
+            try:
+                if plan.action == "copy":
+                    self._copy[s.index] = self._c.add_stream_from_template(s)
+                elif plan.action == "encode":
+                    self._encode[s.index] = AudioEncoder(self._c, s, plan.encoder)
+            except Exception:
+                plan = type(plan)(s, "drop", note=f"audio {s.codec_context.name} left out (cannot be stored in "
+                                                  f"{fmt.upper()})")
+            if plan.action == "drop":
+                self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
+            elif plan.note:
+                self.notes.append(plan.note)
+
     def write(self, image: np.ndarray, pts: int | None) -> None: ...
 
     def copy_packet(self, packet: av.Packet) -> None: ...
@@ -135,16 +155,14 @@ class AVSink:
         if info.rotation_deg:
             self._v.set_display_rotation(info.rotation_deg)
         self._copy = {}
+        self._encode = {}  # input stream index -> AudioEncoder, for audio the container cannot copy
+        #: sentences about the output the user should read once (audio encoded instead of copied)
+        self.notes: list[str] = []
         if opts.copy_audio and opts.format in RAW_FORMATS:
             # A raw picture stream has nowhere to put audio (rawvideo would interleave it).
             self.dropped_streams += [f"{s.type} {s.codec_context.name}" for s in info.copy_streams]
-        elif opts.copy_audio:
-            for s in info.copy_streams:
-                try:
-                    self._copy[s.index] = self._c.add_stream_from_template(s)
-                except Exception:
-                    # The container cannot hold this codec (PCM in MP4, ...): left out, said once.
-                    self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
+        elif opts.copy_audio and info.copy_streams:
+            self._add_audio(info.copy_streams)
         self._last_pts: int | None = None
         self._pts_offset = 0  # added to input pts since the last discontinuity (see _rising)
         self.timestamps_repaired = 0
@@ -153,6 +171,26 @@ class AVSink:
         self._n = 0
         self.frames_written = 0
         self._closed = False
+
+    def _add_audio(self, streams) -> None:
+        """Copy each audio stream the container plays well, encode the others (see stabcli.io.audio)."""
+        from .audio import AudioEncoder, plan_audio
+
+        fmt = self._c.format.name.split(",")[0]
+        for plan in plan_audio(fmt, fmt.upper(), streams):
+            s = plan.stream
+            try:
+                if plan.action == "copy":
+                    self._copy[s.index] = self._c.add_stream_from_template(s)
+                elif plan.action == "encode":
+                    self._encode[s.index] = AudioEncoder(self._c, s, plan.encoder)
+            except Exception:
+                plan = type(plan)(s, "drop", note=f"audio {s.codec_context.name} left out (cannot be stored in "
+                                                  f"{fmt.upper()})")
+            if plan.action == "drop":
+                self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
+            elif plan.note:
+                self.notes.append(plan.note)
 
     def write(self, image: np.ndarray, pts: int | None) -> None:
         w, h = self.size
@@ -205,8 +243,14 @@ class AVSink:
         return pts
 
     def copy_packet(self, packet: av.Packet) -> None:
+        if self._closed:
+            return
+        enc = self._encode.get(packet.stream.index)
+        if enc is not None:
+            enc.feed(packet)
+            return
         out = self._copy.get(packet.stream.index)
-        if out is None or self._closed:
+        if out is None:
             return
         packet.stream = out
         try:
@@ -222,6 +266,8 @@ class AVSink:
         try:
             for packet in self._v.encode(None):
                 self._c.mux(packet)
+            for enc in self._encode.values():
+                enc.flush()
         finally:
             self._c.close()
 

@@ -24,7 +24,7 @@ from typing import Protocol
 import av
 import numpy as np
 
-from ..errors import StabError
+from ..errors import SettingError, StabError
 from ..picture import YUV420
 
 
@@ -151,11 +151,58 @@ def _declared_duration_s(c, v) -> float | None:
     return c.duration / 1e6 if c.duration else None
 
 
+def _stream_score(v) -> int:
+    """How much FFmpeg wants video stream ``v`` when none is named (its ``-map`` default).
+
+    The largest picture wins, a stream marked default gets a bonus, and cover
+    art or a thumbnail (an attached picture) comes last, as in ffmpeg's own
+    automatic stream selection; ties go to the lowest index.
+    """
+    from av.stream import Disposition
+
+    disp = v.disposition or Disposition(0)
+    if disp & Disposition.attached_pic:
+        return 1
+    cc = v.codec_context
+    area = (cc.width * cc.height) if cc is not None else 0
+    return area + 5_000_000 * bool(disp & Disposition.default)
+
+
+def describe_stream(v) -> str:
+    cc = v.codec_context
+    return f"#{v.index} ({cc.width}x{cc.height} {cc.name})" if cc is not None else f"#{v.index}"
+
+
+def pick_video_stream(container, wanted: int | None = None, name: str = "input"):
+    """The video stream to stabilize: ``wanted`` (an index as ffprobe lists it) or FFmpeg's pick.
+
+    Returns ``(stream, note)``; ``note`` says which stream was taken when the
+    input has several (None otherwise).
+    """
+    videos = list(container.streams.video)
+    if wanted is not None:
+        match = [v for v in videos if v.index == wanted]
+        if not match:
+            have = ", ".join(describe_stream(v) for v in videos) or "none"
+            raise SettingError(f"--stream {wanted}: {name} has no such video stream (video streams: {have})")
+        return match[0], None
+    best = max(videos, key=lambda v: (_stream_score(v), -v.index))
+    if len(videos) == 1:
+        return best, None
+    others = ", ".join(describe_stream(v) for v in videos if v is not best)
+    return best, (f"{name}: {len(videos)} video streams; stabilized stream {describe_stream(best)}, the one FFmpeg "
+                  f"picks (largest picture), not {others}; --stream N takes another")
+
+
 class AVSource:
     """Frames decoded by PyAV from a file, URL or file-like object."""
 
-    def __init__(self, spec, name: str | None = None, copy_audio: bool = True, picture: str = "bgr24", **open_kw):
+    def __init__(self, spec, name: str | None = None, copy_audio: bool = True, picture: str = "bgr24",
+                 stream: int | None = None, **open_kw):
         self.name = name or str(spec)
+        self._wanted = stream
+        #: what the user should know about the choices made reading this input, one sentence each
+        self.notes: list[str] = []
         #: "bgr24" (H x W x 3), "gray" (H x W, the luma) or "yuv420p" (a YUV420, planes kept);
         #: may be changed after opening, before the first frame is taken.
         self.picture = picture
@@ -181,7 +228,9 @@ class AVSource:
             if not kinds:
                 raise StabError(f"{self.name}: no streams found (damaged, or not a video)")
             raise StabError(f"{self.name}: no video stream (found: {', '.join(kinds)})")
-        v = self._c.streams.video[0]
+        v, note = pick_video_stream(self._c, self._wanted, self.name)
+        if note:
+            self.notes.append(note)
         if v.codec_context is None:
             raise StabError(f"{self.name}: video codec unknown to this FFmpeg (damaged header, or an "
                             f"unsupported codec)")
@@ -337,6 +386,7 @@ class SourceOptions:
     pix_fmt: str | None = None  # raw input pixel format: bgr24, rgb24, gray, yuv420p
     fps: float | None = None  # raw input rate or a camera request
     copy_audio: bool = True
+    stream: int | None = None  # the video stream to read (index as ffprobe lists it); None: FFmpeg's choice
     timeout_s: float = 10.0  # network inputs: give up when nothing arrives for this long
     # Pictures as "bgr24" (H x W x 3), "gray" (H x W: all a motion pass needs) or
     # "yuv420p" (stabcli.picture.YUV420: planes kept, for a YUV encoder).
@@ -428,7 +478,7 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         # Not live by default: a pipe's writer waits for us, so nothing needs dropping
         # (`ffmpeg -i file -f nut - | stabilize -` must keep every frame).
         return AVSource("pipe:0", name="stdin", copy_audio=opts.copy_audio, picture=opts.picture, options=options,
-                        **open_kw)
+                        stream=opts.stream, **open_kw)
     cam = camera_index(spec)
     if cam is not None and not os.path.exists(spec):
         return CameraSource(cam, opts)
@@ -438,7 +488,7 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         options.setdefault("timeout", us)
         options.setdefault("rw_timeout", us)
         src = AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options,
-                       timeout=opts.timeout_s, **open_kw)
+                       timeout=opts.timeout_s, stream=opts.stream, **open_kw)
         # Streaming protocols deliver in real time: live. http(s) and ftp are
         # usually a file being downloaded, which must not lose frames for being
         # faster than us (a live HTTP stream can be marked with --live).
@@ -449,7 +499,8 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         raise StabError(f"{spec}: no such file")
     if os.path.isfile(spec) and not os.access(spec, os.R_OK):
         raise StabError(f"{spec}: permission denied")
-    return AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options or None, **open_kw)
+    return AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options or None,
+                    stream=opts.stream, **open_kw)
 
 
 def _with(info: StreamInfo, **changes) -> StreamInfo:
