@@ -333,7 +333,8 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
             bar.close()
         # Said even with -q: frames lost from a damaged input are not progress chatter.
         for warning in result.warnings:
-            click.echo(f"stabilize: warning: {warning}", err=True)
+            if warning != result.ended_early or result.live:  # not live: the error line below says it
+                click.echo(f"stabilize: warning: {warning}", err=True)
     except StabError as e:
         _fail(str(e), getattr(e, "exit_code", 1), bar=bar)
     except KeyboardInterrupt:
@@ -372,6 +373,11 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
     if result.interrupted:
         click.echo(f"stabilize: interrupted: {output} holds the {result.frames_out} frames done", err=True)
         sys.exit(130)
+    if result.ended_early and not result.live:
+        # The output is kept (complete and playable as far as the input went), but a script must not
+        # take a third of a video for the whole of it.
+        where = "stdout" if output == "-" else output
+        _fail(f"{result.ended_early}; {where} holds the {result.frames_out} frames done")
 
 
 def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster, quiet) -> int:

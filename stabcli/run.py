@@ -58,6 +58,10 @@ class RunResult:
     planar: bool = False
     #: what the user should know about the input beyond the summary, one sentence each
     warnings: list[str] = field(default_factory=list)
+    #: the one of ``warnings`` that says the input stopped before its declared end ("" if it did not)
+    ended_early: str = ""
+    #: the run was live (frames dropped when late, no look-ahead)
+    live: bool = False
 
     @property
     def fps(self) -> float:
@@ -186,22 +190,34 @@ class TimeSpan:
         return 1.0 / fps if fps else 1.0 / 30
 
 
-def missing_frames(info, frames_read: int, span: TimeSpan) -> tuple[int, bool]:
+def missing_frames(info, frames_read: int, span: TimeSpan, read_until_s: float = float("nan")) -> tuple[int, bool]:
     """Frames the container declares but that never decoded: ``(count, exact)``.
 
     A counted total (MP4's sample table) is compared as is. Otherwise the
     declared duration is compared with where the decoded frames end, and the
     gap is converted at the rate the frames actually came at: a variable-rate
     file's nominal rate says little about its count, its timestamps do.
+
+    The file is read to its end when any stream got there (``read_until_s``,
+    from the video's start): FLV declares one duration for all streams, and
+    audio that outlasts the video is not lost video. A header's duration may
+    count from 0 or from the first timestamp (Matroska's DURATION tag is the
+    last timestamp, so a recording that starts at 1:00:00 declares 1:00:03);
+    the smaller gap is taken, so an intact file is never called truncated.
     """
     if info.frame_count:
         return max(0, info.frame_count - frames_read), True
     if not info.duration_s or span.frames == 0:
         return 0, False
     period = span.frame_period_s(info.fps)
-    gap_s = info.duration_s - (span.last_s + period)
+    end_s = span.last_s + period
+    if end_s < read_until_s:
+        end_s = read_until_s
+    start_s = getattr(info, "start_s", 0.0)
+    duration_s = info.duration_s - start_s if 0 < start_s < info.duration_s else info.duration_s
+    gap_s = duration_s - end_s
     # Rounding of durations and the last frame's own length: 2 periods or 2 %.
-    if gap_s <= max(2 * period, 0.02 * info.duration_s):
+    if gap_s <= max(2 * period, 0.02 * duration_s):
         return 0, False
     return round(gap_s / period), False
 
@@ -219,11 +235,16 @@ def input_warnings(info, src, frames_read: int, span: TimeSpan, stopped_early: b
     """
     name = info.name or "input"
     warnings = []
-    missing, exact = (0, True) if stopped_early else missing_frames(info, frames_read, span)
+    read_until = getattr(src, "read_until_s", float("nan"))
+    missing, exact = (0, True) if stopped_early else missing_frames(info, frames_read, span, read_until)
     if missing:
         total = f"{frames_read + missing}" if exact else f"about {frames_read + missing}"
-        warnings.append(f"{name}: only {frames_read} of {total} frames could be decoded ({missing} lost: "
-                        f"the file is truncated or damaged)")
+        why = getattr(src, "read_error", None) or "the file is truncated or damaged"
+        warnings.append(f"{name}: ended early: only {frames_read} of {total} frames could be decoded ({missing} "
+                        f"lost: {why})")
+    elif getattr(src, "read_error", None) and not stopped_early and not info.live:
+        # (A live feed has no end but the timeout: that it ended is no news.)
+        warnings.append(f"{name}: ended early after {frames_read} frames ({src.read_error})")
     resized = getattr(src, "resized_frames", 0)
     if resized:
         warnings.append(f"{name}: {resized} frames changed size mid-stream and were scaled to "
@@ -289,6 +310,13 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     src = open_source(input_spec, source_opts)
     info = src.info
     live = bool(info.live or realtime) if live is None else (live or realtime)
+    if live and not realtime and not info.live and os.path.isfile(input_spec):
+        # A file decodes far faster than real time: "live", it would drop ~90 % of its frames as
+        # stale. Paced at its own rate it behaves as the feed it stands in for.
+        realtime = True
+        getattr(src, "notes", []).append(f"{info.name or input_spec}: a file, not a live feed: --live reads it "
+                                         f"at its own frame rate (as --realtime does) instead of dropping the "
+                                         f"frames decoded faster than that")
     taps = list(taps or [])
 
     def on_output(rec, source, out):
@@ -324,7 +352,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     file_out = is_file_target(output)
     target = partial_path(output) if file_out else output
     result = RunResult(output=output, zoom=plan.zoom if plan is not None else stab.config.render.zoom,
-                       planar=bool(planar))
+                       planar=bool(planar), live=live)
     lat = result.latency
     sink = writer = None
     reader = None
@@ -404,6 +432,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         if not (result.interrupted or result.downstream_closed):
             stopped = (max_frames is not None and result.frames_in + result.dropped >= max_frames) or plan_cut
             result.frames_missing, said = input_warnings(info, src, result.frames_in + result.dropped, span, stopped)
+            result.ended_early = next((w for w in said if ": ended early" in w), "")
             result.warnings += said
         try:
             with _writing(output):
@@ -440,7 +469,9 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
             signal.signal(signal.SIGTERM, old_term)
         if old_xfsz is not None:
             signal.signal(signal.SIGXFSZ, old_xfsz)
-    result.seconds = lat.seconds = time.perf_counter() - t0
+    # The wait for a sender to start is in open_source(), before t0; the wait that told a live feed
+    # had ended (no data for the timeout) is not work either.
+    result.seconds = lat.seconds = max(0.0, time.perf_counter() - t0 - getattr(src, "idle_s", 0.0))
     lat.frames = result.frames_out
     if file_out:
         _put_in_place(target, output, result.frames_out, input_spec)

@@ -236,7 +236,6 @@ def test_truncated_input_keeps_every_frame_that_decodes(tmp_path, small, name, o
     assert 0 < n_ok < 60  # the cut really loses frames
     out = tmp_path / "out.mp4"
     code, text = run_cli(cut, "-o", out, "-q")
-    assert code == 0, text
     assert probe(out)["frames"] == n_ok
     assert "Traceback" not in text
     m = re.search(r"only (\d+) of about (\d+) frames could be decoded \((\d+) lost", text)
@@ -244,9 +243,13 @@ def test_truncated_input_keeps_every_frame_that_decodes(tmp_path, small, name, o
         # MPEG-TS declares no duration: it is estimated from the cut file itself,
         # so nothing is known to be lost, and nothing may be claimed beyond that.
         assert m is None or int(m.group(1)) == n_ok
+        assert code == (1 if m else 0), text
         return
-    line = one_line_error(text)  # -q: the warning is all there is
-    assert line.startswith(f"stabilize: warning: {cut}:") and m, line
+    # Ended early: the output keeps every frame that decoded, and the exit code says it is not the whole.
+    assert code == 1, text
+    line = one_line_error(text)  # -q: the error is all there is
+    assert line.startswith(f"stabilize: error: {cut}: ended early:") and m, line
+    assert line.endswith(f"{out} holds the {n_ok} frames done"), line
     got, declared, lost = map(int, m.groups())
     assert got == n_ok and lost == declared - got
     if name == "clip.mkv":  # Matroska's header declares the whole duration

@@ -169,3 +169,249 @@ def test_readme_pipe_of_mpeg4_and_vorbis_gives_a_proper_mp4(tmp_path):
     assert "vorbis encoded to AAC" in line
     assert [s[:2] for s in streams(out)] == [("video", "h264"), ("audio", "aac")]
     assert decoded(out) == 30 and decoded(out, "audio") >= 0.9 * 48000
+
+
+# --------------------------------------------------------------------------- 14: a source that ends early
+
+class _ThirdServer:
+    """An HTTP server on 127.0.0.1 that sends a third of ``data``, then stalls or hangs up."""
+
+    def __init__(self, data: bytes, stall: bool):
+        import socket
+        import threading
+
+        self.data, self.stall = data, stall
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(4)
+        self.sock.settimeout(30)
+        self.done = threading.Event()
+        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}/clip.mkv"
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self):
+        while not self.done.is_set():
+            try:
+                c, _ = self.sock.accept()
+            except OSError:
+                return
+            c.recv(65536)
+            c.sendall(b"HTTP/1.1 200 OK\r\nContent-Length: %d\r\nContent-Type: video/x-matroska\r\n\r\n"
+                      % len(self.data))
+            c.sendall(self.data[: len(self.data) // 3])
+            if self.stall:
+                self.done.wait(30)
+            c.close()
+
+    def close(self):
+        self.done.set()
+        self.sock.close()
+
+
+def _declared(line: str) -> int:
+    import re
+
+    return int(re.search(r"of about (\d+) frames", line).group(1))
+
+
+def test_http_source_that_hangs_up_early_is_an_error_with_the_counts(tmp_path):
+    server = _ThirdServer(open(build(tmp_path / "in.mkv", n=90), "rb").read(), stall=False)
+    out = tmp_path / "out.mp4"
+    try:
+        p = run(server.url, "-o", out, "-q", timeout=60)
+        assert p.returncode == 1
+        (line,) = lines(p)
+        got = decoded(out)
+        assert 0 < got < 60  # the frames that came are kept, playable
+        assert line.startswith(f"stabilize: error: {server.url}: ended early: only {got} of about ")
+        assert 70 <= _declared(line) <= 95  # estimated from the header's duration: 90
+        assert "read failed" in line and line.endswith(f"{out} holds the {got} frames done")
+        # Live: a feed that ends is what feeds do; said, not an error.
+        p = run(server.url, "-o", out, "-q", "-y", "--live", timeout=60)
+        assert p.returncode == 0
+        (line,) = lines(p)
+        assert line.startswith("stabilize: warning:") and "ended early" in line
+    finally:
+        server.close()
+
+
+def test_http_source_that_stalls_says_so(tmp_path):
+    from stabcli.io.sources import SourceOptions
+    from stabcli.run import stabilize_file
+
+    server = _ThirdServer(open(build(tmp_path / "in.mkv", n=90), "rb").read(), stall=True)
+    try:
+        r = stabilize_file(server.url, str(tmp_path / "out.mp4"), source_opts=SourceOptions(timeout_s=1.0))
+    finally:
+        server.close()
+    assert 0 < r.frames_out < 60
+    assert f"only {r.frames_out} of about " in r.ended_early and 70 <= _declared(r.ended_early) <= 95
+    assert "no data for 1 s: the source stalled" in r.ended_early
+
+
+# --------------------------------------------------------------------------- 15: intact files are not "truncated"
+
+@pytest.mark.parametrize("kind", ["mkv_offset", "flv_long_audio"])
+@pytest.mark.parametrize("audio_flag", [[], ["--no-audio"]])
+def test_intact_files_are_not_called_truncated(tmp_path, kind, audio_flag):
+    if kind == "mkv_offset":  # a recording whose clock starts at 1:00:00
+        src = build(tmp_path / "in.mkv", offset_s=3600.0, audio="aac")
+    else:  # the sound goes on for 2 s after the last picture
+        src = build(tmp_path / "in.flv", vcodec="flv", audio="aac", audio_s=3.0, rate=44100)
+    before = sha(src)
+    out = tmp_path / "out.mkv"
+    p = run(src, "-o", out, "-q", *audio_flag)
+    assert p.returncode == 0 and lines(p) == []
+    assert decoded(out) == 30 and sha(src) == before
+
+
+def test_truncated_file_with_a_start_offset_is_still_reported(tmp_path):
+    src = build(tmp_path / "in.mkv", offset_s=3600.0, n=90)
+    cut = tmp_path / "cut.mkv"
+    cut.write_bytes(open(src, "rb").read()[: (tmp_path / "in.mkv").stat().st_size // 3])
+    p = run(cut, "-o", tmp_path / "out.mp4", "-q")
+    assert p.returncode == 1
+    (line,) = lines(p)
+    assert "ended early" in line and "truncated or damaged" in line
+
+
+# --------------------------------------------------------------------------- 16: the real reason
+
+@pytest.mark.parametrize("size", ["100000x100000", "0x10"])
+@pytest.mark.parametrize("how", ["file", "stdin"])
+def test_impossible_y4m_size_says_so(tmp_path, size, how):
+    w, h = size.split("x")
+    src = tmp_path / "in.y4m"
+    src.write_bytes(f"YUV4MPEG2 W{w} H{h} F30:1 C420jpeg\nFRAME\n".encode() + bytes(1000))
+    before = sha(src)
+    args = (src,) if how == "file" else ("-",)
+    p = run(*args, "-o", tmp_path / "out.mp4", "-q", stdin=src.read_bytes() if how == "stdin" else None)
+    assert p.returncode == 1
+    (line,) = lines(p)
+    name = src if how == "file" else "stdin"
+    assert line == f"stabilize: error: {name}: cannot open as video (Picture size {size} is invalid)"
+    assert "busy" not in line and sha(src) == before
+
+
+def test_closed_stdin_is_not_called_a_terminal(tmp_path):
+    import os
+
+    p = run("-", "-o", tmp_path / "out.mp4", "-q", preexec_fn=lambda: os.close(0))
+    assert p.returncode == 1
+    (line,) = lines(p)
+    assert "stdin is closed" in line and "terminal" not in line
+
+
+def test_silent_udp_input_says_nothing_came():
+    import socket
+
+    from stabcli.errors import StabError
+    from stabcli.io.sources import SourceOptions, open_source
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a free port nobody sends to
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(StabError) as e:
+        open_source(f"udp://127.0.0.1:{port}", SourceOptions(timeout_s=1.0))
+    assert str(e.value).startswith(f"udp://127.0.0.1:{port}: nothing received for 1 s (is the sender running")
+    assert "Immediate exit" not in str(e.value)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("--codec", "mjpeg", "-o", "{d}/out.mkv"), "encoder 'mjpeg' cannot write matroska output: Non full-range YUV"),
+    (("--codec", "png", "-o", "{d}/out.mp4"), "pixel format yuv420p is not supported by the png encoder"),
+    (("--codec", "libx264", "-o", "-", "--format", "y4m"), "encoder 'libx264' cannot write yuv4mpegpipe output"),
+])
+def test_encoder_and_container_mismatch_gives_ffmpegs_reason(tmp_path, args, needle):
+    src = build(tmp_path / "in.mkv")
+    p = run(src, "-q", *(a.format(d=tmp_path) for a in args))
+    assert p.returncode in (1, 2)  # 2 once such a pair is refused before the first frame
+    (line,) = lines(p)
+    assert needle in line and "write failed" not in line
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["in.mkv"]  # no output, no partial file
+
+
+@pytest.mark.parametrize("ext", ["mp4", "mkv", "avi"])
+def test_mpeg4_encoder_takes_a_matroska_input(tmp_path, ext):
+    """MPEG-4 part 2 keeps its time base in 16 bits: the 1/90000 given to 1 ms inputs was refused."""
+    src = build(tmp_path / "in.mkv")
+    p = run(src, "-o", tmp_path / f"out.{ext}", "-q", "--codec", "mpeg4")
+    assert p.returncode == 0 and lines(p) == []
+    assert decoded(tmp_path / f"out.{ext}") == 30
+
+
+# --------------------------------------------------------------------------- 17: --live on a file
+
+def test_live_on_a_file_is_paced_not_decimated(tmp_path):
+    import json
+    import time
+
+    src = build(tmp_path / "in.mkv", n=45)  # 1.5 s
+    stats = tmp_path / "stats.json"
+    t0 = time.perf_counter()
+    p = run(src, "-o", tmp_path / "out.mp4", "-q", "--live", "--stats-json", stats)
+    elapsed = time.perf_counter() - t0
+    assert p.returncode == 0
+    (line,) = lines(p)
+    assert "a file, not a live feed: --live reads it at its own frame rate" in line
+    assert elapsed >= 1.4  # paced
+    d = json.loads(stats.read_text())
+    assert d["frames"] + d["dropped"] == 45 and d["dropped"] <= 2  # not ~90 % dropped as "stale"
+
+
+# --------------------------------------------------------------------------- 22: UDP input start-up
+
+def _send_udp(port: int, n: int, fps: int = 30) -> None:
+    import time
+
+    frames = shaky_clip(n, (160, 96), fps, shake_px=2.0, seed=5)[0]
+    with av.open(f"udp://127.0.0.1:{port}?pkt_size=1316", "w", format="mpegts") as c:
+        s = c.add_stream("libx264", rate=fps)
+        s.width, s.height, s.pix_fmt = 160, 96, "yuv420p"
+        s.options = {"tune": "zerolatency", "g": "15"}
+        t0 = time.perf_counter()
+        for i, img in enumerate(frames):
+            f = av.VideoFrame.from_ndarray(img, format="bgr24")
+            f.pts, f.time_base = i, Fraction(1, fps)
+            for p in s.encode(f):
+                c.mux(p)
+            time.sleep(max(0.0, t0 + (i + 1) / fps - time.perf_counter()))
+        for p in s.encode(None):
+            c.mux(p)
+
+
+def test_udp_input_keeps_its_first_frames_and_fps_leaves_out_the_waits(tmp_path):
+    import socket
+    import threading
+    import time
+
+    from stabcli.io.sources import SourceOptions
+    from stabcli.run import stabilize_file
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "out.mp4"
+    box = {}
+
+    def receive():
+        try:
+            box["r"] = stabilize_file(f"udp://127.0.0.1:{port}", str(out), source_opts=SourceOptions(timeout_s=3.0))
+        except BaseException as e:  # pragma: no cover - reported below
+            box["e"] = e
+
+    t = threading.Thread(target=receive)
+    t.start()
+    time.sleep(1.0)  # the receiver listens before the sender starts, as an operator's would
+    _send_udp(port, 90)
+    t.join(60)
+    assert not t.is_alive() and "e" not in box, box.get("e")
+    r = box["r"]
+    # The frames buffered while the stream was probed arrive in a burst: worked off, not dropped.
+    with av.open(str(out)) as c:
+        times = [float(f.pts * f.time_base) for f in c.decode(video=0)]
+    steps = np.round(np.diff(times[:30]) * 30).astype(int)
+    assert list(steps) == [1] * 29, steps
+    assert r.frames_out + r.dropped == 90 and r.warnings == []
+    # 3 s of feed, then 3 s of silence that told it had ended: the silence is not work time.
+    assert r.seconds < 3.0 + 1.0, r.seconds

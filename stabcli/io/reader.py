@@ -42,16 +42,27 @@ class ThreadedReader:
         from a file).
     max_frames_queued : frames held at most; 2 keeps live latency to about
         one frame period and is enough to overlap decode with the work.
+    warmup_frames : a live source's backlog allowed at the start, until the
+        consumer has worked it off (or taken that many frames with no
+        backlog). The frames a network input buffered while it was being
+        probed arrive together, before the first one is stabilized; they are
+        worked off (a fraction of a second when the work is faster than the
+        feed) instead of dropped. A backlog beyond this is trimmed back to
+        ``max_frames_queued`` at once, so a consumer that is never fast enough
+        gets the usual low latency, not a lasting delay.
     """
 
     def __init__(self, source, live: bool = False, realtime: bool = False, max_frames_queued: int = 2,
-                 max_frames: int | None = None):
+                 max_frames: int | None = None, warmup_frames: int = 60):
         self.source = source
         self.live = live or realtime
         self.realtime = realtime
         self.max_queued = max(1, max_frames_queued)
         self.max_frames = max_frames
         self.dropped = 0
+        self.warmup_frames = max(self.max_queued, warmup_frames)
+        self._warming = True  # until the consumer has worked off the start-up backlog
+        self._peak = 0  # most frames queued at once so far
         self._q: deque[Item] = deque()
         self._frames_queued = 0
         self._cv = threading.Condition()
@@ -87,10 +98,14 @@ class ThreadedReader:
                 with self._cv:
                     while not self.live and self._frames_queued >= self.max_queued and not self._stop:
                         self._cv.wait()
-                    if self.live and self._frames_queued >= self.max_queued:
-                        self._drop_oldest_frame()
+                    if self.live and self._warming and self._frames_queued >= self.warmup_frames:
+                        self._warming = False  # never caught up: back to the freshest picture now
+                    if self.live and not self._warming:
+                        while self._frames_queued >= self.max_queued:
+                            self._drop_oldest_frame()
                     self._q.append(item)
                     self._frames_queued += 1
+                    self._peak = max(self._peak, self._frames_queued)
                     self._cv.notify_all()
         except BaseException as e:  # handed to the consumer, raised there
             with self._cv:
@@ -109,8 +124,12 @@ class ThreadedReader:
                 return
 
     def __iter__(self):
+        n_taken = 0
         while True:
             with self._cv:
+                if self._warming and self._frames_queued == 0 and (self._peak > self.max_queued
+                                                                    or n_taken >= self.warmup_frames):
+                    self._warming = False  # caught up with the source's start-up burst, or it had none
                 while not self._q and not self._done:
                     self._cv.wait(0.5)
                 if not self._q:
@@ -118,6 +137,7 @@ class ThreadedReader:
                 item = self._q.popleft()
                 if item.frame is not None:
                     self._frames_queued -= 1
+                    n_taken += 1
                 self._cv.notify_all()
             if item.error is not None:
                 raise item.error

@@ -7,6 +7,7 @@ rate and audio sync survive; packets of copied streams arrive through
 
 from __future__ import annotations
 
+import errno
 import os
 import stat
 import time
@@ -21,6 +22,9 @@ from ..errors import StabError
 from ..picture import YUV420
 from .sources import StreamInfo
 
+#: errno of a failed write that is the disk's doing, not the codec's (said by the run as they are)
+_DISK_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EIO, errno.EROFS, errno.EACCES, errno.EPIPE, errno.ECONNRESET,
+                getattr(errno, "EDQUOT", -1)}
 #: --format names -> FFmpeg muxers, for stdout and URLs (files go by extension).
 FORMATS = {"nut": "nut", "y4m": "yuv4mpegpipe", "mpegts": "mpegts", "matroska": "matroska",
            "rawvideo": "rawvideo", "mp4": "mp4", "flv": "flv", "rtp": "rtp", "rtsp": "rtsp"}
@@ -34,6 +38,8 @@ STDOUT_FORMAT = "nut"
 #: not variable frame rate: phones and webcams vary their period by milliseconds,
 #: a stalled camera by a second or two.
 MAX_PTS_JUMP_S = 10.0
+#: Encoders whose time base denominator must fit in 16 bits.
+SHORT_TICK_CODECS = {"mpeg4", "h263", "h263p", "flv", "msmpeg4v2", "msmpeg4v3", "wmv1", "wmv2"}
 #: Muxers whose time base is one frame (AVI): a finer one would round two
 #: close frames of a variable-rate input onto one tick, which they refuse.
 FRAME_TICK_MUXERS = {"avi"}
@@ -67,7 +73,7 @@ class Sink(Protocol):
                 if plan.action == "copy":
                     self._copy[s.index] = self._c.add_stream_from_template(s)
                 elif plan.action == "encode":
-                    self._encode[s.index] = AudioEncoder(self._c, s, plan.encoder)
+                    self._audio_enc[s.index] = AudioEncoder(self._c, s, plan.encoder)
             except Exception:
                 plan = type(plan)(s, "drop", note=f"audio {s.codec_context.name} left out (cannot be stored in "
                                                   f"{fmt.upper()})")
@@ -136,6 +142,10 @@ class AVSink:
         # after the header, which breaks the encoder's flushed timestamps.
         self._in_tb = info.time_base
         self._tb = info.time_base if info.time_base.denominator >= 10000 else Fraction(1, 90000)
+        if codec in SHORT_TICK_CODECS and self._tb.denominator > 65535:
+            # MPEG-4 part 2 and its kin store the time base in 16 bits; 1/60000 is
+            # exact for 1 ms and for 24, 25, 29.97, 30, 50 and 60 fps.
+            self._tb = Fraction(1, 60000)
         if self._c.format.name in FRAME_TICK_MUXERS:
             # Such a container counts frames, not time: timestamps are rounded to
             # frame ticks, and the +1 rule in write() keeps close ones apart.
@@ -155,7 +165,7 @@ class AVSink:
         if info.rotation_deg:
             self._v.set_display_rotation(info.rotation_deg)
         self._copy = {}
-        self._encode = {}  # input stream index -> AudioEncoder, for audio the container cannot copy
+        self._audio_enc = {}  # input stream index -> AudioEncoder, for audio the container cannot copy
         #: sentences about the output the user should read once (audio encoded instead of copied)
         self.notes: list[str] = []
         if opts.copy_audio and opts.format in RAW_FORMATS:
@@ -163,6 +173,8 @@ class AVSink:
             self.dropped_streams += [f"{s.type} {s.codec_context.name}" for s in info.copy_streams]
         elif opts.copy_audio and info.copy_streams:
             self._add_audio(info.copy_streams)
+        self._codec = codec
+        self._header_done = False
         self._last_pts: int | None = None
         self._pts_offset = 0  # added to input pts since the last discontinuity (see _rising)
         self.timestamps_repaired = 0
@@ -183,7 +195,7 @@ class AVSink:
                 if plan.action == "copy":
                     self._copy[s.index] = self._c.add_stream_from_template(s)
                 elif plan.action == "encode":
-                    self._encode[s.index] = AudioEncoder(self._c, s, plan.encoder)
+                    self._audio_enc[s.index] = AudioEncoder(self._c, s, plan.encoder)
             except Exception:
                 plan = type(plan)(s, "drop", note=f"audio {s.codec_context.name} left out (cannot be stored in "
                                                   f"{fmt.upper()})")
@@ -213,10 +225,34 @@ class AVSink:
         frame.pts, frame.time_base = pts, self._tb
         self._last_pts = pts
         self._n += 1
-        for packet in self._v.encode(frame):
-            self._c.mux(packet)
+        self._encode(frame)
         self.frames_written += 1
         self.bytes_written_at = time.perf_counter()
+
+    def _encode(self, frame) -> None:
+        """Encode ``frame`` (None: flush) and mux what comes out.
+
+        The encoder opens on the first frame and the muxer writes its header
+        with the first packet; until then a codec, pixel format or container
+        that do not go together fail with a bare EINVAL. FFmpeg's log says
+        why, so it is listened to until the header is out, and said instead.
+        """
+        if self._header_done:
+            for packet in self._v.encode(frame):
+                self._c.mux(packet)
+            return
+        from .fflog import listening
+
+        try:
+            with listening() as said:
+                for packet in self._v.encode(frame):
+                    self._c.mux(packet)
+                    self._header_done = True
+        except av.error.FFmpegError as e:
+            if said[0] and getattr(e, "errno", None) not in _DISK_ERRNOS:
+                raise StabError(f"encoder {self._codec!r} cannot write {self._c.format.name.split(',')[0]} "
+                                f"output: {said[0]} (choose another --codec or output container)") from None
+            raise
 
     def _rising(self, pts: int) -> int:
         """``pts`` made safe to mux: rising, and without jumps a damaged input makes.
@@ -245,7 +281,7 @@ class AVSink:
     def copy_packet(self, packet: av.Packet) -> None:
         if self._closed:
             return
-        enc = self._encode.get(packet.stream.index)
+        enc = self._audio_enc.get(packet.stream.index)
         if enc is not None:
             enc.feed(packet)
             return
@@ -264,9 +300,8 @@ class AVSink:
             return
         self._closed = True
         try:
-            for packet in self._v.encode(None):
-                self._c.mux(packet)
-            for enc in self._encode.values():
+            self._encode(None)
+            for enc in self._audio_enc.values():
                 enc.flush()
         finally:
             self._c.close()

@@ -46,6 +46,8 @@ class StreamInfo:
     # how much of a file that does not count its frames (Matroska, MPEG-TS) was
     # lost when the decoded frames end early.
     duration_s: float | None = None
+    #: where the video's timestamps start (s): a header's duration may count from 0 or from here
+    start_s: float = 0.0
 
 
 @dataclass
@@ -67,24 +69,34 @@ class Source(Protocol):
     def close(self) -> None: ...
 
 
-def _open_container(spec, **kw):
+def _open_container(spec, label=None, **kw):
     # metadata_errors="replace": a damaged or foreign-encoded tag (title, handler
     # name) must not stop a video from opening; PyAV raises UnicodeDecodeError otherwise.
+    from .fflog import listening
+
+    label = label or spec
+    said = [""]
     try:
-        return av.open(spec, mode="r", metadata_errors="replace", **kw)
+        with listening() as said:
+            return av.open(spec, mode="r", metadata_errors="replace", **kw)
     except FileNotFoundError:
-        raise StabError(f"{spec}: no such file") from None
+        raise StabError(f"{label}: no such file") from None
     except IsADirectoryError:
-        raise StabError(f"{spec}: is a directory, not a video") from None
+        raise StabError(f"{label}: is a directory, not a video") from None
     except PermissionError:
-        raise StabError(f"{spec}: permission denied") from None
+        raise StabError(f"{label}: permission denied") from None
+    except av.error.ExitError:
+        # PyAV's own timeout interrupted FFmpeg: nothing came at all.
+        raise StabError(f"{label}: nothing received for {kw.get('timeout') or 10:g} s (is the sender running, "
+                        f"and sending to this address and port?)") from None
     except av.error.FFmpegError as e:
         if _mp4_without_index(spec):
-            raise StabError(f"{spec}: MP4 index (moov box) not found: the recording was cut off before it "
+            raise StabError(f"{label}: MP4 index (moov box) not found: the recording was cut off before it "
                             f"was finished, or the file is damaged; its frames cannot be located") from None
-        raise StabError(f"{spec}: cannot open as video ({_ff_reason(e)})") from None
+        # FFmpeg's log has the reason its error code does not (a y4m picture size it refuses is "EBUSY").
+        raise StabError(f"{label}: cannot open as video ({said[0] or _ff_reason(e)})") from None
     except (UnicodeError, ValueError) as e:
-        raise StabError(f"{spec}: cannot open as video (damaged header: {e})") from None
+        raise StabError(f"{label}: cannot open as video (damaged header: {e})") from None
 
 
 def _mp4_without_index(spec) -> bool:
@@ -213,7 +225,15 @@ class AVSource:
             if os.path.exists(path) and os.path.getsize(path) == 0:
                 raise StabError(f"{path}: empty file (0 bytes)")
         self._copy_audio = copy_audio
-        self._c = _open_container(spec, **open_kw)
+        self._timeout_s = open_kw.get("timeout")
+        #: why the input stopped before its end, when a read failed (a stalled or lost network source)
+        self.read_error: str | None = None
+        #: end (s, from the video's start) of the latest audio packet: a file whose audio
+        #: outlasts its video was read to its end even though the video stops earlier
+        self.read_until_s = float("nan")
+        #: seconds spent in the read that timed out (waiting is not work: fps leaves it out)
+        self.idle_s = 0.0
+        self._c = _open_container(spec, self.name, **open_kw)
         try:
             self._v = self._video_stream()
             self._open_stream()
@@ -280,11 +300,21 @@ class AVSource:
             frame_count=self._v.frames or None, codec=cc.name, pix_fmt=str(cc.pix_fmt),
             rotation_deg=first.rotation_deg, copy_streams=self._copy, name=self.name,
             duration_s=_declared_duration_s(self._c, self._v),
+            start_s=float(self._v.start_time * self._v.time_base) if self._v.start_time and self._v.time_base else 0.0,
         )
 
+    def _read_error(self, e: Exception) -> str:
+        if isinstance(e, av.error.ExitError):
+            self.idle_s = float(self._timeout_s or 0.0)
+            return f"no data for {self._timeout_s or 10:g} s: the source stalled"
+        return f"read failed: {_ff_reason(e)}"
+
     def _decode(self) -> Iterator[Frame]:
-        streams = (self._v, *self._copy)
+        # Every audio stream is demuxed (not only those copied) to know where the file ends.
+        streams = (self._v, *self._c.streams.audio)
+        copied = {s.index for s in self._copy}
         start = self._v.start_time or 0
+        start_s = float(start * self._v.time_base) if self._v.time_base else 0.0
         tb = self._v.time_base or Fraction(1, 30)
         pending: list[av.Packet] = []  # copy packets seen before the sink was attached
         demux = self._c.demux(*streams)
@@ -295,12 +325,19 @@ class AVSource:
                 break
             except av.error.EOFError:
                 break
-            except av.error.FFmpegError:
-                # A damaged container: keep what decoded so far.
-                self.decode_errors += 1
+            except av.error.FFmpegError as e:
+                # A damaged container, or a source that stopped sending: keep what decoded so far.
+                if isinstance(e, av.error.InvalidDataError):
+                    self.decode_errors += 1
+                else:
+                    self.read_error = self._read_error(e)
                 break
+            if packet.stream.index != self._v.index and packet.pts is not None and packet.stream.time_base:
+                end = float((packet.pts + (packet.duration or 0)) * packet.stream.time_base) - start_s
+                if not end <= self.read_until_s:
+                    self.read_until_s = end
             if packet.stream.index != self._v.index:
-                if packet.dts is None:
+                if packet.dts is None or packet.stream.index not in copied:
                     continue
                 if self.on_packet is None:
                     pending.append(packet)
@@ -473,7 +510,9 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         options.update(video_size=f"{opts.size[0]}x{opts.size[1]}", pixel_format=opts.pix_fmt,
                        framerate=f"{opts.fps:g}")
     if spec == "-":
-        if sys.stdin is None or sys.stdin.isatty():
+        if sys.stdin is None or not _fd_open(0):
+            raise StabError("-: stdin is closed, nothing to read (pipe a video in: ... | stabilize - -o OUT)")
+        if sys.stdin.isatty():
             raise StabError("-: stdin is a terminal, not a video stream (pipe one in)")
         # Not live by default: a pipe's writer waits for us, so nothing needs dropping
         # (`ffmpeg -i file -f nut - | stabilize -` must keep every frame).
@@ -501,6 +540,14 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         raise StabError(f"{spec}: permission denied")
     return AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options or None,
                     stream=opts.stream, **open_kw)
+
+
+def _fd_open(fd: int) -> bool:
+    try:
+        os.fstat(fd)
+        return True
+    except OSError:
+        return False
 
 
 def _with(info: StreamInfo, **changes) -> StreamInfo:
