@@ -202,7 +202,9 @@ def declared_frames(path: str) -> int | None:
         with av.open(path) as c:
             if not c.streams.video:
                 return None
-            v = c.streams.video[0]
+            from .io.sources import pick_video_stream
+
+            v = pick_video_stream(c)[0]  # the stream a run stabilizes
             if v.frames:
                 return int(v.frames)
             rate = float(v.average_rate or v.guessed_rate or 0)
@@ -215,21 +217,62 @@ def declared_frames(path: str) -> int | None:
         return None
 
 
+def playable_frames(path: str) -> int | None:
+    """Frames ``path`` really holds: video packets demuxed to the end, the last GOP decoded; None if unreadable.
+
+    A header only says what the file was meant to hold: Matroska writes its
+    duration first, so a file cut to a third still declares the whole. The
+    packets are counted (reading the file, not decoding it), and the frames
+    from the last keyframe on are decoded, so a damaged tail counts for what
+    decodes of it.
+    """
+    import av
+
+    try:
+        with av.open(path) as c:
+            if not c.streams.video:
+                return None
+            v = c.streams.video[0]
+            count, tail = 0, []
+            for packet in c.demux(v):
+                if packet.size == 0:
+                    continue
+                count += 1
+                if packet.is_keyframe:
+                    tail = []
+                tail.append(packet)
+            decoded = 0
+            for packet in tail:
+                try:
+                    decoded += len(v.decode(packet))
+                except av.error.FFmpegError:
+                    pass
+            try:
+                decoded += len(v.decode(None))
+            except av.error.FFmpegError:
+                pass
+            return count - len(tail) + decoded
+    except (av.error.FFmpegError, OSError, ValueError):
+        return None
+
+
 def output_is_complete(input_path: str, output_path: str, max_frames: int | None = None) -> bool:
     """True when ``output_path`` holds a finished stabilization of ``input_path``.
 
-    Finished means: the file opens as video and its container declares the
-    input's frame count (or ``max_frames``), less a small tolerance. This
-    reads container headers only, so it costs milliseconds per file; it tells
-    a finished file from a truncated one (an MP4 cut short does not open) and
-    from an interrupted run (Ctrl-C finalises a shorter, playable file under
-    the target name), but not from a file damaged in the middle after it was
-    written. The hidden ``.NAME.partial.EXT`` leftovers are never targets.
+    Finished means: the file's video packets, read to its end with the last
+    GOP decoded (:func:`playable_frames`), number the input's declared frame
+    count (or ``max_frames``), less a small tolerance. Reading an output
+    costs about what copying it would (no decoding but its last GOP); it tells
+    a finished file from a truncated one (an MKV cut short still declares its
+    whole duration) and from an interrupted run (Ctrl-C finalises a shorter,
+    playable file under the target name), but not from a file damaged in the
+    middle after it was written. The hidden ``.NAME.partial.EXT`` leftovers
+    are never targets.
     """
     if not os.path.isfile(output_path):
         return False
-    have = declared_frames(output_path)
-    if have is None:
+    have = playable_frames(output_path)
+    if not have:
         return False
     want = declared_frames(input_path)
     if want is None:
@@ -281,7 +324,7 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
     if settings.skip_existing and os.path.exists(job.output):
         if output_is_complete(job.input, job.output, settings.max_frames):
             result.status = "skipped"
-            result.frames = declared_frames(job.output) or 0
+            result.frames = playable_frames(job.output) or 0
             return result
         overwrite = True  # an interrupted or damaged output of an earlier batch: redo it
     if settings.cv_threads is not None:

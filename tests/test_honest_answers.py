@@ -415,3 +415,27 @@ def test_udp_input_keeps_its_first_frames_and_fps_leaves_out_the_waits(tmp_path)
     assert r.frames_out + r.dropped == 90 and r.warnings == []
     # 3 s of feed, then 3 s of silence that told it had ended: the silence is not work time.
     assert r.seconds < 3.0 + 1.0, r.seconds
+
+
+# --------------------------------------------------------------------------- 17: --skip-existing reads what decodes
+
+def test_skip_existing_redoes_an_mkv_cut_to_a_third(tmp_path):
+    clips, out = tmp_path / "clips", tmp_path / "out"
+    clips.mkdir()
+    src = build(clips / "a.mkv", n=90)
+    before = sha(src)
+    p = run(clips, "-o", f"{out}/", "--jobs", "1", "-q")
+    assert p.returncode == 0, p.stderr
+    done = out / "a_stab.mkv"
+    assert decoded(done) == 90
+    p = run(clips, "-o", f"{out}/", "--jobs", "1", "--skip-existing")
+    assert p.returncode == 0 and "1 skipped" in p.stderr.decode()  # complete: left alone
+    data = done.read_bytes()
+    done.write_bytes(data[: len(data) // 3])  # the header still declares 3 s
+    cut = decoded(done)
+    assert cut < 45
+    p = run(clips, "-o", f"{out}/", "--jobs", "1", "--skip-existing")
+    assert p.returncode == 0
+    text = p.stderr.decode()
+    assert "1 done" in text and "skipped" not in text, text
+    assert decoded(done) == 90 and sha(src) == before
