@@ -75,13 +75,13 @@ def main():
 
 #: (key in score_pair's result, label, decimals, has an input value)
 SCORE_ROWS = (
-    ("stability", "stability (0-1, higher = steadier)", 3, True),
+    ("stability", "stability (0-1: share of slow motion)", 3, True),
     ("jitter_px", "jitter (px RMS, lower = steadier)", 2, True),
     ("jitter_deg", "jitter (deg RMS, lower = steadier)", 3, True),
     ("itf_psnr_db", "ITF (dB, higher = steadier)", 1, True),
     ("cropping_ratio", "cropping ratio (1 = no zoom)", 3, False),
     ("distortion", "distortion (1 = none)", 3, False),
-    ("black_border_share", "black border (% of edge ring)", 2, False),
+    ("black_border_share", "black border added (% of edge ring)", 2, False),
 )
 
 
@@ -100,7 +100,26 @@ def score_table(r: dict, input_name: str, output_name: str) -> str:
         pct = key == "black_border_share"
         inp = _fmt(r.get(f"input_{key}"), dec) if has_input else "-"
         lines.append(f"{label:<38}{inp:>9}{_fmt(r[key], dec, pct):>9}")
+    lines += score_notes(r)
     return "\n".join(lines)
+
+
+def score_notes(r: dict) -> list[str]:
+    """What the figures mean where they seem to disagree.
+
+    Stability is a share of the motion's spectrum, blind to its amount: when
+    the slow part goes with the shake, or what is left is small and fast,
+    the share falls even though the shake fell by half. Jitter is the amount.
+    """
+    si, so = r.get("input_stability"), r.get("stability")
+    ji, jo = r.get("input_jitter_px"), r.get("jitter_px")
+    if None in (si, so, ji, jo) or not all(map(math.isfinite, (si, so, ji, jo))) or ji <= 0:
+        return []
+    if so < si and jo < ji:
+        return [f"note: jitter fell by {100 * (1 - jo / ji):.0f} %: the output shakes less. Stability is the "
+                f"share of the motion left that is slow, not how much motion is left, so it can fall while the "
+                f"shake falls; jitter is the amount."]
+    return []
 
 
 @main.command()

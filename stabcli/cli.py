@@ -110,18 +110,27 @@ def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: f
 
 
 def summary_line(result, auto_crop: bool = False) -> str:
+    from .trace import HELD_CUT
+
     st = result.stats
     parts = [f"{result.frames_out} frames in {result.seconds:.1f} s ({result.fps:.1f} fps)",
              f"correction mean {st.corr_mean_px:.1f} px, max {st.corr_max_px:.1f} px"]
     if auto_crop:
-        parts.append(f"automatic crop {100 * (1 - 1 / result.zoom):.1f} % (zoom {result.zoom:.3f})")
+        crop = f"automatic crop {100 * (1 - 1 / result.zoom):.1f} % (zoom {result.zoom:.3f})"
+        if result.zoom_wanted > result.zoom + 1e-3:
+            # At its bound, the clip's shake was eased off rather than held: say what would hold it.
+            more = (f"--max-zoom {result.zoom_wanted:.2f} would hold it" if result.zoom_wanted < 2.0 - 1e-3
+                    else "even --max-zoom 2 would not hold it all")
+            crop += f", at its bound: the shake needed more, eased off instead ({more})"
+        parts.append(crop)
     if st.fallback_frames:
         reasons = ", ".join(f"{k}: {v}" for k, v in st.fallbacks.most_common(3))
         parts.append(f"{st.fallback_frames} frames fell back ({reasons})")
     else:
         parts.append("no fallbacks")
     if st.limited:
-        parts.append(f"{st.limited} frames held by the crop budget")
+        parts.append(f"{st.limited} frames held by the crop budget (over {100 * HELD_CUT:.0f} % of their "
+                     f"correction cut)")
     if result.decode_errors:
         parts.append(f"{result.decode_errors} damaged packets skipped")
     if result.dropped:

@@ -62,6 +62,8 @@ class RunResult:
     ended_early: str = ""
     #: the run was live (frames dropped when late, no look-ahead)
     live: bool = False
+    #: --crop auto stopped at its bound: the zoom it would have chosen with more room (0: it did not)
+    zoom_wanted: float = 0.0
 
     @property
     def fps(self) -> float:
@@ -352,7 +354,7 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     file_out = is_file_target(output)
     target = partial_path(output) if file_out else output
     result = RunResult(output=output, zoom=plan.zoom if plan is not None else stab.config.render.zoom,
-                       planar=bool(planar), live=live)
+                       planar=bool(planar), live=live, zoom_wanted=getattr(plan, "zoom_wanted", 0.0))
     lat = result.latency
     sink = writer = None
     reader = None

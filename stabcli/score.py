@@ -56,8 +56,11 @@ jitter_deg
 black_border_share (fraction, 0 = no border added)
     Share of the pixels in the outer ring of the output (2 % of the height
     at top and bottom, 2 % of the width at left and right) whose largest
-    channel is below 12, minus the same share for the input (black bars
-    already in the source are not the stabilizer's), mean over all frames.
+    channel is below 12, minus the same share for the input frame (black
+    bars already in the source are not the stabilizer's), floored at 0 per
+    frame, mean over all frames. A crop that zooms a dark edge out of view
+    removes no border the stabilizer drew, so it does not earn a negative
+    share that would hide a border drawn in other frames.
 
 The ``input_*`` entries are the same single-clip metrics for the input,
 so one call shows before and after. Scoring a clip against itself gives
@@ -308,5 +311,6 @@ def score_pair(input_path: str, output_path: str, max_frames: int | None = None,
     result.update({f"input_{k}": v for k, v in inp.items() if k != "ring_black_share"})
     result["cropping_ratio"] = float(np.mean(crops)) if crops else float("nan")
     result["distortion"] = float(np.min(distortions)) if distortions else float("nan")
-    result["black_border_share"] = out["ring_black_share"] - inp["ring_black_share"]
+    added = np.maximum(0.0, np.subtract(meter_out.ring_black, meter_in.ring_black))
+    result["black_border_share"] = float(added.mean()) if len(added) else float("nan")
     return result

@@ -35,6 +35,24 @@ class FrameRecord:
     tracks: tuple | None = None
 
 
+#: A frame counts as held by the crop budget when more than this share of its correction was cut:
+#: a trim to 0.99 moves the picture by a pixel's fraction and shows nothing worth a count.
+HELD_CUT = 0.05
+
+
+def failure_kind(failure: str) -> str:
+    """A fallback reason without its figures, which vary frame by frame: one line per kind in the summary.
+
+    "only 7 inliers" reads "too few inliers", "implausible zoom 1.31x"
+    "implausible zoom", and "weak consensus (12/40) contradicted" "weak
+    consensus contradicted" (not a blanked template such as "(N/N)").
+    """
+    text = re.sub(r"\s*\([\d.,/ %x]*\)", "", failure)
+    text = re.sub(r"^only \d+ ", "too few ", text)
+    text = re.sub(r"\s*\d+(\.\d+)?x?\b", "", text)
+    return " ".join(text.split())
+
+
 @dataclass
 class RunStats:
     """Running totals for the end-of-run summary; constant memory over any stream."""
@@ -49,9 +67,8 @@ class RunStats:
     def add(self, rec: FrameRecord) -> None:
         self.frames += 1
         if rec.failure:
-            # "only 7 inliers" and "only 9 inliers" are one reason in the summary.
-            self.fallbacks[re.sub(r"\d+(\.\d+)?", "N", rec.failure)] += 1
-        if rec.limit_factor < 1.0:
+            self.fallbacks[failure_kind(rec.failure)] += 1
+        if rec.limit_factor < 1.0 - HELD_CUT:
             self.limited += 1
         self.scene_cuts += rec.scene_cut
         mag = float(np.hypot(rec.correction[0], rec.correction[1]))

@@ -36,6 +36,8 @@ EASE_S = 0.25
 #: clip. On the first 300 frames of 11 real clips l1's median crop went 0.907 -> 0.909
 #: for a stability change of -0.001.
 AUTO_CROP_QUANTILE = 0.99
+#: The largest zoom --crop auto may be allowed (--max-zoom 2: a 50 % crop).
+AUTO_ZOOM_MAX = 2.0
 
 
 @dataclass
@@ -71,6 +73,9 @@ class Plan:
     #: zoom the whole clip would have needed with nothing eased off (>= ``zoom`` when eased)
     zoom_needed: float
     times: list[float | None]  # pass 1's timestamps, to check pass 2 reads the same frames
+    #: --crop auto held at its bound: the zoom (up to 2) that would have held 99 % of the frames
+    #: (what --max-zoom would need); 0 when the bound was not reached
+    zoom_wanted: float = 0.0
 
     def __len__(self) -> int:
         return len(self.estimates)
@@ -190,4 +195,11 @@ def plan_path(motion: MotionPass, config: StabilizerConfig) -> Plan:
         need[i] = limit_correction(wanted[i], zoom, motion.size)[1]
     factor = ease_factors(need, motion.fps)
     path = raw + factor[:, None] * wanted
-    return Plan(motion.estimates, raw, path, factor, float(zoom), float(needed), list(motion.times))
+    wanted_zoom = 0.0
+    if render.auto_crop and n and zoom >= budget - 1e-9 and budget < AUTO_ZOOM_MAX:
+        # At its bound: what it would have chosen with room (computed for the frames at the bound only).
+        beyond = per_frame.copy()
+        for i in np.flatnonzero(per_frame >= budget):
+            beyond[i] = zoom_needed(wanted[i], motion.size, AUTO_ZOOM_MAX)
+        wanted_zoom = float(np.quantile(beyond, AUTO_CROP_QUANTILE))
+    return Plan(motion.estimates, raw, path, factor, float(zoom), float(needed), list(motion.times), wanted_zoom)

@@ -51,7 +51,7 @@ def test_score_prints_a_table(files):
     lines = out.splitlines()
     assert "60 frames" in lines[0]
     rows = {ln[:38].strip(): ln[38:].split() for ln in lines[2:]}
-    stab_in, stab_out = (float(v) for v in rows["stability (0-1, higher = steadier)"])
+    stab_in, stab_out = (float(v) for v in rows["stability (0-1: share of slow motion)"])
     jit_in, jit_out = (float(v) for v in rows["jitter (px RMS, lower = steadier)"])
     assert stab_out > stab_in and jit_out < jit_in
     assert rows["cropping ratio (1 = no zoom)"][0] == "-"

@@ -439,3 +439,75 @@ def test_skip_existing_redoes_an_mkv_cut_to_a_third(tmp_path):
     text = p.stderr.decode()
     assert "1 done" in text and "skipped" not in text, text
     assert decoded(done) == 90 and sha(src) == before
+
+
+# --------------------------------------------------------------------------- 18: the summary line and the score
+
+def _record(failure=None, limit=1.0):
+    from stabcli.trace import FrameRecord
+
+    z = np.zeros(4)
+    return FrameRecord(0, 0.0, z, z, z, z, limit, z, z, 100, 90, 80, "lk", failure, False)
+
+
+def test_summary_names_fallbacks_without_blanked_figures_and_counts_real_holds():
+    from stabcli.cli import summary_line
+    from stabcli.run import RunResult
+
+    r = RunResult(frames_out=4, seconds=1.0)
+    for rec in (_record("weak consensus (12/40) contradicted"), _record("weak consensus (9/31) contradicted"),
+                _record("only 7 inliers", limit=0.992), _record(limit=0.5)):
+        r.stats.add(rec)
+    line = summary_line(r)
+    assert "weak consensus contradicted: 2" in line and "too few inliers: 1" in line
+    assert "N/N" not in line and "(N" not in line
+    # A trim to 0.992 is no hold; a cut to 0.5 is.
+    assert "1 frames held by the crop budget (over 5 % of their correction cut)" in line
+
+
+def test_automatic_crop_at_its_bound_suggests_max_zoom(tmp_path):
+    from stabcli.synth import write_clip
+
+    src = tmp_path / "strong.mp4"
+    write_clip(str(src), shaky_clip(60, (320, 180), 30, shake_px=10.0, seed=3)[0], 30)
+    p = run(src, "-o", tmp_path / "out.mp4", "--crop", "auto")
+    assert p.returncode == 0
+    summary = [ln for ln in lines(p) if "automatic crop" in ln][-1]
+    import re
+
+    m = re.search(r"automatic crop 10\.0 % \(zoom 1\.111\), at its bound: .* \(--max-zoom (\d\.\d\d) would hold it\)",
+                  summary)
+    assert m, summary
+    # Following the advice: the crop is chosen below the new bound, and nothing more is said.
+    p = run(src, "-o", tmp_path / "out.mp4", "-y", "--crop", "auto", "--max-zoom", f"{float(m.group(1)) + 0.02:.2f}")
+    summary = [ln for ln in lines(p) if "automatic crop" in ln][-1]
+    assert p.returncode == 0 and "at its bound" not in summary, summary
+
+
+def test_score_black_border_is_never_negative(tmp_path):
+    """A dark edge in the input that the crop zooms out of view is no border removed."""
+    from stabcli.score import score_pair
+    from stabcli.synth import write_clip
+
+    frames = shaky_clip(20, (320, 180), 30, shake_px=1.0, seed=2)[0]
+    framed = [cv2.copyMakeBorder(f[8:-8, 8:-8], 8, 8, 8, 8, cv2.BORDER_CONSTANT, value=0) for f in frames]
+    zoomed = [cv2.resize(f[18:-18, 32:-32], (320, 180)) for f in framed]
+    write_clip(str(tmp_path / "in.mp4"), framed, 30)
+    write_clip(str(tmp_path / "out.mp4"), zoomed, 30)
+    r = score_pair(str(tmp_path / "in.mp4"), str(tmp_path / "out.mp4"))
+    assert r["black_border_share"] == 0.0
+
+
+def test_score_table_says_why_stability_can_fall_while_jitter_falls():
+    from stabcli.app import SCORE_ROWS, score_table
+
+    r = {"frames": 60, "fps": 30.0, "input_stability": 0.065, "stability": 0.053, "input_jitter_px": 12.6,
+         "jitter_px": 5.2}
+    for key, *_ in SCORE_ROWS:
+        r.setdefault(key, float("nan"))
+        r.setdefault(f"input_{key}", float("nan"))
+    table = score_table(r, "in.mp4", "out.mp4")
+    assert "stability (0-1: share of slow motion)" in table
+    assert "note: jitter fell by 59 %" in table and "not how much motion is left" in table
+    r["stability"] = 0.2  # both say steadier: nothing to explain
+    assert "note:" not in score_table(r, "in.mp4", "out.mp4")
