@@ -32,6 +32,7 @@ from .io.sinks import SinkOptions, is_stream_path, open_sink, partial_path
 from .io.sources import SourceOptions, is_url, open_source
 from .io.writer import ThreadedWriter
 from .latency import LatencyStats
+from .memory import check_look_ahead
 from .pipeline import Stabilizer
 from .trace import FrameRecord, RunStats
 from .twopass import detect_motion, needs_two_passes, plan_path
@@ -343,6 +344,13 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     stab = Stabilizer(config, fps=info.fps, on_frame=on_frame,
                       record_tracks=any(getattr(t, "needs_tracks", False) for t in taps),
                       on_output=on_output if taps else None, plan=plan)
+    try:  # the look-ahead's frames must fit in memory: refused now, not killed hours in
+        note = check_look_ahead(stab.lag_frames, info.width, info.height, bool(planar))
+    except StabError:
+        src.close()
+        raise
+    if note:
+        getattr(src, "notes", []).append(note)
     if live and stab.lag_frames:
         src.close()
         raise StabError(f"live input needs a causal smoother (kalman or none); "

@@ -511,3 +511,41 @@ def test_score_table_says_why_stability_can_fall_while_jitter_falls():
     assert "note: jitter fell by 59 %" in table and "not how much motion is left" in table
     r["stability"] = 0.2  # both say steadier: nothing to explain
     assert "note:" not in score_table(r, "in.mp4", "out.mp4")
+
+
+# --------------------------------------------------------------------------- 19: the look-ahead's memory
+
+def _address_space(limit: int):
+    def set_limit():
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    return set_limit
+
+
+def test_look_ahead_that_does_not_fit_in_memory_is_refused_with_the_figures(tmp_path):
+    src = build(tmp_path / "hd.mkv", videos=((1920, 1080),), n=5)
+    before = sha(src)
+    out = tmp_path / "out.mp4"
+    # ulimit -v 1.5 GB: a --lag of 300 full-HD frames (1.9 GB) cannot fit.
+    p = run(src, "-o", out, "-q", "--smoother", "lag", "--lag", "300", preexec_fn=_address_space(1_500_000_000))
+    assert p.returncode == 2
+    (line,) = lines(p)
+    assert line.startswith("stabilize: error: --lag 300 holds 300 frames of 1920x1080 in memory (1.9 GB), but ")
+    assert "is available: --lag " in line and " at most here" in line
+    assert not out.exists() and sha(src) == before
+    import re
+
+    fits = int(re.search(r"--lag (\d+) at most here", line).group(1))
+    p = run(src, "-o", out, "-q", "--smoother", "lag", "--lag", str(fits), preexec_fn=_address_space(1_500_000_000))
+    assert p.returncode == 0, p.stderr
+    assert decoded(out) == 5
+
+
+def test_large_look_ahead_is_said_with_its_figure(monkeypatch):
+    from stabcli import memory
+    from stabcli.memory import check_look_ahead
+
+    monkeypatch.setattr(memory, "available_bytes", lambda: 16 << 30)  # whatever this machine has free
+    assert check_look_ahead(15, 1280, 720, True) is None  # the default: nothing to say
+    assert check_look_ahead(100, 3840, 2160, True) == "--lag 100 holds 100 frames of 3840x2160 in memory (2.6 GB)"
