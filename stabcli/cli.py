@@ -231,7 +231,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.option("--show-tracks", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Also write the source video with the tracked features and their trails drawn.")
 @click.option("--compare", type=click.Path(dir_okay=False), default=None, metavar="FILE",
-              help="Also write original and stabilized side by side (stacked for portrait).")
+              help="Also write original and stabilized side by side (stacked only for frames over twice as wide as tall).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1, max=256), default=None, metavar="N",
               help="Batch: files stabilized at once, each in its own process [default: the number of cores].")

@@ -289,13 +289,26 @@ def test_compare_video_is_twice_as_wide(run):
     assert np.abs(right - out[60][40:, 10:].astype(int)).mean() < 6
 
 
-def test_compare_video_of_portrait_clip_is_stacked(tmp_path):
+def test_compare_video_of_portrait_clip_is_side_by_side(tmp_path):
+    # Stacked, a portrait clip made a strip twice its height (1080x3840 for a phone's 1080x1920).
     frames, _ = shaky_clip(12, (180, 320), FPS, shake_px=2.0, seed=5)
     src = tmp_path / "portrait.mp4"
     write_clip(str(src), frames, FPS)
     stabilize_file(str(src), str(tmp_path / "out.mp4"), taps=[CompareTap(tmp_path / "cmp.mp4")])
     p = probe(tmp_path / "cmp.mp4")
-    assert (p["width"], p["height"], p["frames"]) == (180, 640, 12)
+    assert (p["width"], p["height"], p["frames"]) == (360, 320, 12)
+
+
+def test_compare_video_of_a_panorama_is_stacked(tmp_path):
+    info = StreamInfo(width=960, height=320, fps=FPS, time_base=Fraction(1, 30), frame_count=None,
+                      codec="h264", pix_fmt="yuv420p")
+    tap = CompareTap(tmp_path / "c.mp4")
+    tap.start(info)
+    img = np.full((320, 960, 3), 100, np.uint8)
+    tap.frame(_record(0), img, img)
+    tap.close()
+    p = probe(tmp_path / "c.mp4")
+    assert (p["width"], p["height"]) == (960, 640)
 
 
 def test_compare_video_is_scaled_to_1920_wide(tmp_path):

@@ -549,3 +549,20 @@ def test_large_look_ahead_is_said_with_its_figure(monkeypatch):
     monkeypatch.setattr(memory, "available_bytes", lambda: 16 << 30)  # whatever this machine has free
     assert check_look_ahead(15, 1280, 720, True) is None  # the default: nothing to say
     assert check_look_ahead(100, 3840, 2160, True) == "--lag 100 holds 100 frames of 3840x2160 in memory (2.6 GB)"
+
+
+# --------------------------------------------------------------------------- 23: overlay text
+
+@pytest.mark.parametrize("scale", [0.45, 0.9, 1.8])
+def test_label_outline_hugs_its_letters(scale):
+    """No ghost letters: every dark outline pixel lies next to a letter's stroke."""
+    from stabcli.diagnostics.overlay import put_label
+
+    img = np.full((140, 1400, 3), 128, np.uint8)
+    put_label(img, "stabilized 12 inliers, outlier x", (6, 90), scale)
+    gray = img[:, :, 0]
+    letters = (gray > 150).astype(np.uint8)  # anti-aliased strokes of small text are not all white
+    near = cv2.dilate(letters, np.ones((7, 7), np.uint8))  # the outline is 1-2 px wide
+    dark = gray < 40
+    assert dark.sum() > 0.3 * letters.sum()  # there is an outline
+    assert (dark & (near == 0)).sum() == 0

@@ -44,9 +44,21 @@ PALETTE = _palette()
 
 
 def put_label(img: np.ndarray, text: str, org: tuple[int, int], scale: float, color=TEXT_BGR) -> None:
-    """Text with a dark outline, readable on any picture (drawn in place)."""
+    """Text with a dark outline, readable on any picture (drawn in place).
+
+    The outline is the same text, same stroke, drawn around the letters at
+    one or two pixels' offset. A wider stroke would not do: OpenCV spaces the
+    letters of a thicker stroke further apart, so its outline drifted away
+    from the letters along the line and showed as ghost letters beside them.
+    """
     thick = max(1, round(scale * 2))
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+    r = 1 if thick <= 2 else 2
+    x, y = org
+    for dx in range(-r, r + 1):
+        for dy in range(-r, r + 1):
+            if (dx or dy) and dx * dx + dy * dy <= r * r + 1:
+                cv2.putText(img, text, (x + dx, y + dy), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick,
+                            cv2.LINE_AA)
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, thick, cv2.LINE_AA)
 
 
@@ -207,12 +219,27 @@ class TrackOverlayTap(_VideoTap):
         put_label(img, "o inlier   x outlier", (8, img.shape[0] - 10), s * 0.8)
 
 
+def stack_vertically(width: int, height: int) -> bool:
+    """Original above stabilized only for frames more than twice as wide as tall.
+
+    On a 16:9 screen the two halves show largest side by side up to 16:9
+    frames and stacked beyond; 2:1 keeps the usual landscape sizes side by
+    side (16:9, 1.85:1 shown as they always were) and stacks panoramas and
+    2.39:1 cinema, which side by side would make a strip. Portrait frames
+    always go side by side: stacked, a phone's 1080x1920 made 1080x3840.
+    """
+    return width > 2 * height
+
+
 class CompareTap(_VideoTap):
     """Video of the original and the stabilized frame together, labelled.
 
-    Side by side for landscape frames; stacked (original on top) when the
-    frame is portrait (height > width), or as ``layout`` forces. Both halves
-    are scaled down (never up) so the video is at most ``max_width_px`` wide.
+    Side by side for landscape and portrait frames alike (a phone's
+    1080x1920 gives 2160x1920, scaled to 1920x1706, where stacking gave a
+    1080x3840 strip no screen shows whole); stacked (original on top) only
+    for frames more than twice as wide as tall (see :func:`stack_vertically`),
+    or as ``layout`` forces. Both halves are scaled down (never up) so the
+    video is at most ``max_width_px`` wide.
 
     Parameters
     ----------
@@ -238,7 +265,7 @@ class CompareTap(_VideoTap):
 
     def start(self, info) -> None:
         w, h = info.width, info.height
-        self.vertical = (h > w) if self.layout == "auto" else self.layout == "vertical"
+        self.vertical = stack_vertically(w, h) if self.layout == "auto" else self.layout == "vertical"
         across = w if self.vertical else 2 * w
         s = min(1.0, self.max_width_px / across)
         # Halves with even sides (scaled only), so 4:2:0 keeps the whole of both.
