@@ -19,6 +19,7 @@ import argparse
 import collections
 import os
 import random
+import re
 import subprocess
 import sys
 import tempfile
@@ -166,7 +167,11 @@ def run_one(v: Variant, samples: dict[str, bytes], folder: str, timeout_s: float
 
 
 def judge(v: Variant, returncode: int, stderr: str, folder: str, out: str) -> Outcome:
-    """Pass exit 0 with an output that decodes, or exit 1 with one clear line and nothing left behind."""
+    """Pass exit 0 with an output that decodes, or exit 1 with one clear line and nothing left behind.
+
+    An input that ended early (exit 1, "ended early ... OUT holds the N frames done") keeps its output:
+    it passes when exactly those N frames decode from it.
+    """
     err = stderr.strip()
     stray = [n for n in os.listdir(folder) if n.startswith(f".{os.path.basename(out).rsplit('.', 1)[0]}.partial")]
     if "Traceback" in err:
@@ -180,6 +185,12 @@ def judge(v: Variant, returncode: int, stderr: str, folder: str, out: str) -> Ou
         lines = [ln for ln in err.splitlines() if ln.strip()]
         if len(lines) != 1 or not lines[0].startswith("stabilize: error: "):
             return Outcome(v, "unclear error", " | ".join(lines[-3:]))
+        kept = re.search(r": ended early: .* holds the (\d+) frames done$", lines[0])
+        if kept:  # an input cut short: the frames that came are kept, and they must be all there
+            n = _decodes(out)
+            if n != int(kept.group(1)):
+                return Outcome(v, "bad output", f"{out}: {n} frames decode, {kept.group(1)} reported")
+            return Outcome(v, "ok", f"ended early, {n} frames kept")
         if os.path.exists(out):
             return Outcome(v, "output left on error", out)
         if "internal error" in lines[0]:  # the CLI's catch-all: a bug, however politely put

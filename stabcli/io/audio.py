@@ -55,7 +55,7 @@ def _header_ok(fmt: str, add) -> bool:
     """Can the ``fmt`` muxer write a header for the stream ``add(container)`` adds?"""
     buf = io.BytesIO()
     try:
-        with av.logging.Capture():  # the muxer's complaint is this module's to say
+        with av.logging.Capture(local=False):  # the muxer's complaint is this module's to say
             c = av.open(buf, "w", format=fmt)
             try:
                 add(c)

@@ -22,7 +22,9 @@ def listening():
     old = av.logging.get_level()
     av.logging.set_level(av.logging.ERROR)
     try:
-        with av.logging.Capture() as logs:
+        # Every thread's lines: while the level is up, a line from another thread that
+        # this did not capture would reach Python's logging and print on stderr.
+        with av.logging.Capture(local=False) as logs:
             try:
                 yield said
             finally:

@@ -62,26 +62,6 @@ class SinkOptions:
 
 
 class Sink(Protocol):
-    def _add_audio(self, streams) -> None:
-        """Copy each audio stream the container plays well, encode the others (see stabcli.io.audio)."""
-        from .audio import AudioEncoder, plan_audio
-
-        fmt = self._c.format.name.split(",")[0]
-        for plan in plan_audio(fmt, fmt.upper(), streams):
-            s = plan.stream
-            try:
-                if plan.action == "copy":
-                    self._copy[s.index] = self._c.add_stream_from_template(s)
-                elif plan.action == "encode":
-                    self._audio_enc[s.index] = AudioEncoder(self._c, s, plan.encoder)
-            except Exception:
-                plan = type(plan)(s, "drop", note=f"audio {s.codec_context.name} left out (cannot be stored in "
-                                                  f"{fmt.upper()})")
-            if plan.action == "drop":
-                self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
-            elif plan.note:
-                self.notes.append(plan.note)
-
     def write(self, image: np.ndarray, pts: int | None) -> None: ...
 
     def copy_packet(self, packet: av.Packet) -> None: ...
