@@ -299,28 +299,26 @@ def test_compare_video_of_portrait_clip_is_side_by_side(tmp_path):
     assert (p["width"], p["height"], p["frames"]) == (360, 320, 12)
 
 
-def test_compare_video_of_a_panorama_is_stacked(tmp_path):
-    info = StreamInfo(width=960, height=320, fps=FPS, time_base=Fraction(1, 30), frame_count=None,
+def _compare_of_flat_frames(tmp_path, width: int, height: int, n: int) -> dict:
+    """Probe of a CompareTap video made from ``n`` flat frames of ``width`` x ``height``."""
+    info = StreamInfo(width=width, height=height, fps=FPS, time_base=Fraction(1, 30), frame_count=None,
                       codec="h264", pix_fmt="yuv420p")
     tap = CompareTap(tmp_path / "c.mp4")
     tap.start(info)
-    img = np.full((320, 960, 3), 100, np.uint8)
-    tap.frame(_record(0), img, img)
+    img = np.full((height, width, 3), 100, np.uint8)
+    for i in range(n):
+        tap.frame(_record(i), img, img)
     tap.close()
-    p = probe(tmp_path / "c.mp4")
+    return probe(tmp_path / "c.mp4")
+
+
+def test_compare_video_of_a_panorama_is_stacked(tmp_path):
+    p = _compare_of_flat_frames(tmp_path, 960, 320, 1)
     assert (p["width"], p["height"]) == (960, 640)
 
 
 def test_compare_video_is_scaled_to_1920_wide(tmp_path):
-    info = StreamInfo(width=1280, height=720, fps=FPS, time_base=Fraction(1, 30), frame_count=None,
-                      codec="h264", pix_fmt="yuv420p")
-    tap = CompareTap(tmp_path / "c.mp4")
-    tap.start(info)
-    img = np.full((720, 1280, 3), 100, np.uint8)
-    for i in range(3):
-        tap.frame(_record(i), img, img)
-    tap.close()
-    p = probe(tmp_path / "c.mp4")
+    p = _compare_of_flat_frames(tmp_path, 1280, 720, 3)
     assert (p["width"], p["height"], p["frames"]) == (1920, 540, 3)
 
 
