@@ -566,3 +566,12 @@ def test_label_outline_hugs_its_letters(scale):
     dark = gray < 40
     assert dark.sum() > 0.3 * letters.sum()  # there is an outline
     assert (dark & (near == 0)).sum() == 0
+
+
+def test_pcm_into_mpeg_ts_is_encoded_not_hidden_as_private_data(tmp_path):
+    src = build(tmp_path / "in.mov", audio="pcm_s16le")
+    p = run(src, "-o", tmp_path / "out.ts", "-q")
+    assert p.returncode == 0
+    (line,) = lines(p)
+    assert "pcm_s16le encoded to AAC (MPEG-TS players" in line
+    assert [s[1] for s in streams(tmp_path / "out.ts") if s[0] == "audio"] == ["aac"]

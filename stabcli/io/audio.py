@@ -29,7 +29,17 @@ PLAYS_WELL = {
     "3gp": {"aac", "amr_nb", "amr_wb"},
     "webm": {"opus", "vorbis"},
     "flv": {"aac", "mp3"},
+    # MPEG-TS has stream types for these only; anything else goes in as private data no player decodes.
+    "mpegts": {"aac", "aac_latm", "mp3", "mp2", "ac3", "eac3", "opus", "dts", "truehd"},
 }
+#: How a muxer is named to the user.
+LABELS = {"mpegts": "MPEG-TS", "matroska": "Matroska", "webm": "WebM", "ipod": "M4V", "nut": "NUT"}
+
+
+def container_label(fmt: str) -> str:
+    return LABELS.get(fmt, fmt.upper())
+
+
 #: Encoder used when a stream cannot be copied (default AAC: every MP4/MOV/FLV/TS player has it).
 ENCODER = {"webm": "libopus", "ogg": "libopus"}
 _ENCODER_LABEL = {"aac": "AAC", "libopus": "Opus"}

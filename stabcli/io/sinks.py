@@ -166,10 +166,10 @@ class AVSink:
 
     def _add_audio(self, streams) -> None:
         """Copy each audio stream the container plays well, encode the others (see stabcli.io.audio)."""
-        from .audio import AudioEncoder, plan_audio
+        from .audio import AudioEncoder, container_label, plan_audio
 
         fmt = self._c.format.name.split(",")[0]
-        for plan in plan_audio(fmt, fmt.upper(), streams):
+        for plan in plan_audio(fmt, container_label(fmt), streams):
             s = plan.stream
             try:
                 if plan.action == "copy":
@@ -178,7 +178,7 @@ class AVSink:
                     self._audio_enc[s.index] = AudioEncoder(self._c, s, plan.encoder)
             except Exception:
                 plan = type(plan)(s, "drop", note=f"audio {s.codec_context.name} left out (cannot be stored in "
-                                                  f"{fmt.upper()})")
+                                                  f"{container_label(fmt)})")
             if plan.action == "drop":
                 self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
             elif plan.note:
