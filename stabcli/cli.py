@@ -258,18 +258,27 @@ def check_outputs(outputs, sink_opts: SinkOptions, given, quiet: bool) -> None:
 
 
 def summary_line(result, auto_crop: bool = False) -> str:
+    from .trace import HELD_CUT
+
     st = result.stats
     parts = [f"{result.frames_out} frames in {result.seconds:.1f} s ({result.fps:.1f} fps)",
              f"correction mean {st.corr_mean_px:.1f} px, max {st.corr_max_px:.1f} px"]
     if auto_crop:
-        parts.append(f"automatic crop {100 * (1 - 1 / result.zoom):.1f} % (zoom {result.zoom:.3f})")
+        crop = f"automatic crop {100 * (1 - 1 / result.zoom):.1f} % (zoom {result.zoom:.3f})"
+        if result.zoom_wanted > result.zoom + 1e-3:
+            # At its bound, the clip's shake was eased off rather than held: say what would hold it.
+            more = (f"--max-zoom {result.zoom_wanted:.2f} would hold it" if result.zoom_wanted < 2.0 - 1e-3
+                    else "even --max-zoom 2 would not hold it all")
+            crop += f", at its bound: the shake needed more, eased off instead ({more})"
+        parts.append(crop)
     if st.fallback_frames:
         reasons = ", ".join(f"{k}: {v}" for k, v in st.fallbacks.most_common(3))
         parts.append(f"{st.fallback_frames} frames fell back ({reasons})")
     else:
         parts.append("no fallbacks")
     if st.limited:
-        parts.append(f"{st.limited} frames held by the crop budget")
+        parts.append(f"{st.limited} frames held by the crop budget (over {100 * HELD_CUT:.0f} % of their "
+                     f"correction cut)")
     if result.decode_errors:
         parts.append(f"{result.decode_errors} damaged packets skipped")
     if result.dropped:
@@ -362,6 +371,9 @@ def write_stats_json(target, latency) -> None:
               help="Container for - and URLs [default: nut for -, mpegts for udp/srt/tcp].")
 @click.option("--input-format", type=click.Choice(["rawvideo", "nut", "y4m", "matroska", "mpegts"]), default=None,
               help="Force the input container (needed for raw frames on stdin).")
+@click.option("--stream", "stream_index", type=click.IntRange(min=0), default=None, metavar="N",
+              help="Video stream to stabilize, by its index as ffprobe lists it (#0:N) [default: the one FFmpeg "
+                   "picks: the largest picture, cover art last].")
 @click.option("--size", callback=parse_size, metavar="WxH", help="Raw input size, or the size to ask a camera for.")
 @click.option("--pix-fmt", type=click.Choice(RAW_PIX_FMTS), default=None, help="Raw input pixel format.")
 @click.option("--fps", type=FiniteFloatRange(min=0.1, max=1000), default=None, help="Raw input rate, or a camera request.")
@@ -409,7 +421,7 @@ def write_stats_json(target, latency) -> None:
 @click.option("--show-tracks", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Also write the source video with the tracked features and their trails drawn.")
 @click.option("--compare", type=click.Path(dir_okay=False), default=None, metavar="FILE",
-              help="Also write original and stabilized side by side (stacked for portrait).")
+              help="Also write original and stabilized side by side (stacked only for frames over twice as wide as tall).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1, max=256), default=None, metavar="N",
               help="Batch: files stabilized at once, each in its own process [default: the number of cores].")
@@ -423,8 +435,8 @@ def write_stats_json(target, latency) -> None:
               help="Batch: run each file as a task on a Dask scheduler (tcp://host:8786); paths must be on "
                    "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
-def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
-         stall_timeout, overwrite, smoother, smoothing_s, lag, motion, crop, motion_file, max_zoom, border,
+def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, fps, live, realtime, show_stats,
+         stats_json, stall_timeout, overwrite, smoother, smoothing_s, lag, motion, crop, motion_file, max_zoom, border,
          analysis_width,
          codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
          n_jobs, suffix, out_ext, skip_existing, cluster):
@@ -478,7 +490,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         batch_opts = {"--format": out_format, "--input-format": input_format, "--size": size, "--pix-fmt": pix_fmt,
                       "--fps": fps, "--live": live, "--realtime": realtime, "--stats": show_stats,
                       "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare,
-                      "--motion-file": motion_file}
+                      "--motion-file": motion_file, "--stream": stream_index is not None}
         refused = [name for name, value in batch_opts.items() if value]
         if refused:
             raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
@@ -510,7 +522,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     target, stats_target, taps = plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir,
                                               plot_format, show_tracks, compare)
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
-                                copy_audio=not no_audio)
+                                copy_audio=not no_audio, stream=stream_index)
 
     from .progress import advance, bar_label
 
@@ -557,13 +569,14 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
             bar.close()
         # Said even with -q: frames lost from a damaged input are not progress chatter.
         for warning in result.warnings:
-            say(f"stabilize: warning: {warning}")
+            if warning != result.ended_early or result.live:  # not live: the error line below says it
+                say(f"stabilize: warning: {warning}")
         if not quiet:
             for note in result.notes:
                 say(f"stabilize: {note}")
     except StabError as e:
         _discard(stats_target, *taps)
-        _fail(str(e), bar=bar)
+        _fail(str(e), getattr(e, "exit_code", 1), bar=bar)
     except KeyboardInterrupt as e:
         _discard(stats_target, *taps)
         what = "interrupted" if getattr(e, "signame", "SIGINT") == "SIGINT" else f"stopped by {e.signame}"
@@ -611,8 +624,13 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
             say(f"stabilize: error: {line}")
         say(f"stabilize: {how}: {output} holds the {result.frames_out} frames done")
         sys.exit(130)
+    if result.ended_early and not result.live:
+        # The output is kept (complete and playable as far as the input went), but a script must not
+        # take a third of a video for the whole of it.
+        where = "stdout" if output == "-" else output
+        errors.append(f"{result.ended_early}; {where} holds the {result.frames_out} frames done")
     if errors:
-        # The video is complete and in place; a diagnostics output is not.
+        # The video is complete and in place; a diagnostics output (or the input's end) is not.
         for line in errors:
             say(f"stabilize: error: {line}")
         sys.exit(1)

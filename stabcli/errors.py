@@ -6,7 +6,8 @@ class StabError(Exception):
 
 
 class SettingError(StabError):
-    """A setting that cannot work (a container, encoder or option refused): found before the first frame.
-
-    The CLI exits 2 for it, as for any usage error.
+    """A setting that cannot work (a container, encoder or option refused, or one this input cannot
+    take once it is open): found before the first frame. The CLI exits 2 for it, as for any usage error.
     """
+
+    exit_code = 2

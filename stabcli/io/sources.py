@@ -24,7 +24,7 @@ from typing import Protocol
 import av
 import numpy as np
 
-from ..errors import StabError
+from ..errors import SettingError, StabError
 from ..picture import YUV420
 
 
@@ -46,6 +46,8 @@ class StreamInfo:
     # how much of a file that does not count its frames (Matroska, MPEG-TS) was
     # lost when the decoded frames end early.
     duration_s: float | None = None
+    #: where the video's timestamps start (s): a header's duration may count from 0 or from here
+    start_s: float = 0.0
 
 
 @dataclass
@@ -99,19 +101,28 @@ def _open_container(spec, name=None, path=None, **kw):
     path = path if path is not None else spec
     # metadata_errors="replace": a damaged or foreign-encoded tag (title, handler
     # name) must not stop a video from opening; PyAV raises UnicodeDecodeError otherwise.
+    from .fflog import listening
+
+    said = [""]
     try:
-        return av.open(spec, mode="r", metadata_errors="replace", **kw)
+        with listening() as said:
+            return av.open(spec, mode="r", metadata_errors="replace", **kw)
     except FileNotFoundError:
         raise StabError(f"{name}: no such file") from None
     except IsADirectoryError:
         raise StabError(f"{name}: is a directory, not a video") from None
     except PermissionError:
         raise StabError(f"{name}: permission denied") from None
+    except av.error.ExitError:
+        # PyAV's own timeout interrupted FFmpeg: nothing came at all.
+        raise StabError(f"{name}: nothing received for {kw.get('timeout') or 10:g} s (is the sender running, "
+                        f"and sending to this address and port?)") from None
     except av.error.FFmpegError as e:
         if _mp4_without_index(path):
             raise StabError(f"{name}: MP4 index (moov box) not found: the recording was cut off before it "
                             f"was finished, or the file is damaged; its frames cannot be located") from None
-        raise StabError(f"{name}: cannot open as video ({_ff_reason(e)})") from None
+        # FFmpeg's log has the reason its error code does not (a y4m picture size it refuses is "EBUSY").
+        raise StabError(f"{name}: cannot open as video ({said[0] or _ff_reason(e)})") from None
     except (UnicodeError, ValueError) as e:
         raise StabError(f"{name}: cannot open as video (damaged header: {e})") from None
 
@@ -202,13 +213,60 @@ def check_picture_size(name: str, width: int, height: int) -> None:
                         f"(at least {MIN_SIDE_PX}x{MIN_SIDE_PX})")
 
 
+def _stream_score(v) -> int:
+    """How much FFmpeg wants video stream ``v`` when none is named (its ``-map`` default).
+
+    The largest picture wins, a stream marked default gets a bonus, and cover
+    art or a thumbnail (an attached picture) comes last, as in ffmpeg's own
+    automatic stream selection; ties go to the lowest index.
+    """
+    from av.stream import Disposition
+
+    disp = v.disposition or Disposition(0)
+    if disp & Disposition.attached_pic:
+        return 1
+    cc = v.codec_context
+    area = (cc.width * cc.height) if cc is not None else 0
+    return area + 5_000_000 * bool(disp & Disposition.default)
+
+
+def describe_stream(v) -> str:
+    cc = v.codec_context
+    return f"#{v.index} ({cc.width}x{cc.height} {cc.name})" if cc is not None else f"#{v.index}"
+
+
+def pick_video_stream(container, wanted: int | None = None, name: str = "input"):
+    """The video stream to stabilize: ``wanted`` (an index as ffprobe lists it) or FFmpeg's pick.
+
+    Returns ``(stream, note)``; ``note`` says which stream was taken when the
+    input has several (None otherwise).
+    """
+    videos = list(container.streams.video)
+    if wanted is not None:
+        match = [v for v in videos if v.index == wanted]
+        if not match:
+            have = ", ".join(describe_stream(v) for v in videos) or "none"
+            raise SettingError(f"--stream {wanted}: {name} has no such video stream (video streams: {have})")
+        return match[0], None
+    best = max(videos, key=lambda v: (_stream_score(v), -v.index))
+    if len(videos) == 1:
+        return best, None
+    others = ", ".join(describe_stream(v) for v in videos if v is not best)
+    return best, (f"{name}: {len(videos)} video streams; stabilized stream {describe_stream(best)}, the one FFmpeg "
+                  f"picks (largest picture), not {others}; --stream N takes another")
+
+
 class AVSource:
     """Frames decoded by PyAV from a file, URL or file-like object."""
 
     def __init__(self, spec, name: str | None = None, copy_audio: bool = True, picture: str = "bgr24",
-                 path: str | None = None, **open_kw):
-        """``path``: the local file ``spec`` opens, when it is one (``spec`` is then FFmpeg's spelling of it)."""
+                 path: str | None = None, stream: int | None = None, **open_kw):
+        """``path``: the local file ``spec`` opens, when it is one (``spec`` is then FFmpeg's spelling of it);
+        ``stream``: the video stream to take (its index as ffprobe lists it), else FFmpeg's pick."""
         self.name = name or str(spec)
+        self._wanted = stream
+        #: what the user should know about the choices made reading this input, one sentence each
+        self.notes: list[str] = []
         #: "bgr24" (H x W x 3), "gray" (H x W, the luma) or "yuv420p" (a YUV420, planes kept);
         #: may be changed after opening, before the first frame is taken.
         self.picture = picture
@@ -222,6 +280,14 @@ class AVSource:
             if os.path.isfile(path) and os.path.getsize(path) == 0:
                 raise StabError(f"{self.name}: empty file (0 bytes)")
         self._copy_audio = copy_audio
+        self._timeout_s = open_kw.get("timeout")
+        #: why the input stopped before its end, when a read failed (a stalled or lost network source)
+        self.read_error: str | None = None
+        #: end (s, from the video's start) of the latest audio packet: a file whose audio
+        #: outlasts its video was read to its end even though the video stops earlier
+        self.read_until_s = float("nan")
+        #: seconds spent in the read that timed out (waiting is not work: fps leaves it out)
+        self.idle_s = 0.0
         self._c = _open_container(spec, self.name, path, **open_kw)
         try:
             self._v = self._video_stream()
@@ -237,7 +303,9 @@ class AVSource:
             if not kinds:
                 raise StabError(f"{self.name}: no streams found (damaged, or not a video)")
             raise StabError(f"{self.name}: no video stream (found: {', '.join(kinds)})")
-        v = self._c.streams.video[0]
+        v, note = pick_video_stream(self._c, self._wanted, self.name)
+        if note:
+            self.notes.append(note)
         if v.codec_context is None:
             raise StabError(f"{self.name}: video codec unknown to this FFmpeg (damaged header, or an "
                             f"unsupported codec)")
@@ -288,11 +356,21 @@ class AVSource:
             frame_count=self._v.frames or None, codec=cc.name, pix_fmt=str(cc.pix_fmt),
             rotation_deg=first.rotation_deg, copy_streams=self._copy, name=self.name,
             duration_s=_declared_duration_s(self._c, self._v),
+            start_s=float(self._v.start_time * self._v.time_base) if self._v.start_time and self._v.time_base else 0.0,
         )
 
+    def _read_error(self, e: Exception) -> str:
+        if isinstance(e, av.error.ExitError):
+            self.idle_s = float(self._timeout_s or 0.0)
+            return f"no data for {self._timeout_s or 10:g} s: the source stalled"
+        return f"read failed: {_ff_reason(e)}"
+
     def _decode(self) -> Iterator[Frame]:
-        streams = (self._v, *self._copy)
+        # Every audio stream is demuxed (not only those copied) to know where the file ends.
+        streams = (self._v, *self._c.streams.audio)
+        copied = {s.index for s in self._copy}
         start = self._v.start_time or 0
+        start_s = float(start * self._v.time_base) if self._v.time_base else 0.0
         tb = self._v.time_base or Fraction(1, 30)
         pending: list[av.Packet] = []  # copy packets seen before the sink was attached
         demux = self._c.demux(*streams)
@@ -303,12 +381,19 @@ class AVSource:
                 break
             except av.error.EOFError:
                 break
-            except av.error.FFmpegError:
-                # A damaged container: keep what decoded so far.
-                self.decode_errors += 1
+            except av.error.FFmpegError as e:
+                # A damaged container, or a source that stopped sending: keep what decoded so far.
+                if isinstance(e, av.error.InvalidDataError):
+                    self.decode_errors += 1
+                else:
+                    self.read_error = self._read_error(e)
                 break
+            if packet.stream.index != self._v.index and packet.pts is not None and packet.stream.time_base:
+                end = float((packet.pts + (packet.duration or 0)) * packet.stream.time_base) - start_s
+                if not end <= self.read_until_s:
+                    self.read_until_s = end
             if packet.stream.index != self._v.index:
-                if packet.dts is None:
+                if packet.dts is None or packet.stream.index not in copied:
                     continue
                 if self.on_packet is None:
                     pending.append(packet)
@@ -398,6 +483,7 @@ class SourceOptions:
     pix_fmt: str | None = None  # raw input pixel format: bgr24, rgb24, gray, yuv420p
     fps: float | None = None  # raw input rate or a camera request
     copy_audio: bool = True
+    stream: int | None = None  # the video stream to read (index as ffprobe lists it); None: FFmpeg's choice
     timeout_s: float = 10.0  # network inputs: give up when nothing arrives for this long
     # Pictures as "bgr24" (H x W x 3), "gray" (H x W: all a motion pass needs) or
     # "yuv420p" (stabcli.picture.YUV420: planes kept, for a YUV encoder).
@@ -489,12 +575,14 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         options.update(video_size=f"{opts.size[0]}x{opts.size[1]}", pixel_format=opts.pix_fmt,
                        framerate=f"{opts.fps:g}")
     if spec == "-":
-        if sys.stdin is None or sys.stdin.isatty():
+        if sys.stdin is None or not _fd_open(0):
+            raise StabError("-: stdin is closed, nothing to read (pipe a video in: ... | stabilize - -o OUT)")
+        if sys.stdin.isatty():
             raise StabError("-: stdin is a terminal, not a video stream (pipe one in)")
         # Not live by default: a pipe's writer waits for us, so nothing needs dropping
         # (`ffmpeg -i file -f nut - | stabilize -` must keep every frame).
         return AVSource("pipe:0", name="stdin", copy_audio=opts.copy_audio, picture=opts.picture, options=options,
-                        **open_kw)
+                        stream=opts.stream, **open_kw)
     cam = camera_index(spec)
     if cam is not None and not os.path.exists(spec):
         return CameraSource(cam, opts)
@@ -506,7 +594,7 @@ def open_source(spec: str, opts: SourceOptions | None = None):
             raise StabError(f"{spec}: permission denied")
         # FFmpeg's file protocol, so that no name is read as another protocol (pipe:0, a colon in it).
         return AVSource("file:" + path, name=spec, path=path, copy_audio=opts.copy_audio, picture=opts.picture,
-                        options=options or None, **open_kw)
+                        options=options or None, stream=opts.stream, **open_kw)
     if spec.startswith("file:"):
         # FFmpeg's spelling of a local file: given the path itself, the output checks know it is the input.
         raise StabError(f"{spec}: no such file (for a local file give its path itself, without file:)")
@@ -516,7 +604,7 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         options.setdefault("timeout", us)
         options.setdefault("rw_timeout", us)
         src = AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options,
-                       timeout=opts.timeout_s, **open_kw)
+                       timeout=opts.timeout_s, stream=opts.stream, **open_kw)
         # Streaming protocols deliver in real time: live. http(s) and ftp are
         # usually a file being downloaded, which must not lose frames for being
         # faster than us (a live HTTP stream can be marked with --live).
@@ -524,6 +612,14 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         src.info = _with(src.info, live=scheme in LIVE_SCHEMES)
         return src
     raise StabError(f"{spec}: no such file")
+
+
+def _fd_open(fd: int) -> bool:
+    try:
+        os.fstat(fd)
+        return True
+    except OSError:
+        return False
 
 
 def _with(info: StreamInfo, **changes) -> StreamInfo:
