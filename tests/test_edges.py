@@ -439,7 +439,9 @@ def test_ctrl_c_at_start_up_is_one_line(tmp_path, clip, delay):
     if proc.returncode == 0:  # finished before the signal came: nothing to check
         return
     assert proc.returncode == 130 and "Traceback" not in err, err
-    assert [ln for ln in err.splitlines() if "error" in ln][-1].startswith("stabilize: error: interrupted")
+    last = [ln for ln in err.splitlines() if ln.strip()][-1]
+    # Before the first frame: "error: interrupted; nothing written"; later, what the output holds.
+    assert last.startswith(("stabilize: error: interrupted", "stabilize: interrupted: ")), err
     assert leftovers(tmp_path) == []
 
 
