@@ -430,6 +430,9 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
                     result.stalled = True
             if result.stalled:
                 raise OutputStalled(writer.stall_timeout_s)
+            # Counted by the sink: an interrupt between handing a frame over and counting it must not
+            # make the summary one short of what the file holds.
+            result.frames_out = getattr(sink, "frames_written", result.frames_out)
             if not (result.interrupted or result.downstream_closed) and getattr(sink, "timestamps_repaired", 0):
                 result.warnings.append(f"{info.name or 'input'}: {sink.timestamps_repaired} damaged or "
                                        f"discontinuous timestamps replaced to keep the output playable")

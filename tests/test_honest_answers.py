@@ -297,7 +297,7 @@ def test_closed_stdin_is_not_called_a_terminal(tmp_path):
     import os
 
     p = run("-", "-o", tmp_path / "out.mp4", "-q", preexec_fn=lambda: os.close(0))
-    assert p.returncode == 1
+    assert p.returncode == 2  # refused before anything is opened (stabcli.entry notes the closed stream)
     (line,) = lines(p)
     assert "stdin is closed" in line and "terminal" not in line
 
@@ -317,18 +317,25 @@ def test_silent_udp_input_says_nothing_came():
     assert "Immediate exit" not in str(e.value)
 
 
-@pytest.mark.parametrize("args, needle", [
-    (("--codec", "mjpeg", "-o", "{d}/out.mkv"), "encoder 'mjpeg' cannot write matroska output: Non full-range YUV"),
-    (("--codec", "png", "-o", "{d}/out.mp4"), "pixel format yuv420p is not supported by the png encoder"),
-    (("--codec", "libx264", "-o", "-", "--format", "y4m"), "encoder 'libx264' cannot write yuv4mpegpipe output"),
-])
-def test_encoder_and_container_mismatch_gives_ffmpegs_reason(tmp_path, args, needle):
+def test_encoder_and_container_mismatch_gives_ffmpegs_reason(tmp_path):
     src = build(tmp_path / "in.mkv")
-    p = run(src, "-q", *(a.format(d=tmp_path) for a in args))
-    assert p.returncode in (1, 2)  # 2 once such a pair is refused before the first frame
+    p = run(src, "-q", "--codec", "libx264", "-o", "-", "--format", "y4m")
+    assert p.returncode == 2  # refused before the first frame
     (line,) = lines(p)
-    assert needle in line and "write failed" not in line
+    assert "the yuv4mpegpipe container cannot hold libx264" in line and "write failed" not in line
+    assert "written to a pipe" not in line  # the pair is the problem, not the pipe
     assert sorted(f.name for f in tmp_path.iterdir()) == ["in.mkv"]  # no output, no partial file
+
+
+@pytest.mark.parametrize("codec, ext", [("mjpeg", "mkv"), ("png", "mp4")])
+def test_encoders_that_want_another_pixel_format_get_it(tmp_path, codec, ext):
+    """mjpeg wants full-range YUV, png RGB: the output plan gives each its own, so they just work."""
+    src = build(tmp_path / "in.mkv")
+    out = tmp_path / f"out.{ext}"
+    p = run(src, "-q", "--codec", codec, "-o", out)
+    assert p.returncode == 0, p.stderr
+    with av.open(str(out)) as c:
+        assert c.streams.video[0].codec_context.name == codec and sum(1 for _ in c.decode(video=0)) > 0
 
 
 @pytest.mark.parametrize("ext", ["mp4", "mkv", "avi"])

@@ -354,7 +354,19 @@ def _try_header(target: str, plan: OutputPlan, label: str) -> None:
     """Write the container's header into memory, seekable or not as ``target`` is."""
     if av.format.ContainerFormat(plan.muxer).no_file:
         return  # rtsp and rtp open their own connections: nothing to try without the network
-    buf = _NoSeek() if not seekable(target) else _Seekable()
+    reason = _header_refusal(plan, _NoSeek() if not seekable(target) else _Seekable())
+    if reason is None:
+        return
+    if not seekable(target) and _header_refusal(plan, _Seekable()) is None:
+        raise SettingError(f"{label}: the {plan.muxer} container cannot be written to a pipe or a stream "
+                           f"({reason}); use --format nut, matroska or mpegts")
+    # Refused even where it could seek: the container and the encoder do not go together.
+    raise SettingError(f"{label}: the {plan.muxer} container cannot hold {plan.codec} output ({reason}); give "
+                       f"another --codec or --format") from None
+
+
+def _header_refusal(plan: OutputPlan, buf) -> str | None:
+    """Why the muxer refuses to start in ``buf`` (FFmpeg's own words where it logged them), or None."""
     try:
         with _quiet_stderr() as said, av.open(buf, "w", format=plan.muxer, options=dict(plan.container_options)) as c:
             s = c.add_stream(plan.codec, rate=30)
@@ -362,11 +374,8 @@ def _try_header(target: str, plan: OutputPlan, label: str) -> None:
             s.options = {k: v for k, v in plan.options.items() if k != "preset"}
             c.start_encoding()
     except (av.error.FFmpegError, ValueError) as e:
-        where = "a pipe or a stream" if not seekable(target) else "a file"
-        reason = said.text.strip().splitlines()[-1] if said.text.strip() else (getattr(e, "strerror", None) or e)
-        hint = "; use --format nut, matroska or mpegts" if not seekable(target) else ""
-        raise SettingError(f"{label}: the {plan.muxer} container cannot be written to {where} ({reason}){hint}") \
-            from None
+        return said.text.strip().splitlines()[-1] if said.text.strip() else str(getattr(e, "strerror", None) or e)
+    return None
 
 
 class _NoSeek:
