@@ -76,7 +76,7 @@ AUTO_CROP_DEFAULT = ("l1",)
 
 
 def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: float | str | None, border: str,
-                 analysis_width: int, max_zoom: float | None = None) -> StabilizerConfig:
+                 analysis_width: int, max_zoom: float | None = None, delay: int = 0) -> StabilizerConfig:
     """The config ``stabilize`` runs with; ``crop`` is a percentage, ``"auto"`` or None (the smoother's default)."""
     if crop is None:
         crop = "auto" if smoother in AUTO_CROP_DEFAULT else RenderConfig.crop_percent
@@ -104,7 +104,7 @@ def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: f
     return StabilizerConfig(
         features=FeatureConfig(analysis_width=analysis_width),
         motion=MotionConfig(model=MotionModel(motion)),
-        smoothing=SmoothingConfig(method=smoother, time_constant_s=smoothing, lag_frames=lag),
+        smoothing=SmoothingConfig(method=smoother, time_constant_s=smoothing, lag_frames=lag, delay_frames=delay),
         render=RenderConfig(crop_percent=percent, border=Border(border), max_zoom=max_zoom, auto_crop=auto),
     )
 
@@ -186,11 +186,13 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Write the --stats figures as JSON.")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
-              help="Camera-path smoother: kalman (causal, live), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), l1 (offline optimal path, two passes over a file), tripod (lock the view), none (baseline).")
+              help="Camera-path smoother: kalman (causal, live), planner (crop-aware, causal; --delay frames ahead), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), l1 (offline optimal path, two passes over a file), tripod (lock the view), none (baseline).")
 @click.option("--smoothing", "smoothing_s", type=click.FloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
               metavar="SECONDS", help="Smoothing time constant of the kalman smoother (lag uses half its look-ahead).")
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
               help="Look-ahead of the lag and gaussian smoothers; lag smooths with a time constant of half of it.")
+@click.option("--delay", type=click.IntRange(min=0, max=5), default=SmoothingConfig.delay_frames, show_default=True,
+              metavar="FRAMES", help="Frames the planner smoother waits for before showing one (0-5; 0 is live).")
 @click.option("--motion", type=click.Choice([m.value for m in MotionModel]), default="similarity", show_default=True,
               help="Motion model fitted between frames.")
 @click.option("--crop", callback=parse_crop, default=None, metavar="PERCENT|auto",
@@ -234,7 +236,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
                    "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
 def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
-         overwrite, smoother, smoothing_s, lag, motion, crop, max_zoom, border, analysis_width,
+         overwrite, smoother, smoothing_s, lag, delay, motion, crop, max_zoom, border, analysis_width,
          codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
          n_jobs, suffix, out_ext, skip_existing, cluster):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
@@ -259,7 +261,9 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         raise click.UsageError(f"--live/--realtime need a causal smoother (kalman, tripod or none), not {smoother}")
     if (live or realtime) and crop == "auto":
         raise click.UsageError("--live/--realtime cannot use --crop auto (it reads the input twice)")
-    config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom)
+    if delay and smoother != "planner":
+        raise click.BadParameter(f"only the planner smoother takes a delay, not {smoother}", param_hint="--delay")
+    config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom, delay)
     from .twopass import needs_two_passes
 
     if show_tracks and needs_two_passes(config):

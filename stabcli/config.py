@@ -118,11 +118,15 @@ class SmoothingConfig:
     lag_frames: int = 15  # used by look-ahead smoothers only
     # Time constant of the lag smoother; None: half its look-ahead (see smoothing/lag.py).
     lag_time_constant_s: float | None = None
+    # Frames the planner waits for before showing one (--delay): 0 is live; each frame
+    # of look-ahead is measured, not predicted (33 ms at 30 fps).
+    delay_frames: int = 0
 
     def __post_init__(self) -> None:
         _check(self.time_constant_s > 0, "smoothing time constant must be > 0 s")
         _check(self.steady_jitter_px >= 0, "steady threshold must be >= 0")
         _check(self.lag_frames >= 0, "lag must be >= 0 frames")
+        _check(0 <= self.delay_frames <= 5, "delay must be 0 to 5 frames")
         _check(self.lag_time_constant_s is None or self.lag_time_constant_s > 0, "lag time constant must be > 0 s")
 
 

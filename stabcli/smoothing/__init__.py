@@ -10,6 +10,7 @@ frames and nothing else.
 from . import kalman as _kalman  # noqa: F401  (registers "kalman")
 from . import l1 as _l1  # noqa: F401  (registers "l1")
 from . import lag as _lag  # noqa: F401  (registers "lag", "tripod")
+from . import planner as _planner  # noqa: F401  (registers "planner")
 from . import window as _window  # noqa: F401  (registers "none", "gaussian")
 from .base import REGISTRY, WHOLE_STREAM, Smoothed, Smoother, Stream, is_offline, make_smoother, register
 

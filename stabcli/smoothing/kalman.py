@@ -116,7 +116,7 @@ class KalmanSmoother:
         a = 1.0 - np.exp(-dt / (STAGE2_RATIO * tau))
         self._y = pred + a * (x[:, 0] - pred)
 
-        weight = self._steady_weight()
+        weight = self.steady_weight()
         path = raw + weight * (self._y - raw)
         return [Smoothed(idx, path, K[:, 0].copy(), nu)]
 
@@ -129,7 +129,17 @@ class KalmanSmoother:
         self._var += b_var * ((nu - self._mean) ** 2 / S - self._var)
         self._var_w += b_var * (1.0 - self._var_w)
 
-    def _steady_weight(self) -> np.ndarray:
+    @property
+    def position(self) -> np.ndarray:
+        """Stage 1's position estimate per axis (raw units)."""
+        return self._x[:, 0]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Stage 1's velocity estimate per axis (raw units per second)."""
+        return self._x[:, 1]
+
+    def steady_weight(self) -> np.ndarray:
         """Per axis: 1 where it jitters, 0 where it is already steady, a ramp between."""
         thr = self.cfg.steady_jitter_px
         if thr <= 0:

@@ -1,0 +1,279 @@
+"""Crop-aware path planner: receding-horizon (model-predictive) smoothing, live.
+
+At every frame the planner plans the virtual camera over a short horizon
+and shows only the first planned frame (the receding horizon of
+model-predictive control). The plan minimises, per axis,
+
+    J = sum_k w3 (D^3 p)_k^2 + w2 (D^2 p)_k^2 + w1 (D p)_k^2   (jerk, acceleration, speed)
+      + sum_k w0 (p_k - c_k)^2                                 (a small pull to the raw path)
+      + wa (p_first - p_first^prev)^2                          (the previous plan's view of it)
+
+where the differences reach back into the poses already *shown* (fixed, so
+the plan joins them without a kink: the anchor of Liu et al., MeshFlow,
+ECCV 2016, Eq. 4), subject to the crop window:
+
+* hard on the frames already measured: ``|p_k - c_k| <= B_k``;
+* soft (a quadratic penalty beyond it) on the predicted frames, whose raw
+  path ``c_k = c_t + v dt (rho + rho^2 + ... + rho^k)`` comes from the
+  velocity of a constant-velocity Kalman filter, damped by ``rho`` per frame
+  so a pan that stops is not predicted to go on for the whole horizon.
+
+So the planner sees the wall coming and starts following a move early and
+smoothly, instead of running into the budget and letting the shake through
+as a limiter that blends back to the raw path does.
+
+The crop bound counts rotation and zoom (Grundmann et al., CVPR 2011,
+Eq. 8): a corner ``q`` of the crop window maps into the source frame at
+about ``q - t - theta J q - sigma q`` for a correction (t, theta, sigma), so
+with the window's half-size (w', h') and the margins (m_x, m_y) every corner
+stays inside when
+
+    |t_x| + h' |theta| - w' sigma <= m_x,     |t_y| + w' |theta| - h' sigma <= m_y.
+
+Angle and scale are planned first, each within a fixed share of the
+margin; x and y then get what is left at every frame of their plan. The
+pipeline's exact geometric check stays behind it as a safety net.
+
+With ``delay`` N (``--delay``) the last N frames are measured before a frame
+is shown: the same problem, with N more hard-bounded, measured frames
+after the one shown (a constrained fixed-lag smoother).
+
+The problem is a small banded QP with a constant matrix (one per stream),
+solved exactly by an active set (:mod:`.qp`): with no bound active a
+frame costs one matrix product per axis.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..config import SmoothingConfig
+from .base import Smoothed, Stream, register
+from .kalman import KalmanSmoother
+from .qp import box_qp
+
+#: Time constant (s) of the jitter envelope estimate.
+JITTER_WINDOW_S = 1.0
+#: The tube keeps at least this share of the budget, however large the jitter.
+TUBE_MIN = 0.3
+
+#: Most look-ahead ``--delay`` accepts (frames).
+MAX_DELAY = 5
+
+
+@dataclass(frozen=True)
+class PlannerTuning:
+    """Weights of the plan, in units of its time constant ``T`` (frames).
+
+    Chosen by replaying the raw paths of the shared real clips and the samples
+    through planner and crop limiter, and by the frequency response on sines
+    (tests/test_planner.py): a pure jerk cost (gyroflow's weighting) planned over
+    0.5 s rang at 0.5 Hz (gain 9); a 1 s horizon with acceleration and speed
+    terms keeps the gain <= 1 from 0.1 to 15 Hz. Carrying the whole predicted
+    velocity into the plan raised the gain to 1.4 at 0.3 Hz; half of it stays below 1.
+    The anchor to the previous plan is off: the shown frames are already fixed
+    in the differences (a hard anchor), and a soft one changed nothing measurable.
+    """
+
+    horizon_s: float = 1.0  # predicted frames planned after the newest measured one
+    time_scale: float = 0.5  # T = time_scale * the smoothing time constant
+    jerk: float = 1.0  # w3 = jerk * T^6, T the time constant in frames
+    accel: float = 1.0  # w2 = accel * T^4
+    speed: float = 10.0  # w1 = speed * T^2
+    anchor: float = 0.0  # wa = anchor * T^2 (relative to the pull w0 = 1)
+    soft: float = 1e3  # penalty beyond the predicted frames' bound, relative to w0
+    rho: float = 0.85  # damping of the predicted velocity per frame
+    velocity_tau_s: float = 0.4  # time constant of the Kalman filter giving the velocity
+    velocity_gain: float = 0.5  # share of the estimated velocity carried into the prediction
+    budget_share: float = 0.85  # share of the crop margin the plan may use (the rest: linearisation)
+    rotation_share: float = 0.5  # most of the margin the angle may take
+    scale_share: float = 0.15  # most of the margin the scale may take
+    jitter_k: float = 2.0  # tube = budget - jitter_k * RMS jitter
+
+
+def _diff(n: int, order: int) -> np.ndarray:
+    """(n - order) x n matrix of ``order``-th differences."""
+    d = np.eye(n)
+    for _ in range(order):
+        d = d[1:] - d[:-1]
+    return d
+
+
+def plan_matrices(n_vars: int, t_frames: float, tune: PlannerTuning) -> tuple[np.ndarray, np.ndarray]:
+    """``M`` (n x n) and ``G`` (n x 3) of the plan: minimise 1/2 z'Mz - b'z with b = G h + w0 c + wa a e0.
+
+    ``h`` is the last 3 shown poses (oldest first), ``z`` the planned poses.
+    """
+    n = 3 + n_vars
+    M = np.zeros((n, n))
+    for order, w in ((3, tune.jerk * t_frames**6), (2, tune.accel * t_frames**4), (1, tune.speed * t_frames**2)):
+        if w > 0:
+            D = _diff(n, order)
+            M += w * D.T @ D
+    Mzz = M[3:, 3:].copy()
+    G = -M[3:, :3].copy()
+    Mzz[np.diag_indices(n_vars)] += 1.0  # w0 = 1
+    Mzz[0, 0] += tune.anchor * t_frames**2
+    return Mzz, G
+
+
+class PlannerSmoother:
+    """Receding-horizon planner; ``lag_frames`` = ``delay`` (0 = live)."""
+
+    def __init__(self, cfg: SmoothingConfig, stream: Stream, delay: int = 0,
+                 tune: PlannerTuning | None = None):
+        if not 0 <= delay <= MAX_DELAY:
+            raise ValueError(f"delay must be 0 to {MAX_DELAY} frames, not {delay}")
+        self.tune = tune = tune or PlannerTuning()
+        self.lag_frames = delay
+        self.fps = stream.fps
+        self.scale = stream.axis_px  # raw units -> px of apparent motion, per axis
+        t_frames = max(tune.time_scale * cfg.time_constant_s * stream.fps, 1.0)
+        self.horizon = max(4, round(tune.horizon_s * stream.fps))
+        self.n_vars = delay + 1 + self.horizon
+        self.M, self.G = plan_matrices(self.n_vars, t_frames, tune)
+        self.M_inv = np.linalg.inv(self.M)
+        self.wa = tune.anchor * t_frames**2
+        self.ws = tune.soft
+        # Damped-velocity prediction: offsets sum_{j<=k} rho^j for k = 1..horizon (+ delay, at a flush).
+        self._ramp = np.cumsum(tune.rho ** np.arange(1, self.n_vars + 1))
+        # Crop geometry (centred): half-size of the window and the margins, px.
+        w, h = stream.size
+        z = max(stream.zoom, 1.0)
+        self.half = np.array([w, h]) / (2 * z)
+        margin = np.array([w, h]) / 2 * (1 - 1 / z) * tune.budget_share
+        self.margin = margin
+        # Angle and scale boxes (raw units): their share of the tighter axis' margin.
+        self.box_a = tune.rotation_share * min(margin[0] / self.half[1], margin[1] / self.half[0])
+        self.box_s = tune.scale_share * min(margin[0] / self.half[0], margin[1] / self.half[1])
+        self.cropped = z > 1.0
+        self._kf = KalmanSmoother(replace(cfg, time_constant_s=tune.velocity_tau_s), stream.fps, self.scale)
+        self._dt = 1.0 / stream.fps
+        self._n = 0  # frames pushed
+        self._next_out = 0
+        self._raw: deque = deque()  # raw poses (px units) not shown yet, oldest first, with KF info
+        self._shown: deque = deque(maxlen=3)  # last 3 shown poses, px units
+        self._plan: np.ndarray | None = None  # previous plan (n_vars x 4), px units
+        self._active = np.zeros((4, self.n_vars), dtype=np.int8)
+        self._cut = True
+        self._var = np.zeros(4)
+        self._var_w = 0.0
+        self._weight = np.ones(4)
+
+    # ------------------------------------------------------------------ contract
+
+    def reset(self, raw: np.ndarray) -> None:
+        self._cut = True
+
+    def push(self, raw: np.ndarray, dt_s: float) -> list[Smoothed]:
+        raw = np.asarray(raw, float)
+        out: list[Smoothed] = []
+        if self._cut:
+            # A new shot: the old one's frames are final now, planned with what they have.
+            out += self._drain()
+            self._kf.reset(raw)
+            self._shown.clear()
+            self._shown.extend([raw * self.scale] * 3)
+            self._plan = None
+            self._active[:] = 0
+            self._cut = False
+            sm = Smoothed(self._n, raw.copy(), np.ones(4), np.zeros(4))
+        else:
+            sm = self._kf.push(raw, dt_s)[0]
+        raw_px, centre = raw * self.scale, self._kf.position * self.scale
+        # Jitter envelope: RMS distance of the raw path from the filter's, per axis (px).
+        b = min(1.0, self._dt / JITTER_WINDOW_S)
+        self._var += b * ((raw_px - centre) ** 2 - self._var)
+        self._var_w += b * (1.0 - self._var_w)
+        self._weight = self._kf.steady_weight()
+        self._raw.append((raw_px, centre, sm.gain, sm.innovation))
+        self._n += 1
+        if len(self._raw) > self.lag_frames:
+            out.append(self._emit())
+        return out
+
+    def flush(self) -> list[Smoothed]:
+        return self._drain()
+
+    def applied(self, index: int, shown: np.ndarray, usage: float) -> None:
+        if index == self._next_out - 1 and self._shown:
+            self._shown[-1] = np.asarray(shown, float) * self.scale
+
+    # ------------------------------------------------------------------ planning
+
+    def _drain(self) -> list[Smoothed]:
+        out = []
+        while self._raw:
+            out.append(self._emit())
+        return out
+
+    def _targets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Raw path (measured, then predicted), centre of the tube, and the hard mask, per planned frame."""
+        m = len(self._raw)
+        n = self.n_vars
+        c = np.empty((n, 4))
+        centre = np.empty((n, 4))
+        c[:m] = [r[0] for r in self._raw]
+        centre[:m] = [r[1] for r in self._raw]
+        v = self.tune.velocity_gain * self._kf.velocity * self.scale * self._dt  # px per frame
+        c[m:] = centre[m:] = centre[m - 1] + self._ramp[: n - m, None] * v
+        hard = np.zeros(n, dtype=bool)
+        hard[:m] = True
+        return c, centre, hard
+
+    def _emit(self) -> Smoothed:
+        c, centre, hard = self._targets()
+        # Last frame's active bounds, one frame on: the warm start of this frame's.
+        self._active[:, :-1] = self._active[:, 1:].copy()
+        self._active[:, -1] = 0
+        raw_px, _, gain, innov = self._raw.popleft()
+        idx, self._next_out = self._next_out, self._next_out + 1
+        z = self._solve(c, centre, hard)
+        self._plan = z
+        path_px = raw_px + self._weight * (z[0] - raw_px)
+        self._shown.append(path_px)
+        return Smoothed(idx, path_px / self.scale, gain, innov)
+
+    def _solve(self, c: np.ndarray, centre: np.ndarray, hard: np.ndarray) -> np.ndarray:
+        hist = np.array(self._shown)  # 3 x 4
+        anchor = self._plan[1] if self._plan is not None else c[0]
+        b = self.G @ hist + c
+        b[0] += self.wa * anchor
+        z = self.M_inv @ b
+        if not self.cropped:
+            return z
+        jitter = self.tune.jitter_k * np.sqrt(self._var / max(self._var_w, 1e-9))
+        n = self.n_vars
+        box = np.empty((n, 4))
+        box[:, 2] = self.box_a * self.scale[2]
+        box[:, 3] = self.box_s * self.scale[3]
+        # Angle and scale first, each in its own box; x and y in what they leave.
+        for axis in (2, 3, 0, 1):
+            if axis == 0:
+                theta = np.abs(z[:, 2] - c[:, 2]) / self.scale[2]
+                sigma = (z[:, 3] - c[:, 3]) / self.scale[3]
+                box[:, 0] = np.maximum(self.margin[0] - self.half[1] * theta + self.half[0] * sigma, 0.0)
+                box[:, 1] = np.maximum(self.margin[1] - self.half[0] * theta + self.half[1] * sigma, 0.0)
+            wall = box[:, axis]
+            # The tube: the budget left after the jitter. The raw path of a predicted frame will
+            # be off its prediction by about the jitter; a plan inside the tube there will not
+            # have to follow the shake to stay inside the frame when that frame comes.
+            tube = np.maximum(wall - jitter[axis], TUBE_MIN * wall)
+            # Measured frames: the wall itself, hard. Predicted ones: the tube, soft.
+            half = np.where(hard, wall, tube)
+            lo, hi = c[:, axis] - half, c[:, axis] + half
+            col = z[:, axis]
+            if (col >= lo).all() and (col <= hi).all():
+                self._active[axis] = 0  # the unconstrained plan fits: it is the optimum
+                continue
+            z[:, axis], self._active[axis] = box_qp(self.M, b[:, axis], lo, hi, hard, self.ws,
+                                                    M_inv=self.M_inv, start=self._active[axis])
+        return z
+
+
+@register("planner", "crop-aware receding-horizon path planner; zero look-ahead, or --delay N frames (0-5)")
+def _make(cfg: SmoothingConfig, stream: Stream) -> PlannerSmoother:
+    return PlannerSmoother(cfg, stream, cfg.delay_frames)

@@ -1,0 +1,142 @@
+"""The crop-aware planner: its own contract beyond the one every smoother keeps."""
+
+import numpy as np
+import pytest
+
+from stabcli.config import SmoothingConfig
+from stabcli.geometry import frame_warp, window_inside
+from stabcli.smoothing import make_smoother
+from stabcli.smoothing.base import Stream
+from stabcli.smoothing.planner import PlannerSmoother, PlannerTuning, plan_matrices
+from stabcli.smoothing.qp import box_qp
+
+FPS = 30.0
+SIZE = (640, 360)
+ZOOM = 1 / 0.9
+
+
+def run(path, delay=0, zoom=ZOOM, **cfg):
+    sm = PlannerSmoother(SmoothingConfig(**cfg), Stream(FPS, SIZE, zoom), delay)
+    out, first = [], None
+    for i, p in enumerate(path):
+        got = sm.push(p, 1 / FPS)
+        if got and first is None:
+            first = i
+        for s in got:
+            sm.applied(s.index, s.path, 0.0)
+        out += got
+    out += sm.flush()
+    return np.array([s.path for s in out]), [s.index for s in out], first
+
+
+@pytest.mark.parametrize("delay", range(6))
+def test_declared_delay_is_honoured(delay):
+    path = np.cumsum(np.random.default_rng(delay).normal(0, 2, (60, 4)) * [1, 1, 1e-3, 1e-4], axis=0)
+    _, idx, first = run(path, delay)
+    assert first == delay
+    assert idx == list(range(60))
+
+
+@pytest.mark.parametrize("delay", (0, 2))
+def test_constant_path_stays_constant(delay):
+    path = np.tile([12.0, -3.0, 0.01, 0.02], (90, 1))
+    out, _, _ = run(path, delay)
+    np.testing.assert_allclose(out, path, atol=1e-9)
+
+
+@pytest.mark.parametrize("delay", (0, 2, 5))
+def test_crop_bound_never_crossed_on_violent_shake(delay):
+    """Shake three times the budget, with rotation and zoom: every planned frame keeps
+    its crop window inside the picture by itself (no limiter behind it)."""
+    rng = np.random.default_rng(5)
+    n = 300
+    t = np.arange(n) / FPS
+    path = np.zeros((n, 4))
+    path[:, 0] = 60 * np.sin(2 * np.pi * 2.5 * t) + np.cumsum(rng.normal(0, 8, n)) + 200 * t
+    path[:, 1] = 40 * np.sin(2 * np.pi * 4.1 * t + 1) + rng.normal(0, 10, n)
+    path[:, 2] = 0.03 * np.sin(2 * np.pi * 3.3 * t)
+    path[:, 3] = 0.02 * np.sin(2 * np.pi * 1.7 * t)
+    out, _, _ = run(path, delay, steady_jitter_px=0)
+    for raw, smooth in zip(path, out):
+        assert window_inside(frame_warp(smooth - raw, ZOOM, SIZE), SIZE)
+
+
+def response(f_hz, delay, amp=3.0):
+    n = int(max(8 / f_hz, 6) * FPS) + 60
+    t = np.arange(n) / FPS
+    path = np.zeros((n, 4))
+    path[:, 0] = amp * np.sin(2 * np.pi * f_hz * t + 0.3)
+    out, _, _ = run(path, delay, steady_jitter_px=0)
+    k = n // 3
+    basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
+    co = np.linalg.lstsq(basis, out[k:, 0], rcond=None)[0]
+    return float(np.hypot(co[0], co[1]) / amp)
+
+
+@pytest.mark.parametrize("delay", (0, 2))
+def test_frequency_response_never_above_one(delay):
+    """The output never moves more than the camera at any frequency (the causal Kalman
+    default peaks at 1.4 near 0.3 Hz), and hand shake is cut at least 10x from 2 Hz."""
+    gains = {f: response(f, delay) for f in (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0, 8.0, 12.0, 14.9)}
+    assert max(gains.values()) <= 1.0, gains
+    assert all(g < 0.1 for f, g in gains.items() if f >= 2.0), gains
+
+
+def test_delay_outside_0_to_5_is_refused_when_configured():
+    with pytest.raises(ValueError, match="delay must be 0 to 5 frames"):
+        SmoothingConfig(method="planner", delay_frames=6)
+    sm = make_smoother(SmoothingConfig(method="planner", delay_frames=3), FPS, SIZE, ZOOM)
+    assert sm.lag_frames == 3
+
+
+def test_box_qp_meets_the_optimality_conditions():
+    """Active set against the KKT conditions of the box QP with soft bounds."""
+    rng = np.random.default_rng(0)
+    n = 30
+    M, _ = plan_matrices(n, 6.0, PlannerTuning())
+    M_inv = np.linalg.inv(M)
+    ws = 1e3
+    for _ in range(40):
+        b = M @ rng.normal(0, 10, n)
+        lo, hi = -rng.uniform(0, 5, n), rng.uniform(0, 5, n)
+        hard = np.arange(n) < rng.integers(1, 6)
+        start = rng.integers(-1, 2, n)
+        z, _ = box_qp(M, b, lo, hi, hard, ws, M_inv=M_inv, start=start)
+        tol = 1e-6 * np.abs(b).max()
+        assert (z[hard] >= lo[hard] - 1e-9).all() and (z[hard] <= hi[hard] + 1e-9).all()
+        over = np.maximum(z - hi, 0) + np.minimum(z - lo, 0)
+        g = M @ z - b + ws * over * ~hard  # gradient of the penalised objective
+        at_lo = hard & np.isclose(z, lo, atol=1e-9)
+        at_hi = hard & np.isclose(z, hi, atol=1e-9)
+        free = ~(at_lo | at_hi)
+        assert np.abs(g[free]).max() <= tol
+        assert (g[at_lo] >= -tol).all() and (g[at_hi] <= tol).all()
+
+
+@pytest.mark.parametrize("bad", ["6", "-1"])
+def test_cli_refuses_a_delay_outside_0_to_5_before_reading(tmp_path, bad):
+    from .test_cli import run_cli
+
+    code, out = run_cli(tmp_path / "missing.mp4", "-o", tmp_path / "o.mp4", "--smoother", "planner", "--delay", bad)
+    assert code == 2 and "--delay" in out
+    assert not (tmp_path / "o.mp4").exists()
+
+
+def test_cli_delay_needs_the_planner(tmp_path):
+    from .test_cli import run_cli
+
+    code, out = run_cli(tmp_path / "missing.mp4", "-o", tmp_path / "o.mp4", "--delay", "2")
+    assert code == 2 and "only the planner" in out
+
+
+def test_cli_planner_with_delay_steadies_a_clip(tmp_path, clip_with_audio):
+    from stabcli.metrics import jitter_px
+
+    from .conftest import FPS, probe, read_frames
+    from .test_cli import run_cli
+
+    out = tmp_path / "steady.mp4"
+    code, text = run_cli(clip_with_audio, "-o", out, "-q", "--smoother", "planner", "--delay", "2")
+    assert code == 0, text
+    assert probe(out)["frames"] == probe(clip_with_audio)["frames"]
+    assert jitter_px(read_frames(out), FPS) * 3 <= jitter_px(read_frames(clip_with_audio), FPS)
