@@ -1,6 +1,6 @@
 """Stabilization quality on real clips: stabcli smoothers against ffmpeg vid.stab and deshake.
 
-    python benchmarks/quality.py [--clips DIR] [--modes kalman,lag,l1] [--quick]
+    python benchmarks/quality.py [--clips DIR] [--modes kalman,planner,planner@2,lag,l1] [--quick]
 
 Clips: every video in ``../shared/videos`` (beside the repo; skipped with a
 message when absent) and every ``.mp4`` in ``sample_videos/``; ``--clips DIR``
@@ -62,7 +62,7 @@ import _quality_util as qu  # noqa: E402
 
 SHARED = os.path.normpath(os.path.join(REPO, "..", "shared", "videos"))
 SAMPLES = os.path.join(REPO, "sample_videos")
-STAB_MODES = ("kalman", "lag", "gaussian", "l1", "tripod", "none")
+STAB_MODES = ("kalman", "planner", "planner@2", "lag", "gaussian", "l1", "tripod", "none")
 FF_MODES = ("vidstab", "deshake")
 QUICK_FRAMES = 150
 
@@ -104,12 +104,21 @@ def cli_defaults() -> dict:
                 crop=None, border="replicate", analysis_width=FeatureConfig.analysis_width)
 
 
+def split_mode(mode: str) -> tuple[str, int]:
+    """``planner@2`` -> ("planner", 2): a smoother with ``--delay 2``; a plain name has delay 0."""
+    name, _, delay = mode.partition("@")
+    return name, int(delay or 0)
+
+
 def build_stab_config(mode: str):
-    """Config for ``mode`` exactly as ``stabilize --smoother MODE`` builds it (gaussian, lag: --lag 15)."""
+    """Config for ``mode`` exactly as ``stabilize --smoother MODE`` builds it (gaussian, lag: --lag 15;
+    ``planner@N``: --smoother planner --delay N)."""
     from stabcli.cli import build_config
 
     d = cli_defaults()
-    return build_config(mode, d["smoothing"], d["lag"], d["motion"], d["crop"], d["border"], d["analysis_width"])
+    name, delay = split_mode(mode)
+    return build_config(name, d["smoothing"], d["lag"], d["motion"], d["crop"], d["border"], d["analysis_width"],
+                        delay=delay)
 
 
 def code_state() -> str:
@@ -403,7 +412,7 @@ def main(argv=None) -> int:
     from stabcli.smoothing import REGISTRY
 
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    bad = [m for m in modes if m not in REGISTRY]
+    bad = [m for m in modes if split_mode(m)[0] not in REGISTRY or not 0 <= split_mode(m)[1] <= 5]
     if bad:
         ap.error(f"unknown smoother(s) {', '.join(bad)} (choose from {', '.join(sorted(REGISTRY))})")
     baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]

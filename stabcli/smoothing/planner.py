@@ -60,6 +60,9 @@ JITTER_WINDOW_S = 1.0
 #: The tube keeps at least this share of the budget, however large the jitter.
 TUBE_MIN = 0.3
 
+#: Strengths of the adaptive plan, as shares of its time constant.
+ADAPT_LEVELS = (1.0, 0.75, 0.55, 0.4, 0.3, 0.22, 0.16, 0.12)
+
 #: Most look-ahead ``--delay`` accepts (frames).
 MAX_DELAY = 5
 
@@ -92,6 +95,12 @@ class PlannerTuning:
     rotation_share: float = 0.5  # most of the margin the angle may take
     scale_share: float = 0.15  # most of the margin the scale may take
     jitter_k: float = 2.0  # tube = budget - jitter_k * RMS jitter
+    adapt: bool = True
+    adapt_lo: float = 0.2
+    adapt_release_s: float = 0.5
+    history_shown: bool = True
+    clamp_output: bool = False
+    hard_measured: bool = True
 
 
 def _diff(n: int, order: int) -> np.ndarray:
@@ -134,8 +143,13 @@ class PlannerSmoother:
         t_frames = max(tune.time_scale * cfg.time_constant_s * stream.fps, 1.0)
         self.horizon = max(4, round(tune.horizon_s * stream.fps))
         self.n_vars = delay + 1 + self.horizon
-        self.M, self.G = plan_matrices(self.n_vars, t_frames, tune)
-        self.M_inv = np.linalg.inv(self.M)
+        # One plan per strength: full, then less smoothing as the budget fills (see _strength).
+        self._bank = []
+        for f in (ADAPT_LEVELS if tune.adapt else (1.0,)):
+            M, G = plan_matrices(self.n_vars, max(f * t_frames, 1.0), tune)
+            self._bank.append((M, G, np.linalg.inv(M)))
+        self.M, self.G, self.M_inv = self._bank[0]
+        self._usage = 0.0
         self.wa = tune.anchor * t_frames**2
         self.ws = tune.soft
         # Damped-velocity prediction: offsets sum_{j<=k} rho^j for k = 1..horizon (+ delay, at a flush).
@@ -162,6 +176,7 @@ class PlannerSmoother:
         self._var = np.zeros(4)
         self._var_w = 0.0
         self._weight = np.ones(4)
+        self._wall0 = np.full(4, np.inf)
 
     # ------------------------------------------------------------------ contract
 
@@ -199,7 +214,7 @@ class PlannerSmoother:
         return self._drain()
 
     def applied(self, index: int, shown: np.ndarray, usage: float) -> None:
-        if index == self._next_out - 1 and self._shown:
+        if self.tune.history_shown and index == self._next_out - 1 and self._shown:
             self._shown[-1] = np.asarray(shown, float) * self.scale
 
     # ------------------------------------------------------------------ planning
@@ -233,11 +248,29 @@ class PlannerSmoother:
         idx, self._next_out = self._next_out, self._next_out + 1
         z = self._solve(c, centre, hard)
         self._plan = z
-        path_px = raw_px + self._weight * (z[0] - raw_px)
-        self._shown.append(path_px)
+        first = z[0]
+        if self.tune.clamp_output and self.cropped:
+            first = raw_px + np.clip(first - raw_px, -self._wall0, self._wall0)
+        path_px = raw_px + self._weight * (first - raw_px)
+        self._shown.append(path_px if self.tune.history_shown else z[0])
         return Smoothed(idx, path_px / self.scale, gain, innov)
 
+    def _strength(self, c0: np.ndarray) -> None:
+        """Pick the plan's strength from how much of the budget the correction uses."""
+        if len(self._bank) == 1 or self._plan is None:
+            return
+        wall = np.maximum(self.margin, 1e-6)
+        u = float(np.max(np.abs(self._shown[-1][:2] - self._last_c0[:2]) / wall))
+        rel = 1.0 / max(self.tune.adapt_release_s * self.fps, 1.0)
+        self._usage = u if u > self._usage else self._usage + rel * (u - self._usage)
+        x = np.clip((self._usage - self.tune.adapt_lo) / (1.0 - self.tune.adapt_lo), 0.0, 1.0)
+        level = int(round(x * (len(self._bank) - 1)))
+        self.M, self.G, self.M_inv = self._bank[level]
+        self._level = level
+
     def _solve(self, c: np.ndarray, centre: np.ndarray, hard: np.ndarray) -> np.ndarray:
+        self._strength(c[0])
+        self._last_c0 = c[0].copy()
         hist = np.array(self._shown)  # 3 x 4
         anchor = self._plan[1] if self._plan is not None else c[0]
         b = self.G @ hist + c
@@ -258,11 +291,14 @@ class PlannerSmoother:
                 box[:, 0] = np.maximum(self.margin[0] - self.half[1] * theta + self.half[0] * sigma, 0.0)
                 box[:, 1] = np.maximum(self.margin[1] - self.half[0] * theta + self.half[1] * sigma, 0.0)
             wall = box[:, axis]
+            self._wall0[axis] = wall[0]
             # The tube: the budget left after the jitter. The raw path of a predicted frame will
             # be off its prediction by about the jitter; a plan inside the tube there will not
             # have to follow the shake to stay inside the frame when that frame comes.
             tube = np.maximum(wall - jitter[axis], TUBE_MIN * wall)
             # Measured frames: the wall itself, hard. Predicted ones: the tube, soft.
+            if not self.tune.hard_measured:
+                hard = np.zeros(n, dtype=bool)
             half = np.where(hard, wall, tube)
             lo, hi = c[:, axis] - half, c[:, axis] + half
             col = z[:, axis]
