@@ -58,6 +58,20 @@ def _fail(message: str, code: int = 1, bar=None) -> None:
     sys.exit(code)
 
 
+def parse_ignore(ctx, param, values):
+    """``--ignore x,y,w,h`` (repeatable): rectangles in pixels of the input."""
+    rects = []
+    for v in values or ():
+        try:
+            r = tuple(int(p) for p in v.split(","))
+            if len(r) != 4 or min(r) < 0 or r[2] == 0 or r[3] == 0:
+                raise ValueError
+        except ValueError:
+            raise click.BadParameter(f"{v!r} is not x,y,w,h in pixels (e.g. 0,0,320,40)") from None
+        rects.append(r)
+    return tuple(rects)
+
+
 def parse_crop(ctx, param, value):
     """``--crop``: a percentage, ``auto``, or None (the default of the smoother chosen)."""
     if value is None or str(value).lower() == "auto":
@@ -76,7 +90,8 @@ AUTO_CROP_DEFAULT = ("l1",)
 
 
 def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: float | str | None, border: str,
-                 analysis_width: int, max_zoom: float | None = None, delay: int = 0) -> StabilizerConfig:
+                 analysis_width: int, max_zoom: float | None = None, delay: int = 0,
+                 ignore: tuple = ()) -> StabilizerConfig:
     """The config ``stabilize`` runs with; ``crop`` is a percentage, ``"auto"`` or None (the smoother's default)."""
     if crop is None:
         crop = "auto" if smoother in AUTO_CROP_DEFAULT else RenderConfig.crop_percent
@@ -102,7 +117,7 @@ def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: f
             raise click.BadParameter(f"with {smoother} the zoom is planned for the whole clip: use --crop auto "
                                      f"--max-zoom {max_zoom:g} (its bound) or a fixed --crop", param_hint="--max-zoom")
     return StabilizerConfig(
-        features=FeatureConfig(analysis_width=analysis_width),
+        features=FeatureConfig(analysis_width=analysis_width, ignore_px=ignore),
         motion=MotionConfig(model=MotionModel(motion)),
         smoothing=SmoothingConfig(method=smoother, time_constant_s=smoothing, lag_frames=lag, delay_frames=delay),
         render=RenderConfig(crop_percent=percent, border=Border(border), max_zoom=max_zoom, auto_crop=auto),
@@ -193,6 +208,9 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Look-ahead of the lag and gaussian smoothers; lag smooths with a time constant of half of it.")
 @click.option("--delay", type=click.IntRange(min=0, max=5), default=SmoothingConfig.delay_frames, show_default=True,
               metavar="FRAMES", help="Frames the planner smoother waits for before showing one (0-5; 0 is live).")
+@click.option("--ignore", multiple=True, callback=parse_ignore, metavar="X,Y,W,H",
+              help="Leave this rectangle (pixels of the input) out of the motion fit: an overlay, logo or "
+                   "hood fixed to the camera. Repeatable.")
 @click.option("--motion", type=click.Choice([m.value for m in MotionModel]), default="similarity", show_default=True,
               help="Motion model fitted between frames.")
 @click.option("--crop", callback=parse_crop, default=None, metavar="PERCENT|auto",
@@ -236,7 +254,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
                    "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
 def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
-         overwrite, smoother, smoothing_s, lag, delay, motion, crop, max_zoom, border, analysis_width,
+         overwrite, smoother, smoothing_s, lag, delay, ignore, motion, crop, max_zoom, border, analysis_width,
          codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
          n_jobs, suffix, out_ext, skip_existing, cluster):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
@@ -263,7 +281,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         raise click.UsageError("--live/--realtime cannot use --crop auto (it reads the input twice)")
     if delay and smoother != "planner":
         raise click.BadParameter(f"only the planner smoother takes a delay, not {smoother}", param_hint="--delay")
-    config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom, delay)
+    config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom, delay, ignore)
     from .twopass import needs_two_passes
 
     if show_tracks and needs_two_passes(config):

@@ -58,6 +58,10 @@ class FeatureConfig:
     block_size: int = 7
     # Re-seed when fewer than this share of max_corners survive tracking.
     reseed_ratio: float = 0.6
+    # Rectangles (x, y, w, h in pixels of the input) fixed to the camera, left out of the
+    # motion fit (--ignore): on-screen telemetry, a logo, a hood or a robot's own arm
+    # move with the camera and would pull the estimate towards "no motion".
+    ignore_px: tuple[tuple[int, int, int, int], ...] = ()
 
     def __post_init__(self) -> None:
         _check(self.analysis_width >= 64, "analysis width must be >= 64 px")
@@ -65,6 +69,10 @@ class FeatureConfig:
         _check(self.grid_cols >= 1 and self.grid_rows >= 1, "feature grid must be >= 1x1")
         _check(0 < self.quality_level < 1, "quality level must be in (0, 1)")
         _check(0 < self.reseed_ratio <= 1, "re-seed ratio must be in (0, 1]")
+        object.__setattr__(self, "ignore_px", tuple(tuple(int(v) for v in r) for r in self.ignore_px))
+        for r in self.ignore_px:
+            _check(len(r) == 4 and r[2] > 0 and r[3] > 0 and r[0] >= 0 and r[1] >= 0,
+                   f"ignore rectangle {r} must be x,y,w,h with x, y >= 0 and w, h > 0")
 
 
 @dataclass(frozen=True)

@@ -103,6 +103,16 @@ def shaky_path(n: int, fps: float, shake_px: float = 6.0, shake_deg: float = 0.4
     return CameraPath(x, y, a)
 
 
+def hover_path(n: int, fps: float, seed: int = 11) -> CameraPath:
+    """A hovering drone: small, fast jitter (props and wind, 5-12 Hz, 1.2 px RMS at 320 px
+    wide, 0.15 deg) over a slow drift of its position hold (0.1-0.4 Hz, 4 px)."""
+    rng = np.random.default_rng(seed)
+    jit = shaky_path(n, fps, shake_px=1.2, shake_deg=0.15, seed=seed, f_lo=5.0, f_hi=12.0)
+    drift_x = band_noise(n, fps, 4.0, 0.1, 0.4, rng)
+    drift_y = band_noise(n, fps, 3.0, 0.1, 0.4, rng)
+    return CameraPath(jit.x_px + drift_x, jit.y_px + drift_y, jit.angle_rad)
+
+
 def render(canvas: np.ndarray, path: CameraPath, size: tuple[int, int], noise_sigma: float = 2.0,
            seed: int = 2):
     """Yield BGR frames of ``size`` (w, h) seen by the camera along ``path``.
@@ -132,9 +142,18 @@ def render(canvas: np.ndarray, path: CameraPath, size: tuple[int, int], noise_si
         yield frame
 
 
-def shaky_clip(n: int = 90, size: tuple[int, int] = (320, 180), fps: float = 30.0, **path_kw):
-    """Frames and ground truth of a shaky clip: ``(list_of_frames, CameraPath)``."""
-    path = shaky_path(n, fps, **path_kw)
+def shaky_clip(n: int = 90, size: tuple[int, int] = (320, 180), fps: float = 30.0, preset: str | None = None,
+               **path_kw):
+    """Frames and ground truth of a shaky clip: ``(list_of_frames, CameraPath)``.
+
+    ``preset="hover"`` takes :func:`hover_path` instead of :func:`shaky_path` (``seed`` only).
+    """
+    if preset == "hover":
+        path = hover_path(n, fps, **path_kw)
+    elif preset is None:
+        path = shaky_path(n, fps, **path_kw)
+    else:
+        raise ValueError(f"unknown preset {preset!r} (hover)")
     w, h = size
     span = int(abs(path.x_px).max() + abs(path.y_px).max()) + 2
     canvas = make_canvas(int(w * 1.6) + 2 * span, int(h * 1.6) + 2 * span, seed=path_kw.get("seed", 1))

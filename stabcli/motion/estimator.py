@@ -17,7 +17,7 @@ import numpy as np
 
 from ..config import FeatureConfig, MotionConfig, MotionModel
 from ..geometry import matrix_to_params, shear
-from .features import detect_bucketed
+from .features import detect_bucketed, in_rects
 
 ZERO = np.zeros(4)
 
@@ -121,6 +121,9 @@ class MotionEstimator:
         #: (previous (N, 2), current (N, 2), inlier mask (N,)), or None.
         self.last_tracks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._prev_std = 0.0
+        # --ignore rectangles, input pixels; converted to analysis pixels per frame.
+        self._ignore_px = np.array(self.fcfg.ignore_px, np.float64).reshape(-1, 4)
+        self._ignore = self._ignore_px
 
     @property
     def points(self) -> np.ndarray:
@@ -138,6 +141,7 @@ class MotionEstimator:
         ``scale`` converts analysis pixels to full-resolution pixels.
         """
         prev, self._prev = self._prev, gray
+        self._ignore = self._ignore_px / scale
         self.last_tracks = None
         hist = _hist(gray)
         prev_hist, self._prev_hist = self._prev_hist, hist
@@ -177,7 +181,7 @@ class MotionEstimator:
 
     def _reseed(self, gray: np.ndarray, keep: bool) -> None:
         existing = self._pts if keep else None
-        new = detect_bucketed(gray, self.fcfg, existing)
+        new = detect_bucketed(gray, self.fcfg, existing, self._ignore)
         self._pts = np.concatenate([existing, new]) if keep and len(existing) else new
 
     def _track_and_fit(self, prev: np.ndarray, curr: np.ndarray, scale: float, n_feat: int) -> MotionEstimate:
@@ -193,6 +197,8 @@ class MotionEstimator:
         h, w = curr.shape
         inside = (p1[:, 0, 0] >= 0) & (p1[:, 0, 0] < w) & (p1[:, 0, 1] >= 0) & (p1[:, 0, 1] < h)
         good &= inside
+        # A point that wandered into a camera-fixed region stops counting.
+        good &= ~in_rects(p1.reshape(-1, 2), self._ignore)
         a, b = p0[good].reshape(-1, 2), p1[good].reshape(-1, 2)
         n_tr = len(a)
         if n_tr < m.min_inliers:

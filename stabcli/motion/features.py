@@ -8,7 +8,17 @@ import numpy as np
 from ..config import FeatureConfig
 
 
-def detect_bucketed(gray: np.ndarray, cfg: FeatureConfig, existing: np.ndarray | None = None) -> np.ndarray:
+def in_rects(pts: np.ndarray, rects: np.ndarray) -> np.ndarray:
+    """(N,) True where a point of ``pts`` (N, 2) lies in one of ``rects`` (K, 4: x, y, w, h)."""
+    if not len(rects) or not len(pts):
+        return np.zeros(len(pts), bool)
+    x, y = pts[:, 0, None], pts[:, 1, None]
+    r = rects[None]
+    return ((x >= r[..., 0]) & (x < r[..., 0] + r[..., 2]) & (y >= r[..., 1]) & (y < r[..., 1] + r[..., 3])).any(1)
+
+
+def detect_bucketed(gray: np.ndarray, cfg: FeatureConfig, existing: np.ndarray | None = None,
+                    ignore: np.ndarray | None = None) -> np.ndarray:
     """Detect up to ``cfg.max_corners`` corners, at most an equal share per grid cell.
 
     Shi & Tomasi (1994) "Good features to track". A single call over the whole
@@ -22,6 +32,7 @@ def detect_bucketed(gray: np.ndarray, cfg: FeatureConfig, existing: np.ndarray |
     cfg : feature parameters.
     existing : (N, 1, 2) float32 points already tracked; new corners avoid them
         and the quota counts them.
+    ignore : (K, 4) rectangles (x, y, w, h, analysis pixels) where no corner is taken.
 
     Returns
     -------
@@ -29,6 +40,8 @@ def detect_bucketed(gray: np.ndarray, cfg: FeatureConfig, existing: np.ndarray |
     """
     h, w = gray.shape
     mask = np.full((h, w), 255, np.uint8)
+    for x, y, rw, rh in (ignore if ignore is not None else ()):
+        mask[max(0, int(y)):max(0, int(np.ceil(y + rh))), max(0, int(x)):max(0, int(np.ceil(x + rw)))] = 0
     per_cell = max(1, cfg.max_corners // (cfg.grid_cols * cfg.grid_rows))
     counts = np.zeros((cfg.grid_rows, cfg.grid_cols), np.int32)
     if existing is not None and len(existing):

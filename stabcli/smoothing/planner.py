@@ -305,8 +305,8 @@ class PlannerSmoother:
             if (col >= lo).all() and (col <= hi).all():
                 self._active[axis] = 0  # the unconstrained plan fits: it is the optimum
                 continue
-            z[:, axis], self._active[axis] = box_qp(self.M, b[:, axis], lo, hi, hard, self.ws,
-                                                    M_inv=self.M_inv, start=self._active[axis])
+            z[:, axis], self._active[axis] = box_qp(self.M_inv, b[:, axis], lo, hi, hard, self.ws,
+                                                    start=self._active[axis])
         return z
 
 
