@@ -101,7 +101,7 @@ def test_box_qp_meets_the_optimality_conditions():
         lo, hi = -rng.uniform(0, 5, n), rng.uniform(0, 5, n)
         hard = np.arange(n) < rng.integers(1, 6)
         start = rng.integers(-1, 2, n)
-        z, _ = box_qp(M, b, lo, hi, hard, ws, M_inv=M_inv, start=start)
+        z, _ = box_qp(M_inv, b, lo, hi, hard, ws, start=start, max_iter=200)
         tol = 1e-6 * np.abs(b).max()
         assert (z[hard] >= lo[hard] - 1e-9).all() and (z[hard] <= hi[hard] + 1e-9).all()
         over = np.maximum(z - hi, 0) + np.minimum(z - lo, 0)
