@@ -38,7 +38,11 @@ delivered, so a target met while frames were dropped is flagged.
 
 Usage::
 
-    python benchmarks/latency.py [--seconds N] [--sizes 640x360,1280x720,1920x1080] [--profile]
+    python benchmarks/latency.py [--seconds N] [--sizes 640x360,1280x720,1920x1080] [--profile] [--smoothers-only]
+
+First, each live smoother's own time per frame (``push`` + ``applied``, the
+fastest of three passes per frame) on the largest size's camera path, with
+the planner's target (p99 <= 1 ms) checked; ``--smoothers-only`` stops there.
 
 ``--profile`` adds a cProfile of ``Stabilizer.push`` over 200 frames of the
 largest clip (top entries by own time). The machine may be shared and has
@@ -150,12 +154,61 @@ def child_profile(clip: str, frames: str, top: str) -> dict:
     return {"frames": len(imgs), "seconds": seconds, "text": text[start:] if start >= 0 else text}
 
 
+def child_smoothers(width: str, height: str, seconds: str) -> dict:
+    """Each live smoother's own time per frame (``push`` + ``applied``) on the clip's camera path.
+
+    The path is the one ``child_render`` draws (same shake and pan), in full-resolution
+    pixels; the smoother sees it with the default crop at that size. Three passes, the
+    fastest time of each frame kept, so a preemption by another process on a shared
+    machine is not taken for the smoother's cost.
+    """
+    import numpy as np
+
+    from stabcli import synth
+    from stabcli.config import RenderConfig, SmoothingConfig
+    from stabcli.smoothing import make_smoother
+
+    w, h = int(width), int(height)
+    n = max(2, round(float(seconds) * FPS))
+    truth = synth.shaky_path(n, FPS, shake_px=0.01 * w, shake_deg=0.4, pan_px_per_s=0.05 * w, seed=1)
+    path = np.stack([-truth.x_px, -truth.y_px, -truth.angle_rad, np.zeros(n)], 1)
+    out = {}
+    for label, cfg in (("kalman", SmoothingConfig()), ("planner", SmoothingConfig(method="planner")),
+                       ("planner --delay 2", SmoothingConfig(method="planner", delay_frames=2))):
+        passes = []
+        for _ in range(3):
+            sm = make_smoother(cfg, FPS, (w, h), RenderConfig().zoom)
+            ts = []
+            for p in path:
+                t0 = time.perf_counter()
+                for s in sm.push(p, 1.0 / FPS):
+                    sm.applied(s.index, s.path, 0.0)
+                ts.append(time.perf_counter() - t0)
+            passes.append(ts)
+        best = np.min(passes, axis=0) * 1e3
+        out[label] = {"p50_ms": float(np.percentile(best, 50)), "p99_ms": float(np.percentile(best, 99)),
+                      "max_ms": float(best.max())}
+    return {"frames": n, "smoothers": out}
+
+
+def smoother_lines(report: dict, size: tuple[int, int]) -> list[str]:
+    sm = report["smoothers"]
+    base = sm["kalman"]["p99_ms"]
+    lines = [f"smoother time per frame at {size[0]}x{size[1]} ({report['frames']} frames, fastest of 3 passes):"]
+    for label, r in sm.items():
+        lines.append(f"  {label:<18} p50 {r['p50_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms  max {r['max_ms']:.3f} ms"
+                     f"  (p99 {r['p99_ms'] / base:.1f}x kalman's)")
+    p99 = sm["planner"]["p99_ms"]
+    lines.append(f"  target planner p99 <= 1 ms: {'met' if p99 <= 1.0 else 'MISSED'} ({p99:.3f} ms)")
+    return lines
+
+
 CHILD_IMPORTS = ["av", "cv2", "numpy", "stabcli.io", "stabcli.pipeline", "stabcli.synth"]
 
 
 def child_main(kind: str, args: list[str]) -> None:
     sys.path.insert(0, str(ROOT))  # this checkout, even if another stabcli is installed
-    job = {"render": child_render, "env": child_env, "profile": child_profile}[kind]
+    job = {"render": child_render, "env": child_env, "profile": child_profile, "smoothers": child_smoothers}[kind]
     for name in CHILD_IMPORTS:
         importlib.import_module(name)
     report = job(*args)
@@ -281,6 +334,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--sizes", default=DEFAULT_SIZES, help=f"comma-separated WIDTHxHEIGHT, even sides [{DEFAULT_SIZES}]")
     p.add_argument("--profile", action="store_true",
                    help="also cProfile Stabilizer.push over 200 frames of the largest clip")
+    p.add_argument("--smoothers-only", action="store_true",
+                   help="only time the smoothers per frame at the largest size (no live runs)")
     p.add_argument("--child", nargs="+", metavar="ARG", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.seconds <= 0:
@@ -306,6 +361,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"live rehearsal: stabilize CLIP -o OUT --realtime --stats-json J -q; {FPS} fps, {args.seconds:g} s"
           f" per run; file = .mp4, pipe = '-o - --format mpegts' drained at once; baseline adds"
           f" {' '.join(BASELINE_ARGS)}")
+    big = max(args.sizes, key=lambda s: s[0] * s[1])
+    m = run_child("smoothers", str(big[0]), str(big[1]), str(args.seconds))
+    print("\n".join(smoother_lines(m.report, big)) if m.ok else f"smoother timing: {failure(m)}", flush=True)
+    if args.smoothers_only:
+        print_end(str(ROOT / "stabcli"), fingerprint, t_start, f"git {git_revision(str(ROOT))}")
+        return 0
     runs: list[Run] = []
     rows: list[list[str]] = []
     largest_clip = None
