@@ -140,3 +140,30 @@ def test_cli_planner_with_delay_steadies_a_clip(tmp_path, clip_with_audio):
     assert code == 0, text
     assert probe(out)["frames"] == probe(clip_with_audio)["frames"]
     assert jitter_px(read_frames(out), FPS) * 3 <= jitter_px(read_frames(clip_with_audio), FPS)
+
+
+@pytest.fixture(scope="module")
+def hover():
+    from stabcli.synth import shaky_clip
+
+    return shaky_clip(120, (320, 180), FPS, preset="hover")[0]
+
+
+def hover_reduction(frames, **smoothing):
+    from stabcli import Stabilizer, StabilizerConfig
+    from stabcli.metrics import jitter_px
+
+    st = Stabilizer(StabilizerConfig().with_(smoothing=SmoothingConfig(**smoothing)), fps=FPS)
+    out = [o for f in frames for o in st.push(f)] + st.flush()
+    return jitter_px(frames, FPS) / jitter_px(out, FPS)
+
+
+def test_hovering_drone_loses_5x_its_jitter_with_half_a_second_of_delay(hover):
+    assert hover_reduction(hover, method="lag") >= 5
+
+
+@pytest.mark.xfail(reason="issue 16's bar, not met yet at zero delay: kalman 4.96x, planner 3.6x "
+                          "(the crop budget, 9 px high here, binds while the position hold drifts)")
+@pytest.mark.parametrize("method", ["kalman", "planner"])
+def test_hovering_drone_loses_5x_its_jitter_at_zero_delay(hover, method):
+    assert hover_reduction(hover, method=method) >= 5
