@@ -34,6 +34,10 @@ Angle and scale are planned first, each within a fixed share of the
 margin; x and y then get what is left at every frame of their plan. The
 pipeline's exact geometric check stays behind it as a safety net.
 
+The budget is spent sparingly: the more of it the correction uses, the
+shorter the plan's time constant (a bank of plans, one per strength), so a
+walk's sway is followed more closely before the wall is reached.
+
 With ``delay`` N (``--delay``) the last N frames are measured before a frame
 is shown: the same problem, with N more hard-bounded, measured frames
 after the one shown (a constrained fixed-lag smoother).
@@ -78,7 +82,11 @@ class PlannerTuning:
     terms keeps the gain <= 1 from 0.1 to 15 Hz. Carrying the whole predicted
     velocity into the plan raised the gain to 1.4 at 0.3 Hz; half of it stays below 1.
     The anchor to the previous plan is off: the shown frames are already fixed
-    in the differences (a hard anchor), and a soft one changed nothing measurable.
+    in the differences (a hard anchor), and a soft one did not change the
+    frequency response. Tried and dropped (path replay of the real clips, median
+    jitter ratio, each below the kept design's): the shown history replaced by
+    the plan's own (1.22), a tube around the filter's path as the only, hard
+    bound (1.30), the plan clipped to the wall with the limiter behind it (1.34).
     """
 
     horizon_s: float = 1.0  # predicted frames planned after the newest measured one
@@ -95,12 +103,12 @@ class PlannerTuning:
     rotation_share: float = 0.5  # most of the margin the angle may take
     scale_share: float = 0.15  # most of the margin the scale may take
     jitter_k: float = 2.0  # tube = budget - jitter_k * RMS jitter
+    # Budget-adaptive strength: above adapt_lo of the budget used, the plan's time constant
+    # steps down ADAPT_LEVELS as the use grows (at once; back over adapt_release_s). With it
+    # the path replay went from median ratio 1.22 to 1.52 and no frame was cut back.
     adapt: bool = True
     adapt_lo: float = 0.2
     adapt_release_s: float = 0.5
-    history_shown: bool = True
-    clamp_output: bool = False
-    hard_measured: bool = True
 
 
 def _diff(n: int, order: int) -> np.ndarray:
@@ -176,7 +184,6 @@ class PlannerSmoother:
         self._var = np.zeros(4)
         self._var_w = 0.0
         self._weight = np.ones(4)
-        self._wall0 = np.full(4, np.inf)
 
     # ------------------------------------------------------------------ contract
 
@@ -214,7 +221,7 @@ class PlannerSmoother:
         return self._drain()
 
     def applied(self, index: int, shown: np.ndarray, usage: float) -> None:
-        if self.tune.history_shown and index == self._next_out - 1 and self._shown:
+        if index == self._next_out - 1 and self._shown:
             self._shown[-1] = np.asarray(shown, float) * self.scale
 
     # ------------------------------------------------------------------ planning
@@ -248,11 +255,8 @@ class PlannerSmoother:
         idx, self._next_out = self._next_out, self._next_out + 1
         z = self._solve(c, centre, hard)
         self._plan = z
-        first = z[0]
-        if self.tune.clamp_output and self.cropped:
-            first = raw_px + np.clip(first - raw_px, -self._wall0, self._wall0)
-        path_px = raw_px + self._weight * (first - raw_px)
-        self._shown.append(path_px if self.tune.history_shown else z[0])
+        path_px = raw_px + self._weight * (z[0] - raw_px)
+        self._shown.append(path_px)
         return Smoothed(idx, path_px / self.scale, gain, innov)
 
     def _strength(self, c0: np.ndarray) -> None:
@@ -291,14 +295,11 @@ class PlannerSmoother:
                 box[:, 0] = np.maximum(self.margin[0] - self.half[1] * theta + self.half[0] * sigma, 0.0)
                 box[:, 1] = np.maximum(self.margin[1] - self.half[0] * theta + self.half[1] * sigma, 0.0)
             wall = box[:, axis]
-            self._wall0[axis] = wall[0]
             # The tube: the budget left after the jitter. The raw path of a predicted frame will
             # be off its prediction by about the jitter; a plan inside the tube there will not
             # have to follow the shake to stay inside the frame when that frame comes.
             tube = np.maximum(wall - jitter[axis], TUBE_MIN * wall)
             # Measured frames: the wall itself, hard. Predicted ones: the tube, soft.
-            if not self.tune.hard_measured:
-                hard = np.zeros(n, dtype=bool)
             half = np.where(hard, wall, tube)
             lo, hi = c[:, axis] - half, c[:, axis] + half
             col = z[:, axis]
