@@ -313,9 +313,11 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     stab = Stabilizer(config, fps=info.fps, on_frame=on_frame,
                       record_tracks=any(getattr(t, "needs_tracks", False) for t in taps),
                       on_output=on_output if taps else None, plan=plan)
-    if live and stab.lag_frames:
+    # The planner's --delay (at most 5 frames) is a live mode: the operator chose those frames.
+    allowed = config.smoothing.delay_frames if config.smoothing.method == "planner" else 0
+    if live and stab.lag_frames > allowed:
         src.close()
-        raise StabError(f"live input needs a causal smoother (kalman or none); "
+        raise StabError(f"live input needs a causal smoother (kalman, planner or none); "
                         f"{stab.config.smoothing.method} looks {stab.lag_frames} frames ahead")
     if live:
         from dataclasses import replace

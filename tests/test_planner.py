@@ -167,3 +167,14 @@ def test_hovering_drone_loses_5x_its_jitter_with_half_a_second_of_delay(hover):
 @pytest.mark.parametrize("method", ["kalman", "planner"])
 def test_hovering_drone_loses_5x_its_jitter_at_zero_delay(hover, method):
     assert hover_reduction(hover, method=method) >= 5
+
+
+def test_live_feed_takes_the_planner_with_a_delay(tmp_path, clip_with_audio):
+    """--delay is a live mode: a --realtime run keeps every frame, as many out as in."""
+    from .conftest import probe
+    from .test_cli import run_cli
+
+    out = tmp_path / "live.mp4"
+    code, text = run_cli(clip_with_audio, "-o", out, "-q", "--realtime", "--smoother", "planner", "--delay", "2")
+    assert code == 0, text
+    assert probe(out)["frames"] == probe(clip_with_audio)["frames"]
