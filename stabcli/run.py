@@ -314,7 +314,8 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
                       record_tracks=any(getattr(t, "needs_tracks", False) for t in taps),
                       on_output=on_output if taps else None, plan=plan)
     # The planner's --delay (at most 5 frames) is a live mode: the operator chose those frames.
-    allowed = config.smoothing.delay_frames if config.smoothing.method == "planner" else 0
+    sc = stab.config.smoothing
+    allowed = sc.delay_frames if sc.method == "planner" else 0
     if live and stab.lag_frames > allowed:
         src.close()
         raise StabError(f"live input needs a causal smoother (kalman, planner or none); "
