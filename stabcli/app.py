@@ -30,7 +30,9 @@ from .errors import StabError
 
 
 def _fail(message: str, code: int = 1) -> None:
-    click.echo(f"stabcli: error: {message}", err=True)
+    from .entry import say
+
+    say(f"stabcli: error: {message}")
     sys.exit(code)
 
 
@@ -75,13 +77,13 @@ def main():
 
 #: (key in score_pair's result, label, decimals, has an input value)
 SCORE_ROWS = (
-    ("stability", "stability (0-1, higher = steadier)", 3, True),
+    ("stability", "stability (0-1: share of slow motion)", 3, True),
     ("jitter_px", "jitter (px RMS, lower = steadier)", 2, True),
     ("jitter_deg", "jitter (deg RMS, lower = steadier)", 3, True),
     ("itf_psnr_db", "ITF (dB, higher = steadier)", 1, True),
     ("cropping_ratio", "cropping ratio (1 = no zoom)", 3, False),
     ("distortion", "distortion (1 = none)", 3, False),
-    ("black_border_share", "black border (% of edge ring)", 2, False),
+    ("black_border_share", "black border added (% of edge ring)", 2, False),
 )
 
 
@@ -100,7 +102,26 @@ def score_table(r: dict, input_name: str, output_name: str) -> str:
         pct = key == "black_border_share"
         inp = _fmt(r.get(f"input_{key}"), dec) if has_input else "-"
         lines.append(f"{label:<38}{inp:>9}{_fmt(r[key], dec, pct):>9}")
+    lines += score_notes(r)
     return "\n".join(lines)
+
+
+def score_notes(r: dict) -> list[str]:
+    """What the figures mean where they seem to disagree.
+
+    Stability is a share of the motion's spectrum, blind to its amount: when
+    the slow part goes with the shake, or what is left is small and fast,
+    the share falls even though the shake fell by half. Jitter is the amount.
+    """
+    si, so = r.get("input_stability"), r.get("stability")
+    ji, jo = r.get("input_jitter_px"), r.get("jitter_px")
+    if None in (si, so, ji, jo) or not all(map(math.isfinite, (si, so, ji, jo))) or ji <= 0:
+        return []
+    if so < si and jo < ji:
+        return [f"note: jitter fell by {100 * (1 - jo / ji):.0f} %: the output shakes less. Stability is the "
+                f"share of the motion left that is slow, not how much motion is left, so it can fall while the "
+                f"shake falls; jitter is the amount."]
+    return []
 
 
 @main.command()
@@ -137,25 +158,90 @@ def score(input, output, as_json, max_frames):
 @click.option("--format", "ext", type=click.Choice(["png", "svg", "pdf"]), default="png", show_default=True,
               help="Image format.")
 @click.option("--title", default=None, help="Clip name in the figure titles (default: the trace's file name).")
-@click.option("--crop", type=click.FloatRange(min=0, max=50), default=10.0, show_default=True, metavar="PERCENT",
-              help="Crop of the run, for the budget lines.")
+@click.option("--crop", type=click.FloatRange(min=0, max=50), default=None, metavar="PERCENT",
+              help="Crop of the run, for the budget lines [default: the trace's own record of the zoom used, "
+                   "else 10].")
 @click.option("--size", callback=_parse_size, default=None, metavar="WxH",
-              help="Frame size of the run, for the budget lines (left out without it).")
-def plot(trace, out_dir, ext, title, crop, size):
+              help="Frame size of the run, for the budget lines [default: from the trace's header; left out "
+                   "for an older trace without it].")
+@click.option("-y", "--overwrite", is_flag=True, help="Replace figures already in DIR.")
+def plot(trace, out_dir, ext, title, crop, size, overwrite):
     """Draw figures from a saved trace (CSV or JSON).
 
     TRACE is the per-frame file a run wrote; nothing is re-run. Writes
     motion, path, gain, features and summary figures to DIR and prints
     their paths.
     """
-    from .diagnostics.dump import read_trace
-    from .diagnostics.plots import plot_all
+    from .diagnostics.dump import read_trace, read_trace_meta
+    from .diagnostics.plots import figure_paths, plot_all
+    from .io.target import plan_targets
 
     columns = _guarded(read_trace, trace)
+    # A trace says what made it (stabcli.diagnostics.dump.trace_meta): nothing to re-type.
+    meta = _guarded(read_trace_meta, trace)
+    if size is None and meta.get("width") and meta.get("height"):
+        size = (int(meta["width"]), int(meta["height"]))
+    if crop is None:
+        crop = float(meta.get("crop_percent", 10.0))
     if title is None:
-        title = os.path.splitext(os.path.basename(trace))[0]
-    for path in _guarded(plot_all, columns, out_dir, title, ext=ext, crop_percent=crop, size=size):
+        title = meta.get("input") and os.path.basename(meta["input"]) or os.path.splitext(os.path.basename(trace))[0]
+    _guarded(os.makedirs, out_dir, exist_ok=True)
+    # The same rule as every file stabilize writes: never the trace itself, -y to replace.
+    targets = _guarded(plan_targets, trace, [("-o", p) for p in figure_paths(out_dir, ext)], overwrite)
+    for path in _guarded(plot_all, columns, out_dir, title, ext=ext, crop_percent=crop, size=size,
+                         targets=targets):
         click.echo(path)
+
+
+@main.command()
+@click.argument("input")
+@click.option("-o", "--output", required=True, metavar="FILE",
+              help="Motion file to write (.json, or .json.gz compressed).")
+@click.option("--motion", "model", type=click.Choice(["translation", "rigid", "similarity", "affine", "homography"]),
+              default="similarity", show_default=True, help="Motion model fitted between frames (as stabilize's).")
+@click.option("--analysis-width", type=click.IntRange(min=64, max=4096), default=640, show_default=True,
+              metavar="PX", help="Width of the grayscale copy the motion is measured on (as stabilize's).")
+@click.option("--max-frames", type=click.IntRange(min=1), default=None, metavar="N", help="Only the first N frames.")
+@click.option("-y", "--overwrite", is_flag=True, help="Replace an existing motion file.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
+    """Measure the motion of INPUT once and save it (the first pass of the offline modes).
+
+    Then `stabilize INPUT -o OUT --motion-file FILE --smoother l1` (or any
+    smoother, any crop) renders from it without tracking again. The format
+    is versioned JSON, described in stabcli/motionfile.py.
+    """
+    from .config import FeatureConfig, MotionConfig, MotionModel, StabilizerConfig
+    from .io.target import plan_targets
+    from .motionfile import motion_file_name, write_motion
+    from .run import detect_file
+
+    if not motion_file_name(output):
+        raise click.BadParameter(f"{output}: a motion file ends in .json or .json.gz", param_hint="-o")
+    config = StabilizerConfig(features=FeatureConfig(analysis_width=analysis_width),
+                              motion=MotionConfig(model=MotionModel(model)))
+    target = _guarded(plan_targets, input, [("-o", output)], overwrite)[0]
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+
+        from .cli import _Stderr
+
+        bar = tqdm(unit="frame", desc=f"{os.path.basename(input)} motion", file=_Stderr(), mininterval=0.5,
+                   total=max_frames)
+    try:
+        motion = _guarded(detect_file, input, config, max_frames=max_frames,
+                          progress=(lambda n: bar.update(n - bar.n)) if bar is not None else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    _guarded(write_motion, target, motion, config, input)
+    if not quiet:
+        from .entry import say
+
+        fell = sum(e.failure is not None for e in motion.estimates)
+        say(f"stabcli: {len(motion)} frames ({motion.size[0]}x{motion.size[1]}, {motion.fps:g} fps), "
+            f"{fell} fell back; wrote {output}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -37,8 +37,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from .config import StabilizerConfig
-from .errors import StabError
+from .errors import SettingError, StabError
 from .io.sinks import SinkOptions
+from .progress import advance, bar_label
 
 #: Extensions a folder input is scanned for (lower case, compared case-insensitively).
 VIDEO_EXTS = (".mp4", ".mkv", ".mov", ".avi", ".ts", ".webm", ".m4v")
@@ -171,9 +172,14 @@ def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | 
     batch's outputs (``stabilize in/ -o in/`` run a second time) is left out
     rather than stabilized again; a file named explicitly is never left out.
     """
+    check_output_folder(out_dir)
     inputs = expand_inputs(specs)
     planned = [(path, explicit, os.path.abspath(os.path.join(out_dir, output_name(path, suffix, ext))))
                for path, explicit in inputs]
+    for path, _, out in planned:
+        if out == os.path.abspath(path):
+            raise SettingError(f"{path}: its output would be the file itself (--suffix {suffix!r} into its own "
+                               f"folder); give a --suffix or another -o folder")
     outputs = {out for _, _, out in planned}
     jobs: list[Job] = []
     claimed: dict[str, str] = {}
@@ -189,7 +195,23 @@ def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | 
                                 f"rename one or run them separately")
             claimed[name] = path
         jobs.append(Job(len(jobs), os.path.abspath(path), out, path, trace, plots))
+    if not jobs:
+        raise StabError(f"{', '.join(specs)}: nothing to stabilize (every video found is an output of this batch)")
     return jobs
+
+
+def check_output_folder(out_dir: str) -> None:
+    """Refuse a file name as a batch's output folder: several inputs into ``-o out.mp4`` would make a folder of it."""
+    from .io.encoding import guess_muxer
+
+    if os.path.isdir(out_dir) or out_dir.endswith(("/", os.sep)):
+        return
+    if os.path.exists(out_dir):
+        raise SettingError(f"-o {out_dir}: several inputs need an output folder, and this is a file; "
+                           f"give a folder (-o steady/)")
+    if os.path.splitext(out_dir)[1] and guess_muxer(out_dir):
+        raise SettingError(f"-o {out_dir}: several inputs need an output folder, not a video file name; "
+                           f"give a folder (-o steady/), or one input")
 
 
 # --------------------------------------------------------------------------- resuming
@@ -202,7 +224,9 @@ def declared_frames(path: str) -> int | None:
         with av.open(path) as c:
             if not c.streams.video:
                 return None
-            v = c.streams.video[0]
+            from .io.sources import pick_video_stream
+
+            v = pick_video_stream(c)[0]  # the stream a run stabilizes
             if v.frames:
                 return int(v.frames)
             rate = float(v.average_rate or v.guessed_rate or 0)
@@ -215,21 +239,62 @@ def declared_frames(path: str) -> int | None:
         return None
 
 
+def playable_frames(path: str) -> int | None:
+    """Frames ``path`` really holds: video packets demuxed to the end, the last GOP decoded; None if unreadable.
+
+    A header only says what the file was meant to hold: Matroska writes its
+    duration first, so a file cut to a third still declares the whole. The
+    packets are counted (reading the file, not decoding it), and the frames
+    from the last keyframe on are decoded, so a damaged tail counts for what
+    decodes of it.
+    """
+    import av
+
+    try:
+        with av.open(path) as c:
+            if not c.streams.video:
+                return None
+            v = c.streams.video[0]
+            count, tail = 0, []
+            for packet in c.demux(v):
+                if packet.size == 0:
+                    continue
+                count += 1
+                if packet.is_keyframe:
+                    tail = []
+                tail.append(packet)
+            decoded = 0
+            for packet in tail:
+                try:
+                    decoded += len(v.decode(packet))
+                except av.error.FFmpegError:
+                    pass
+            try:
+                decoded += len(v.decode(None))
+            except av.error.FFmpegError:
+                pass
+            return count - len(tail) + decoded
+    except (av.error.FFmpegError, OSError, ValueError):
+        return None
+
+
 def output_is_complete(input_path: str, output_path: str, max_frames: int | None = None) -> bool:
     """True when ``output_path`` holds a finished stabilization of ``input_path``.
 
-    Finished means: the file opens as video and its container declares the
-    input's frame count (or ``max_frames``), less a small tolerance. This
-    reads container headers only, so it costs milliseconds per file; it tells
-    a finished file from a truncated one (an MP4 cut short does not open) and
-    from an interrupted run (Ctrl-C finalises a shorter, playable file under
-    the target name), but not from a file damaged in the middle after it was
-    written. The hidden ``.NAME.partial.EXT`` leftovers are never targets.
+    Finished means: the file's video packets, read to its end with the last
+    GOP decoded (:func:`playable_frames`), number the input's declared frame
+    count (or ``max_frames``), less a small tolerance. Reading an output
+    costs about what copying it would (no decoding but its last GOP); it tells
+    a finished file from a truncated one (an MKV cut short still declares its
+    whole duration) and from an interrupted run (Ctrl-C finalises a shorter,
+    playable file under the target name), but not from a file damaged in the
+    middle after it was written. The hidden ``.NAME.partial.EXT`` leftovers
+    are never targets.
     """
     if not os.path.isfile(output_path):
         return False
-    have = declared_frames(output_path)
-    if have is None:
+    have = playable_frames(output_path)
+    if not have:
         return False
     want = declared_frames(input_path)
     if want is None:
@@ -241,22 +306,34 @@ def output_is_complete(input_path: str, output_path: str, max_frames: int | None
 
 # --------------------------------------------------------------------------- one job
 
-def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> list:
-    if not (job.transforms or job.plot_dir):
-        return []
-    from .diagnostics import PlotTap, TraceWriter
-    from .run import check_paths
+def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> tuple:
+    """The job's video target and its taps, every file checked together (:func:`stabcli.io.target.plan_targets`)."""
+    from .diagnostics.plots import figure_paths
+    from .io.target import plan_targets
 
+    wanted = [("-o", job.output)]
+    if job.transforms:
+        wanted.append(("--transforms", job.transforms))
+    if job.plot_dir:
+        os.makedirs(job.plot_dir, exist_ok=True)
+        wanted += [("--plot", p) for p in figure_paths(job.plot_dir, settings.plot_format,
+                                                        smoother=settings.config.smoothing.method)]
+    targets = plan_targets(job.input, wanted, overwrite)
     taps: list = []
     writer = None
     if job.transforms:
-        check_paths(job.input, job.transforms, overwrite)
-        writer = TraceWriter(job.transforms)
+        from .diagnostics import TraceWriter
+
+        writer = TraceWriter(targets[1], settings.config)
         taps.append(writer)
     if job.plot_dir:
+        from .diagnostics import PlotTap
+
         taps.append(PlotTap(job.plot_dir, title=os.path.basename(job.input), ext=settings.plot_format,
-                            crop_percent=settings.config.render.crop_percent, dump=writer))
-    return taps
+                            crop_percent=settings.config.render.crop_percent, dump=writer,
+                            targets=[t for t in targets if t.role == "--plot"],
+                            smoother=settings.config.smoothing.method))
+    return targets[0], taps
 
 
 def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int], None] | None = None,
@@ -281,7 +358,7 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
     if settings.skip_existing and os.path.exists(job.output):
         if output_is_complete(job.input, job.output, settings.max_frames):
             result.status = "skipped"
-            result.frames = declared_frames(job.output) or 0
+            result.frames = playable_frames(job.output) or 0
             return result
         overwrite = True  # an interrupted or damaged output of an earlier batch: redo it
     if settings.cv_threads is not None:
@@ -290,7 +367,6 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
         cv2.setNumThreads(settings.cv_threads)
 
     last = [0.0]
-    stopped = [False]
 
     def progress(n: int) -> None:
         now = time.monotonic()
@@ -299,11 +375,6 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
         last[0] = now
         if report:
             report(job.index, "frames", n)
-        # Raised once only: stabilize_file catches it, flushes and finalises the
-        # output, and calls back here while flushing.
-        if should_stop and not stopped[0] and should_stop():
-            stopped[0] = True
-            raise KeyboardInterrupt
 
     def on_start(info) -> None:
         if report:
@@ -311,10 +382,10 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
             report(job.index, "start", min(total, settings.max_frames) if settings.max_frames and total else total)
 
     try:
-        taps = _build_taps(job, settings, overwrite)
-        run = stabilize_file(job.input, job.output, settings.config, settings.sink_opts, overwrite=overwrite,
+        target, taps = _build_taps(job, settings, overwrite)
+        run = stabilize_file(job.input, target, settings.config, settings.sink_opts, overwrite=overwrite,
                              progress=progress, on_start=on_start, max_frames=settings.max_frames, taps=taps,
-                             live=False)
+                             live=False, should_stop=should_stop)
     except StabError as e:
         return _failed(result, str(e), job)
     except MemoryError:
@@ -326,6 +397,8 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
     result.frames, result.seconds, result.warnings = run.frames_out, run.seconds, list(run.warnings)
     if run.interrupted:
         result.status = "interrupted"
+    elif run.tap_errors:  # the video is complete; a trace or a figure is not
+        _failed(result, "; ".join(run.tap_errors), job)
     if report:
         report(job.index, "frames", run.frames_out)
     return result
@@ -356,22 +429,76 @@ class NullObserver:
 # Worker-process globals, set once per process by _init_worker.
 _STOP = None
 _QUEUE = None
+_ORPHANED = None  # threading.Event: the batch process died (see _die_with_parent)
+_BUSY = None  # threading.Event: a file is being stabilized
+_PPID = 0  # the batch process
+#: Seconds an orphaned worker lets its running file finalise before it exits.
+ORPHAN_GRACE_S = 30.0
+
+
+def _die_with_parent() -> None:
+    """A worker never outlives the batch process, however that process ends (SIGKILL included).
+
+    Linux sends the worker SIGTERM the moment its parent dies (PR_SET_PDEATHSIG),
+    which a running file takes as a clean stop (finalised and kept). A worker
+    left waiting for its next task would then wait for ever (other workers hold
+    the task pipe open), so a watchdog thread also notices the new parent:
+    it stops the running file as the batch's stop flag would, lets it finish
+    (at most :data:`ORPHAN_GRACE_S`), and ends the process.
+    """
+    import signal
+    import sys
+    import threading
+
+    ppid = os.getppid()
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == ppid:
+            time.sleep(0.2)
+        _ORPHANED.set()
+        deadline = time.monotonic() + ORPHAN_GRACE_S
+        while _BUSY.is_set() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="stabcli-orphan-watch", daemon=True).start()
+
+
+def _orphaned() -> bool:
+    """The batch process is gone (asked directly too: the watchdog looks only every 0.2 s)."""
+    return _ORPHANED.is_set() or os.getppid() != _PPID
 
 
 def _init_worker(stop, queue) -> None:
     import signal
+    import threading
 
-    global _STOP, _QUEUE
-    _STOP, _QUEUE = stop, queue
-    # Ctrl-C reaches the whole process group; the parent turns it into the stop
-    # flag, so an idle worker is not killed mid-handshake and a busy one
-    # finalises its file instead of dying.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    global _STOP, _QUEUE, _ORPHANED, _BUSY, _PPID
+    _STOP, _QUEUE, _PPID = stop, queue, os.getppid()
+    _ORPHANED, _BUSY = threading.Event(), threading.Event()
+    # Ctrl-C, a closed terminal (SIGHUP) and Ctrl-\ reach the whole process group; the parent
+    # turns them into the stop flag, so an idle worker is not killed mid-handshake and a busy
+    # one finalises its file instead of dying. SIGTERM stays: it is how the parent's death
+    # reaches a worker (_die_with_parent), and a run treats it as a clean stop.
+    for name in ("SIGINT", "SIGHUP", "SIGQUIT"):
+        signal.signal(getattr(signal, name), signal.SIG_IGN)
+    _die_with_parent()
 
 
 def _pool_task(job: Job, settings: BatchSettings) -> JobResult:
-    return run_job(job, settings, report=lambda i, kind, n: _QUEUE.put((i, kind, n)),
-                   should_stop=_STOP.is_set)
+    _BUSY.set()
+    try:
+        return run_job(job, settings, report=lambda i, kind, n: _QUEUE.put((i, kind, n)),
+                       should_stop=lambda: _STOP.is_set() or _orphaned())
+    finally:
+        _BUSY.clear()
 
 
 def _drain(queue, observer, timeout: float) -> None:
@@ -406,8 +533,19 @@ def run_local(jobs: list[Job], settings: BatchSettings, n_jobs: int | None = Non
     stop, queue = ctx.Event(), ctx.Queue()
     results: dict[int, JobResult] = {}
     interrupted = False
-    with cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_init_worker, initargs=(stop, queue)) as pool:
-        pending = {pool.submit(_pool_task, job, settings): job for job in jobs}
+    from .signals import stop_on_signals
+
+    # SIGTERM and SIGHUP to the batch stop it as Ctrl-C does (stabcli.signals): the flag is set,
+    # queued files are cancelled, running ones finalise, and the pool is waited for.
+    with stop_on_signals(), cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_init_worker,
+                                                   initargs=(stop, queue)) as pool:
+        pending = {}
+        try:
+            for job in jobs:
+                pending[pool.submit(_pool_task, job, settings)] = job
+        except KeyboardInterrupt:
+            interrupted = True
+            stop.set()
         while pending:
             try:
                 _drain(queue, observer, 0.1)
@@ -520,7 +658,7 @@ class BatchDisplay:
 
         self._tqdm = tqdm
         self._file = file or sys.stderr
-        self._labels = {j.index: os.path.basename(j.label)[:30] for j in jobs}
+        self._labels = {j.index: bar_label(j.label) for j in jobs}
         self._bars: dict[int, object] = {}
         self._free: list[int] = []
         self.overall = tqdm(total=len(jobs), unit="file", desc="batch", position=0, file=self._file,
@@ -541,14 +679,14 @@ class BatchDisplay:
     def advanced(self, index: int, frames_done: int) -> None:
         bar = self._bars.get(index)
         if bar is not None:
-            bar.update(frames_done - bar.n)
+            advance(bar, frames_done)
 
     def finished(self, index: int, result: JobResult) -> None:
         bar = self._bars.pop(index, None)
         if bar is not None:
             self._free.append(bar.pos if bar.pos >= 0 else -bar.pos)
             bar.close()
-        self.overall.update(1)
+        advance(self.overall, self.overall.n + 1)  # the last file's step is drawn once, by close()
 
     def close(self) -> None:
         for bar in self._bars.values():

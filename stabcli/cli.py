@@ -6,6 +6,7 @@ Exit codes: 0 done; 1 runtime error (one line on stderr); 2 usage error;
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 
@@ -13,9 +14,11 @@ import click
 
 from . import __version__
 from .config import Border, FeatureConfig, MotionConfig, MotionModel, RenderConfig, SmoothingConfig, StabilizerConfig
+from .entry import CLOSED_STD_FDS, say
 from .errors import StabError
 from .io.sinks import FORMATS, SinkOptions, check_codec
 from .io.sources import RAW_PIX_FMTS, SourceOptions
+from .io.writer import STALL_TIMEOUT_S
 from .smoothing import REGISTRY, is_offline
 
 EPILOG = """\b
@@ -29,6 +32,86 @@ Examples:
   stabilize rtsp://robot/cam -o udp://127.0.0.1:5000 --format mpegts
   stabilize a.mp4 b.mov clips/ -o steady/ --jobs 2 --skip-existing
 """
+
+
+class FiniteFloatRange(click.FloatRange):
+    """A FloatRange that also refuses nan: NaN compares false with both bounds, so FloatRange lets it in."""
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
+
+
+#: What an FFmpeg user types, and the stabcli spelling of it (an option, or a sentence).
+FFMPEG_HABITS = {
+    "-c:v": "--codec", "-vcodec": "--codec", "-codec:v": "--codec", "-c": "--codec", "-codec": "--codec",
+    "-r": "--fps", "-s": "--size", "-pix_fmt": "--pix-fmt", "-an": "--no-audio", "-f": "--format",
+    "-vframes": "--max-frames", "-frames:v": "--max-frames",
+    **dict.fromkeys(("-q:v", "-qscale:v", "-qscale"), "stabilize's quality setting is --crf (0-63, lower is better)"),
+    "-b:v": "stabilize encodes at a constant quality, not a bitrate: use --crf (lower is better)",
+    "-c:a": "audio is copied as it is; --no-audio drops it", "-acodec": "audio is copied as it is; --no-audio drops it",
+}
+
+
+FLAGS = ("--no-audio",)
+
+
+def ffmpeg_habit(token: str, next_token: str | None, known: set[str]) -> str | None:
+    """The stabcli spelling of an FFmpeg-style option ``token`` (``-crf``), or None if it is not one."""
+    value = f" {next_token}" if next_token and not next_token.startswith("-") else ""
+    if token == "-i":
+        return f"-i: stabilize takes its input without -i: stabilize{value or ' IN'} -o OUT"
+    if "--" + token[1:] in known:
+        return f"{token}: stabilize's long options take two dashes: --{token[1:]}{value}"
+    hint = FFMPEG_HABITS.get(token)
+    if hint is None:
+        return None
+    if hint.startswith("--"):
+        return f"{token} is FFmpeg's spelling; stabilize's is {hint}{'' if hint in FLAGS else value}"
+    return f"{token}: {hint}"
+
+
+class OneLineUsageError(click.UsageError):
+    """A usage error shown as the one line a script reads, with where to look."""
+
+    def show(self, file=None) -> None:
+        line = " ".join(self.format_message().split())
+        say(f"stabilize: error: {line} (stabilize --help lists the options)")
+
+
+class StabCommand(click.Command):
+    """The stabilize command: every usage error in one line; FFmpeg spellings answered with ours."""
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        args = list(args)
+        try:
+            return super().make_context(info_name, list(args), parent=parent, **extra)
+        except click.NoSuchOption as e:
+            raise OneLineUsageError(self._habit(args, e.option_name) or e.format_message()) from None
+        except click.UsageError as e:
+            raise OneLineUsageError(e.format_message()) from None
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except OneLineUsageError:
+            raise
+        except click.UsageError as e:
+            raise OneLineUsageError(e.format_message()) from None
+
+    def _habit(self, args: list[str], option: str) -> str | None:
+        """What the user meant by the token that Click read as the unknown ``option``."""
+        known = {name for p in self.params for name in getattr(p, "opts", ())}
+        for i, token in enumerate(args):
+            if token == "--":
+                break
+            # Click reads -crf as -c -r -f and -q:v as -q -: -v: the token holds the unknown letter.
+            single = token.startswith("-") and not token.startswith("--") and token not in known
+            if single and (token == option or (len(token) > 2 and option[1:] in token[1:])):
+                return ffmpeg_habit(token.split("=")[0], args[i + 1] if i + 1 < len(args) else None, known)
+        return None
 
 
 def parse_size(ctx, param, value):
@@ -52,9 +135,12 @@ def _fail(message: str, code: int = 1, bar=None) -> None:
     """
     if bar is not None:
         bar.leave = False
-        bar.close()
+        try:
+            bar.close()
+        except (OSError, ValueError):
+            pass
     line = " ".join(str(message).split())
-    click.echo(f"stabilize: error: {line}", err=True)
+    say(f"stabilize: error: {line}")
     sys.exit(code)
 
 
@@ -70,6 +156,39 @@ def parse_ignore(ctx, param, values):
             raise click.BadParameter(f"{v!r} is not x,y,w,h in pixels (e.g. 0,0,320,40)") from None
         rects.append(r)
     return tuple(rects)
+
+
+class _Stderr:
+    """stderr for progress bars: once a write fails (closed, full, | head gone) the bar goes quiet.
+
+    Progress is chatter: it must never fail a run, nor be taken for the
+    video's reader leaving (which a failed write to stdout means).
+    """
+
+    def __init__(self):
+        self.broken = False
+
+    def write(self, text: str) -> None:
+        if self.broken or sys.stderr is None:
+            return
+        try:
+            sys.stderr.write(text)
+        except (OSError, ValueError):
+            self.broken = True
+
+    def flush(self) -> None:
+        if self.broken or sys.stderr is None:
+            return
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            self.broken = True
+
+    def isatty(self) -> bool:
+        try:
+            return bool(sys.stderr) and sys.stderr.isatty()
+        except (OSError, ValueError):
+            return False
 
 
 def parse_crop(ctx, param, value):
@@ -124,19 +243,57 @@ def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: f
     )
 
 
+def given_settings(ctx: click.Context) -> frozenset[str]:
+    """The encoder settings typed on the command line: an encoder that cannot honour one is refused, not silent."""
+    from click.core import ParameterSource
+
+    return frozenset(name for name in ("crf", "preset")
+                     if ctx.get_parameter_source(name) not in (None, ParameterSource.DEFAULT))
+
+
+def check_outputs(outputs, sink_opts: SinkOptions, given, quiet: bool) -> None:
+    """Try the container and encoder of every video output in memory; exit 2 with one line if one cannot work.
+
+    ``outputs`` holds ``(label, path, options or None)``: how the user named it
+    (``-o x.mp4``), where it goes, and its own options (None: ``sink_opts``).
+    """
+    from .errors import SettingError
+    from .io.encoding import check_output
+
+    for label, path, opts in outputs:
+        try:
+            plan = check_output(path, opts or sink_opts, given, label)
+        except SettingError as e:
+            _fail(str(e), 2)
+        for warning in plan.warnings:  # about the user's own setting: said even with -q
+            say(f"stabilize: warning: {warning}")
+        if not quiet:
+            for note in plan.notes:
+                say(f"stabilize: note: {note}")
+
+
 def summary_line(result, auto_crop: bool = False) -> str:
+    from .trace import HELD_CUT
+
     st = result.stats
     parts = [f"{result.frames_out} frames in {result.seconds:.1f} s ({result.fps:.1f} fps)",
              f"correction mean {st.corr_mean_px:.1f} px, max {st.corr_max_px:.1f} px"]
     if auto_crop:
-        parts.append(f"automatic crop {100 * (1 - 1 / result.zoom):.1f} % (zoom {result.zoom:.3f})")
+        crop = f"automatic crop {100 * (1 - 1 / result.zoom):.1f} % (zoom {result.zoom:.3f})"
+        if result.zoom_wanted > result.zoom + 1e-3:
+            # At its bound, the clip's shake was eased off rather than held: say what would hold it.
+            more = (f"--max-zoom {result.zoom_wanted:.2f} would hold it" if result.zoom_wanted < 2.0 - 1e-3
+                    else "even --max-zoom 2 would not hold it all")
+            crop += f", at its bound: the shake needed more, eased off instead ({more})"
+        parts.append(crop)
     if st.fallback_frames:
         reasons = ", ".join(f"{k}: {v}" for k, v in st.fallbacks.most_common(3))
         parts.append(f"{st.fallback_frames} frames fell back ({reasons})")
     else:
         parts.append("no fallbacks")
     if st.limited:
-        parts.append(f"{st.limited} frames held by the crop budget")
+        parts.append(f"{st.limited} frames held by the crop budget (over {100 * HELD_CUT:.0f} % of their "
+                     f"correction cut)")
     if result.decode_errors:
         parts.append(f"{result.decode_errors} damaged packets skipped")
     if result.dropped:
@@ -144,45 +301,83 @@ def summary_line(result, auto_crop: bool = False) -> str:
     return "; ".join(parts)
 
 
-def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare) -> list:
-    """The diagnostics asked for, as taps; their files obey the same rules as -o."""
-    from .run import check_paths
+def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir, plot_format, show_tracks,
+                 compare):
+    """Every file this run writes, checked together before any work; the video's target and the taps.
 
-    extra = [p for p in (transforms, show_tracks, compare) if p]
-    if len(set(map(os.path.abspath, extra + [output]))) != len(extra) + 1:
-        raise click.UsageError("-o, --transforms, --show-tracks and --compare need different files")
-    taps: list = []
-    if not extra and not plot_dir:
-        return taps
-    from .diagnostics import CompareTap, PlotTap, TraceWriter, TrackOverlayTap
-    from .diagnostics.dump import trace_format
+    One rule for all (:mod:`stabcli.io.target`): never the input, never each
+    other, never an existing file without -y, partial then put in place.
+    Returns ``(video target, stats target or None, taps)``.
+    """
+    from .diagnostics.plots import figure_paths
+    from .io.target import plan_targets
 
+    if transforms:
+        from .diagnostics.dump import trace_format
+
+        try:
+            trace_format(transforms)
+        except StabError as e:
+            raise click.BadParameter(str(e), param_hint="--transforms") from None
+    wanted = [("-o", output), ("--stats-json", stats_json), ("--transforms", transforms),
+              ("--show-tracks", show_tracks), ("--compare", compare)]
+    if plot_dir:
+        wanted += [("--plot", p) for p in figure_paths(plot_dir, plot_format, smoother=config.smoothing.method)]
+    wanted = [(role, path) for role, path in wanted if path]
     try:
-        for path in extra:
-            check_paths(input, path, overwrite)
-        writer = None
-        if transforms:
-            try:
-                trace_format(transforms)
-            except StabError as e:
-                raise click.BadParameter(str(e), param_hint="--transforms") from None
-            writer = TraceWriter(transforms)
-            taps.append(writer)
         if plot_dir:
             os.makedirs(plot_dir, exist_ok=True)
-            title = "camera" if input.isdigit() else os.path.basename(input)
-            taps.append(PlotTap(plot_dir, title=title, ext=plot_format,
-                                crop_percent=config.render.crop_percent, dump=writer))
-        if show_tracks:
-            taps.append(TrackOverlayTap(show_tracks))
-        if compare:
-            taps.append(CompareTap(compare))
-    except (StabError, OSError) as e:
+        targets = plan_targets(input, wanted, overwrite)
+    except StabError as e:
         _fail(str(e))
-    return taps
+    except OSError as e:
+        _fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
+    by_role = {}
+    for t in targets:
+        by_role.setdefault(t.role, []).append(t)
+    taps: list = []
+    from .diagnostics import CompareTap, PlotTap, TraceWriter, TrackOverlayTap
+
+    try:
+        writer = None
+        if transforms:
+            writer = TraceWriter(by_role["--transforms"][0], config)
+            taps.append(writer)
+        if plot_dir:
+            title = "camera" if input.isdigit() else os.path.basename(input)
+            # A trace on stdout cannot be read back: the plots then keep their own copy.
+            dump = writer if transforms != "-" else None
+            taps.append(PlotTap(plot_dir, title=title, ext=plot_format, crop_percent=config.render.crop_percent,
+                                dump=dump, targets=by_role["--plot"], smoother=config.smoothing.method))
+        if show_tracks:
+            taps.append(TrackOverlayTap(by_role["--show-tracks"][0]))
+        if compare:
+            taps.append(CompareTap(by_role["--compare"][0]))
+    except (StabError, OSError) as e:
+        for tap in taps:
+            tap.abort()
+        _fail(str(e))
+    stats = by_role.get("--stats-json", [None])[0]
+    return by_role["-o"][0], stats, taps
 
 
-@click.command(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
+def write_stats_json(target, latency) -> None:
+    """``--stats-json``: the figures of ``--stats``, as JSON, through the run's output rule."""
+    import json
+
+    from .io.target import write_reason
+
+    try:
+        with open(target.write_path, "w") as f:
+            json.dump(latency.as_dict(), f, indent=2)
+            f.write("\n")
+        target.commit()
+    except OSError as e:
+        target.discard()
+        raise StabError(f"{target.path} (--stats-json): write failed ({write_reason(e)})") from None
+
+
+@click.command(cls=StabCommand, epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
 @click.option("-o", "--output", required=True, metavar="OUT",
               help="Output: a file (.mp4, .mkv, .mov, ...), - for stdout, or an URL (udp://, srt://, rtmp://); "
@@ -191,18 +386,23 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Container for - and URLs [default: nut for -, mpegts for udp/srt/tcp].")
 @click.option("--input-format", type=click.Choice(["rawvideo", "nut", "y4m", "matroska", "mpegts"]), default=None,
               help="Force the input container (needed for raw frames on stdin).")
+@click.option("--stream", "stream_index", type=click.IntRange(min=0), default=None, metavar="N",
+              help="Video stream to stabilize, by its index as ffprobe lists it (#0:N) [default: the one FFmpeg "
+                   "picks: the largest picture, cover art last].")
 @click.option("--size", callback=parse_size, metavar="WxH", help="Raw input size, or the size to ask a camera for.")
 @click.option("--pix-fmt", type=click.Choice(RAW_PIX_FMTS), default=None, help="Raw input pixel format.")
-@click.option("--fps", type=click.FloatRange(min=0.1, max=1000), default=None, help="Raw input rate, or a camera request.")
+@click.option("--fps", type=FiniteFloatRange(min=0.1, max=1000), default=None, help="Raw input rate, or a camera request.")
 @click.option("--live", is_flag=True, help="Treat the input as live: zero look-ahead, low-latency encoding, stale frames dropped (on by default for cameras and network URLs; a stdin pipe is paced by its writer).")
 @click.option("--realtime", is_flag=True, help="Read a file at its own frame rate, to rehearse a live feed (implies --live).")
 @click.option("--stats", "show_stats", is_flag=True, help="Print achieved fps and per-frame latency percentiles at the end.")
-@click.option("--stats-json", type=click.Path(dir_okay=False, writable=True), default=None, metavar="FILE",
+@click.option("--stats-json", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Write the --stats figures as JSON.")
+@click.option("--stall-timeout", type=click.FloatRange(min=0, max=86400), default=STALL_TIMEOUT_S, show_default=True,
+              metavar="SECONDS", help="Give up on a pipe, device or network output whose reader takes no data for this long (0: wait for ever).")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
               help="Camera-path smoother: kalman (causal, live), planner (crop-aware, causal; --delay frames ahead), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), l1 (offline optimal path, two passes over a file), tripod (lock the view), none (baseline).")
-@click.option("--smoothing", "smoothing_s", type=click.FloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
+@click.option("--smoothing", "smoothing_s", type=FiniteFloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
               metavar="SECONDS", help="Smoothing time constant of the kalman smoother (lag uses half its look-ahead).")
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
               help="Look-ahead of the lag and gaussian smoothers; lag smooths with a time constant of half of it.")
@@ -215,7 +415,9 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Motion model fitted between frames.")
 @click.option("--crop", callback=parse_crop, default=None, metavar="PERCENT|auto",
               help=f"Share of the picture cut off and zoomed back so no border shows; 0 keeps the full frame. auto (files only, two passes): the smallest crop that holds 99 % of the frames' corrections (the rest eased off, no border), at most --max-zoom or {RenderConfig.crop_percent:g} %.  [default: {RenderConfig.crop_percent:g}; auto for l1]")
-@click.option("--max-zoom", type=click.FloatRange(min=1.0, max=4.0), default=None, metavar="FACTOR",
+@click.option("--motion-file", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="Plan from the motion `stabcli detect` measured (.json): no tracking, the input read once; try smoothers and crops on a long clip in seconds.")
+@click.option("--max-zoom", type=FiniteFloatRange(min=1.0, max=4.0), default=None, metavar="FACTOR",
               help="Let the crop grow (0.1x per second at most) up to this zoom while shake exceeds it, then relax back; e.g. 1.25. With --crop auto: the largest zoom it may choose.")
 @click.option("--border", type=click.Choice([b.value for b in Border]), default="replicate", show_default=True,
               help="Fill for uncovered pixels (visible only with --crop 0).")
@@ -229,7 +431,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Stop after N frames (a quick preview).")
 # Not dir_okay=False: in batch mode --transforms names a folder; a single run checks that itself.
 @click.option("--transforms", type=click.Path(), default=None, metavar="FILE",
-              help="Write the per-frame motion trace (.csv or .json; columns in the README); "
+              help="Write the per-frame motion trace (.csv or .json, - for CSV on stdout; columns in the README); "
                    "in batch mode a folder, one DIR/NAME.csv per file.")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None, metavar="DIR",
               help="Draw motion, path, gain and feature plots into DIR at the end of the run; "
@@ -239,7 +441,7 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.option("--show-tracks", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Also write the source video with the tracked features and their trails drawn.")
 @click.option("--compare", type=click.Path(dir_okay=False), default=None, metavar="FILE",
-              help="Also write original and stabilized side by side (stacked for portrait).")
+              help="Also write original and stabilized side by side (stacked only for frames over twice as wide as tall).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1, max=256), default=None, metavar="N",
               help="Batch: files stabilized at once, each in its own process [default: the number of cores].")
@@ -253,8 +455,9 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Batch: run each file as a task on a Dask scheduler (tcp://host:8786); paths must be on "
                    "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
-def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
-         overwrite, smoother, smoothing_s, lag, delay, ignore, motion, crop, max_zoom, border, analysis_width,
+def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, fps, live, realtime, show_stats,
+         stats_json, stall_timeout, overwrite, smoother, smoothing_s, lag, delay, ignore, motion, crop, motion_file,
+         max_zoom, border, analysis_width,
          codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
          n_jobs, suffix, out_ext, skip_existing, cluster):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
@@ -281,17 +484,36 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         raise click.UsageError("--live/--realtime cannot use --crop auto (it reads the input twice)")
     if delay and smoother != "planner":
         raise click.BadParameter(f"only the planner smoother takes a delay, not {smoother}", param_hint="--delay")
-    config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom, delay, ignore)
+    try:
+        config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom, delay,
+                              ignore)
+    except ValueError as e:  # the config's own checks (every stage validates itself)
+        raise click.UsageError(str(e)) from None
     from .twopass import needs_two_passes
 
-    if show_tracks and needs_two_passes(config):
-        raise click.UsageError("--show-tracks draws what a one-pass run tracks; not available with l1 or --crop auto")
+    if show_tracks and (needs_two_passes(config) or motion_file):
+        raise click.UsageError("--show-tracks draws what a one-pass run tracks; not available with l1, --crop auto "
+                               "or --motion-file")
+    if motion_file and (live or realtime):
+        raise click.UsageError("--motion-file plans the whole clip ahead; not available with --live/--realtime")
+    from click.core import ParameterSource
+
     from . import batch
 
+    if plot_format and not plot_dir and \
+            click.get_current_context().get_parameter_source("plot_format") != ParameterSource.DEFAULT:
+        raise click.UsageError(f"--plot-format {plot_format}: figures are drawn only with --plot DIR; add it, "
+                               f"or leave --plot-format out")
+    if transforms == "-" and output == "-":
+        raise click.UsageError("--transforms - and -o -: the video and the trace cannot share stdout; "
+                               "give one of them a file")
     if batch.is_batch(list(inputs), output):
+        if transforms == "-":
+            raise click.UsageError("--transforms -: a batch writes one trace per file; give a folder")
         batch_opts = {"--format": out_format, "--input-format": input_format, "--size": size, "--pix-fmt": pix_fmt,
                       "--fps": fps, "--live": live, "--realtime": realtime, "--stats": show_stats,
-                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare}
+                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare,
+                      "--motion-file": motion_file, "--stream": stream_index is not None}
         refused = [name for name, value in batch_opts.items() if value]
         if refused:
             raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
@@ -299,7 +521,7 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
         settings = batch.BatchSettings(config=config, sink_opts=sink_opts, overwrite=overwrite,
                                        skip_existing=skip_existing, max_frames=max_frames, plot_format=plot_format)
         sys.exit(run_batch(list(inputs), output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster,
-                           quiet))
+                           quiet, given_settings(click.get_current_context())))
     batch_only = {"--jobs": n_jobs, "--ext": out_ext, "--skip-existing": skip_existing, "--cluster": cluster}
     if any(batch_only.values()):
         names = ", ".join(k for k, v in batch_only.items() if v)
@@ -308,64 +530,91 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     if transforms and os.path.isdir(transforms):
         raise click.BadParameter(f"File {transforms!r} is a directory.", param_hint="'--transforms'")
     fmt = FORMATS[out_format] if out_format else None
-    sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt)
+    sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt,
+                            live_preset=preset if "preset" in given_settings(click.get_current_context()) else "auto")
+    diag_opts = SinkOptions(copy_audio=False)  # what the overlay videos are written with
     demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
-    taps = build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare)
+    if input == "-" and 0 in CLOSED_STD_FDS:
+        _fail("stdin is closed; pipe a video into it (ffmpeg -i in.mp4 -f nut - | stabilize - -o out.mp4)", 2)
+    if output == "-" and 1 in CLOSED_STD_FDS:
+        _fail("stdout is closed; redirect it to a file or a pipe", 2)
+    check_outputs([(f"-o {output}", output, None)]
+                  + [(f"{flag} {path}", path, diag_opts) for flag, path in (("--show-tracks", show_tracks),
+                                                                            ("--compare", compare)) if path],
+                  sink_opts, given_settings(click.get_current_context()), quiet)
+    target, stats_target, taps = plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir,
+                                              plot_format, show_tracks, compare)
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
-                                copy_audio=not no_audio)
+                                copy_audio=not no_audio, stream=stream_index)
+
+    from .progress import advance, bar_label
 
     bar = None
-    name = os.path.basename(str(input))[:30]
+    name = bar_label(input)
+    total = None
 
     def on_start(info):
-        nonlocal bar
-        if quiet:
-            return
-        from tqdm import tqdm
-
+        nonlocal total
         total = min(info.frame_count, max_frames) if info.frame_count and max_frames else info.frame_count or max_frames
-        bar = tqdm(total=total, unit="frame", desc=name,
-                   file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
+
+    def start_bar(desc: str):
+        # Made at the first frame, not when the input opens: a run refused before any frame
+        # (a pipe for two passes, an output that cannot open) leaves no 0 % bar above its error.
+        nonlocal bar
+        if bar is None and not quiet:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, unit="frame", desc=desc, file=_Stderr(), dynamic_ncols=True, mininterval=0.5)
+        return bar
 
     def progress(n):
-        if bar is not None:
-            if n == 1 and two_pass:  # the second pass of an offline mode starts over
-                bar.reset()
-                bar.set_description(f"{name} pass 2/2 (warp)")
-            bar.update(n - bar.n)
+        nonlocal bar
+        if n == 1 and two_pass and bar is not None:  # pass 1 done: its bar stays, complete, above pass 2's
+            advance(bar, bar.total or bar.n)
+            bar.close()
+            bar = None
+        if start_bar(f"{name} pass 2/2 (warp)" if two_pass else name) is not None:
+            advance(bar, n)
 
     def analysis_progress(n):
-        if bar is not None:
-            if n == 1:
-                bar.set_description(f"{name} pass 1/2 (motion)")
-            bar.update(n - bar.n)
+        if start_bar(f"{name} pass 1/2 (motion)") is not None:
+            advance(bar, n)
 
-    two_pass = needs_two_passes(config)
+    two_pass = needs_two_passes(config) and motion_file is None
 
     try:
-        result = stabilize_file(input, output, config, sink_opts, overwrite=overwrite,
+        result = stabilize_file(input, target, config, sink_opts, overwrite=overwrite,
                                 progress=progress, on_start=on_start, max_frames=max_frames,
                                 source_opts=source_opts, live=True if live else None, realtime=realtime,
-                                taps=taps, analysis_progress=analysis_progress)
+                                taps=taps, analysis_progress=analysis_progress,
+                                stall_timeout_s=stall_timeout or None, motion_file=motion_file)
         if bar is not None:
             bar.close()
         # Said even with -q: frames lost from a damaged input are not progress chatter.
         for warning in result.warnings:
-            click.echo(f"stabilize: warning: {warning}", err=True)
+            if warning != result.ended_early or result.live:  # not live: the error line below says it
+                say(f"stabilize: warning: {warning}")
+        if not quiet:
+            for note in result.notes:
+                say(f"stabilize: {note}")
     except StabError as e:
-        _fail(str(e), bar=bar)
-    except KeyboardInterrupt:
-        _fail("interrupted", 130, bar=bar)
+        _discard(stats_target, *taps)
+        _fail(str(e), getattr(e, "exit_code", 1), bar=bar)
+    except KeyboardInterrupt as e:
+        _discard(stats_target, *taps)
+        what = "interrupted" if getattr(e, "signame", "SIGINT") == "SIGINT" else f"stopped by {e.signame}"
+        _fail(f"{what}; nothing written", 130, bar=bar)
     except MemoryError:
+        _discard(stats_target, *taps)
         _fail("out of memory", bar=bar)
     except OSError as e:
-        from .io.sinks import partial_path
-
+        _discard(stats_target, *taps)
         # The user named the output, not the hidden file it is written to first.
         name = getattr(e, "filename", None)
-        where = output if name is None or name == partial_path(output) else name
+        where = output if name is None or name == target.write_path else name
         _fail(f"{where}: {e.strerror or e}", bar=bar)
     except Exception as e:  # never a traceback for the user; STABCLI_DEBUG=1 shows it
+        _discard(stats_target, *taps)
         if os.environ.get("STABCLI_DEBUG"):
             raise
         _fail(f"internal error (please report it): {type(e).__name__}: {e}; STABCLI_DEBUG=1 shows the traceback",
@@ -373,43 +622,83 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     if bar is not None:
         bar.close()
     if result.dropped_streams:
-        click.echo(f"stabilize: warning: not copied (container cannot hold them): {', '.join(result.dropped_streams)}", err=True)
+        say(f"stabilize: warning: not copied (container cannot hold them): {', '.join(result.dropped_streams)}")
+    errors = list(result.tap_errors)
+    if stats_target is not None:
+        try:
+            write_stats_json(stats_target, result.latency)
+        except StabError as e:
+            errors.append(str(e))
     if result.downstream_closed:
-        sys.exit(0)  # the reader went away (| head, a closed player): nothing to report
+        for line in errors:
+            say(f"stabilize: error: {line}")
+        sys.exit(1 if errors else 0)  # the reader went away (| head, a closed player): nothing to report
     if not quiet:
         where = "stdout" if output == "-" else output
-        click.echo(f"stabilize: {summary_line(result, config.render.auto_crop)}; wrote {where}", err=True)
+        say(f"stabilize: {summary_line(result, config.render.auto_crop)}; wrote {where}")
     if show_stats:
         for line in result.latency.lines():
-            click.echo(f"stabilize: {line}", err=True)
-    if stats_json:
-        import json
-
-        with open(stats_json, "w") as f:
-            json.dump(result.latency.as_dict(), f, indent=2)
+            say(f"stabilize: {line}")
     if result.interrupted:
-        click.echo(f"stabilize: interrupted: {output} holds the {result.frames_out} frames done", err=True)
+        how = "interrupted" if result.signal in (None, "SIGINT") else f"stopped by {result.signal}"
+        if result.stalled:
+            how += " (the output was taking no data)"
+        for line in errors:
+            say(f"stabilize: error: {line}")
+        say(f"stabilize: {how}: {output} holds the {result.frames_out} frames done")
         sys.exit(130)
+    if result.ended_early and not result.live:
+        # The output is kept (complete and playable as far as the input went), but a script must not
+        # take a third of a video for the whole of it.
+        where = "stdout" if output == "-" else output
+        errors.append(f"{result.ended_early}; {where} holds the {result.frames_out} frames done")
+    if errors:
+        # The video is complete and in place; a diagnostics output (or the input's end) is not.
+        for line in errors:
+            say(f"stabilize: error: {line}")
+        sys.exit(1)
 
 
-def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster, quiet) -> int:
+def _discard(*targets) -> None:
+    """The run failed before its outputs were finished: remove their partial files."""
+    for t in targets:
+        if t is None:
+            continue
+        try:
+            (getattr(t, "abort", None) or t.discard)()
+        except Exception:
+            pass
+
+
+def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster, quiet,
+              given=frozenset()) -> int:
     """Batch mode: plan, run (here or on a cluster), print the table; the exit code.
 
-    0 all done or skipped; 1 any file failed; 130 interrupted.
+    0 all done or skipped; 1 any file failed; 2 a setting that cannot work; 130 interrupted.
     """
     import time
 
     from . import batch
+    from .errors import SettingError
 
     try:
         jobs = batch.plan_jobs(inputs, output, suffix, out_ext, transforms, plot_dir)
+    except SettingError as e:
+        _fail(str(e), 2)
+    except StabError as e:
+        _fail(str(e))
+    # One try per container the batch writes (the inputs' own extensions, or --ext).
+    by_ext = {os.path.splitext(j.output)[1].lower(): j.output for j in jobs}
+    check_outputs([(f"--ext {out_ext}" if out_ext else f"{path}", path, None) for path in by_ext.values()],
+                  settings.sink_opts, given, quiet)
+    try:
         for folder in filter(None, (output, transforms, plot_dir)):
             os.makedirs(folder, exist_ok=True)
     except StabError as e:
         _fail(str(e))
     except OSError as e:
         _fail(f"{e.filename or output}: {e.strerror or e}")
-    display = None if quiet else batch.BatchDisplay(jobs)
+    display = None if quiet else batch.BatchDisplay(jobs, file=_Stderr())
     t0 = time.perf_counter()
     try:
         if cluster:
@@ -424,16 +713,16 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
     seconds = time.perf_counter() - t0
     for r in results:
         for warning in r.warnings:
-            click.echo(f"stabilize: warning: {warning}", err=True)
+            say(f"stabilize: warning: {warning}")
     if quiet:
         # Failures are not progress chatter: named even with -q.
         for r in results:
             if r.status == "failed":
-                click.echo(f"stabilize: error: {r.message}", err=True)
+                say(f"stabilize: error: {r.message}")
     else:
         for line in batch.summary_table(results):
-            click.echo(line, err=True)
-        click.echo(f"stabilize: {batch.totals_line(results, seconds)}; wrote {output}", err=True)
+            say(line)
+        say(f"stabilize: {batch.totals_line(results, seconds)}; wrote {output}")
     if interrupted:
         return 130
     return 1 if any(r.status == "failed" for r in results) else 0

@@ -236,7 +236,6 @@ def test_truncated_input_keeps_every_frame_that_decodes(tmp_path, small, name, o
     assert 0 < n_ok < 60  # the cut really loses frames
     out = tmp_path / "out.mp4"
     code, text = run_cli(cut, "-o", out, "-q")
-    assert code == 0, text
     assert probe(out)["frames"] == n_ok
     assert "Traceback" not in text
     m = re.search(r"only (\d+) of about (\d+) frames could be decoded \((\d+) lost", text)
@@ -244,9 +243,13 @@ def test_truncated_input_keeps_every_frame_that_decodes(tmp_path, small, name, o
         # MPEG-TS declares no duration: it is estimated from the cut file itself,
         # so nothing is known to be lost, and nothing may be claimed beyond that.
         assert m is None or int(m.group(1)) == n_ok
+        assert code == (1 if m else 0), text
         return
-    line = one_line_error(text)  # -q: the warning is all there is
-    assert line.startswith(f"stabilize: warning: {cut}:") and m, line
+    # Ended early: the output keeps every frame that decoded, and the exit code says it is not the whole.
+    assert code == 1, text
+    line = one_line_error(text)  # -q: the error is all there is
+    assert line.startswith(f"stabilize: error: {cut}: ended early:") and m, line
+    assert line.endswith(f"{out} holds the {n_ok} frames done"), line
     got, declared, lost = map(int, m.groups())
     assert got == n_ok and lost == declared - got
     if name == "clip.mkv":  # Matroska's header declares the whole duration
@@ -436,9 +439,8 @@ def test_bad_options_are_usage_errors(tmp_path, sample, args, needle):
     out = tmp_path / "out.mp4"
     code, text = run_cli(sample, "-o", out, *args)
     assert code == 2
-    assert "Traceback" not in text
-    errors = [ln for ln in text.splitlines() if ln.startswith("Error:")]
-    assert len(errors) == 1 and needle in errors[0], text
+    line = one_line_error(text)  # no usage block: the one line a script reads, with where to look
+    assert line.startswith("stabilize: error: ") and needle in line and "stabilize --help" in line, text
     assert not out.exists()
 
 
@@ -566,3 +568,429 @@ def test_fifo_receives_the_stream(tmp_path, sample):
     assert code == 0, text
     assert got.get("frames") == 60  # NUT by default, as for stdout
     assert stat.S_ISFIFO(os.stat(fifo).st_mode) and leftovers(tmp_path) == []
+
+
+# --- every setting checked before the first frame ------------------------------------------------
+
+def stab(*args, timeout=60, **kw) -> subprocess.CompletedProcess:
+    """``stabilize ARGS`` as a user runs it: its own process, stderr as text, bounded in time."""
+    return subprocess.run([sys.executable, "-m", "stabcli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, **kw)
+
+
+def refused(res: subprocess.CompletedProcess, code: int = 2) -> str:
+    """The one error line of a run that must have been refused with ``code``."""
+    assert res.returncode == code, (res.returncode, res.stderr)
+    line = one_line_error(res.stderr)
+    assert line.startswith("stabilize: error: "), line
+    return line
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--smoothing", "nan"], "'--smoothing': 'nan' is not a finite number"),
+    (["--max-zoom", "nan"], "'--max-zoom': 'nan' is not a finite number"),
+    (["--fps", "nan"], "'--fps': 'nan' is not a finite number"),
+    (["--smoothing", "inf"], "'--smoothing': inf is not in the range"),
+    (["--crop", "nan"], "nan is not between 0 and 50"),
+], ids=["smoothing-nan", "max-zoom-nan", "fps-nan", "smoothing-inf", "crop-nan"])
+def test_non_finite_numbers_are_refused(tmp_path, sample, args, needle):
+    before = sha(sample)
+    out = tmp_path / "out.mp4"
+    line = refused(stab(sample, "-o", out, *args))
+    assert needle in line and "stabilize --help" in line
+    assert sha(sample) == before and not out.exists() and leftovers(tmp_path) == []
+
+
+def test_the_library_config_refuses_nan_by_name():
+    from stabcli.config import FeatureConfig, RenderConfig, SmoothingConfig
+
+    for make, needle in [(lambda: SmoothingConfig(time_constant_s=float("nan")), "time constant s must be finite"),
+                         (lambda: RenderConfig(max_zoom=float("nan")), "max zoom must be finite"),
+                         (lambda: RenderConfig(crop_percent=float("inf")), "crop percent must be finite"),
+                         (lambda: FeatureConfig(quality_level=float("nan")), "quality level must be finite")]:
+        with pytest.raises(ValueError, match=needle.replace("must be", "must be a")):
+            make()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["-crf", "18"], "-crf: stabilize's long options take two dashes: --crf 18"),
+    (["-preset", "fast"], "--preset fast"),
+    (["-c:v", "libx265"], "-c:v is FFmpeg's spelling; stabilize's is --codec libx265"),
+    (["-an"], "stabilize's is --no-audio"),
+    (["-q:v", "2"], "stabilize's quality setting is --crf"),
+    (["-b:v", "2M"], "not a bitrate: use --crf"),
+], ids=["crf", "preset", "c:v", "an", "q:v", "b:v"])
+def test_ffmpeg_spellings_get_the_stabcli_one(tmp_path, sample, args, needle):
+    out = tmp_path / "out.mp4"
+    line = refused(stab(sample, "-o", out, *args))
+    assert needle in line, line
+    assert not out.exists()
+
+
+def test_dash_i_gets_the_stabcli_spelling(tmp_path, sample):
+    out = tmp_path / "out.mp4"
+    line = refused(stab("-i", sample, "-o", out))
+    assert f"-i: stabilize takes its input without -i: stabilize {sample} -o OUT" in line
+    assert not out.exists()
+
+
+def has_encoder(name: str) -> bool:
+    return name in av.codecs_available
+
+
+@pytest.mark.parametrize("out,args,needle", [
+    ("x.xyz", [], "-o {out}: no video container is known for the extension .xyz; use .mp4"),
+    ("noext", [], "-o {out}: no extension to choose the container by; add one (.mp4"),
+    ("x.jpg", [], "-o {out}: the image2 muxer writes pictures or segments, not one video file"),
+    ("x.mp4", ["--preset", "turbo"], "--preset turbo: libx264 has no such preset (its presets: ultrafast,"),
+    ("x.mp4", ["--codec", "libvpx-vp9", "--preset", "fast"], "--preset fast: libvpx-vp9 has no presets"),
+    ("x.webm", ["--codec", "libx264"], "the webm container cannot hold libx264; leave --codec out (libvpx-vp9"),
+    ("x.mkv", ["--codec", "ffv1", "--crf", "3"], "--crf 3: ffv1 has no quality setting to map it to"),
+    ("x.mp4", ["--crf", "60"], "--crf 60: libx264 takes 0 to 51"),
+    ("x.mp4", ["--compare", "c.xyz"], "--compare c.xyz: no video container is known for the extension .xyz"),
+    ("x.mp4", ["--smoother", "l1", "--preset", "turbo"], "--preset turbo: libx264 has no such preset"),
+], ids=["unknown-ext", "no-ext", "image", "preset", "preset-vp9", "webm-h264", "crf-lossless", "crf-range",
+        "compare-ext", "two-pass"])
+def test_outputs_that_cannot_work_are_refused_before_the_first_frame(tmp_path, sample, monkeypatch, out, args,
+                                                                       needle):
+    monkeypatch.chdir(tmp_path)
+    before = sha(sample)
+    line = refused(stab(sample, "-o", out, *args))
+    assert needle.format(out=out) in line, line
+    assert sha(sample) == before and sorted(os.listdir(tmp_path)) == []  # nothing written, not even a partial file
+
+
+@pytest.mark.skipif(not has_encoder("libx265"), reason="no libx265 in this FFmpeg")
+def test_x265_preset_is_checked_too(tmp_path, sample):
+    line = refused(stab(sample, "-o", tmp_path / "x.mp4", "--codec", "libx265", "--preset", "turbo"))
+    assert "--preset turbo: libx265 has no such preset" in line
+    assert os.listdir(tmp_path) == []
+
+
+def test_raw_stdout_refuses_a_crf_it_would_ignore(sample):
+    line = refused(stab(sample, "-o", "-", "--crf", "18"))
+    assert line.endswith("--crf 18: rawvideo stores pictures uncompressed (add --codec libx264 to encode)")
+
+
+def test_mp4_on_stdout_is_written_fragmented(sample):
+    import io
+
+    res = subprocess.run([sys.executable, "-m", "stabcli", str(sample), "-o", "-", "--format", "mp4", "-q"],
+                         capture_output=True, timeout=60)
+    assert res.returncode == 0 and res.stderr == b"", res.stderr
+    with av.open(io.BytesIO(res.stdout)) as c:  # what `| ffplay -` reads
+        assert sum(1 for _ in c.decode(video=0)) == 60
+        assert [s.codec_context.name for s in c.streams.audio] == ["aac"]
+
+
+def test_an_encoder_without_crf_gets_it_as_a_quantiser_and_says_so(tmp_path, sample):
+    sizes = {}
+    for crf in (5, 40):
+        out = tmp_path / f"q{crf}.mp4"
+        res = stab(sample, "-o", out, "--codec", "mpeg4", "--crf", crf, "-q")
+        assert res.returncode == 0, res.stderr
+        q = 1 if crf == 5 else 31
+        assert one_line_error(res.stderr) == (f"stabilize: warning: --crf {crf}: mpeg4 has no crf; mapped to its "
+                                              f"quantiser -q:v {q} (1 best, 31 worst)")
+        assert probe(out)["frames"] == 60
+        sizes[crf] = os.path.getsize(out)
+    assert sizes[5] > 3 * sizes[40]  # the setting is obeyed, not ignored
+
+
+def test_crf_to_quantiser_follows_the_h264_step_size():
+    from stabcli.io.encoding import crf_to_qscale
+
+    assert [crf_to_qscale(c) for c in (0, 12, 18, 20, 30, 40, 51)] == [1, 1, 2, 3, 10, 31, 31]
+
+
+@pytest.mark.skipif(not has_encoder("libvpx-vp9"), reason="no libvpx-vp9 in this FFmpeg")
+def test_webm_gets_vp9_and_says_so(tmp_path, sample):
+    out = tmp_path / "out.webm"
+    res = stab(sample, "-o", out, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert (f"stabilize: note: -o {out}: webm holds no H.264; encoding libvpx-vp9 (--codec changes it)"
+            in res.stderr.splitlines())
+    with av.open(str(out)) as c:
+        assert c.streams.video[0].codec_context.name == "vp9"
+        assert sum(1 for _ in c.decode(video=0)) == 60
+
+
+def test_rtmp_output_is_flv_as_ffmpeg_sends_it(sample):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    url = f"rtmp://127.0.0.1:{port}/live/test"
+    got: dict = {}
+
+    def server():  # what an RTMP ingest (nginx-rtmp, a streaming service) receives
+        try:
+            with av.open(url, format="flv", options={"listen": "1"}, timeout=20) as c:
+                v = c.streams.video[0]
+                got["codec"], got["frames"] = v.codec_context.name, 0
+                try:
+                    for packet in c.demux(v):
+                        got["frames"] += len(packet.decode())
+                except av.error.FFmpegError:
+                    pass  # the sender hung up: what it sent is in
+                got["frames"] += len(v.codec_context.decode(None))
+        except Exception as e:  # reported by the assertion below
+            got["error"] = repr(e)
+
+    t = threading.Thread(target=server, daemon=True)
+    t.start()
+    res = None
+    for _ in range(50):  # until the listener is up
+        res = stab(sample, "-o", url, "-q")
+        if "Connection refused" not in res.stderr:
+            break
+        import time
+
+        time.sleep(0.1)
+    t.join(timeout=30)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert got == {"codec": "h264", "frames": 60}
+
+
+def _raw_nut(path, width: int, height: int, n: int = 10):
+    """A NUT file of raw BGR pictures of any size: H.264 cannot even hold 1x1."""
+    rng = np.random.default_rng(5)
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("rawvideo", rate=30)
+        s.width, s.height, s.pix_fmt = width, height, "bgr24"
+        for i in range(n):
+            vf = av.VideoFrame.from_ndarray(rng.integers(0, 255, (height, width, 3), np.uint8), format="bgr24")
+            vf.pts, vf.time_base = i, Fraction(1, 30)
+            for p in s.encode(vf):
+                c.mux(p)
+    return path
+
+
+@pytest.mark.parametrize("size", [(1, 1), (1, 100), (100, 1)], ids=["1x1", "1x100", "100x1"])
+def test_pictures_too_small_to_measure_are_refused(tmp_path, size):
+    src = _raw_nut(tmp_path / "thin.nut", *size)
+    before = sha(src)
+    out = tmp_path / "out.mp4"
+    line = refused(stab(src, "-o", out), code=1)  # the input, not a setting: exit 1 as for other bad inputs
+    w, h = size
+    assert line == f"stabilize: error: {src}: the picture is {w}x{h} pixels, too small to stabilize (at least 2x2)"
+    assert sha(src) == before and not out.exists() and leftovers(tmp_path) == []
+
+
+def test_the_smallest_picture_is_stabilized(tmp_path):
+    src = _raw_nut(tmp_path / "two.nut", 2, 2)
+    out = tmp_path / "out.mp4"
+    res = stab(src, "-o", out, "-q")
+    assert res.returncode == 0, res.stderr
+    assert probe(out)["frames"] == 10
+
+
+@pytest.fixture()
+def clips(tmp_path, sample):
+    d = tmp_path / "clips"
+    d.mkdir()
+    for name in ("a.mp4", "b.mp4"):
+        shutil.copy(sample, d / name)
+    return d
+
+
+def test_several_inputs_into_a_file_name_are_refused(tmp_path, clips, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    line = refused(stab(clips / "a.mp4", clips / "b.mp4", "-o", "out.mp4"))
+    assert line.startswith("stabilize: error: -o out.mp4: several inputs need an output folder, not a video file")
+    assert not (tmp_path / "out.mp4").exists()  # no folder called out.mp4 either
+
+
+def test_empty_suffix_into_the_inputs_folder_is_refused(clips):
+    before = {n: sha(clips / n) for n in os.listdir(clips)}
+    for spec in (clips, clips / "a.mp4"):
+        line = refused(stab(spec, "-o", f"{clips}/", "--suffix", ""))
+        assert f"{clips / 'a.mp4'}: its output would be the file itself" in line and "--suffix" in line
+    assert {n: sha(clips / n) for n in os.listdir(clips)} == before  # and nothing else appeared
+
+
+def test_batch_extension_is_checked_before_any_file(tmp_path, clips):
+    out = tmp_path / "out"
+    line = refused(stab(clips, "-o", f"{out}/", "--ext", "xyz"))
+    assert "--ext xyz: no video container is known for the extension .xyz" in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("codec", ["libx265", "libsvtav1"])
+def test_quiet_means_quiet_with_any_encoder(tmp_path, sample, codec):
+    if not has_encoder(codec):
+        pytest.skip(f"no {codec} in this FFmpeg")
+    env = {k: v for k, v in os.environ.items() if k != "SVT_LOG"}
+    res = stab(sample, "-o", tmp_path / "out.mkv", "--codec", codec, "-q", env=env, timeout=180)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(tmp_path / "out.mkv")["frames"] == 60
+
+
+@pytest.mark.skipif(not has_encoder("libx265"), reason="no libx265 in this FFmpeg")
+def test_quiet_batch_workers_are_quiet_too(tmp_path, clips):
+    env = {k: v for k, v in os.environ.items() if k != "SVT_LOG"}
+    res = stab(clips, "-o", f"{tmp_path}/out/", "--codec", "libx265", "--jobs", "2", "-q", env=env, timeout=180)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert sorted(os.listdir(tmp_path / "out")) == ["a_stab.mp4", "b_stab.mp4"]
+
+
+@pytest.mark.parametrize("name", ["pipe:0", "file:take1.mp4", "rtsp:cam.mp4"])
+def test_local_names_that_look_like_protocols_are_files(tmp_path, sample, monkeypatch, name):
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(sample, tmp_path / name)
+    res = stab(name, "-o", "out.mp4", "-q", stdin=subprocess.DEVNULL)  # pipe:0 must not read stdin
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(tmp_path / "out.mp4")["frames"] == 60
+    assert sha(tmp_path / name) == sha(sample)
+
+
+def test_a_file_url_is_answered_with_the_path(tmp_path, sample):
+    out = tmp_path / "out.mp4"
+    line = refused(stab(f"file:{sample}", "-o", out), code=1)
+    assert line.endswith(f"file:{sample}: no such file (for a local file give its path itself, without file:)")
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def streamable(tmp_path_factory, small):
+    """The sample as Matroska: what is piped (an MP4 with its index at the end cannot be read from a pipe)."""
+    path = tmp_path_factory.mktemp("streamable") / "clip.mkv"
+    write_clip(str(path), small, FPS, audio=True)
+    return path
+
+
+def test_fifo_input_is_read_as_a_stream(tmp_path, streamable):
+    sample = streamable
+    fifo = tmp_path / "feed.fifo"
+    os.mkfifo(fifo)
+
+    def feed():
+        with open(fifo, "wb") as f:
+            f.write(Path(sample).read_bytes())
+
+    t = threading.Thread(target=feed, daemon=True)
+    t.start()
+    out = tmp_path / "out.mp4"
+    res = stab(fifo, "-o", out, "-q")
+    t.join(timeout=10)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(out)["frames"] == 60
+
+
+def test_dev_stdin_from_a_pipe(tmp_path, streamable):
+    sample = streamable
+    out = tmp_path / "out.mp4"
+    with open(sample, "rb") as f:
+        cat = subprocess.Popen(["cat"], stdin=f, stdout=subprocess.PIPE)
+        res = stab("/dev/stdin", "-o", out, "-q", stdin=cat.stdout)
+        cat.stdout.close()
+        cat.wait(timeout=10)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(out)["frames"] == 60
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="process substitution is bash's")
+def test_process_substitution_input(tmp_path, streamable):
+    sample = streamable
+    out = tmp_path / "out.mp4"
+    cmd = f"{sys.executable} -m stabcli <(cat {sample}) -o {out} -q"
+    res = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert probe(out)["frames"] == 60
+
+
+def test_two_passes_over_a_fifo_are_refused(tmp_path, streamable):
+    sample = streamable
+    fifo = tmp_path / "feed.fifo"
+    os.mkfifo(fifo)
+    t = threading.Thread(target=lambda: open(fifo, "wb").write(Path(sample).read_bytes()), daemon=True)
+    t.start()
+    res = stab(fifo, "-o", tmp_path / "out.mp4", "--smoother", "l1")
+    line = refused(res, code=1)
+    assert "reads the input twice; give it a file" in line
+    if t.is_alive():  # let the writer finish, whatever was read
+        with open(fifo, "rb") as f:
+            f.read()
+    t.join(timeout=10)
+
+
+# --- progress: one bar per pass, each drawn complete once ----------------------------------------
+
+def bar_states(stderr: str) -> list[str]:
+    """Every state a progress bar was drawn in (tqdm separates them with carriage returns)."""
+    return [s.strip() for s in re.split(r"[\r\n]", stderr) if "frame/s]" in s or "file/s]" in s or "s/file]" in s]
+
+
+def test_two_pass_bars_name_their_pass_and_end_once_each(tmp_path, sample):
+    res = stab(sample, "-o", tmp_path / "out.mp4", "--smoother", "l1", timeout=120)
+    assert res.returncode == 0, res.stderr
+    states = bar_states(res.stderr)
+    assert states and all("pass 1/2 (motion)" in s or "pass 2/2 (warp)" in s for s in states), states
+    done = [s for s in states if "100%" in s]
+    assert len(done) == 2 and "pass 1/2" in done[0] and "pass 2/2" in done[1], done
+
+
+def test_batch_bar_ends_once(tmp_path, clips):
+    res = stab(clips, "-o", f"{tmp_path}/out/", "--jobs", "1", timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert len([s for s in bar_states(res.stderr) if s.startswith("batch: 100%")]) == 1, res.stderr
+
+
+def test_long_names_keep_the_end_that_tells_them_apart(tmp_path, sample):
+    from stabcli.progress import bar_label
+
+    a, b = "drone_flight_2024_05_12_morning_session_take_1.mp4", "drone_flight_2024_05_12_morning_session_take_2.mp4"
+    assert bar_label(a) != bar_label(b) and len(bar_label(a)) == 40 and bar_label(a).endswith("take_1.mp4")
+    src = tmp_path / a
+    shutil.copy(sample, src)
+    res = stab(src, "-o", tmp_path / "out.mp4")
+    assert res.returncode == 0, res.stderr
+    assert all(s.startswith(bar_label(a) + ":") for s in bar_states(res.stderr))
+
+
+# --- diagnostics on the command line -------------------------------------------------------------
+
+def test_trace_to_stdout(tmp_path, sample):
+    import csv
+    import io
+
+    out, plots = tmp_path / "out.mp4", tmp_path / "plots"
+    res = stab(sample, "-o", out, "-q", "--transforms", "-", "--plot", plots, timeout=120)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    head, body = res.stdout.split("\n", 1)
+    assert head.startswith("# stabcli-trace 1 {")  # what made it, then the rows
+    rows = list(csv.DictReader(io.StringIO(body)))
+    assert [int(r["frame"]) for r in rows] == list(range(60))
+    assert probe(out)["frames"] == 60
+    assert "summary.png" in os.listdir(plots)  # drawn from their own copy: stdout cannot be read back
+
+
+def test_trace_reader_leaving_is_not_the_videos_end(tmp_path, sample):
+    out = tmp_path / "out.mp4"
+    cmd = [sys.executable, "-m", "stabcli", str(sample), "-o", str(out), "-q", "--transforms", "-"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.readline()  # `| head -1`
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and err == "", err
+    assert probe(out)["frames"] == 60
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["-o", "-", "--transforms", "-"], "--transforms - and -o -: the video and the trace cannot share stdout"),
+    (["-o", "OUT", "--plot-format", "svg"], "--plot-format svg: figures are drawn only with --plot DIR"),
+], ids=["both-on-stdout", "plot-format-alone"])
+def test_diagnostics_options_that_cannot_work(tmp_path, sample, args, needle):
+    args = [str(tmp_path / "out.mp4") if a == "OUT" else a for a in args]
+    res = stab(sample, *args)
+    assert needle in refused(res) and res.stdout == ""
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="/dev/full is Linux")
+def test_compare_into_a_full_device_is_a_write_error_not_an_internal_one(tmp_path, sample):
+    out = tmp_path / "out.mp4"
+    line = refused(stab(sample, "-o", out, "-q", "--compare", "/dev/full"), code=1)
+    assert line == "stabilize: error: /dev/full: no space left on device"
+    assert probe(out)["frames"] == 60 and leftovers(tmp_path) == []  # the video does not pay for it

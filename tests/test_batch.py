@@ -126,7 +126,9 @@ def test_transforms_and_plots_per_file(tmp_path, clips):
     assert code == 0, text
     assert sorted(os.listdir(tr)) == ["a.csv", "b.csv"]
     for stem in ("a", "b"):
-        assert len((tr / f"{stem}.csv").read_text().strip().splitlines()) == N + 1  # header + a row per frame
+        lines = (tr / f"{stem}.csv").read_text().strip().splitlines()
+        assert lines[0].startswith("# stabcli-trace 1 ") and f"{stem}." in lines[0]  # what made it
+        assert len(lines) == N + 2  # that line, the column names, a row per frame
         assert "summary.png" in os.listdir(pl / stem)
 
 
@@ -156,9 +158,11 @@ def test_ctrl_c_stops_the_batch_and_keeps_what_was_written(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--jobs", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=default_sigint)
-    partial = out / ".x_stab.partial.mp4"
+    def partial():  # x's hidden file, named with the pid of the worker writing it
+        return max(out.glob(".x_stab.partial.*.mp4"), key=lambda p: p.stat().st_size, default=None)
+
     deadline = time.time() + 60
-    while time.time() < deadline and not (partial.exists() and partial.stat().st_size > 30_000):
+    while time.time() < deadline and not ((p := partial()) and p.stat().st_size > 30_000):
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
     _, err = proc.communicate(timeout=60)

@@ -1,12 +1,14 @@
 """Diagnostics of a run: the trace file, the figures drawn from it and the overlay videos."""
 
 import json
+import os
 import sys
 from dataclasses import replace
 from fractions import Fraction
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 from matplotlib.colors import to_rgb
 
 from stabcli import SmoothingConfig, StabilizerConfig
@@ -32,6 +34,7 @@ from stabcli.synth import shaky_clip, write_clip
 from stabcli.trace import FrameRecord
 
 from .conftest import FPS, probe, read_frames
+from .test_cli import run_cli
 
 BLANK = (30, 31)  # frames of the clip made black
 
@@ -81,7 +84,9 @@ def test_csv_and_json_traces_agree(run):
 
 
 def test_json_trace_is_a_list_of_objects_with_units_in_names(run):
-    rows = json.loads((run["dir"] / "trace.json").read_text())
+    doc = json.loads((run["dir"] / "trace.json").read_text())
+    assert doc["format"] == "stabcli-trace" and doc["version"] == 1
+    rows = doc["frames"]
     assert isinstance(rows, list) and len(rows) == 90
     assert {"frame", "time_s", "dx_px", "corr_x_px", "corr_angle_rad", "limit_factor", "gain_x",
             "innov_x_px", "features", "inliers", "method", "fallback", "scene_cut"} <= rows[0].keys()
@@ -106,12 +111,17 @@ def _record(i: int, gain=np.nan, failure=None) -> FrameRecord:
 
 def test_json_trace_is_valid_after_every_frame_even_unclosed(tmp_path):
     w = TraceWriter(tmp_path / "t.json")
-    assert json.loads((tmp_path / "t.json").read_text()) == []
+    partial = w.target.write_path  # rows go to the hidden partial file until close() puts it in place
+    w.start(None)
+    doc = json.loads(open(partial).read())
+    assert doc["format"] == "stabcli-trace" and doc["frames"] == [] and "stabcli" in doc["meta"]
     for i in range(3):
         w.add(_record(i, failure="only 7 inliers" if i == 1 else None))
-        rows = json.loads((tmp_path / "t.json").read_text())  # a crash now would leave this file
+        rows = json.loads(open(partial).read())["frames"]  # a crash now would leave this file
         assert [r["frame"] for r in rows] == list(range(i + 1))
+    assert not (tmp_path / "t.json").exists()
     w.close()
+    assert not os.path.exists(partial)
     t = read_trace(tmp_path / "t.json")
     assert list(t["fallback"]) == ["", "only 7 inliers", ""]
     # No Kalman gain (another smoother): null in JSON, NaN when read back, never the text "NaN".
@@ -215,8 +225,9 @@ def test_gain_and_feature_plots(run):
     t = read_trace(run["dir"] / "trace.csv")
     gain_ax = plot_gain(t, "clip").get_axes()[0]
     assert gain_ax.get_ylabel().startswith("Kalman gain")
-    assert {"gain x", "gain y", "gain angle", "gain scale"} <= _lines(gain_ax).keys()
-    g = _lines(gain_ax)["gain x"].get_ydata()
+    # One time constant for every axis: their gains coincide, drawn as the one curve they are.
+    assert [k for k in _lines(gain_ax) if not k.startswith("_")] == ["gain x, y, angle, scale (equal)"]
+    g = _lines(gain_ax)["gain x, y, angle, scale (equal)"].get_ydata()
     assert 0 < g[-1] < g[1] <= 1  # the filter settles from trusting each frame to averaging
     ax = plot_features(t, "clip").get_axes()[0]
     assert {"features", "tracked", "inliers"} <= _lines(ax).keys()
@@ -289,25 +300,36 @@ def test_compare_video_is_twice_as_wide(run):
     assert np.abs(right - out[60][40:, 10:].astype(int)).mean() < 6
 
 
-def test_compare_video_of_portrait_clip_is_stacked(tmp_path):
+def test_compare_video_of_portrait_clip_is_side_by_side(tmp_path):
+    # Stacked, a portrait clip made a strip twice its height (1080x3840 for a phone's 1080x1920).
     frames, _ = shaky_clip(12, (180, 320), FPS, shake_px=2.0, seed=5)
     src = tmp_path / "portrait.mp4"
     write_clip(str(src), frames, FPS)
     stabilize_file(str(src), str(tmp_path / "out.mp4"), taps=[CompareTap(tmp_path / "cmp.mp4")])
     p = probe(tmp_path / "cmp.mp4")
-    assert (p["width"], p["height"], p["frames"]) == (180, 640, 12)
+    assert (p["width"], p["height"], p["frames"]) == (360, 320, 12)
 
 
-def test_compare_video_is_scaled_to_1920_wide(tmp_path):
-    info = StreamInfo(width=1280, height=720, fps=FPS, time_base=Fraction(1, 30), frame_count=None,
+def _compare_of_flat_frames(tmp_path, width: int, height: int, n: int) -> dict:
+    """Probe of a CompareTap video made from ``n`` flat frames of ``width`` x ``height``."""
+    info = StreamInfo(width=width, height=height, fps=FPS, time_base=Fraction(1, 30), frame_count=None,
                       codec="h264", pix_fmt="yuv420p")
     tap = CompareTap(tmp_path / "c.mp4")
     tap.start(info)
-    img = np.full((720, 1280, 3), 100, np.uint8)
-    for i in range(3):
+    img = np.full((height, width, 3), 100, np.uint8)
+    for i in range(n):
         tap.frame(_record(i), img, img)
     tap.close()
-    p = probe(tmp_path / "c.mp4")
+    return probe(tmp_path / "c.mp4")
+
+
+def test_compare_video_of_a_panorama_is_stacked(tmp_path):
+    p = _compare_of_flat_frames(tmp_path, 960, 320, 1)
+    assert (p["width"], p["height"]) == (960, 640)
+
+
+def test_compare_video_is_scaled_to_1920_wide(tmp_path):
+    p = _compare_of_flat_frames(tmp_path, 1280, 720, 3)
     assert (p["width"], p["height"], p["frames"]) == (1920, 540, 3)
 
 
@@ -338,3 +360,96 @@ def test_trails_follow_points_and_mark_outliers(tmp_path):
     # A frame without tracks (fallback) clears the trails.
     tap.render(_record(16), img)
     assert tap.trails == []
+
+
+def _gain_trace(gains: dict) -> dict:
+    """A trace whose per-axis gains are ``gains`` (axis -> value per frame)."""
+    rec = TraceRecorder()
+    for i in range(10):
+        rec.add(_record(i))
+    t = rec.columns()
+    for key, g in gains.items():
+        t[f"gain_{key}"] = np.asarray(g, float)
+    return t
+
+
+def test_gains_are_drawn_once_each_distinct_curve():
+    same = np.linspace(1, 0.2, 10)
+    ax = plot_gain(_gain_trace({k: same for k in ("x", "y", "angle", "scale")})).get_axes()[0]
+    assert [ln.get_label() for ln in ax.get_lines()] == ["gain x, y, angle, scale (equal)"]
+    ax = plot_gain(_gain_trace({"x": same, "y": same, "angle": same / 2, "scale": same / 3})).get_axes()[0]
+    assert [ln.get_label() for ln in ax.get_lines()] == ["gain x, y (equal)", "gain angle", "gain scale"]
+
+
+def _overlaps(a, b) -> bool:
+    return a.x0 < b.x1 and b.x0 < a.x1 and a.y0 < b.y1 and b.y0 < a.y1
+
+
+def test_legends_sit_beside_the_data_not_on_it(run):
+    from stabcli.diagnostics.plots import plot_summary
+
+    t = read_trace(run["dir"] / "trace.csv")
+    figures = [plot_motion(t), plot_path(t, size=(320, 180)), plot_gain(t), plot_features(t),
+               plot_summary(t, size=(320, 180))]
+    for fig in figures:
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        panels = [ax.get_window_extent(renderer) for ax in fig.get_axes()]
+        legends = [ax.get_legend() for ax in fig.get_axes() if ax.get_legend() is not None]
+        assert legends, fig.get_suptitle()
+        for legend in legends:
+            box = legend.get_window_extent(renderer)
+            assert not any(_overlaps(box, p) for p in panels), fig.get_suptitle()
+            assert 0 <= box.x0 and box.x1 <= fig.bbox.x1 + 1  # and inside the page
+
+
+@pytest.mark.parametrize("smoother,gain", [("kalman", True), ("lag", True), ("l1", False), ("none", False)])
+def test_gain_figure_only_where_there_is_a_gain(tmp_path, handheld, smoother, gain):
+    from stabcli.diagnostics.plots import figure_paths
+
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), handheld[0][:30], FPS)
+    planned = figure_paths(tmp_path / "plots", smoother=smoother)
+    tap = PlotTap(tmp_path / "plots", smoother=smoother)
+    cfg = StabilizerConfig().with_(smoothing=SmoothingConfig(method=smoother))
+    if smoother == "l1":
+        from stabcli.cli import build_config
+
+        cfg = build_config("l1", 0.4, 15, "similarity", None, "replicate", 640)
+    stabilize_file(str(src), str(tmp_path / "out.mp4"), cfg, taps=[tap])
+    assert tap.paths == planned
+    assert any(p.endswith("gain.png") for p in tap.paths) == gain
+    assert sorted(os.listdir(tmp_path / "plots")) == sorted(os.path.basename(p) for p in planned)
+
+
+def test_traces_say_what_made_them_and_the_zoom_of_every_frame(tmp_path, handheld):
+    from stabcli.diagnostics.dump import read_trace_meta
+    from stabcli.diagnostics.plots import budget_from_trace
+
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), handheld[0][:45], FPS)
+    for name in ("t.csv", "t.json"):
+        code, text = run_cli(src, "-o", tmp_path / f"o_{name}.mp4", "--transforms", tmp_path / name,
+                             "--crop", "auto", "--max-zoom", "1.2", "-q")
+        assert code == 0, text
+        meta = read_trace_meta(tmp_path / name)
+        assert (meta["width"], meta["height"], meta["fps"], meta["frames"]) == (320, 180, FPS, 45)
+        assert meta["smoother"] == "kalman" and meta["auto_crop"] and meta["input"].endswith("in.mp4")
+        t = read_trace(tmp_path / name)
+        zoom = t["zoom"]
+        # --crop auto chose one zoom for the clip, recorded on every frame; the budget lines follow it.
+        assert np.isfinite(zoom).all() and np.ptp(zoom) == 0 and 1.0 <= zoom[0] <= 1.2
+        bx, by = budget_from_trace(t, 10.0, (320, 180))
+        assert bx == pytest.approx((1 - 1 / zoom[0]) * 160)
+    assert (tmp_path / "t.csv").read_text().startswith("# stabcli-trace 1 {")
+
+
+def test_plot_needs_no_retyped_size_or_crop(tmp_path, handheld):
+    from stabcli.app import main as app
+
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), handheld[0][:30], FPS)
+    assert run_cli(src, "-o", tmp_path / "o.mp4", "--transforms", tmp_path / "t.csv", "-q")[0] == 0
+    res = CliRunner().invoke(app, ["plot", str(tmp_path / "t.csv"), "-o", str(tmp_path / "figs")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "figs" / "path.png").stat().st_size > 10_000

@@ -1,9 +1,10 @@
 """Diagnostic videos: tracked features over the source, and source beside output.
 
 Both are taps for :func:`stabcli.run.stabilize_file`. Like the main output,
-each video is written to a hidden ``.NAME.partial.EXT`` beside the target
-and renamed when the tap is closed (end of input or interrupt), so the
-target is either absent or a playable video. Audio is never copied.
+each video is a :class:`~stabcli.io.target.Target`: written to a hidden
+partial file beside it and put in place when the tap is closed (end of input
+or interrupt), so the target is either absent or a playable video. Audio is
+never copied.
 """
 
 from __future__ import annotations
@@ -15,20 +16,11 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from ..errors import StabError
-from ..io.sinks import FileSink, SinkOptions, partial_path
+from ..io.sinks import FileSink, SinkOptions
+from ..io.target import Target
 
 OUTLIER_BGR = (0, 0, 255)
 TEXT_BGR = (255, 255, 255)
-
-
-def _check_video_path(path: str) -> str:
-    """The folder must exist now; the container (from the extension) is checked when the sink opens."""
-    path = os.fspath(path)
-    parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(parent):
-        raise StabError(f"{parent}: output folder does not exist")
-    return path
 
 
 def _palette(n: int = 48) -> list[tuple[int, int, int]]:
@@ -44,9 +36,21 @@ PALETTE = _palette()
 
 
 def put_label(img: np.ndarray, text: str, org: tuple[int, int], scale: float, color=TEXT_BGR) -> None:
-    """Text with a dark outline, readable on any picture (drawn in place)."""
+    """Text with a dark outline, readable on any picture (drawn in place).
+
+    The outline is the same text, same stroke, drawn around the letters at
+    one or two pixels' offset. A wider stroke would not do: OpenCV spaces the
+    letters of a thicker stroke further apart, so its outline drifted away
+    from the letters along the line and showed as ghost letters beside them.
+    """
     thick = max(1, round(scale * 2))
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+    r = 1 if thick <= 2 else 2
+    x, y = org
+    for dx in range(-r, r + 1):
+        for dy in range(-r, r + 1):
+            if (dx or dy) and dx * dx + dy * dy <= r * r + 1:
+                cv2.putText(img, text, (x + dx, y + dy), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick,
+                            cv2.LINE_AA)
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, thick, cv2.LINE_AA)
 
 
@@ -54,20 +58,21 @@ class _VideoTap:
     """Shared plumbing: one FileSink opened on ``start``, finalised and renamed on ``close``."""
 
     needs_tracks = False
-    needs_pictures = True  # draws on BGR frames: keeps the run off the planar YUV path
+    needs_pictures = True  # draws on BGR frames: the run hands it BGR copies (stabcli.diagnostics.taps)
 
-    def __init__(self, path, sink_options: SinkOptions | None = None):
-        self.path = _check_video_path(path)
+    def __init__(self, path: str | Target, sink_options: SinkOptions | None = None):
+        # A bare path is checked on its own (library use); the CLI plans it with the run's other outputs.
+        self.target = path if isinstance(path, Target) else Target.single(os.fspath(path), "overlay")
+        self.path = self.target.path
         self.opts = sink_options or SinkOptions(copy_audio=False)
         if self.opts.copy_audio:
             self.opts = replace(self.opts, copy_audio=False)
         self._sink: FileSink | None = None
-        self._tmp = partial_path(self.path)
         self.frames_written = 0
 
     def _open(self, info) -> None:
         self._tb = info.time_base
-        self._sink = FileSink(self._tmp, replace(info, copy_streams=()), self.opts)
+        self._sink = FileSink(self.target.write_path, replace(info, copy_streams=()), self.opts)
 
     def _write(self, image: np.ndarray, time_s: float) -> None:
         pts = int(round(time_s / float(self._tb))) if self._tb else None
@@ -81,9 +86,9 @@ class _VideoTap:
         sink, self._sink = self._sink, None
         sink.close()
         if self.frames_written:
-            os.replace(self._tmp, self.path)
-        elif os.path.exists(self._tmp):
-            os.remove(self._tmp)
+            self.target.commit()
+        else:
+            self.target.discard()
 
     def abort(self) -> None:
         """Drop the partial file (the run failed); the target is left as it was."""
@@ -93,8 +98,7 @@ class _VideoTap:
                 sink.close()
             except Exception:
                 pass
-        if os.path.exists(self._tmp):
-            os.remove(self._tmp)
+        self.target.discard()
 
 
 class TrackOverlayTap(_VideoTap):
@@ -207,12 +211,27 @@ class TrackOverlayTap(_VideoTap):
         put_label(img, "o inlier   x outlier", (8, img.shape[0] - 10), s * 0.8)
 
 
+def stack_vertically(width: int, height: int) -> bool:
+    """Original above stabilized only for frames more than twice as wide as tall.
+
+    On a 16:9 screen the two halves show largest side by side up to 16:9
+    frames and stacked beyond; 2:1 keeps the usual landscape sizes side by
+    side (16:9, 1.85:1 shown as they always were) and stacks panoramas and
+    2.39:1 cinema, which side by side would make a strip. Portrait frames
+    always go side by side: stacked, a phone's 1080x1920 made 1080x3840.
+    """
+    return width > 2 * height
+
+
 class CompareTap(_VideoTap):
     """Video of the original and the stabilized frame together, labelled.
 
-    Side by side for landscape frames; stacked (original on top) when the
-    frame is portrait (height > width), or as ``layout`` forces. Both halves
-    are scaled down (never up) so the video is at most ``max_width_px`` wide.
+    Side by side for landscape and portrait frames alike (a phone's
+    1080x1920 gives 2160x1920, scaled to 1920x1706, where stacking gave a
+    1080x3840 strip no screen shows whole); stacked (original on top) only
+    for frames more than twice as wide as tall (see :func:`stack_vertically`),
+    or as ``layout`` forces. Both halves are scaled down (never up) so the
+    video is at most ``max_width_px`` wide.
 
     Parameters
     ----------
@@ -238,7 +257,7 @@ class CompareTap(_VideoTap):
 
     def start(self, info) -> None:
         w, h = info.width, info.height
-        self.vertical = (h > w) if self.layout == "auto" else self.layout == "vertical"
+        self.vertical = stack_vertically(w, h) if self.layout == "auto" else self.layout == "vertical"
         across = w if self.vertical else 2 * w
         s = min(1.0, self.max_width_px / across)
         # Halves with even sides (scaled only), so 4:2:0 keeps the whole of both.

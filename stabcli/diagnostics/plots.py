@@ -87,18 +87,41 @@ def _draw_path(ax, t: dict, key: str) -> None:
     ax.set_title(f"camera path, {key}", fontsize="medium")
 
 
-def _draw_correction(ax, t: dict, key: str, budget_px: float | None) -> None:
+def budget_from_trace(t: dict, crop_percent: float | None, size: tuple[int, int] | None):
+    """The crop budget (x, y) in pixels per frame, from the zoom each frame was rendered with.
+
+    Traces of an older stabcli have no ``zoom`` column: then the budget of
+    ``crop_percent`` (one figure for every frame). None without a frame size.
+    """
+    if size is None:
+        return None
+    zoom = t.get("zoom")
+    if zoom is not None and len(zoom) and np.isfinite(zoom).all():
+        share = 1.0 - 1.0 / np.maximum(zoom, 1.0)
+        if np.ptp(share) < 1e-9:  # one zoom for the whole run: one figure, a straight line
+            return crop_budget_px(100.0 * float(share[0]), size)
+        return share * size[0] / 2.0, share * size[1] / 2.0
+    return crop_budget_px(crop_percent, size) if crop_percent else None
+
+
+def _draw_correction(ax, t: dict, key: str, budget_px) -> None:
     col = {"x": "corr_x_px", "y": "corr_y_px"}[key]
     wanted = t[_PATH[key][1]] - t[_PATH[key][0]]
     ax.plot(t["frame"], wanted, color="0.6", linewidth=0.9, label="wanted (smoothed - raw)")
     ax.plot(t["frame"], t[col], color=AXIS_COLORS[key], linewidth=1.3, label="applied")
     if budget_px is not None:
+        varies = np.ndim(budget_px) > 0
         for sign in (1, -1):
-            ax.axhline(sign * budget_px, color=BUDGET_COLOR, linestyle="--", linewidth=1.0,
-                       label=f"crop budget +-{budget_px:.0f} px" if sign > 0 else None)
-        # Head room above the budget line, so the legend never hides it.
-        reach = max(budget_px, float(np.nanmax(np.abs(np.r_[t[col], wanted]), initial=0.0))) or 1.0
-        ax.set_ylim(-1.15 * reach, 1.4 * reach)
+            label = None if sign < 0 else (f"crop budget (zoom used) up to +-{np.max(budget_px):.0f} px" if varies
+                                            else f"crop budget +-{budget_px:.0f} px")
+            if varies:  # --max-zoom: the budget follows the zoom each frame had
+                ax.plot(t["frame"], sign * np.asarray(budget_px), color=BUDGET_COLOR, linestyle="--",
+                        linewidth=1.0, label=label)
+            else:
+                ax.axhline(sign * budget_px, color=BUDGET_COLOR, linestyle="--", linewidth=1.0, label=label)
+        # Room beyond the budget lines, so they show even when nothing comes near them.
+        reach = max(float(np.max(budget_px)), float(np.nanmax(np.abs(np.r_[t[col], wanted]), initial=0.0))) or 1.0
+        ax.set_ylim(-1.15 * reach, 1.15 * reach)
     _mark_cuts(ax, t)
     ax.set_ylabel(f"correction {key} (px)")
     ax.set_title(f"correction {key} against the crop budget", fontsize="medium")
@@ -111,14 +134,32 @@ def _draw_limit(ax, t: dict) -> None:
     ax.set_title("share of the wanted correction applied", fontsize="medium")
 
 
+def has_gain(t: dict) -> bool:
+    """Does the trace hold a Kalman gain (the kalman and lag smoothers record one)?"""
+    return any(np.isfinite(t[f"gain_{key}"]).any() for key in ("x", "y", "angle", "scale"))
+
+
 def _draw_gain(ax, t: dict) -> None:
-    have = False
+    """One curve per distinct gain: the four axes share one time constant, so their gains coincide.
+
+    Four identical curves drawn over each other would show only the last
+    colour and suggest that three axes are missing.
+    """
+    curves: list[tuple[list[str], np.ndarray]] = []
     for key in ("x", "y", "angle", "scale"):
         g = t[f"gain_{key}"]
-        if np.isfinite(g).any():
-            have = True
-            ax.plot(t["frame"], g, color=AXIS_COLORS[key], linewidth=1.2, label=f"gain {key}")
-    if not have:
+        if not np.isfinite(g).any():
+            continue
+        for keys, other in curves:
+            if np.allclose(g, other, rtol=0, atol=1e-9, equal_nan=True):
+                keys.append(key)
+                break
+        else:
+            curves.append(([key], g))
+    for keys, g in curves:
+        label = f"gain {', '.join(keys)}" + (" (equal)" if len(keys) > 1 else "")
+        ax.plot(t["frame"], g, color=AXIS_COLORS[keys[0]], linewidth=1.2, label=label)
+    if not curves:
         ax.text(0.5, 0.5, "no Kalman gain in this trace (smoother is not kalman)", transform=ax.transAxes,
                 ha="center", va="center", color="0.4")
     _mark_cuts(ax, t)
@@ -176,7 +217,9 @@ def _finish(axes) -> None:
     for ax in axes.flat:
         ax.grid(True, alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="upper right", fontsize="small")
+            # Beside the panel, not inside it: no corner of a panel is free of data on every clip.
+            ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize="small",
+                      frameon=False)
     for ax in axes[-1]:
         ax.set_xlabel("frame")
 
@@ -214,13 +257,14 @@ def plot_path(trace: dict, title: str = "", crop_percent: float | None = 10.0,
               size: tuple[int, int] | None = None, budget_px: tuple[float, float] | None = None):
     """Camera path x, y, angle (raw red, smoothed green) and the correction against the crop budget.
 
-    The budget is ``budget_px`` (x, y) if given, else computed from
-    ``crop_percent`` and the frame ``size`` (w, h) by :func:`crop_budget_px`;
-    with neither, the budget lines are left out.
+    The budget is ``budget_px`` (x, y) if given, else the one of the zoom each
+    frame was rendered with (the trace's ``zoom`` column), or of ``crop_percent``
+    for an older trace, for frames of ``size`` (w, h) (:func:`budget_from_trace`);
+    with no size, the budget lines are left out.
     """
     _check(trace)
-    if budget_px is None and size is not None and crop_percent:
-        budget_px = crop_budget_px(crop_percent, size)
+    if budget_px is None:
+        budget_px = budget_from_trace(trace, crop_percent, size)
     fig, axes = _figure(3, 2, (14, 8.5), title, "camera path and correction")
     for ax, key in zip(axes[:, 0], ("x", "y", "angle")):
         _draw_path(ax, trace, key)
@@ -244,8 +288,8 @@ def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0
                  size: tuple[int, int] | None = None, budget_px: tuple[float, float] | None = None):
     """One page with every panel: motion, path, correction, gain and features."""
     _check(trace)
-    if budget_px is None and size is not None and crop_percent:
-        budget_px = crop_budget_px(crop_percent, size)
+    if budget_px is None:
+        budget_px = budget_from_trace(trace, crop_percent, size)
     fig, axes = _figure(5, 2, (15, 17), title, "stabilization summary")
     _draw_motion(axes[0, 0], trace, "x")
     _draw_motion(axes[0, 1], trace, "y")
@@ -255,20 +299,52 @@ def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0
         _draw_correction(ax, trace, key, b)
     _draw_motion(axes[3, 0], trace, "angle")
     _draw_path(axes[3, 1], trace, "angle")
-    _draw_gain(axes[4, 0], trace)
+    if has_gain(trace):
+        _draw_gain(axes[4, 0], trace)
+    else:  # a smoother without a Kalman filter: the share of the correction applied instead
+        _draw_limit(axes[4, 0], trace)
     _draw_features(axes[4, 1], trace)
     _finish(axes)
     return fig
 
 
+#: Smoothers that record a Kalman gain: the others get no gain figure (it would be empty).
+GAIN_SMOOTHERS = ("kalman", "lag")
+
+
+def figure_names(smoother: str | None = None, trace: dict | None = None) -> tuple[str, ...]:
+    """The figures drawn for a run of ``smoother`` (or, without one, for ``trace`` by what it holds).
+
+    :data:`FIGURES`, less ``gain`` where there is no Kalman gain to draw (l1, gaussian, tripod, none).
+    """
+    if smoother is not None:
+        gain = smoother in GAIN_SMOOTHERS
+    else:
+        gain = trace is None or has_gain(trace)
+    return FIGURES if gain else tuple(n for n in FIGURES if n != "gain")
+
+
+def figure_paths(out_dir, ext: str = "png", stem: str | None = None, smoother: str | None = None) -> list[str]:
+    """The files :func:`plot_all` writes into ``out_dir`` for ``smoother``, in :data:`FIGURES` order."""
+    ext = ext.lower().lstrip(".")
+    return [os.path.join(os.fspath(out_dir), f"{stem}_{name}.{ext}" if stem else f"{name}.{ext}")
+            for name in figure_names(smoother)]
+
+
 def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
-             size: tuple[int, int] | None = None, stem: str | None = None, dpi: int = 100) -> list[str]:
+             size: tuple[int, int] | None = None, stem: str | None = None, dpi: int = 100,
+             targets: list | None = None, smoother: str | None = None) -> list[str]:
     """Write every figure to ``out_dir`` (made if missing) and return the paths.
 
-    Files are ``motion``, ``path``, ``gain``, ``features`` and ``summary``
+    Files are ``motion``, ``path``, ``gain`` (where there is a Kalman gain), ``features`` and ``summary``
     with extension ``ext`` (``png``, ``svg`` or ``pdf``), prefixed by
-    ``stem + "_"`` when given (several clips in one folder).
+    ``stem + "_"`` when given (several clips in one folder). ``targets``
+    (:class:`~stabcli.io.target.Target` for :func:`figure_paths`, checked
+    with a run's other outputs) says how each is written; without them an
+    existing figure is replaced. Each figure goes to a partial file first.
     """
+    from ..io.target import Target
+
     ext = ext.lower().lstrip(".")
     if ext not in ("png", "svg", "pdf"):
         raise ValueError(f"plot format must be png, svg or pdf, not {ext!r}")
@@ -282,12 +358,24 @@ def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_perce
         "features": lambda: plot_features(trace, title),
         "summary": lambda: plot_summary(trace, title, crop_percent, size),
     }
-    paths = []
-    for name in FIGURES:
-        path = os.path.join(out_dir, f"{stem}_{name}.{ext}" if stem else f"{name}.{ext}")
-        figures[name]().savefig(path, format=ext, dpi=dpi)
-        paths.append(path)
-    return paths
+    # The gain figure only where there is a gain (by the smoother the targets were planned for).
+    names = figure_names(smoother, trace)
+    if targets is None:
+        targets = [Target.single(os.path.join(out_dir, f"{stem}_{n}.{ext}" if stem else f"{n}.{ext}"), "--plot")
+                   for n in names]
+    for name, target in zip(names, targets):
+        try:
+            figures[name]().savefig(target.write_path, format=ext, dpi=dpi)
+        except OSError as e:
+            target.discard()
+            from ..io.target import write_reason
+
+            raise StabError(f"{target.path}: cannot write the figure ({write_reason(e)})") from None
+        except BaseException:
+            target.discard()
+            raise
+        target.commit()
+    return [t.path for t in targets]
 
 
 class PlotTap:
@@ -311,10 +399,11 @@ class PlotTap:
     """
 
     needs_tracks = False
-    needs_pictures = False  # numbers only: the run may stay on the planar YUV path
+    needs_pictures = False  # numbers only: given the pictures as they are (no BGR copy made for it)
 
     def __init__(self, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
-                 size: tuple[int, int] | None = None, stem: str | None = None, dump=None):
+                 size: tuple[int, int] | None = None, stem: str | None = None, dump=None,
+                 targets: list | None = None, smoother: str | None = None):
         from .dump import TraceRecorder
 
         self.out_dir = os.fspath(out_dir)
@@ -324,6 +413,8 @@ class PlotTap:
             raise StabError(f"{self.out_dir}: cannot create plot folder ({e.strerror or e})") from None
         self.title, self.ext, self.crop_percent, self.size, self.stem = title, ext, crop_percent, size, stem
         self.dump = dump
+        self.targets = targets
+        self.smoother = smoother  # the figures drawn: those planned for it (see figure_paths)
         self._recorder = None if dump is not None else TraceRecorder()
         self.paths: list[str] = []
 
@@ -335,7 +426,14 @@ class PlotTap:
         if self._recorder is not None:
             self._recorder.add(record)
 
+    def abort(self) -> None:
+        """The run failed, or this tap did: draw nothing (figures are written only by :meth:`close`)."""
+        self._recorder = None
+        self.dump = None
+
     def close(self) -> None:
+        if self._recorder is None and self.dump is None:
+            return
         if self.dump is not None:
             from .dump import read_trace
 
@@ -344,4 +442,6 @@ class PlotTap:
         else:
             trace = self._recorder.columns()
         if len(trace["frame"]):
-            self.paths = plot_all(trace, self.out_dir, self.title, self.ext, self.crop_percent, self.size, self.stem)
+            self.paths = plot_all(trace, self.out_dir, self.title, self.ext, self.crop_percent, self.size, self.stem,
+                                  targets=self.targets, smoother=self.smoother)
+        self._recorder = self.dump = None  # drawn once

@@ -7,8 +7,8 @@ rate and audio sync survive; packets of copied streams arrive through
 
 from __future__ import annotations
 
+import errno
 import os
-import stat
 import time
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -19,13 +19,15 @@ import numpy as np
 
 from ..errors import StabError
 from ..picture import YUV420
+from .encoding import RAW_FORMATS, plan_output, resolve_codec  # noqa: F401 (resolve_codec: used from here)
 from .sources import StreamInfo
 
+#: errno of a failed write that is the disk's doing, not the codec's (said by the run as they are)
+_DISK_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EIO, errno.EROFS, errno.EACCES, errno.EPIPE, errno.ECONNRESET,
+                getattr(errno, "EDQUOT", -1)}
 #: --format names -> FFmpeg muxers, for stdout and URLs (files go by extension).
 FORMATS = {"nut": "nut", "y4m": "yuv4mpegpipe", "mpegts": "mpegts", "matroska": "matroska",
            "rawvideo": "rawvideo", "mp4": "mp4", "flv": "flv", "rtp": "rtp", "rtsp": "rtsp"}
-#: Formats that carry pictures uncompressed by default: no encode cost, no latency.
-RAW_FORMATS = {"yuv4mpegpipe", "rawvideo"}
 #: What ``-o -`` writes when no --format is given: NUT is self-describing (size,
 #: rate, timestamps), carries the copied audio, and ffplay/ffmpeg read it from
 #: a pipe; raw pictures inside cost no encoding time and lose nothing.
@@ -34,6 +36,8 @@ STDOUT_FORMAT = "nut"
 #: not variable frame rate: phones and webcams vary their period by milliseconds,
 #: a stalled camera by a second or two.
 MAX_PTS_JUMP_S = 10.0
+#: Encoders whose time base denominator must fit in 16 bits.
+SHORT_TICK_CODECS = {"mpeg4", "h263", "h263p", "flv", "msmpeg4v2", "msmpeg4v3", "wmv1", "wmv2"}
 #: Muxers whose time base is one frame (AVI): a finer one would round two
 #: close frames of a variable-rate input onto one tick, which they refuse.
 FRAME_TICK_MUXERS = {"avi"}
@@ -53,6 +57,37 @@ class SinkOptions:
     # every packet flushed to the output as soon as it is muxed.
     live: bool = False
     extra: dict = field(default_factory=dict)  # further encoder options
+    # x264 preset of a live run: "auto" picks the best-compressing one whose measured cost fits
+    # the machine (live_preset()); a name is used as given (--preset on the command line).
+    live_preset: str | None = "auto"
+
+
+#: CPU time x264 (zerolatency, crf 20) spends per pixel, ns, by preset, measured on this
+#: project's 2-core machine at 640x360, 1280x720 and 1920x1080 (the larger figure of the three
+#: sizes above 640x360; see the closing note of issue 14). Faster presets cost bitrate:
+#: superfast +57 %, ultrafast +130 % at 1080p on the synthetic hand-held clip.
+X264_NS_PER_PIXEL = {"veryfast": 19.0, "superfast": 14.0, "ultrafast": 7.5}
+#: Share of the machine's CPU a live encoder may take: decoding, the stabilization and the
+#: frame hand-overs need the rest, with head room so a slow frame does not start a queue.
+LIVE_ENCODER_SHARE = 0.25
+
+
+def live_preset(width: int, height: int, fps: float, cores: int | None = None) -> str:
+    """The x264 preset of a live run: the best-compressing one whose cost fits :data:`LIVE_ENCODER_SHARE`.
+
+    >>> live_preset(1920, 1080, 30, cores=2), live_preset(640, 360, 60, cores=2)
+    ('ultrafast', 'veryfast')
+    """
+    if cores is None:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            cores = os.cpu_count() or 1
+    pixel_rate = width * height * (fps or 30.0)
+    for preset, ns in X264_NS_PER_PIXEL.items():  # slowest (smallest files) first
+        if ns * pixel_rate / (cores * 1e9) <= LIVE_ENCODER_SHARE:
+            return preset
+    return "ultrafast"
 
 
 class Sink(Protocol):
@@ -78,25 +113,18 @@ def even_size(width: int, height: int, pix_fmt: str) -> tuple[int, int]:
     return width, height
 
 
-def resolve_codec(opts: SinkOptions) -> tuple[str, str]:
-    """(codec, pix_fmt) the sink will use for these options."""
-    raw = opts.format in RAW_FORMATS or (opts.format == "nut" and opts.codec is None)
-    codec = opts.codec or ("rawvideo" if raw else "libx264")
-    pix_fmt = opts.pix_fmt or ("bgr24" if opts.format == "rawvideo" else "yuv420p")
-    return codec, pix_fmt
-
-
 class AVSink:
     """Encode to a container: a file, ``pipe:1`` (stdout) or a network URL."""
 
     def __init__(self, target, info: StreamInfo, opts: SinkOptions):
         self.opts = opts
+        #: a Python file object given as ``target`` (stdout, a FIFO, a device): closed with the sink
+        self._file = None if isinstance(target, str) else target
         self.dropped_streams: list[str] = []
-        codec, pix_fmt = resolve_codec(opts)
-        check_codec(codec)
-        copts = {"flush_packets": "1"} if opts.live else None
+        plan = plan_output(target, opts)
+        codec, pix_fmt = plan.codec, plan.pix_fmt
         try:
-            self._c = av.open(target, mode="w", format=opts.format, options=copts)
+            self._c = av.open(target, mode="w", format=plan.muxer, options=dict(plan.container_options) or None)
         except av.error.FFmpegError as e:
             raise StabError(f"{target}: cannot create output ({e.strerror or e})") from None
         except OSError as e:
@@ -116,35 +144,40 @@ class AVSink:
         # after the header, which breaks the encoder's flushed timestamps.
         self._in_tb = info.time_base
         self._tb = info.time_base if info.time_base.denominator >= 10000 else Fraction(1, 90000)
+        if codec in SHORT_TICK_CODECS and self._tb.denominator > 65535:
+            # MPEG-4 part 2 and its kin store the time base in 16 bits; 1/60000 is
+            # exact for 1 ms and for 24, 25, 29.97, 30, 50 and 60 fps.
+            self._tb = Fraction(1, 60000)
         if self._c.format.name in FRAME_TICK_MUXERS:
             # Such a container counts frames, not time: timestamps are rounded to
             # frame ticks, and the +1 rule in write() keeps close ones apart.
             self._tb = 1 / rate
         self._v.time_base = self._tb
         self._v.codec_context.time_base = self._tb
-        options = {}
-        if opts.crf is not None and codec in ("libx264", "libx265", "libvpx-vp9", "libaom-av1", "libsvtav1"):
-            options["crf"] = str(opts.crf)
-        if opts.preset and codec in ("libx264", "libx265"):
-            options["preset"] = opts.preset
+        options = dict(plan.options)
         if opts.live and codec == "libx264":
             options.update(tune="zerolatency", bf="0", g=str(max(1, round(info.fps or 30))))
         options.update(opts.extra)
+        if "x265-params" in plan.options:  # the plan's holds the user's, and x265's log level
+            options["x265-params"] = plan.options["x265-params"]
         self._v.options = options
+        if plan.qscale is not None:  # no crf: a fixed quantiser (FFmpeg's -q:v)
+            self._v.codec_context.qscale = True
+            self._v.codec_context.global_quality = plan.qscale
         self._v.thread_type = "AUTO"
         if info.rotation_deg:
             self._v.set_display_rotation(info.rotation_deg)
         self._copy = {}
-        if opts.copy_audio and opts.format in RAW_FORMATS:
+        self._audio_enc = {}  # input stream index -> AudioEncoder, for audio the container cannot copy
+        #: sentences about the output the user should read once (audio encoded instead of copied)
+        self.notes: list[str] = []
+        if opts.copy_audio and plan.muxer in RAW_FORMATS:
             # A raw picture stream has nowhere to put audio (rawvideo would interleave it).
             self.dropped_streams += [f"{s.type} {s.codec_context.name}" for s in info.copy_streams]
-        elif opts.copy_audio:
-            for s in info.copy_streams:
-                try:
-                    self._copy[s.index] = self._c.add_stream_from_template(s)
-                except Exception:
-                    # The container cannot hold this codec (PCM in MP4, ...): left out, said once.
-                    self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
+        elif opts.copy_audio and info.copy_streams:
+            self._add_audio(info.copy_streams)
+        self._codec = codec
+        self._header_done = False
         self._last_pts: int | None = None
         self._pts_offset = 0  # added to input pts since the last discontinuity (see _rising)
         self.timestamps_repaired = 0
@@ -153,6 +186,26 @@ class AVSink:
         self._n = 0
         self.frames_written = 0
         self._closed = False
+
+    def _add_audio(self, streams) -> None:
+        """Copy each audio stream the container plays well, encode the others (see stabcli.io.audio)."""
+        from .audio import AudioEncoder, container_label, plan_audio
+
+        fmt = self._c.format.name.split(",")[0]
+        for plan in plan_audio(fmt, container_label(fmt), streams):
+            s = plan.stream
+            try:
+                if plan.action == "copy":
+                    self._copy[s.index] = self._c.add_stream_from_template(s)
+                elif plan.action == "encode":
+                    self._audio_enc[s.index] = AudioEncoder(self._c, s, plan.encoder)
+            except Exception:
+                plan = type(plan)(s, "drop", note=f"audio {s.codec_context.name} left out (cannot be stored in "
+                                                  f"{container_label(fmt)})")
+            if plan.action == "drop":
+                self.dropped_streams.append(f"{s.type} {s.codec_context.name}")
+            elif plan.note:
+                self.notes.append(plan.note)
 
     def write(self, image: np.ndarray, pts: int | None) -> None:
         w, h = self.size
@@ -175,10 +228,34 @@ class AVSink:
         frame.pts, frame.time_base = pts, self._tb
         self._last_pts = pts
         self._n += 1
-        for packet in self._v.encode(frame):
-            self._c.mux(packet)
+        self._encode(frame)
         self.frames_written += 1
         self.bytes_written_at = time.perf_counter()
+
+    def _encode(self, frame) -> None:
+        """Encode ``frame`` (None: flush) and mux what comes out.
+
+        The encoder opens on the first frame and the muxer writes its header
+        with the first packet; until then a codec, pixel format or container
+        that do not go together fail with a bare EINVAL. FFmpeg's log says
+        why, so it is listened to until the header is out, and said instead.
+        """
+        if self._header_done:
+            for packet in self._v.encode(frame):
+                self._c.mux(packet)
+            return
+        from .fflog import listening
+
+        try:
+            with listening() as said:
+                for packet in self._v.encode(frame):
+                    self._c.mux(packet)
+                    self._header_done = True
+        except av.error.FFmpegError as e:
+            if said[0] and getattr(e, "errno", None) not in _DISK_ERRNOS:
+                raise StabError(f"encoder {self._codec!r} cannot write {self._c.format.name.split(',')[0]} "
+                                f"output: {said[0]} (choose another --codec or output container)") from None
+            raise
 
     def _rising(self, pts: int) -> int:
         """``pts`` made safe to mux: rising, and without jumps a damaged input makes.
@@ -205,8 +282,14 @@ class AVSink:
         return pts
 
     def copy_packet(self, packet: av.Packet) -> None:
+        if self._closed:
+            return
+        enc = self._audio_enc.get(packet.stream.index)
+        if enc is not None:
+            enc.feed(packet)
+            return
         out = self._copy.get(packet.stream.index)
-        if out is None or self._closed:
+        if out is None:
             return
         packet.stream = out
         try:
@@ -220,35 +303,30 @@ class AVSink:
             return
         self._closed = True
         try:
-            for packet in self._v.encode(None):
-                self._c.mux(packet)
+            self._encode(None)
+            for enc in self._audio_enc.values():
+                enc.flush()
         finally:
-            self._c.close()
+            try:
+                self._c.close()
+            finally:
+                if self._file is not None:
+                    self._file.close()
 
 
-def is_stream_path(path: str) -> bool:
-    """An existing path that is neither a regular file nor a folder: a device (/dev/null), a FIFO, a socket.
+def _stream_file(where):
+    """A pipe, FIFO or device opened by Python, for FFmpeg to write through.
 
-    Such a target is written like stdout: directly, never through a partial
-    file renamed onto it (that would replace /dev/null with a regular file).
+    FFmpeg's own file protocol writes the container header with the GIL held
+    (PyAV calls ``avformat_write_header`` without releasing it), so a reader
+    that has stopped reading froze the whole process: no signal handler, no
+    stall timeout could run. Python's writes release the GIL in the system
+    call, so a blocked write blocks only the writer thread. Opening a FIFO
+    waits for its reader in the same interruptible way.
     """
-    try:
-        mode = os.stat(path).st_mode
-    except (OSError, ValueError):
-        return False
-    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
-
-
-def partial_path(target: str) -> str:
-    """Where a file output is written until it is complete (same folder, same extension).
-
-    The folder is resolved as the kernel will resolve the target's (symbolic
-    links followed, ``..`` after them), so the final rename never crosses file
-    systems.
-    """
-    d, name = os.path.split(target)
-    stem, ext = os.path.splitext(name)
-    return os.path.join(os.path.realpath(d or "."), f".{stem}.partial{ext}")
+    if isinstance(where, int):
+        return open(where, "wb", buffering=0, closefd=False)
+    return open(where, "wb", buffering=0)
 
 
 #: A file is one target among others; the name reads better where it is one.
@@ -260,12 +338,13 @@ def open_sink(target: str, info: StreamInfo, opts: SinkOptions) -> AVSink:
     from dataclasses import replace
 
     from .sources import is_url
+    from .target import written_in_place
 
     if target == "-":
-        return AVSink("pipe:1", info, replace(opts, format=opts.format or STDOUT_FORMAT))
+        return AVSink(_stream_file(1), info, replace(opts, format=opts.format or STDOUT_FORMAT))
     if is_url(target):
         fmt = opts.format or ("mpegts" if target.startswith(("udp:", "srt:", "tcp:")) else None)
         return AVSink(target, info, replace(opts, format=fmt))
-    if is_stream_path(target):  # /dev/null, a FIFO: no extension to go by, a stream like stdout
-        return AVSink(target, info, replace(opts, format=opts.format or STDOUT_FORMAT))
+    if written_in_place(target):  # /dev/null, /dev/stdout, a FIFO: no extension to go by, a stream like stdout
+        return AVSink(_stream_file(target), info, replace(opts, format=opts.format or STDOUT_FORMAT))
     return AVSink(target, info, opts)

@@ -24,7 +24,7 @@ from typing import Protocol
 import av
 import numpy as np
 
-from ..errors import StabError
+from ..errors import SettingError, StabError
 from ..picture import YUV420
 
 
@@ -46,6 +46,8 @@ class StreamInfo:
     # how much of a file that does not count its frames (Matroska, MPEG-TS) was
     # lost when the decoded frames end early.
     duration_s: float | None = None
+    #: where the video's timestamps start (s): a header's duration may count from 0 or from here
+    start_s: float = 0.0
 
 
 @dataclass
@@ -54,6 +56,29 @@ class Frame:
     pts: int | None  # in ``StreamInfo.time_base``
     time_s: float
     rotation_deg: int = 0
+    #: H x W uint8 picture the motion analysis sees (:func:`luma_of`), whatever ``image`` is;
+    #: None where the source has no decoded frame to take it from (then the analysis makes it from ``image``)
+    luma: np.ndarray | None = None
+
+
+#: Decoded formats whose first plane is an 8-bit luma, taken for the analysis as it is.
+Y_PLANE_FORMATS = frozenset({"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "yuv440p",
+                             "yuvj440p", "yuv411p", "yuv410p", "nv12", "nv21", "nv16", "gray"})
+
+
+def luma_of(frame: av.VideoFrame) -> np.ndarray:
+    """The picture the motion analysis sees: the decoded luma plane itself where there is one (a view).
+
+    Every way of running a file (its YUV planes warped as they are, through
+    BGR for an overlay, the first pass of a two-pass mode, the library fed
+    those pictures) must analyse the *same* pixels, or switching on a
+    diagnostic would change the stabilization. The decoded Y plane is what
+    they all have; other formats (RGB, 10-bit) are converted to gray once here.
+    """
+    if frame.format.name in Y_PLANE_FORMATS:
+        plane = frame.planes[0]
+        return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[:frame.height, :frame.width]
+    return frame.to_ndarray(format="gray")
 
 
 class Source(Protocol):
@@ -67,24 +92,49 @@ class Source(Protocol):
     def close(self) -> None: ...
 
 
-def _open_container(spec, **kw):
+def _open_container(spec, name=None, path=None, **kw):
+    """Open ``spec`` for reading; errors name the input as ``name`` (default: ``spec``).
+
+    ``path`` is the local file behind ``spec`` when there is one (for the MP4 check).
+    """
+    name = name or spec
+    path = path if path is not None else spec
     # metadata_errors="replace": a damaged or foreign-encoded tag (title, handler
     # name) must not stop a video from opening; PyAV raises UnicodeDecodeError otherwise.
+    from .fflog import listening
+
+    said = [""]
     try:
-        return av.open(spec, mode="r", metadata_errors="replace", **kw)
+        with listening() as said:
+            return av.open(spec, mode="r", metadata_errors="replace", **kw)
     except FileNotFoundError:
-        raise StabError(f"{spec}: no such file") from None
+        raise StabError(f"{name}: no such file") from None
     except IsADirectoryError:
-        raise StabError(f"{spec}: is a directory, not a video") from None
+        raise StabError(f"{name}: is a directory, not a video") from None
     except PermissionError:
-        raise StabError(f"{spec}: permission denied") from None
+        raise StabError(f"{name}: permission denied") from None
+    except av.error.ExitError:
+        # PyAV's own timeout interrupted FFmpeg: nothing came at all.
+        raise StabError(f"{name}: nothing received for {kw.get('timeout') or 10:g} s (is the sender running, "
+                        f"and sending to this address and port?)") from None
     except av.error.FFmpegError as e:
-        if _mp4_without_index(spec):
-            raise StabError(f"{spec}: MP4 index (moov box) not found: the recording was cut off before it "
+        if _mp4_without_index(path):
+            raise StabError(f"{name}: MP4 index (moov box) not found: the recording was cut off before it "
                             f"was finished, or the file is damaged; its frames cannot be located") from None
-        raise StabError(f"{spec}: cannot open as video ({_ff_reason(e)})") from None
+        # FFmpeg's log has the reason its error code does not (a y4m picture size it refuses is "EBUSY").
+        raise StabError(f"{name}: cannot open as video ({said[0] or _ff_reason(e)})") from None
     except (UnicodeError, ValueError) as e:
-        raise StabError(f"{spec}: cannot open as video (damaged header: {e})") from None
+        raise StabError(f"{name}: cannot open as video (damaged header: {e})") from None
+
+
+def local_path(spec: str) -> str | None:
+    """The local file ``spec`` names, or None when it names none (stdin, a camera index, an URL).
+
+    Local paths are paths, whatever they look like: a file called ``pipe:0``
+    or ``file:take1.mp4`` is that file (FFmpeg would read stdin, or strip the
+    prefix and open another file).
+    """
+    return spec if spec != "-" and os.path.lexists(spec) else None
 
 
 def _mp4_without_index(spec) -> bool:
@@ -151,22 +201,94 @@ def _declared_duration_s(c, v) -> float | None:
     return c.duration / 1e6 if c.duration else None
 
 
+#: Smallest picture side stabilized: motion needs two pixels each way to be measured (the phase
+#: correlation fallback and the 4:2:0 encoders' chroma both need 2), and --size asks for as much.
+MIN_SIDE_PX = 2
+
+
+def check_picture_size(name: str, width: int, height: int) -> None:
+    """Refuse a picture too small to measure motion in (a 1x1 or 1xN video), before the first frame is worked on."""
+    if width < MIN_SIDE_PX or height < MIN_SIDE_PX:
+        raise StabError(f"{name}: the picture is {width}x{height} pixels, too small to stabilize "
+                        f"(at least {MIN_SIDE_PX}x{MIN_SIDE_PX})")
+
+
+def _stream_score(v) -> int:
+    """How much FFmpeg wants video stream ``v`` when none is named (its ``-map`` default).
+
+    The largest picture wins, a stream marked default gets a bonus, and cover
+    art or a thumbnail (an attached picture) comes last, as in ffmpeg's own
+    automatic stream selection; ties go to the lowest index.
+    """
+    from av.stream import Disposition
+
+    disp = v.disposition or Disposition(0)
+    if disp & Disposition.attached_pic:
+        return 1
+    cc = v.codec_context
+    area = (cc.width * cc.height) if cc is not None else 0
+    return area + 5_000_000 * bool(disp & Disposition.default)
+
+
+def describe_stream(v) -> str:
+    cc = v.codec_context
+    return f"#{v.index} ({cc.width}x{cc.height} {cc.name})" if cc is not None else f"#{v.index}"
+
+
+def pick_video_stream(container, wanted: int | None = None, name: str = "input"):
+    """The video stream to stabilize: ``wanted`` (an index as ffprobe lists it) or FFmpeg's pick.
+
+    Returns ``(stream, note)``; ``note`` says which stream was taken when the
+    input has several (None otherwise).
+    """
+    videos = list(container.streams.video)
+    if wanted is not None:
+        match = [v for v in videos if v.index == wanted]
+        if not match:
+            have = ", ".join(describe_stream(v) for v in videos) or "none"
+            raise SettingError(f"--stream {wanted}: {name} has no such video stream (video streams: {have})")
+        return match[0], None
+    best = max(videos, key=lambda v: (_stream_score(v), -v.index))
+    if len(videos) == 1:
+        return best, None
+    others = ", ".join(describe_stream(v) for v in videos if v is not best)
+    return best, (f"{name}: {len(videos)} video streams; stabilized stream {describe_stream(best)}, the one FFmpeg "
+                  f"picks (largest picture), not {others}; --stream N takes another")
+
+
 class AVSource:
     """Frames decoded by PyAV from a file, URL or file-like object."""
 
-    def __init__(self, spec, name: str | None = None, copy_audio: bool = True, picture: str = "bgr24", **open_kw):
+    def __init__(self, spec, name: str | None = None, copy_audio: bool = True, picture: str = "bgr24",
+                 path: str | None = None, stream: int | None = None, **open_kw):
+        """``path``: the local file ``spec`` opens, when it is one (``spec`` is then FFmpeg's spelling of it);
+        ``stream``: the video stream to take (its index as ffprobe lists it), else FFmpeg's pick."""
         self.name = name or str(spec)
+        self._wanted = stream
+        #: what the user should know about the choices made reading this input, one sentence each
+        self.notes: list[str] = []
         #: "bgr24" (H x W x 3), "gray" (H x W, the luma) or "yuv420p" (a YUV420, planes kept);
         #: may be changed after opening, before the first frame is taken.
         self.picture = picture
-        if isinstance(spec, (str, os.PathLike)) and not str(spec).startswith(("-", "pipe:")) and "://" not in str(spec):
+        if path is None and isinstance(spec, (str, os.PathLike)) and not str(spec).startswith(("-", "pipe:")) \
+                and "://" not in str(spec):
             path = os.fspath(spec)
+        if path is not None:
             if os.path.isdir(path):
-                raise StabError(f"{path}: is a directory, not a video")
-            if os.path.exists(path) and os.path.getsize(path) == 0:
-                raise StabError(f"{path}: empty file (0 bytes)")
+                raise StabError(f"{self.name}: is a directory, not a video")
+            # A FIFO, /dev/stdin or <(...) has no size to go by: only a regular file is "empty".
+            if os.path.isfile(path) and os.path.getsize(path) == 0:
+                raise StabError(f"{self.name}: empty file (0 bytes)")
         self._copy_audio = copy_audio
-        self._c = _open_container(spec, **open_kw)
+        self._timeout_s = open_kw.get("timeout")
+        #: why the input stopped before its end, when a read failed (a stalled or lost network source)
+        self.read_error: str | None = None
+        #: end (s, from the video's start) of the latest audio packet: a file whose audio
+        #: outlasts its video was read to its end even though the video stops earlier
+        self.read_until_s = float("nan")
+        #: seconds spent in the read that timed out (waiting is not work: fps leaves it out)
+        self.idle_s = 0.0
+        self._c = _open_container(spec, self.name, path, **open_kw)
         try:
             self._v = self._video_stream()
             self._open_stream()
@@ -181,7 +303,9 @@ class AVSource:
             if not kinds:
                 raise StabError(f"{self.name}: no streams found (damaged, or not a video)")
             raise StabError(f"{self.name}: no video stream (found: {', '.join(kinds)})")
-        v = self._c.streams.video[0]
+        v, note = pick_video_stream(self._c, self._wanted, self.name)
+        if note:
+            self.notes.append(note)
         if v.codec_context is None:
             raise StabError(f"{self.name}: video codec unknown to this FFmpeg (damaged header, or an "
                             f"unsupported codec)")
@@ -215,6 +339,7 @@ class AVSource:
         first = next(self._frames, None)
         if first is None:
             raise StabError(f"{self.name}: no decodable video frame")
+        check_picture_size(self.name, first.image.shape[1], first.image.shape[0])
         # (frame, the decoded picture it came from, its picture format)
         self._head = [(first, self._last_raw, self.picture)]
         #: the pictures use the full 0-255 range (JPEG), not video range
@@ -231,11 +356,21 @@ class AVSource:
             frame_count=self._v.frames or None, codec=cc.name, pix_fmt=str(cc.pix_fmt),
             rotation_deg=first.rotation_deg, copy_streams=self._copy, name=self.name,
             duration_s=_declared_duration_s(self._c, self._v),
+            start_s=float(self._v.start_time * self._v.time_base) if self._v.start_time and self._v.time_base else 0.0,
         )
 
+    def _read_error(self, e: Exception) -> str:
+        if isinstance(e, av.error.ExitError):
+            self.idle_s = float(self._timeout_s or 0.0)
+            return f"no data for {self._timeout_s or 10:g} s: the source stalled"
+        return f"read failed: {_ff_reason(e)}"
+
     def _decode(self) -> Iterator[Frame]:
-        streams = (self._v, *self._copy)
+        # Every audio stream is demuxed (not only those copied) to know where the file ends.
+        streams = (self._v, *self._c.streams.audio)
+        copied = {s.index for s in self._copy}
         start = self._v.start_time or 0
+        start_s = float(start * self._v.time_base) if self._v.time_base else 0.0
         tb = self._v.time_base or Fraction(1, 30)
         pending: list[av.Packet] = []  # copy packets seen before the sink was attached
         demux = self._c.demux(*streams)
@@ -246,12 +381,19 @@ class AVSource:
                 break
             except av.error.EOFError:
                 break
-            except av.error.FFmpegError:
-                # A damaged container: keep what decoded so far.
-                self.decode_errors += 1
+            except av.error.FFmpegError as e:
+                # A damaged container, or a source that stopped sending: keep what decoded so far.
+                if isinstance(e, av.error.InvalidDataError):
+                    self.decode_errors += 1
+                else:
+                    self.read_error = self._read_error(e)
                 break
+            if packet.stream.index != self._v.index and packet.pts is not None and packet.stream.time_base:
+                end = float((packet.pts + (packet.duration or 0)) * packet.stream.time_base) - start_s
+                if not end <= self.read_until_s:
+                    self.read_until_s = end
             if packet.stream.index != self._v.index:
-                if packet.dts is None:
+                if packet.dts is None or packet.stream.index not in copied:
                     continue
                 if self.on_packet is None:
                     pending.append(packet)
@@ -292,14 +434,18 @@ class AVSource:
                 f = f.reformat(width=self._size[0], height=self._size[1])
             elif self._size is None:
                 self._size = (f.width, f.height)
+            luma = luma_of(f)
             img = YUV420.from_av(f)  # views of the decoded planes: no copy
+        elif self.picture == "gray":
+            img = luma = self._keep_size(luma_of(f))
         else:
             img = self._keep_size(f.to_ndarray(format=self.picture))
+            luma = self._keep_size(luma_of(f), count=False)
         pts = f.pts
         t = float((pts - start) * tb) if pts is not None else float("nan")
-        return Frame(img, pts, t, int(getattr(f, "rotation", 0) or 0))
+        return Frame(img, pts, t, int(getattr(f, "rotation", 0) or 0), luma)
 
-    def _keep_size(self, img: np.ndarray) -> np.ndarray:
+    def _keep_size(self, img: np.ndarray, count: bool = True) -> np.ndarray:
         """Scale a picture whose size changed mid-stream back to the first one's.
 
         The output has one picture size, and the stabilizer tracks features
@@ -312,7 +458,7 @@ class AVSource:
         elif (w, h) != self._size:
             import cv2
 
-            self.resized_frames += 1
+            self.resized_frames += count
             img = cv2.resize(img, self._size, interpolation=cv2.INTER_AREA)
         return img
 
@@ -337,6 +483,7 @@ class SourceOptions:
     pix_fmt: str | None = None  # raw input pixel format: bgr24, rgb24, gray, yuv420p
     fps: float | None = None  # raw input rate or a camera request
     copy_audio: bool = True
+    stream: int | None = None  # the video stream to read (index as ffprobe lists it); None: FFmpeg's choice
     timeout_s: float = 10.0  # network inputs: give up when nothing arrives for this long
     # Pictures as "bgr24" (H x W x 3), "gray" (H x W: all a motion pass needs) or
     # "yuv420p" (stabcli.picture.YUV420: planes kept, for a YUV encoder).
@@ -382,6 +529,11 @@ class CameraSource:
         if not ok or first is None:
             self._cap.release()
             raise StabError(f"{self.name}: opened but delivers no frames")
+        try:
+            check_picture_size(self.name, first.shape[1], first.shape[0])
+        except StabError:
+            self._cap.release()
+            raise
         fps = float(self._cap.get(cv2.CAP_PROP_FPS) or 0) or (opts.fps or 30.0)
         self._t0 = time.monotonic()
         self._first = Frame(first, 0, 0.0)
@@ -423,33 +575,51 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         options.update(video_size=f"{opts.size[0]}x{opts.size[1]}", pixel_format=opts.pix_fmt,
                        framerate=f"{opts.fps:g}")
     if spec == "-":
-        if sys.stdin is None or sys.stdin.isatty():
+        if sys.stdin is None or not _fd_open(0):
+            raise StabError("-: stdin is closed, nothing to read (pipe a video in: ... | stabilize - -o OUT)")
+        if sys.stdin.isatty():
             raise StabError("-: stdin is a terminal, not a video stream (pipe one in)")
         # Not live by default: a pipe's writer waits for us, so nothing needs dropping
         # (`ffmpeg -i file -f nut - | stabilize -` must keep every frame).
         return AVSource("pipe:0", name="stdin", copy_audio=opts.copy_audio, picture=opts.picture, options=options,
-                        **open_kw)
+                        stream=opts.stream, **open_kw)
     cam = camera_index(spec)
     if cam is not None and not os.path.exists(spec):
         return CameraSource(cam, opts)
-    if is_url(spec) and not spec.startswith("file:"):
+    path = local_path(spec)
+    if path is not None:
+        if not os.path.exists(path):
+            raise StabError(f"{spec}: no such file")
+        if os.path.isfile(path) and not os.access(path, os.R_OK):
+            raise StabError(f"{spec}: permission denied")
+        # FFmpeg's file protocol, so that no name is read as another protocol (pipe:0, a colon in it).
+        return AVSource("file:" + path, name=spec, path=path, copy_audio=opts.copy_audio, picture=opts.picture,
+                        options=options or None, stream=opts.stream, **open_kw)
+    if spec.startswith("file:"):
+        # FFmpeg's spelling of a local file: given the path itself, the output checks know it is the input.
+        raise StabError(f"{spec}: no such file (for a local file give its path itself, without file:)")
+    if is_url(spec):
         # Network inputs: do not wait forever for a sender that never comes.
         us = str(int(opts.timeout_s * 1e6))
         options.setdefault("timeout", us)
         options.setdefault("rw_timeout", us)
         src = AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options,
-                       timeout=opts.timeout_s, **open_kw)
+                       timeout=opts.timeout_s, stream=opts.stream, **open_kw)
         # Streaming protocols deliver in real time: live. http(s) and ftp are
         # usually a file being downloaded, which must not lose frames for being
         # faster than us (a live HTTP stream can be marked with --live).
         scheme = spec.split(":", 1)[0].lower()
         src.info = _with(src.info, live=scheme in LIVE_SCHEMES)
         return src
-    if not os.path.exists(spec):
-        raise StabError(f"{spec}: no such file")
-    if os.path.isfile(spec) and not os.access(spec, os.R_OK):
-        raise StabError(f"{spec}: permission denied")
-    return AVSource(spec, copy_audio=opts.copy_audio, picture=opts.picture, options=options or None, **open_kw)
+    raise StabError(f"{spec}: no such file")
+
+
+def _fd_open(fd: int) -> bool:
+    try:
+        os.fstat(fd)
+        return True
+    except OSError:
+        return False
 
 
 def _with(info: StreamInfo, **changes) -> StreamInfo:
