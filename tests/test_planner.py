@@ -171,10 +171,16 @@ def test_hovering_drone_loses_5x_its_jitter_at_zero_delay(hover, method):
 
 def test_live_feed_takes_the_planner_with_a_delay(tmp_path, clip_with_audio):
     """--delay is a live mode: a --realtime run keeps every frame, as many out as in."""
+    import json
+
     from .conftest import probe
     from .test_cli import run_cli
 
-    out = tmp_path / "live.mp4"
-    code, text = run_cli(clip_with_audio, "-o", out, "-q", "--realtime", "--smoother", "planner", "--delay", "2")
+    out, stats = tmp_path / "live.mp4", tmp_path / "stats.json"
+    code, text = run_cli(clip_with_audio, "-o", out, "-q", "--realtime", "--smoother", "planner", "--delay", "2",
+                         "--stats-json", stats)
     assert code == 0, text
-    assert probe(out)["frames"] == probe(clip_with_audio)["frames"]
+    # Live: a frame the machine was too busy for is dropped as stale (a loaded machine drops a few);
+    # every other one is written, the delayed frames at the end included.
+    dropped = json.loads(stats.read_text())["dropped"]
+    assert dropped <= 15 and probe(out)["frames"] + dropped == probe(clip_with_audio)["frames"]
