@@ -72,6 +72,10 @@ class FeatureConfig:
     block_size: int = 7
     # Re-seed when fewer than this share of max_corners survive tracking.
     reseed_ratio: float = 0.6
+    # Rectangles (x, y, w, h in pixels of the input) fixed to the camera, left out of the
+    # motion fit (--ignore): on-screen telemetry, a logo, a hood or a robot's own arm
+    # move with the camera and would pull the estimate towards "no motion".
+    ignore_px: tuple[tuple[int, int, int, int], ...] = ()
 
     def __post_init__(self) -> None:
         _check_finite(self)
@@ -80,6 +84,10 @@ class FeatureConfig:
         _check(self.grid_cols >= 1 and self.grid_rows >= 1, "feature grid must be >= 1x1")
         _check(0 < self.quality_level < 1, "quality level must be in (0, 1)")
         _check(0 < self.reseed_ratio <= 1, "re-seed ratio must be in (0, 1]")
+        object.__setattr__(self, "ignore_px", tuple(tuple(int(v) for v in r) for r in self.ignore_px))
+        for r in self.ignore_px:
+            _check(len(r) == 4 and r[2] > 0 and r[3] > 0 and r[0] >= 0 and r[1] >= 0,
+                   f"ignore rectangle {r} must be x,y,w,h with x, y >= 0 and w, h > 0")
 
 
 @dataclass(frozen=True)
@@ -134,6 +142,9 @@ class SmoothingConfig:
     lag_frames: int = 15  # used by look-ahead smoothers only
     # Time constant of the lag smoother; None: half its look-ahead (see smoothing/lag.py).
     lag_time_constant_s: float | None = None
+    # Frames the planner waits for before showing one (--delay): 0 is live; each frame
+    # of look-ahead is measured, not predicted (33 ms at 30 fps).
+    delay_frames: int = 0
 
     def __post_init__(self) -> None:
         _check_finite(self)
@@ -143,6 +154,7 @@ class SmoothingConfig:
         _check(self.time_constant_s > 0, "smoothing time constant must be > 0 s")
         _check(self.steady_jitter_px >= 0, "steady threshold must be >= 0")
         _check(self.lag_frames >= 0, "lag must be >= 0 frames")
+        _check(0 <= self.delay_frames <= 5, "delay must be 0 to 5 frames")
         _check(self.lag_time_constant_s is None or self.lag_time_constant_s > 0, "lag time constant must be > 0 s")
 
 

@@ -46,7 +46,8 @@ COLUMNS = ("dx_px", "dy_px", "da_rad", "ds_log", "dt_s", "time_s", "method", "fe
 def _analysis(config) -> dict:
     """The settings the motion depends on: a file measured with others is not this run's motion."""
     motion = {k: (v.value if hasattr(v, "value") else v) for k, v in asdict(config.motion).items()}
-    return {**motion, **asdict(config.features)}
+    # As JSON gives them back (tuples are lists there), so a file compares equal to its own settings.
+    return json.loads(json.dumps({**motion, **asdict(config.features)}))
 
 
 def dumps(motion, config, input_name: str) -> bytes:

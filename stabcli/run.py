@@ -313,9 +313,12 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
         raise
     if note:
         getattr(src, "notes", []).append(note)
-    if live and stab.lag_frames:
+    # The planner's --delay (at most 5 frames) is a live mode: the operator chose those frames.
+    sc = stab.config.smoothing
+    allowed = sc.delay_frames if sc.method == "planner" else 0
+    if live and stab.lag_frames > allowed:
         src.close()
-        raise StabError(f"live input needs a causal smoother (kalman or none); "
+        raise StabError(f"live input needs a causal smoother (kalman, planner or none); "
                         f"{stab.config.smoothing.method} looks {stab.lag_frames} frames ahead")
     notes: list[str] = []
     if live:
