@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 from collections import deque
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -207,12 +207,71 @@ class TrackOverlayTap(_VideoTap):
         put_label(img, "o inlier   x outlier", (8, img.shape[0] - 10), s * 0.8)
 
 
+@dataclass(frozen=True)
+class SideBySide:
+    """Layout of an original and a stabilized picture in one: side by side, or stacked for portrait.
+
+    Side by side for landscape frames; stacked (original on top) when the
+    frame is portrait (height > width), or as ``layout`` forces. Both halves
+    are scaled down (never up) to ``panel``, with even sides so 4:2:0 keeps
+    the whole of both. Used by :class:`CompareTap` (a video) and the live
+    view (:mod:`stabcli.view`, JPEG pictures).
+    """
+
+    vertical: bool
+    panel: tuple[int, int]  # (width, height) of each half
+    font: float
+
+    @classmethod
+    def fit(cls, width: int, height: int, max_width_px: int, layout: str = "auto",
+            max_panel_height_px: int | None = None) -> SideBySide:
+        """The layout of ``width x height`` frames in a picture at most ``max_width_px`` wide."""
+        if layout not in ("auto", "horizontal", "vertical"):
+            raise ValueError(f"layout must be auto, horizontal or vertical, not {layout!r}")
+        vertical = (height > width) if layout == "auto" else layout == "vertical"
+        across = width if vertical else 2 * width
+        s = min(1.0, max_width_px / across)
+        if max_panel_height_px:
+            s = min(s, max_panel_height_px / height)
+        panel = (width, height) if s == 1.0 else (max(2, 2 * round(width * s / 2)), max(2, 2 * round(height * s / 2)))
+        return cls(vertical, panel, max(0.45, panel[1] / 720 * 0.9))
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) of the whole picture."""
+        pw, ph = self.panel
+        return (pw, 2 * ph) if self.vertical else (2 * pw, ph)
+
+    def render(self, source_image: np.ndarray, output_image: np.ndarray,
+               labels: tuple[str, str] = ("original", "stabilized")) -> np.ndarray:
+        """Both BGR (or gray) pictures, scaled to the panel and labelled, in one BGR picture."""
+        halves = []
+        for img, label in zip((source_image, output_image), labels):
+            if img.ndim == 2:
+                img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+            if (img.shape[1], img.shape[0]) != self.panel:
+                img = cv2.resize(img, self.panel, interpolation=cv2.INTER_AREA)
+            else:
+                img = img.copy()
+            put_label(img, label, (10, int(34 * self.font) + 6), self.font)
+            halves.append(img)
+        both = np.vstack(halves) if self.vertical else np.hstack(halves)
+        # A thin divider drawn over the seam, so the picture size stays exactly 2x.
+        pw, ph = self.panel
+        if self.vertical:
+            both[ph - 1:ph + 1] = 255
+        else:
+            both[:, pw - 1:pw + 1] = 255
+        return both
+
+
 class CompareTap(_VideoTap):
     """Video of the original and the stabilized frame together, labelled.
 
     Side by side for landscape frames; stacked (original on top) when the
-    frame is portrait (height > width), or as ``layout`` forces. Both halves
-    are scaled down (never up) so the video is at most ``max_width_px`` wide.
+    frame is portrait (height > width), or as ``layout`` forces (see
+    :class:`SideBySide`). Both halves are scaled down (never up) so the video
+    is at most ``max_width_px`` wide.
 
     Parameters
     ----------
@@ -230,44 +289,19 @@ class CompareTap(_VideoTap):
     def __init__(self, path, max_width_px: int = 1920, labels: tuple[str, str] = ("original", "stabilized"),
                  layout: str = "auto", sink_options: SinkOptions | None = None):
         super().__init__(path, sink_options)
-        if layout not in ("auto", "horizontal", "vertical"):
-            raise ValueError(f"layout must be auto, horizontal or vertical, not {layout!r}")
+        SideBySide.fit(2, 2, 2, layout)  # a bad layout fails now, not at the first frame
         self.max_width_px = int(max_width_px)
         self.labels = labels
         self.layout = layout
 
     def start(self, info) -> None:
-        w, h = info.width, info.height
-        self.vertical = (h > w) if self.layout == "auto" else self.layout == "vertical"
-        across = w if self.vertical else 2 * w
-        s = min(1.0, self.max_width_px / across)
-        # Halves with even sides (scaled only), so 4:2:0 keeps the whole of both.
-        self.panel = (w, h) if s == 1.0 else (max(2, 2 * round(w * s / 2)), max(2, 2 * round(h * s / 2)))
-        pw, ph = self.panel
-        self.size = (pw, 2 * ph) if self.vertical else (2 * pw, ph)
+        self._layout = SideBySide.fit(info.width, info.height, self.max_width_px, self.layout)
+        self.vertical, self.panel, self.size = self._layout.vertical, self._layout.panel, self._layout.size
         self._open(replace(info, width=self.size[0], height=self.size[1]))
-        self._font = max(0.45, ph / 720 * 0.9)
 
     def frame(self, record, source_image, output_image) -> None:
         self._write(self.render(source_image, output_image), record.time_s)
 
     def render(self, source_image: np.ndarray, output_image: np.ndarray) -> np.ndarray:
         """The comparison picture for one frame pair (needs :meth:`start` for the layout)."""
-        halves = []
-        for img, label in zip((source_image, output_image), self.labels):
-            if img.ndim == 2:
-                img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-            if (img.shape[1], img.shape[0]) != self.panel:
-                img = cv2.resize(img, self.panel, interpolation=cv2.INTER_AREA)
-            else:
-                img = img.copy()
-            put_label(img, label, (10, int(34 * self._font) + 6), self._font)
-            halves.append(img)
-        both = np.vstack(halves) if self.vertical else np.hstack(halves)
-        # A thin divider drawn over the seam, so the picture size stays exactly 2x.
-        pw, ph = self.panel
-        if self.vertical:
-            both[ph - 1:ph + 1] = 255
-        else:
-            both[:, pw - 1:pw + 1] = 255
-        return both
+        return self._layout.render(source_image, output_image, self.labels)
