@@ -1,4 +1,4 @@
-"""``stabcli``: the tool box around a stabilization (score a result, plot a saved trace).
+"""``stabcli``: the tool box around a stabilization (score a result, plot or view a saved trace).
 
 Why a second command instead of sub-commands of ``stabilize``: stabilizing is
 the one job most users have, so it stays ``stabilize INPUT -o OUTPUT`` and
@@ -10,6 +10,7 @@ left behind, or compare runs) lives under ``stabcli``::
     stabcli score shaky.mp4 steady.mp4            # the standard metrics, as a table
     stabcli score shaky.mp4 steady.mp4 --json     # ... as JSON, for scripts
     stabcli plot run.csv -o plots/ --size 1280x720 --crop 10
+    stabcli view run.csv --size 1280x720          # the live view's charts of a finished run
 
 Exit codes: 0 done; 1 a file is missing, unreadable, not a video or not a
 trace (one line on stderr, never a traceback; ``STABCLI_DEBUG=1`` shows
@@ -67,7 +68,7 @@ def _parse_size(ctx, param, value):
 @click.group(name="stabcli", context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="stabcli")
 def main():
-    """Tools around stabilization: score a result, plot a saved trace.
+    """Tools around stabilization: score a result, plot or view a saved trace.
 
     To stabilize a video, use `stabilize INPUT -o OUTPUT`.
     """
@@ -156,6 +157,68 @@ def plot(trace, out_dir, ext, title, crop, size):
         title = os.path.splitext(os.path.basename(trace))[0]
     for path in _guarded(plot_all, columns, out_dir, title, ext=ext, crop_percent=crop, size=size):
         click.echo(path)
+
+
+@main.command()
+@click.argument("trace")
+@click.option("--listen", default="127.0.0.1:8765", show_default=True, metavar="HOST:PORT",
+              help="Address to serve the page at; any host but the loopback is guarded by a random token.")
+@click.option("--crop", type=click.FloatRange(min=0, max=50), default=10.0, show_default=True, metavar="PERCENT",
+              help="Crop of the run, for the budget lines.")
+@click.option("--size", callback=_parse_size, default=None, metavar="WxH",
+              help="Frame size of the run, for the budget lines (left out without it).")
+@click.option("--no-browser", is_flag=True, help="Only print the URL; do not open a browser.")
+def view(trace, listen, crop, size, no_browser):
+    """Chart a saved trace (CSV or JSON) in the live view's page, for a finished run.
+
+    The same charts as `stabilize --view` (motion raw against smoothed,
+    correction against the crop budget, gain, fallbacks), over the whole run.
+    Serves until Ctrl-C.
+    """
+    import signal
+    import time
+
+    from .view import parse_address, serve_trace
+    from .view.address import new_token
+
+    try:
+        address = parse_address(listen)
+    except StabError as e:
+        raise click.BadParameter(str(e), param_hint="--listen") from None
+    columns = _guarded(read_trace_columns, trace)
+    name = os.path.basename(trace)
+    try:
+        server = serve_trace(columns, name, address, crop, size, None if address.loopback else new_token())
+    except StabError as e:
+        raise click.BadParameter(str(e), param_hint="--listen") from None
+    click.echo(f"view: {server.url}  ({len(columns['frame'])} frames; Ctrl-C to stop)", err=True)
+    if not no_browser and _graphical_session():
+        import webbrowser
+
+        webbrowser.open(server.url)
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+
+
+def read_trace_columns(path):
+    from .diagnostics.dump import read_trace
+
+    return read_trace(path)
+
+
+def _graphical_session() -> bool:
+    """A browser can be shown: never start a text-mode one in the terminal the server runs in."""
+    return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 if __name__ == "__main__":  # pragma: no cover

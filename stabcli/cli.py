@@ -27,6 +27,8 @@ Examples:
   ffmpeg -i in.mp4 -f nut - | stabilize - -o steady.mp4
   stabilize cam.mp4 -o - | ffplay -
   stabilize rtsp://robot/cam -o udp://127.0.0.1:5000 --format mpegts
+  stabilize 0 -o cam.mp4 --view             (open http://127.0.0.1:8765/)
+  stabilize cam.mp4 -o /dev/null --format nut --realtime --view 0.0.0.0:8765
   stabilize a.mp4 b.mov clips/ -o steady/ --jobs 2 --skip-existing
 """
 
@@ -167,6 +169,19 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
     return taps
 
 
+def open_view(address: str, input: str, config) -> object:
+    """The live view's tap, listening already (a port in use is a usage error); its URL on stderr."""
+    from .view import ViewTap
+
+    try:
+        view = ViewTap(address, crop_percent=config.render.crop_percent,
+                       title="camera " + input if input.isdigit() else os.path.basename(input))
+    except StabError as e:
+        raise click.BadParameter(str(e), param_hint="--view") from None
+    click.echo(f"view: {view.url}", err=True)  # even with -q: the page cannot be found without it
+    return view
+
+
 @click.command(epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
 @click.option("-o", "--output", required=True, metavar="OUT",
@@ -220,6 +235,8 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
               help="Also write the source video with the tracked features and their trails drawn.")
 @click.option("--compare", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Also write original and stabilized side by side (stacked for portrait).")
+@click.option("--view", "view_at", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:PORT]",
+              help="Serve a live view while the run lasts: original beside stabilized and the motion, correction, gain and latency charts of the last 10 s, in a browser (URL on stderr). Default address 127.0.0.1:8765; any other host is guarded by a random token that the printed URL carries.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1, max=256), default=None, metavar="N",
               help="Batch: files stabilized at once, each in its own process [default: the number of cores].")
@@ -235,8 +252,8 @@ def build_taps(input, output, overwrite, config, transforms, plot_dir, plot_form
 @click.version_option(__version__, prog_name="stabilize")
 def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, realtime, show_stats, stats_json,
          overwrite, smoother, smoothing_s, lag, motion, crop, max_zoom, border, analysis_width,
-         codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
-         n_jobs, suffix, out_ext, skip_existing, cluster):
+         codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, view_at,
+         quiet, n_jobs, suffix, out_ext, skip_existing, cluster):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
 
     INPUT is a video file, - for stdin, a camera (0, /dev/video0) or an URL
@@ -269,7 +286,8 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     if batch.is_batch(list(inputs), output):
         batch_opts = {"--format": out_format, "--input-format": input_format, "--size": size, "--pix-fmt": pix_fmt,
                       "--fps": fps, "--live": live, "--realtime": realtime, "--stats": show_stats,
-                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare}
+                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare,
+                      "--view": view_at}
         refused = [name for name, value in batch_opts.items() if value]
         if refused:
             raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
@@ -289,6 +307,8 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt)
     demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
     taps = build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare)
+    if view_at is not None:
+        taps.append(open_view(view_at, input, config))
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
                                 copy_audio=not no_audio)
 

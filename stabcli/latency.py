@@ -37,6 +37,11 @@ class LatencyHistogram:
         self._sum_ms += ms
         self.max_ms = max(self.max_ms, ms)
 
+    @property
+    def sum_ms(self) -> float:
+        """Sum of every value added (a running mean over an interval is a difference of two)."""
+        return self._sum_ms
+
     def percentile(self, q: float) -> float:
         """The q-th percentile (0-100) in ms: upper edge of the bin holding it."""
         if self.n == 0:

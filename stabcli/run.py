@@ -276,7 +276,9 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
     on_start : called with the source's :class:`~stabcli.io.StreamInfo` once open.
     max_frames : stop after that many input frames (a preview).
     taps : objects with ``start(info)``, ``frame(record, source, output)`` and
-        ``close()`` (dumps, plots, overlay videos); each sees every output frame.
+        ``close()`` (dumps, plots, overlay videos, the live view); each sees every
+        output frame. A tap with ``watch(latency=, reader=)`` is also handed the
+        run's :class:`~stabcli.latency.LatencyStats` and reader (its drop count).
     analysis_progress : called with the number of frames analysed by the first
         pass of an offline mode (``l1``, ``--crop auto``: see :mod:`stabcli.twopass`).
     planar : warp the YUV 4:2:0 planes as decoded, with no conversion to BGR and
@@ -365,6 +367,9 @@ def stabilize_file(input_spec: str, output: str, config: StabilizerConfig | None
         # CPython ignores SIGXFSZ already; an embedding application may not.
         old_xfsz = _set_signal("SIGXFSZ", signal.SIG_IGN)
         reader = ThreadedReader(src, live=live, realtime=realtime, max_frames=max_frames).start()
+        for tap in taps:
+            if hasattr(tap, "watch"):  # the live view shows latency and live drops as they come
+                tap.watch(latency=lat, reader=reader)
         try:
             for item in reader:
                 if item.packet is not None:
