@@ -179,7 +179,7 @@ def view(trace, listen, crop, size, no_browser):
     import time
 
     from .view import parse_address, serve_trace
-    from .view.address import new_token
+    from .view.address import token_for
 
     try:
         address = parse_address(listen)
@@ -188,7 +188,7 @@ def view(trace, listen, crop, size, no_browser):
     columns = _guarded(read_trace_columns, trace)
     name = os.path.basename(trace)
     try:
-        server = serve_trace(columns, name, address, crop, size, None if address.loopback else new_token())
+        server = serve_trace(columns, name, address, crop, size, token_for(address))
     except StabError as e:
         raise click.BadParameter(str(e), param_hint="--listen") from None
     click.echo(f"view: {server.url}  ({len(columns['frame'])} frames; Ctrl-C to stop)", err=True)

@@ -78,6 +78,23 @@ def parse_address(text: str | None) -> ViewAddress:
     return ViewAddress(host, int(port_text))
 
 
+def view_url(host: str, port: int, token: str | None = None) -> str:
+    """The URL to open: this machine's name for a wildcard bind, and the token when there is one."""
+    if host in ("0.0.0.0", "::", ""):
+        import socket
+
+        host = socket.gethostname()
+    shown = f"[{host}]" if ":" in host else host
+    return f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
+
+
+def token_for(address: ViewAddress, token: str | None = None) -> str | None:
+    """The token a view at ``address`` requires: the one given, else a new one off the loopback, else none."""
+    if token is None and not address.loopback:
+        return new_token()
+    return token
+
+
 def new_token() -> str:
     """A random URL-safe token (128 bits): guessing it is out of reach."""
     return secrets.token_urlsafe(16)

@@ -38,7 +38,7 @@ from importlib import resources
 from urllib.parse import parse_qs, urlsplit
 
 from ..errors import StabError
-from .address import ViewAddress, is_loopback
+from .address import ViewAddress, is_loopback, view_url
 from .hub import Hub
 
 CLIENT_TIMEOUT_S = 10.0
@@ -46,6 +46,7 @@ FRAME_WAIT_S = 2.0
 ROWS_EVERY_S = 0.1
 STATUS_EVERY_S = 0.5
 MAX_CLIENTS = 32
+SEND_BUFFER_BYTES = 256 * 1024
 ROWS_PER_EVENT = 2000  # a finished run's trace is sent in pieces the page can parse between paints
 
 _PAGE: bytes | None = None
@@ -103,6 +104,12 @@ class _Handler(BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"  # keep-alive: a page's picture requests share one connection
     timeout = CLIENT_TIMEOUT_S
     server: _Server
+
+    def setup(self):
+        super().setup()
+        # A small send buffer: a client that stops reading blocks its own thread after a few
+        # pictures (then times out) instead of having megabytes of stale ones queued for it.
+        self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
 
     def log_message(self, format, *args):  # noqa: A002 - the base class's name
         pass  # stderr carries the progress bar and the summary, not an access log
@@ -252,12 +259,8 @@ class ViewServer:
 
     @property
     def url(self) -> str:
-        """The address to open: this machine's name for a wildcard bind, the token when there is one."""
-        host = self.address.host
-        if host in ("0.0.0.0", "::", ""):
-            host = socket.gethostname()
-        shown = f"[{host}]" if ":" in host else host
-        return f"http://{shown}:{self.port}/" + (f"?token={self.token}" if self.token else "")
+        """The address to open (with the token when there is one)."""
+        return view_url(self.address.host, self.port, self.token)
 
     def wait_for_pages(self, timeout_s: float) -> None:
         """Give pages still streaming events up to ``timeout_s`` to receive the end of the stream."""

@@ -30,7 +30,7 @@ from ..diagnostics.dump import record_row
 from ..diagnostics.overlay import SideBySide
 from ..diagnostics.plots import crop_budget_px
 from ..picture import YUV420
-from .address import ViewAddress, new_token, parse_address
+from .address import ViewAddress, parse_address, token_for
 from .hub import Hub
 from .rows import smooth_of, view_row
 from .server import ViewServer
@@ -112,8 +112,7 @@ class ViewTap:
         self.options = options or ViewOptions()
         self.crop_percent = float(crop_percent)
         self.title = title
-        if token is None and not self.address.loopback:
-            token = new_token()
+        token = token_for(self.address, token)
         self.hub = Hub(window_s=self.options.window_s)
         self.server = ViewServer(self.hub, self.address, token)
         self.url = self.server.url
