@@ -36,9 +36,20 @@ p99 <= 10 ms at 720p and <= 20 ms at 1080p; read->written p99 under one frame
 period (33.3 ms) at 720p30. Latencies only cover the frames that were
 delivered, so a target met while frames were dropped is flagged.
 
+The cost of the live view (``--view``) is measured at 1280x720 when that
+size is run: the same clip stabilized as fast as it goes (no ``--realtime``,
+so the figure is the stabilizer's rate, not the clip's) without the view,
+with ``--view 127.0.0.1:PORT`` and no page open, and with a page: a client
+in this process that does what the page does (asks for the next picture as
+soon as it has the last one, and reads the event stream). The three run in
+turn, ``--view-pairs`` times, and the medians are compared (target: fps
+with a page within 5 % of fps without the view). One paced run with a page
+gives the live latency with the view, for the table's ``file`` row.
+
 Usage::
 
     python benchmarks/latency.py [--seconds N] [--sizes 640x360,1280x720,1920x1080] [--profile]
+    python benchmarks/latency.py --view-only [--view-pairs 3]    # only the --view cost at 720p
 
 ``--profile`` adds a cProfile of ``Stabilizer.push`` over 200 frames of the
 largest clip (top entries by own time). The machine may be shared and has
@@ -224,6 +235,159 @@ def live_run(clip: str, tmp: str, size: tuple[int, int], output: str, baseline: 
     return run
 
 
+# --------------------------------------------------------------------------------------------
+# The live view's cost (--view): as fast as it goes, without the view, with it, with a page.
+# --------------------------------------------------------------------------------------------
+
+VIEW_SIZE = (1280, 720)
+VIEW_MODES = ("no view", "view, no page", "view + page")
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class PageClient:
+    """What the view's page does, in this process: the next picture as soon as the last is in, and the events."""
+
+    def __init__(self, port: int):
+        import threading
+
+        self.port = port
+        self.pictures = 0
+        self.picture_bytes = 0
+        self.events = 0
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._pictures, daemon=True),
+                         threading.Thread(target=self._events, daemon=True)]
+
+    def start(self) -> PageClient:
+        for t in self._threads:
+            t.start()
+        return self
+
+    def _connect(self):
+        import http.client
+
+        while not self._stop.is_set():
+            try:
+                conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=10)
+                conn.connect()
+                return conn
+            except OSError:
+                time.sleep(0.05)  # the run has not bound its port yet
+        return None
+
+    def _pictures(self) -> None:
+        after = 0
+        conn = self._connect()
+        while conn is not None and not self._stop.is_set():
+            try:
+                conn.request("GET", f"/frame.jpg?after={after}")
+                r = conn.getresponse()
+                body = r.read()
+            except OSError:
+                return  # the run ended
+            if r.status == 410:
+                return
+            if r.status == 200:
+                after = int(r.getheader("X-Seq"))
+                self.pictures += 1
+                self.picture_bytes += len(body)
+
+    def _events(self) -> None:
+        conn = self._connect()
+        if conn is None:
+            return
+        try:
+            conn.request("GET", "/events")
+            r = conn.getresponse()
+            for line in r:
+                self.events += line.startswith(b"event:")
+                if line.startswith(b"event: end") or self._stop.is_set():
+                    return
+        except OSError:
+            return
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=15)
+
+
+def view_run(clip: str, tmp: str, mode: str, realtime: bool = False) -> tuple[Measured, dict | None, PageClient | None]:
+    """One run of ``clip`` in ``mode`` (see VIEW_MODES); its process figures, --stats-json and page client."""
+    stats_json = os.path.join(tmp, "view.json")
+    out = os.path.join(tmp, "view.mp4")
+    cmd = [sys.executable, "-m", "stabcli", clip, "-o", out, "--stats-json", stats_json, "-q", "-y"]
+    cmd += ["--realtime"] if realtime else []
+    page = None
+    if mode != "no view":
+        port = free_port()
+        cmd += ["--view", f"127.0.0.1:{port}"]
+        if mode == "view + page":
+            page = PageClient(port).start()
+    if os.path.exists(stats_json):
+        os.remove(stats_json)
+    m = run_measured(cmd, cwd=str(ROOT))
+    if page is not None:
+        page.stop()
+    stats = None
+    if m.ok and os.path.exists(stats_json):
+        with open(stats_json) as f:
+            stats = json.load(f)
+    if os.path.exists(out):
+        os.remove(out)
+    return m, stats, page
+
+
+def view_cost(clip: str, tmp: str, pairs: int) -> list[str]:
+    """The lines of the --view section: fps per mode (median of ``pairs`` runs in turn) and the ratio."""
+    import statistics
+
+    fps: dict[str, list[float]] = {m: [] for m in VIEW_MODES}
+    cpu: dict[str, list[float]] = {m: [] for m in VIEW_MODES}
+    pics: list[float] = []
+    lines = []
+    view_run(clip, tmp, "view + page")  # warm-up, not counted: file cache, first imports
+    for _ in range(pairs):
+        for mode in VIEW_MODES:
+            m, stats, page = view_run(clip, tmp, mode)
+            if stats is None:
+                lines.append(f"  {mode}: {failure(m) if not m.ok else 'no --stats-json written'}")
+                continue
+            fps[mode].append(stats["fps"])
+            cpu[mode].append(m.cpu_s)
+            if page is not None:
+                pics.append(page.pictures / max(1e-9, stats["seconds"]))
+    rows = []
+    for mode in VIEW_MODES:
+        if fps[mode]:
+            rows.append([mode, f"{statistics.median(fps[mode]):.1f}", " ".join(f"{v:.1f}" for v in fps[mode]),
+                         f"{statistics.median(cpu[mode]):.1f}"])
+    lines.append(format_table(["1280x720, as fast as it goes", "fps (median)", "fps of each run", "cpu s"], rows))
+    if pics:
+        lines.append(f"  the page was sent {statistics.median(pics):.1f} pictures a second (at most the clip's "
+                     f"{FPS} fps, newest only)")
+    if fps["no view"] and fps["view + page"]:
+        base = statistics.median(fps["no view"])
+        for mode in VIEW_MODES[1:]:
+            if fps[mode]:
+                ratio = statistics.median(fps[mode]) / base
+                verdict = f"  {'PASS' if ratio >= 0.95 else 'MISS'} (target >= 0.95)" if mode == "view + page" else ""
+                lines.append(f"  fps ratio {mode} / no view: {ratio:.3f}{verdict}")
+    m, stats, page = view_run(clip, tmp, "view + page", realtime=True)
+    if stats is not None:
+        run = Run(VIEW_SIZE, "file view", False, os.getloadavg()[0], m, stats)
+        lines.append("  paced (--realtime) with a page, the table's columns:")
+        lines.append(format_table(HEADER, [table_row(run)]))
+    return lines
+
+
 def ms4(s: dict) -> str:
     return "/".join(f"{s[k]:.1f}" for k in ("p50_ms", "p95_ms", "p99_ms", "max_ms"))
 
@@ -265,6 +429,18 @@ def target_lines(runs: list[Run]) -> list[str]:
     return lines
 
 
+def print_latency_table(rows: list[list[str]], runs: list[Run]) -> None:
+    print()
+    print(format_table(HEADER, rows))
+    print(f"  fps = frames out / run time (paced at {FPS}); dropped = stale frames skipped by the live reader;"
+          f" ms per frame; read->enc = read -> handed to the encoder; cpu s = user+system of the process,"
+          f" all threads; load1 = 1-min load average before the run")
+    print()
+    print("targets (default stabilizing runs):")
+    lines = target_lines(runs)
+    print("\n".join(lines) if lines else "  none of the target sizes (1280x720, 1920x1080) was run")
+
+
 def parse_sizes(text: str) -> list[tuple[int, int]]:
     sizes = []
     for part in text.split(","):
@@ -281,6 +457,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--sizes", default=DEFAULT_SIZES, help=f"comma-separated WIDTHxHEIGHT, even sides [{DEFAULT_SIZES}]")
     p.add_argument("--profile", action="store_true",
                    help="also cProfile Stabilizer.push over 200 frames of the largest clip")
+    p.add_argument("--view-only", action="store_true", help="only measure the cost of --view at 1280x720")
+    p.add_argument("--view-pairs", type=int, default=3, metavar="N",
+                   help="runs of each --view mode, in turn, for the medians [3]")
     p.add_argument("--child", nargs="+", metavar="ARG", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.seconds <= 0:
@@ -308,7 +487,10 @@ def main(argv: list[str] | None = None) -> int:
           f" {' '.join(BASELINE_ARGS)}")
     runs: list[Run] = []
     rows: list[list[str]] = []
+    view_lines: list[str] = []
     largest_clip = None
+    if args.view_only:
+        args.sizes = [VIEW_SIZE]
     with tempfile.TemporaryDirectory(prefix="stabcli-latency-") as tmp:
         for w, h in args.sizes:
             clip = os.path.join(tmp, f"synth_{w}x{h}.mkv")
@@ -318,6 +500,10 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append([f"{w}x{h}", f"no clip: {failure(m)}"])
                 continue
             print(f"rendered {w}x{h}: {m.report.get('frames')} frames in {m.seconds:.1f} s", flush=True)
+            if (w, h) == VIEW_SIZE:
+                view_lines = view_cost(clip, tmp, max(1, args.view_pairs))
+            if args.view_only:
+                continue
             for baseline in (False, True):
                 for output in OUTPUTS:
                     run = live_run(clip, tmp, (w, h), output, baseline)
@@ -325,15 +511,12 @@ def main(argv: list[str] | None = None) -> int:
                     rows.append(table_row(run))
             if largest_clip is None or w * h > largest_clip[1][0] * largest_clip[1][1]:
                 largest_clip = (clip, (w, h))
-        print()
-        print(format_table(HEADER, rows))
-        print(f"  fps = frames out / run time (paced at {FPS}); dropped = stale frames skipped by the live reader;"
-              f" ms per frame; read->enc = read -> handed to the encoder; cpu s = user+system of the process,"
-              f" all threads; load1 = 1-min load average before the run")
-        print()
-        print("targets (default stabilizing runs):")
-        lines = target_lines(runs)
-        print("\n".join(lines) if lines else "  none of the target sizes (1280x720, 1920x1080) was run")
+        if view_lines:
+            print()
+            print("the live view (--view 127.0.0.1:PORT), each mode in turn:")
+            print("\n".join(view_lines))
+        if not args.view_only:
+            print_latency_table(rows, runs)
         if args.profile and largest_clip is not None:
             clip, (w, h) = largest_clip
             m = run_child("profile", clip, "200", "15")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -69,13 +70,14 @@ def _halves(png: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_page_shows_both_pictures_live_charts_and_the_end(tmp_path, clip):
-    browser = Chromium(tmp_path / "profile", 1280, 960)
+    browser = Chromium(tmp_path / "profile", 1280, 1040)
     out = tmp_path / "steady.mp4"
     proc = None
     try:
         proc, url, stderr = _start_cli(clip, out)
         browser.navigate(url)
         assert browser.wait_for("window.stabview && stabview.shown >= 3", 30), "no picture reached the page"
+        assert browser.eval("document.getElementById('state').textContent") == "live"
         rect = _picture_rect(browser)
         first_frame = browser.eval("stabview.frame")
         a = browser.screenshot(tmp_path / "picture_a.png", rect)
@@ -89,9 +91,9 @@ def test_page_shows_both_pictures_live_charts_and_the_end(tmp_path, clip):
         points = browser.wait_for("(() => { const p = stabview.points;"
                                   " return ['dx','dy','da','corr','gain','lat'].every(k => p[k] > 10) && p; })()", 10)
         assert points, browser.eval("stabview.points")
-        assert browser.eval("stabview.state") == "live"
         status = browser.eval("document.getElementById('status').textContent")
         assert "frames" in status and "fps" in status and "fallbacks" in status and "skipped" in status
+        browser.wait_for("stabview.frame >= 180 || stabview.state !== 'live'", 20)  # charts with ~6 s in them
         page = browser.screenshot(tmp_path / "view_live.png")
         if os.environ.get(SCREENSHOT_ENV):
             shutil.copyfile(tmp_path / "view_live.png", os.environ[SCREENSHOT_ENV])
@@ -171,3 +173,27 @@ def test_closing_the_browser_mid_run_changes_nothing_in_the_output(tmp_path, cli
     a, b = read_frames(plain), read_frames(watched)
     assert len(a) == len(b) == 240
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_stabcli_view_charts_a_finished_run_in_the_browser(tmp_path, clip):
+    from stabcli.diagnostics import TraceWriter
+
+    trace = tmp_path / "run.csv"
+    stabilize_file(str(clip), str(tmp_path / "o.mp4"), taps=[TraceWriter(trace)], max_frames=90)
+    proc = subprocess.Popen([sys.executable, "-m", "stabcli.app", "view", str(trace), "--listen", "127.0.0.1:0",
+                             "--no-browser", "--size", "640x360"], stderr=subprocess.PIPE, text=True, cwd=str(REPO))
+    browser = Chromium(tmp_path / "profile", 1280, 900)
+    try:
+        url = re.match(r"view: (\S+)", proc.stderr.readline()).group(1)
+        browser.navigate(url)
+        assert browser.wait_for("window.stabview && stabview.rows.length === 90", 20), browser.eval("stabview.rows")
+        points = browser.wait_for("(() => { const p = stabview.points;"
+                                  " return ['dx','dy','da','corr','gain'].every(k => p[k] >= 90) && p; })()", 10)
+        assert points and points.get("lat", 0) == 0, browser.eval("stabview.points")  # a trace holds no latency
+        assert browser.eval("document.getElementById('state').textContent") == "finished run (trace)"
+        assert browser.eval("getComputedStyle(document.getElementById('pictures')).display") == "none"
+        browser.screenshot(tmp_path / "trace_view.png")
+    finally:
+        browser.kill()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=20)
