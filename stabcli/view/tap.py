@@ -133,13 +133,15 @@ class ViewTap:
     # ------------------------------------------------------------------ tap protocol
 
     def start(self, info) -> None:
+        """The stream begins: ``info`` has its ``width``, ``height`` and ``fps`` (a StreamInfo, or any object)."""
         w, h = info.width, info.height
         o = self.options
         self._layout = SideBySide.fit(w, h, o.max_width_px, max_panel_height_px=o.max_panel_height_px)
         self._period_s = 1.0 / min(o.max_fps, info.fps if info.fps and info.fps > 0 else 30.0)
         bx, by = crop_budget_px(self.crop_percent, (w, h))
-        self.hub.set_info({"mode": "live", "name": self.title or info.name or "", "width": w, "height": h,
-                           "fps": info.fps, "live": bool(getattr(info, "live", False)), "pictures": True,
+        name = self.title or getattr(info, "name", "") or ""
+        self.hub.set_info({"mode": "live", "name": name, "width": w, "height": h, "fps": info.fps,
+                           "live": bool(getattr(info, "live", False)), "pictures": True,
                            "budget": [round(bx, 2), round(by, 2)], "crop": self.crop_percent,
                            "picture": list(self._layout.size), "vertical": self._layout.vertical})
         self._t0 = time.monotonic()
