@@ -43,8 +43,11 @@ with ``--view 127.0.0.1:PORT`` and no page open, and with a page: a client
 in this process that does what the page does (asks for the next picture as
 soon as it has the last one, and reads the event stream). The three run in
 turn, ``--view-pairs`` times, and the medians are compared (target: fps
-with a page within 5 % of fps without the view). One paced run with a page
-gives the live latency with the view, for the table's ``file`` row.
+with a page within 5 % of fps without the view), with the CPU time per frame
+(steadier than fps on a shared machine) and the stabilization work's p50 (the
+stabilizer's own thread: the tap only keeps references there). One paced
+run with a page gives the live latency with the view, for the table's
+``file`` row.
 
 Usage::
 
@@ -346,40 +349,43 @@ def view_run(clip: str, tmp: str, mode: str, realtime: bool = False) -> tuple[Me
 
 
 def view_cost(clip: str, tmp: str, pairs: int) -> list[str]:
-    """The lines of the --view section: fps per mode (median of ``pairs`` runs in turn) and the ratio."""
+    """The lines of the --view section: figures per mode (medians of ``pairs`` runs in turn) and the ratios.
+
+    On a shared machine the fps of one run moves by tens of percent with the
+    load; the CPU time per frame (user + system, all threads of the process)
+    moves much less and says what the view costs when no core is to spare.
+    """
     import statistics
 
-    fps: dict[str, list[float]] = {m: [] for m in VIEW_MODES}
-    cpu: dict[str, list[float]] = {m: [] for m in VIEW_MODES}
+    runs: dict[str, list[tuple[float, float, float]]] = {m: [] for m in VIEW_MODES}  # (fps, cpu ms/frame, work p50)
     pics: list[float] = []
     lines = []
     view_run(clip, tmp, "view + page")  # warm-up, not counted: file cache, first imports
     for _ in range(pairs):
         for mode in VIEW_MODES:
             m, stats, page = view_run(clip, tmp, mode)
-            if stats is None:
+            if stats is None or not stats["frames"]:
                 lines.append(f"  {mode}: {failure(m) if not m.ok else 'no --stats-json written'}")
                 continue
-            fps[mode].append(stats["fps"])
-            cpu[mode].append(m.cpu_s)
+            runs[mode].append((stats["fps"], 1000 * m.cpu_s / stats["frames"], stats["work_ms"]["p50_ms"]))
             if page is not None:
                 pics.append(page.pictures / max(1e-9, stats["seconds"]))
-    rows = []
-    for mode in VIEW_MODES:
-        if fps[mode]:
-            rows.append([mode, f"{statistics.median(fps[mode]):.1f}", " ".join(f"{v:.1f}" for v in fps[mode]),
-                         f"{statistics.median(cpu[mode]):.1f}"])
-    lines.append(format_table(["1280x720, as fast as it goes", "fps (median)", "fps of each run", "cpu s"], rows))
+    med = {mode: [statistics.median(v) for v in zip(*r)] for mode, r in runs.items() if r}
+    rows = [[mode, f"{med[mode][0]:.1f}", " ".join(f"{f:.1f}" for f, _, _ in runs[mode]), f"{med[mode][1]:.1f}",
+             f"{med[mode][2]:.2f}"] for mode in VIEW_MODES if mode in med]
+    lines.append(format_table(["1280x720, as fast as it goes", "fps (median)", "fps of each run",
+                               "cpu ms/frame", "work p50 ms"], rows))
     if pics:
         lines.append(f"  the page was sent {statistics.median(pics):.1f} pictures a second (at most the clip's "
                      f"{FPS} fps, newest only)")
-    if fps["no view"] and fps["view + page"]:
-        base = statistics.median(fps["no view"])
+    if "no view" in med:
+        base = med["no view"]
         for mode in VIEW_MODES[1:]:
-            if fps[mode]:
-                ratio = statistics.median(fps[mode]) / base
+            if mode in med:
+                ratio = med[mode][0] / base[0]
                 verdict = f"  {'PASS' if ratio >= 0.95 else 'MISS'} (target >= 0.95)" if mode == "view + page" else ""
-                lines.append(f"  fps ratio {mode} / no view: {ratio:.3f}{verdict}")
+                lines.append(f"  {mode} / no view: fps {ratio:.3f}{verdict}; cpu per frame "
+                             f"{med[mode][1] / base[1]:.3f}; work p50 {med[mode][2] / base[2]:.3f}")
     m, stats, page = view_run(clip, tmp, "view + page", realtime=True)
     if stats is not None:
         run = Run(VIEW_SIZE, "file view", False, os.getloadavg()[0], m, stats)

@@ -1,7 +1,9 @@
 """The live view in a real browser: Debian's chromium, headless, driven over the DevTools protocol.
 
 Skipped when chromium (or the websocket-client the DevTools protocol needs)
-is missing; ``.ci/run`` installs chromium. Network: 127.0.0.1 only.
+is missing; ``.ci/run`` installs chromium. The page's main checks also run
+in Firefox (WebDriver BiDi) when ``firefox-esr`` is installed, which CI does
+not do. Network: 127.0.0.1 only.
 """
 
 from __future__ import annotations
@@ -23,11 +25,21 @@ from stabcli.run import stabilize_file
 from stabcli.synth import shaky_clip, write_clip
 from stabcli.view import ViewTap
 
+from .bidi import Firefox, firefox_path
 from .cdp import Chromium, chromium_path
 from .conftest import FPS, REPO, read_frames
 
-pytest.importorskip("websocket", reason="websocket-client drives chromium (pip install .[test])")
-pytestmark = pytest.mark.skipif(chromium_path() is None, reason="chromium not installed (apt-get install chromium)")
+pytest.importorskip("websocket", reason="websocket-client drives the browsers (pip install .[test])")
+
+BROWSERS = {"chromium": (Chromium, chromium_path, "apt-get install chromium"),
+            "firefox": (Firefox, firefox_path, "apt-get install firefox-esr")}
+
+
+def open_browser(kind: str, profile, width: int, height: int):
+    cls, path, install = BROWSERS[kind]
+    if path() is None:
+        pytest.skip(f"{kind} not installed ({install})")
+    return cls(profile, width, height)
 
 #: Set to a path (e.g. docs/view.png) to keep the mid-run screenshot there (the README's picture).
 SCREENSHOT_ENV = "STABCLI_VIEW_SCREENSHOT"
@@ -69,8 +81,9 @@ def _halves(png: bytes) -> tuple[np.ndarray, np.ndarray]:
     return img[:, : w // 2 - 4], img[:, w // 2 + 4:]
 
 
-def test_page_shows_both_pictures_live_charts_and_the_end(tmp_path, clip):
-    browser = Chromium(tmp_path / "profile", 1280, 1040)
+@pytest.mark.parametrize("kind", ["chromium", "firefox"])
+def test_page_shows_both_pictures_live_charts_and_the_end(tmp_path, clip, kind):
+    browser = open_browser(kind, tmp_path / "profile", 1280, 1040)
     out = tmp_path / "steady.mp4"
     proc = None
     try:
@@ -95,7 +108,7 @@ def test_page_shows_both_pictures_live_charts_and_the_end(tmp_path, clip):
         assert "frames" in status and "fps" in status and "fallbacks" in status and "skipped" in status
         browser.wait_for("stabview.frame >= 180 || stabview.state !== 'live'", 20)  # charts with ~6 s in them
         page = browser.screenshot(tmp_path / "view_live.png")
-        if os.environ.get(SCREENSHOT_ENV):
+        if os.environ.get(SCREENSHOT_ENV) and kind == "chromium":
             shutil.copyfile(tmp_path / "view_live.png", os.environ[SCREENSHOT_ENV])
         assert proc.wait(timeout=60) == 0, "".join(stderr)
         assert browser.wait_for("stabview.state === 'ended'", 10), browser.eval("stabview.state")
@@ -109,7 +122,8 @@ def test_page_shows_both_pictures_live_charts_and_the_end(tmp_path, clip):
     assert len(read_frames(out)) == 240 - int(re.search(r"(\d+) stale", "".join(stderr) + " 0 stale").group(1))
 
 
-def test_page_without_the_token_shows_nothing(tmp_path):
+@pytest.mark.parametrize("kind", ["chromium", "firefox"])
+def test_page_without_the_token_shows_nothing(tmp_path, kind):
     """A guarded view (as any bind but the loopback is) opened without its token: no picture, no data."""
     view = ViewTap("127.0.0.1:0", token="s3cret-token")
     from fractions import Fraction
@@ -118,7 +132,7 @@ def test_page_without_the_token_shows_nothing(tmp_path):
 
     view.start(StreamInfo(width=320, height=180, fps=30.0, time_base=Fraction(1, 30), frame_count=None,
                           codec="h264", pix_fmt="yuv420p"))
-    browser = Chromium(tmp_path / "profile", 800, 600)
+    browser = open_browser(kind, tmp_path / "profile", 800, 600)
     try:
         base = view.url.split("?")[0]
         browser.navigate(base)
@@ -151,9 +165,9 @@ class _Pace:
 
 
 def test_closing_the_browser_mid_run_changes_nothing_in_the_output(tmp_path, clip):
+    browser = open_browser("chromium", tmp_path / "profile", 1024, 768)
     plain = tmp_path / "plain.mp4"
     stabilize_file(str(clip), str(plain))
-    browser = Chromium(tmp_path / "profile", 1024, 768)
     view = ViewTap("127.0.0.1:0")
     watched = tmp_path / "watched.mp4"
     done: dict = {}
@@ -180,9 +194,9 @@ def test_stabcli_view_charts_a_finished_run_in_the_browser(tmp_path, clip):
 
     trace = tmp_path / "run.csv"
     stabilize_file(str(clip), str(tmp_path / "o.mp4"), taps=[TraceWriter(trace)], max_frames=90)
+    browser = open_browser("chromium", tmp_path / "profile", 1280, 900)
     proc = subprocess.Popen([sys.executable, "-m", "stabcli.app", "view", str(trace), "--listen", "127.0.0.1:0",
                              "--no-browser", "--size", "640x360"], stderr=subprocess.PIPE, text=True, cwd=str(REPO))
-    browser = Chromium(tmp_path / "profile", 1280, 900)
     try:
         url = re.match(r"view: (\S+)", proc.stderr.readline()).group(1)
         browser.navigate(url)
