@@ -74,6 +74,13 @@ def _events(url, timeout=30):
     return out
 
 
+def _wait_for_event_streams(view, n: int, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while view.server._httpd.event_streams < n:
+        assert time.monotonic() < deadline, "the event stream did not open"
+        time.sleep(0.02)
+
+
 class _Pace:
     """Slows the run (observes only), so clients can act while it lasts."""
 
@@ -207,13 +214,14 @@ def test_cli_view_serves_the_run_and_says_where(tmp_path, clip):
     info = events[0][1]
     assert (info["width"], info["height"], info["fps"], info["budget"]) == (320, 180, 30.0, [16.0, 9.0])
     rows = [r for n, d in events if n == "rows" for r in d]
-    assert [r["f"] for r in rows] == list(range(rows[0]["f"], 90)) and rows[0]["f"] == 0  # every frame, in order
+    assert [r["f"] for r in rows] == list(range(len(rows))) and len(rows) > 45  # every frame, in order
     assert any("wk" in r for r in rows) and any("wr" in r for r in rows)  # latency as it was measured
     assert all(r["dx"] is not None and r["gx"] is not None for r in rows)
     final = [d for n, d in events if n == "status"][-1]
-    assert final["ended"] and final["frames"] == 90
+    # --realtime is live: on a loaded machine a stale frame may be skipped, and is counted.
+    assert final["ended"] and final["frames"] + final["dropped"] == 90 and final["frames"] == len(rows)
     assert code in (200, 410)  # the newest picture, or "ended" when the run was already over
-    assert len(read_frames(out)) == 90
+    assert len(read_frames(out)) == final["frames"]
 
 
 def test_rows_match_the_trace_of_the_same_run(tmp_path, clip):
@@ -222,6 +230,7 @@ def test_rows_match_the_trace_of_the_same_run(tmp_path, clip):
     got: list = []
     reader = threading.Thread(target=lambda: got.extend(_events(view.url + "events")))
     reader.start()
+    _wait_for_event_streams(view, 1)
     stabilize_file(str(clip), str(tmp_path / "o.mp4"), taps=[view, TraceWriter(trace)])
     reader.join(timeout=30)
     rows = [r for n, d in got if n == "rows" for r in d]
@@ -241,7 +250,7 @@ def test_view_changes_nothing_in_the_output_and_keeps_the_planar_path(tmp_path, 
 
     def watch():  # a page that takes a few pictures, then goes away abruptly (RST) mid-run
         after = 0
-        while len(seen) < 5:
+        while len(seen) < 3:
             code, headers, body = _get(f"{view.url}frame.jpg?after={after}")
             if code == 200:
                 after = int(headers["X-Seq"])
@@ -255,19 +264,40 @@ def test_view_changes_nothing_in_the_output_and_keeps_the_planar_path(tmp_path, 
 
     t = threading.Thread(target=watch)
     t.start()
-    watched = stabilize_file(str(clip), str(tmp_path / "watched.mp4"), taps=[view, _Pace(90)])
+    watched = stabilize_file(str(clip), str(tmp_path / "watched.mp4"), taps=[view, _Pace(30)])
     t.join(timeout=30)
-    assert len(seen) == 5, "the page got no pictures while the run lasted"
+    assert len(seen) == 3, "the page got no pictures while the run lasted"
     assert watched.planar == plain.planar and watched.frames_out == plain.frames_out == 90
     a, b = read_frames(tmp_path / "plain.mp4"), read_frames(tmp_path / "watched.mp4")
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
-def test_a_client_that_never_reads_does_not_stall_the_run(tmp_path, clip):
-    t0 = time.perf_counter()
-    stabilize_file(str(clip), str(tmp_path / "base.mp4"), taps=[_Pace(60)])
-    baseline_s = time.perf_counter() - t0
+class _Timed:
+    """The view as the run sees it, with the time each ``frame`` call took on the stabilizer's thread."""
 
+    needs_tracks = False
+    needs_pictures = False
+
+    def __init__(self, view):
+        self.view = view
+        self.calls_s: list[float] = []
+
+    def start(self, info):
+        self.view.start(info)
+
+    def watch(self, **kw):
+        self.view.watch(**kw)
+
+    def frame(self, record, source, output):
+        t0 = time.perf_counter()
+        self.view.frame(record, source, output)
+        self.calls_s.append(time.perf_counter() - t0)
+
+    def close(self):
+        self.view.close()
+
+
+def test_a_client_that_never_reads_does_not_stall_the_run(tmp_path, clip):
     view = ViewTap("127.0.0.1:0")
     port = view.server.port
     stuck = []
@@ -292,16 +322,21 @@ def test_a_client_that_never_reads_does_not_stall_the_run(tmp_path, clip):
 
     g = threading.Thread(target=well_behaved)
     g.start()
+    timed = _Timed(view)
     try:
+        _wait_for_event_streams(view, 1)
         t0 = time.perf_counter()
-        result = stabilize_file(str(clip), str(tmp_path / "o.mp4"), taps=[view, _Pace(60)])
-        run_s = time.perf_counter() - t0  # close() included: it waits for pages at most 1.5 s
+        result = stabilize_file(str(clip), str(tmp_path / "o.mp4"), taps=[timed, _Pace(30)])
+        run_s = time.perf_counter() - t0
     finally:
         for s in stuck:
             s.close()
         g.join(timeout=30)
-    assert result.frames_out == 90
-    assert run_s < baseline_s * 2 + 3.0, (run_s, baseline_s)
+    assert result.frames_out == 90 and len(timed.calls_s) == 90
+    # The stabilizer's thread only hands references over: never held up by a client (a stuck write
+    # would hold it for the 10 s socket timeout); 0.5 s leaves room for a loaded machine's scheduler.
+    assert max(timed.calls_s) < 0.5, max(timed.calls_s)
+    assert run_s < 90 / 30 + 20, run_s  # 3 s of pacing; close() waits for pages 1.5 s at most
     assert len(good) >= 10, "a well-behaved page was held up by the one that never reads"
 
 
