@@ -27,6 +27,7 @@ from click.testing import CliRunner
 from stabcli.cli import main as stabilize_main
 from stabcli.diagnostics import TraceWriter
 from stabcli.errors import StabError
+from stabcli.io.sinks import SinkOptions
 from stabcli.io.sources import StreamInfo
 from stabcli.run import stabilize_file
 from stabcli.synth import write_clip
@@ -243,8 +244,22 @@ def test_rows_match_the_trace_of_the_same_run(tmp_path, clip):
     assert np.allclose([r["sx"] for r in rows][1:], np.diff(t["smooth_x_px"]), atol=1e-3)
 
 
+def _differ(a: list, b: list) -> list[tuple[int, int]]:
+    """(frame, largest pixel difference) of the frames that are not identical."""
+    return [(i, int(np.abs(x.astype(int) - y).max())) for i, (x, y) in enumerate(zip(a, b)) if not np.array_equal(x, y)]
+
+
+#: Lossless output for the comparisons below: the frames written are exactly the pictures the
+#: stabilizer made. (x264's own output can differ in a few early frames between two runs of one
+#: process whatever the taps: the first run after some other tests did, with or without the view.)
+LOSSLESS = SinkOptions(codec="ffv1", copy_audio=False)
+
+
 def test_view_changes_nothing_in_the_output_and_keeps_the_planar_path(tmp_path, clip):
-    plain = stabilize_file(str(clip), str(tmp_path / "plain.mp4"))
+    from stabcli.diagnostics import TraceRecorder
+
+    rec_plain, rec_watched = TraceRecorder(), TraceRecorder()
+    plain = stabilize_file(str(clip), str(tmp_path / "plain.mkv"), sink_opts=LOSSLESS, taps=[rec_plain])
     view = ViewTap("127.0.0.1:0")
     seen: list = []
 
@@ -264,12 +279,16 @@ def test_view_changes_nothing_in_the_output_and_keeps_the_planar_path(tmp_path, 
 
     t = threading.Thread(target=watch)
     t.start()
-    watched = stabilize_file(str(clip), str(tmp_path / "watched.mp4"), taps=[view, _Pace(30)])
+    watched = stabilize_file(str(clip), str(tmp_path / "watched.mkv"), sink_opts=LOSSLESS,
+                             taps=[view, _Pace(30), rec_watched])
     t.join(timeout=30)
     assert len(seen) == 3, "the page got no pictures while the run lasted"
-    assert watched.planar == plain.planar and watched.frames_out == plain.frames_out == 90
-    a, b = read_frames(tmp_path / "plain.mp4"), read_frames(tmp_path / "watched.mp4")
-    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert watched.planar and plain.planar and watched.frames_out == plain.frames_out == 90
+    ca, cb = rec_plain.columns(), rec_watched.columns()  # the same stabilization, number for number
+    assert [k for k in ca if not np.array_equal(ca[k], cb[k], equal_nan=ca[k].dtype.kind == "f")] == []
+    a, b = read_frames(tmp_path / "plain.mkv"), read_frames(tmp_path / "watched.mkv")
+    assert len(a) == len(b) == 90
+    assert _differ(a, b) == []  # and the same pictures, pixel for pixel
 
 
 class _Timed:

@@ -165,13 +165,15 @@ class _Pace:
 
 
 def test_closing_the_browser_mid_run_changes_nothing_in_the_output(tmp_path, clip):
+    from .test_view import LOSSLESS
+
     browser = open_browser("chromium", tmp_path / "profile", 1024, 768)
-    plain = tmp_path / "plain.mp4"
-    stabilize_file(str(clip), str(plain))
+    plain = tmp_path / "plain.mkv"
+    stabilize_file(str(clip), str(plain), sink_opts=LOSSLESS)
     view = ViewTap("127.0.0.1:0")
-    watched = tmp_path / "watched.mp4"
+    watched = tmp_path / "watched.mkv"
     done: dict = {}
-    run = threading.Thread(target=lambda: done.update(r=stabilize_file(str(clip), str(watched),
+    run = threading.Thread(target=lambda: done.update(r=stabilize_file(str(clip), str(watched), sink_opts=LOSSLESS,
                                                                        taps=[view, _Pace()])))
     try:
         run.start()
