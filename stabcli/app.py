@@ -178,6 +178,7 @@ def view(trace, listen, crop, size, no_browser):
     import signal
     import time
 
+    from .diagnostics.dump import read_trace
     from .view import parse_address, serve_trace
     from .view.address import token_for
 
@@ -185,7 +186,7 @@ def view(trace, listen, crop, size, no_browser):
         address = parse_address(listen)
     except StabError as e:
         raise click.BadParameter(str(e), param_hint="--listen") from None
-    columns = _guarded(read_trace_columns, trace)
+    columns = _guarded(read_trace, trace)
     name = os.path.basename(trace)
     try:
         server = serve_trace(columns, name, address, crop, size, token_for(address))
@@ -208,12 +209,6 @@ def view(trace, listen, crop, size, no_browser):
         pass
     finally:
         server.close()
-
-
-def read_trace_columns(path):
-    from .diagnostics.dump import read_trace
-
-    return read_trace(path)
 
 
 def _graphical_session() -> bool:

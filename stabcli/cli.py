@@ -306,9 +306,10 @@ def main(inputs, output, out_format, input_format, size, pix_fmt, fps, live, rea
     fmt = FORMATS[out_format] if out_format else None
     sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt)
     demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
+    # The view first: a port in use is refused before any diagnostic file is made.
+    view = open_view(view_at, input, config) if view_at is not None else None
     taps = build_taps(input, output, overwrite, config, transforms, plot_dir, plot_format, show_tracks, compare)
-    if view_at is not None:
-        taps.append(open_view(view_at, input, config))
+    taps += [view] if view is not None else []
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
                                 copy_audio=not no_audio)
 

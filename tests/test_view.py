@@ -171,12 +171,12 @@ def test_a_port_in_use_is_refused_before_any_work(tmp_path, clip):
     port = holder.getsockname()[1]
     try:
         res = CliRunner().invoke(stabilize_main, [str(clip), "-o", str(tmp_path / "o.mp4"), "--view",
-                                                  f"127.0.0.1:{port}"])
+                                                  f"127.0.0.1:{port}", "--transforms", str(tmp_path / "t.csv")])
     finally:
         holder.close()
     assert res.exit_code == 2, res.output
     assert "address already in use" in res.stderr and "Traceback" not in res.stderr
-    assert not (tmp_path / "o.mp4").exists()
+    assert not (tmp_path / "o.mp4").exists() and not (tmp_path / "t.csv").exists()
 
 
 def test_view_is_refused_in_batch_mode(tmp_path, clip):
