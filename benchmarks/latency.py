@@ -36,9 +36,23 @@ p99 <= 10 ms at 720p and <= 20 ms at 1080p; read->written p99 under one frame
 period (33.3 ms) at 720p30. Latencies only cover the frames that were
 delivered, so a target met while frames were dropped is flagged.
 
+The cost of the live view (``--view``) is measured at 1280x720 when that
+size is run: the same clip stabilized as fast as it goes (no ``--realtime``,
+so the figure is the stabilizer's rate, not the clip's) without the view,
+with ``--view 127.0.0.1:PORT`` and no page open, and with a page: a client
+in this process that does what the page does (asks for the next picture as
+soon as it has the last one, and reads the event stream). The three run in
+turn, ``--view-pairs`` times, and the medians are compared (target: fps
+with a page within 5 % of fps without the view), with the CPU time per frame
+(steadier than fps on a shared machine) and the stabilization work's p50 (the
+stabilizer's own thread: the tap only keeps references there). One paced
+run with a page gives the live latency with the view, for the table's
+``file`` row.
+
 Usage::
 
     python benchmarks/latency.py [--seconds N] [--sizes 640x360,1280x720,1920x1080] [--profile] [--smoothers-only]
+    python benchmarks/latency.py --view-only [--view-pairs 3]    # only the --view cost at 720p
 
 First, each live smoother's own time per frame (``push`` + ``applied``, the
 fastest of three passes per frame) on the largest size's camera path, with
@@ -277,6 +291,162 @@ def live_run(clip: str, tmp: str, size: tuple[int, int], output: str, baseline: 
     return run
 
 
+# --------------------------------------------------------------------------------------------
+# The live view's cost (--view): as fast as it goes, without the view, with it, with a page.
+# --------------------------------------------------------------------------------------------
+
+VIEW_SIZE = (1280, 720)
+VIEW_MODES = ("no view", "view, no page", "view + page")
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class PageClient:
+    """What the view's page does, in this process: the next picture as soon as the last is in, and the events."""
+
+    def __init__(self, port: int):
+        import threading
+
+        self.port = port
+        self.pictures = 0
+        self.picture_bytes = 0
+        self.events = 0
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._pictures, daemon=True),
+                         threading.Thread(target=self._events, daemon=True)]
+
+    def start(self) -> PageClient:
+        for t in self._threads:
+            t.start()
+        return self
+
+    def _connect(self):
+        import http.client
+
+        while not self._stop.is_set():
+            try:
+                conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=10)
+                conn.connect()
+                return conn
+            except OSError:
+                time.sleep(0.05)  # the run has not bound its port yet
+        return None
+
+    def _pictures(self) -> None:
+        after = 0
+        conn = self._connect()
+        while conn is not None and not self._stop.is_set():
+            try:
+                conn.request("GET", f"/frame.jpg?after={after}")
+                r = conn.getresponse()
+                body = r.read()
+            except OSError:
+                return  # the run ended
+            if r.status == 410:
+                return
+            if r.status == 200:
+                after = int(r.getheader("X-Seq"))
+                self.pictures += 1
+                self.picture_bytes += len(body)
+
+    def _events(self) -> None:
+        conn = self._connect()
+        if conn is None:
+            return
+        try:
+            conn.request("GET", "/events")
+            r = conn.getresponse()
+            for line in r:
+                self.events += line.startswith(b"event:")
+                if line.startswith(b"event: end") or self._stop.is_set():
+                    return
+        except OSError:
+            return
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=15)
+
+
+def view_run(clip: str, tmp: str, mode: str, realtime: bool = False) -> tuple[Measured, dict | None, PageClient | None]:
+    """One run of ``clip`` in ``mode`` (see VIEW_MODES); its process figures, --stats-json and page client."""
+    stats_json = os.path.join(tmp, "view.json")
+    out = os.path.join(tmp, "view.mp4")
+    cmd = [sys.executable, "-m", "stabcli", clip, "-o", out, "--stats-json", stats_json, "-q", "-y"]
+    cmd += ["--realtime"] if realtime else []
+    page = None
+    if mode != "no view":
+        port = free_port()
+        cmd += ["--view", f"127.0.0.1:{port}"]
+        if mode == "view + page":
+            page = PageClient(port).start()
+    if os.path.exists(stats_json):
+        os.remove(stats_json)
+    m = run_measured(cmd, cwd=str(ROOT))
+    if page is not None:
+        page.stop()
+    stats = None
+    if m.ok and os.path.exists(stats_json):
+        with open(stats_json) as f:
+            stats = json.load(f)
+    if os.path.exists(out):
+        os.remove(out)
+    return m, stats, page
+
+
+def view_cost(clip: str, tmp: str, pairs: int) -> list[str]:
+    """The lines of the --view section: figures per mode (medians of ``pairs`` runs in turn) and the ratios.
+
+    On a shared machine the fps of one run moves by tens of percent with the
+    load; the CPU time per frame (user + system, all threads of the process)
+    moves much less and says what the view costs when no core is to spare.
+    """
+    import statistics
+
+    runs: dict[str, list[tuple[float, float, float]]] = {m: [] for m in VIEW_MODES}  # (fps, cpu ms/frame, work p50)
+    pics: list[float] = []
+    lines = []
+    view_run(clip, tmp, "view + page")  # warm-up, not counted: file cache, first imports
+    for _ in range(pairs):
+        for mode in VIEW_MODES:
+            m, stats, page = view_run(clip, tmp, mode)
+            if stats is None or not stats["frames"]:
+                lines.append(f"  {mode}: {failure(m) if not m.ok else 'no --stats-json written'}")
+                continue
+            runs[mode].append((stats["fps"], 1000 * m.cpu_s / stats["frames"], stats["work_ms"]["p50_ms"]))
+            if page is not None:
+                pics.append(page.pictures / max(1e-9, stats["seconds"]))
+    med = {mode: [statistics.median(v) for v in zip(*r)] for mode, r in runs.items() if r}
+    rows = [[mode, f"{med[mode][0]:.1f}", " ".join(f"{f:.1f}" for f, _, _ in runs[mode]), f"{med[mode][1]:.1f}",
+             f"{med[mode][2]:.2f}"] for mode in VIEW_MODES if mode in med]
+    lines.append(format_table(["1280x720, as fast as it goes", "fps (median)", "fps of each run",
+                               "cpu ms/frame", "work p50 ms"], rows))
+    if pics:
+        lines.append(f"  the page was sent {statistics.median(pics):.1f} pictures a second (at most the clip's "
+                     f"{FPS} fps, newest only)")
+    if "no view" in med:
+        base = med["no view"]
+        for mode in VIEW_MODES[1:]:
+            if mode in med:
+                ratio = med[mode][0] / base[0]
+                verdict = f"  {'PASS' if ratio >= 0.95 else 'MISS'} (target >= 0.95)" if mode == "view + page" else ""
+                lines.append(f"  {mode} / no view: fps {ratio:.3f}{verdict}; cpu per frame "
+                             f"{med[mode][1] / base[1]:.3f}; work p50 {med[mode][2] / base[2]:.3f}")
+    m, stats, page = view_run(clip, tmp, "view + page", realtime=True)
+    if stats is not None:
+        run = Run(VIEW_SIZE, "file view", False, os.getloadavg()[0], m, stats)
+        lines.append("  paced (--realtime) with a page, the table's columns:")
+        lines.append(format_table(HEADER, [table_row(run)]))
+    return lines
+
+
 def ms4(s: dict) -> str:
     return "/".join(f"{s[k]:.1f}" for k in ("p50_ms", "p95_ms", "p99_ms", "max_ms"))
 
@@ -318,6 +488,18 @@ def target_lines(runs: list[Run]) -> list[str]:
     return lines
 
 
+def print_latency_table(rows: list[list[str]], runs: list[Run]) -> None:
+    print()
+    print(format_table(HEADER, rows))
+    print(f"  fps = frames out / run time (paced at {FPS}); dropped = stale frames skipped by the live reader;"
+          f" ms per frame; read->enc = read -> handed to the encoder; cpu s = user+system of the process,"
+          f" all threads; load1 = 1-min load average before the run")
+    print()
+    print("targets (default stabilizing runs):")
+    lines = target_lines(runs)
+    print("\n".join(lines) if lines else "  none of the target sizes (1280x720, 1920x1080) was run")
+
+
 def parse_sizes(text: str) -> list[tuple[int, int]]:
     sizes = []
     for part in text.split(","):
@@ -336,6 +518,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="also cProfile Stabilizer.push over 200 frames of the largest clip")
     p.add_argument("--smoothers-only", action="store_true",
                    help="only time the smoothers per frame at the largest size (no live runs)")
+    p.add_argument("--view-only", action="store_true", help="only measure the cost of --view at 1280x720")
+    p.add_argument("--view-pairs", type=int, default=3, metavar="N",
+                   help="runs of each --view mode, in turn, for the medians [3]")
     p.add_argument("--child", nargs="+", metavar="ARG", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.seconds <= 0:
@@ -369,7 +554,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     runs: list[Run] = []
     rows: list[list[str]] = []
+    view_lines: list[str] = []
     largest_clip = None
+    if args.view_only:
+        args.sizes = [VIEW_SIZE]
     with tempfile.TemporaryDirectory(prefix="stabcli-latency-") as tmp:
         for w, h in args.sizes:
             clip = os.path.join(tmp, f"synth_{w}x{h}.mkv")
@@ -379,6 +567,10 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append([f"{w}x{h}", f"no clip: {failure(m)}"])
                 continue
             print(f"rendered {w}x{h}: {m.report.get('frames')} frames in {m.seconds:.1f} s", flush=True)
+            if (w, h) == VIEW_SIZE:
+                view_lines = view_cost(clip, tmp, max(1, args.view_pairs))
+            if args.view_only:
+                continue
             for baseline in (False, True):
                 for output in OUTPUTS:
                     run = live_run(clip, tmp, (w, h), output, baseline)
@@ -386,15 +578,12 @@ def main(argv: list[str] | None = None) -> int:
                     rows.append(table_row(run))
             if largest_clip is None or w * h > largest_clip[1][0] * largest_clip[1][1]:
                 largest_clip = (clip, (w, h))
-        print()
-        print(format_table(HEADER, rows))
-        print(f"  fps = frames out / run time (paced at {FPS}); dropped = stale frames skipped by the live reader;"
-              f" ms per frame; read->enc = read -> handed to the encoder; cpu s = user+system of the process,"
-              f" all threads; load1 = 1-min load average before the run")
-        print()
-        print("targets (default stabilizing runs):")
-        lines = target_lines(runs)
-        print("\n".join(lines) if lines else "  none of the target sizes (1280x720, 1920x1080) was run")
+        if view_lines:
+            print()
+            print("the live view (--view 127.0.0.1:PORT), each mode in turn:")
+            print("\n".join(view_lines))
+        if not args.view_only:
+            print_latency_table(rows, runs)
         if args.profile and largest_clip is not None:
             clip, (w, h) = largest_clip
             m = run_child("profile", clip, "200", "15")

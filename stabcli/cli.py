@@ -30,6 +30,8 @@ Examples:
   ffmpeg -i in.mp4 -f nut - | stabilize - -o steady.mp4
   stabilize cam.mp4 -o - | ffplay -
   stabilize rtsp://robot/cam -o udp://127.0.0.1:5000 --format mpegts
+  stabilize 0 -o cam.mp4 --view             (open http://127.0.0.1:8765/)
+  stabilize cam.mp4 -o /dev/null --format nut --realtime --view 0.0.0.0:8765
   stabilize a.mp4 b.mov clips/ -o steady/ --jobs 2 --skip-existing
 """
 
@@ -377,6 +379,19 @@ def write_stats_json(target, latency) -> None:
         raise StabError(f"{target.path} (--stats-json): write failed ({write_reason(e)})") from None
 
 
+def open_view(address: str, input: str, config) -> object:
+    """The live view's tap, listening already (a port in use is a usage error); its URL on stderr."""
+    from .view import ViewTap
+
+    try:
+        view = ViewTap(address, crop_percent=config.render.crop_percent,
+                       title="camera " + input if input.isdigit() else os.path.basename(input))
+    except StabError as e:
+        raise click.BadParameter(str(e), param_hint="--view") from None
+    say(f"view: {view.url}")  # even with -q: the page cannot be found without it
+    return view
+
+
 @click.command(cls=StabCommand, epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
 @click.option("-o", "--output", required=True, metavar="OUT",
@@ -442,6 +457,8 @@ def write_stats_json(target, latency) -> None:
               help="Also write the source video with the tracked features and their trails drawn.")
 @click.option("--compare", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Also write original and stabilized side by side (stacked only for frames over twice as wide as tall).")
+@click.option("--view", "view_at", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:PORT]",
+              help="Serve a live view while the run lasts: original beside stabilized and the motion, correction, gain and latency charts of the last 10 s, in a browser (URL on stderr). Default address 127.0.0.1:8765; any other host is guarded by a random token that the printed URL carries.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1, max=256), default=None, metavar="N",
               help="Batch: files stabilized at once, each in its own process [default: the number of cores].")
@@ -458,8 +475,8 @@ def write_stats_json(target, latency) -> None:
 def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, fps, live, realtime, show_stats,
          stats_json, stall_timeout, overwrite, smoother, smoothing_s, lag, delay, ignore, motion, crop, motion_file,
          max_zoom, border, analysis_width,
-         codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, quiet,
-         n_jobs, suffix, out_ext, skip_existing, cluster):
+         codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, view_at,
+         quiet, n_jobs, suffix, out_ext, skip_existing, cluster):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
 
     INPUT is a video file, - for stdin, a camera (0, /dev/video0) or an URL
@@ -513,7 +530,7 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
         batch_opts = {"--format": out_format, "--input-format": input_format, "--size": size, "--pix-fmt": pix_fmt,
                       "--fps": fps, "--live": live, "--realtime": realtime, "--stats": show_stats,
                       "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare,
-                      "--motion-file": motion_file, "--stream": stream_index is not None}
+                      "--motion-file": motion_file, "--stream": stream_index is not None, "--view": view_at}
         refused = [name for name, value in batch_opts.items() if value]
         if refused:
             raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
@@ -542,8 +559,11 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
                   + [(f"{flag} {path}", path, diag_opts) for flag, path in (("--show-tracks", show_tracks),
                                                                             ("--compare", compare)) if path],
                   sink_opts, given_settings(click.get_current_context()), quiet)
+    # The view first: a port in use is refused before any diagnostic file is made.
+    view = open_view(view_at, input, config) if view_at is not None else None
     target, stats_target, taps = plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir,
                                               plot_format, show_tracks, compare)
+    taps += [view] if view is not None else []
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
                                 copy_audio=not no_audio, stream=stream_index)
 
