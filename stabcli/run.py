@@ -382,7 +382,7 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
         # CPython ignores SIGXFSZ already; an embedding application may not.
         old_xfsz = _set_signal("SIGXFSZ", signal.SIG_IGN)
         reader = ThreadedReader(src, live=live, realtime=realtime, max_frames=max_frames).start()
-        for tap in taps:
+        for tap in taps.taps:
             if hasattr(tap, "watch"):  # the live view shows latency and live drops as they come
                 tap.watch(latency=lat, reader=reader)
         try:
