@@ -250,11 +250,16 @@ class Run:
     stats: dict | None = None
     stdout_bytes: int = 0
     note: str = ""
+    #: x264 preset forced with --preset (the "before" rows); None: the live default the run chose
+    preset: str | None = None
+    #: output bitrate of a file run, Mbit/s (the compression the live preset costs)
+    mbps: float | None = None
 
     @property
     def label(self) -> str:
         w, h = self.size
-        return f"{w}x{h} {self.output}{' baseline' if self.baseline else ''}"
+        forced = f" --preset {self.preset}" if self.preset else ""
+        return f"{w}x{h} {self.output}{' baseline' if self.baseline else ''}{forced}"
 
 
 def stabilize_cmd(clip: str, out: str, stats_json: str, baseline: bool) -> list[str]:
@@ -265,13 +270,14 @@ def stabilize_cmd(clip: str, out: str, stats_json: str, baseline: bool) -> list[
     return cmd + (BASELINE_ARGS if baseline else [])
 
 
-def live_run(clip: str, tmp: str, size: tuple[int, int], output: str, baseline: bool) -> Run:
+def live_run(clip: str, tmp: str, size: tuple[int, int], output: str, baseline: bool,
+             preset: str | None = None) -> Run:
     w, h = size
-    tag = f"{w}x{h}.{output}.{'base' if baseline else 'stab'}"
+    tag = f"{w}x{h}.{output}.{'base' if baseline else 'stab'}.{preset or 'auto'}"
     stats_json = os.path.join(tmp, f"{tag}.json")
     out = os.path.join(tmp, f"{tag}.mp4") if output == "file" else "-"
-    run = Run(size, output, baseline, os.getloadavg()[0])
-    cmd = stabilize_cmd(clip, out, stats_json, baseline)
+    run = Run(size, output, baseline, os.getloadavg()[0], preset=preset)
+    cmd = stabilize_cmd(clip, out, stats_json, baseline) + (["--preset", preset] if preset else [])
     if output == "pipe":
         m, run.stdout_bytes = run_measured_drained(cmd, cwd=str(ROOT))
     else:
@@ -287,6 +293,8 @@ def live_run(clip: str, tmp: str, size: tuple[int, int], output: str, baseline: 
         if output == "pipe" and run.stdout_bytes == 0:
             run.note = "nothing came out of stdout"
     if output == "file" and os.path.exists(out):
+        if run.stats and run.stats.get("seconds"):
+            run.mbps = os.path.getsize(out) * 8 / 1e6 / (run.stats["frames"] / FPS or 1)
         os.remove(out)  # ~10 s of 1080p each: do not let them pile up in /tmp
     return run
 
@@ -452,7 +460,7 @@ def ms4(s: dict) -> str:
 
 
 HEADER = ["run", "fps", "frames", "dropped", "work ms p50/p95/p99/max", "read->enc p99", "read->written ms p50/p95/p99/max",
-          "cpu s", "load1"]
+          "cpu s", "Mbit/s", "load1"]
 
 
 def table_row(run: Run) -> list[str]:
@@ -461,14 +469,14 @@ def table_row(run: Run) -> list[str]:
     s = run.stats
     return [run.label, f"{s['fps']:.1f}", str(s["frames"]), str(s["dropped"]), ms4(s["work_ms"]),
             f"{s['read_to_encoder_ms']['p99_ms']:.1f}", ms4(s["read_to_written_ms"]), f"{run.measured.cpu_s:.1f}",
-            f"{run.load1:.2f}"]
+            f"{run.mbps:.2f}" if run.mbps else "-", f"{run.load1:.2f}"]
 
 
 def target_lines(runs: list[Run]) -> list[str]:
     """PASS/MISS per target and output, for the default (stabilizing) runs."""
     lines = []
     for run in runs:
-        if run.baseline:
+        if run.baseline or run.preset:
             continue
         w, h = run.size
         checks = []
@@ -521,6 +529,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--view-only", action="store_true", help="only measure the cost of --view at 1280x720")
     p.add_argument("--view-pairs", type=int, default=3, metavar="N",
                    help="runs of each --view mode, in turn, for the medians [3]")
+    p.add_argument("--before-preset", default=None, metavar="PRESET",
+                   help="also run each size's file output with --preset PRESET (e.g. veryfast, the live preset "
+                        "before it was chosen for the machine), beside the default")
+    p.add_argument("--no-baseline", action="store_true", help="leave out the --smoother none --crop 0 runs")
     p.add_argument("--child", nargs="+", metavar="ARG", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.seconds <= 0:
@@ -571,11 +583,15 @@ def main(argv: list[str] | None = None) -> int:
                 view_lines = view_cost(clip, tmp, max(1, args.view_pairs))
             if args.view_only:
                 continue
-            for baseline in (False, True):
+            for baseline in (False,) if args.no_baseline else (False, True):
                 for output in OUTPUTS:
                     run = live_run(clip, tmp, (w, h), output, baseline)
                     runs.append(run)
                     rows.append(table_row(run))
+                    if args.before_preset and not baseline and output == "file":
+                        run = live_run(clip, tmp, (w, h), output, baseline, args.before_preset)
+                        runs.append(run)
+                        rows.append(table_row(run))
             if largest_clip is None or w * h > largest_clip[1][0] * largest_clip[1][1]:
                 largest_clip = (clip, (w, h))
         if view_lines:
