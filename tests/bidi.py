@@ -11,17 +11,17 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import threading
-import time
+
+from .cdp import BrowserSession
 
 
 def firefox_path() -> str | None:
     return shutil.which("firefox-esr") or shutil.which("firefox")
 
 
-class Firefox:
+class Firefox(BrowserSession):
     """One headless Firefox with one browsing context; every call has a timeout."""
 
     def __init__(self, profile_dir, width: int = 1280, height: int = 900, timeout_s: float = 60.0):
@@ -75,35 +75,8 @@ class Firefox:
             return None
         return json.loads(r["result"]["value"])
 
-    def wait_for(self, expression: str, timeout_s: float = 30.0, every_s: float = 0.1):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            v = self.eval(expression)
-            if v:
-                return v
-            time.sleep(every_s)
-        return None
-
     def screenshot(self, path=None, clip: dict | None = None) -> bytes:
         params = {"context": self.context}
         if clip:
             params["clip"] = {"type": "box", **clip}
-        data = base64.b64decode(self.call("browsingContext.captureScreenshot", **params)["data"])
-        if path is not None:
-            with open(path, "wb") as f:
-                f.write(data)
-        return data
-
-    def kill(self) -> None:
-        ws = getattr(self, "ws", None)
-        if ws is not None:
-            try:
-                ws.close()
-            except Exception:
-                pass
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        self.proc.wait(timeout=10)
+        return self._save(base64.b64decode(self.call("browsingContext.captureScreenshot", **params)["data"]), path)

@@ -26,7 +26,47 @@ def chromium_path() -> str | None:
     return shutil.which("chromium") or shutil.which("chromium-browser")
 
 
-class Chromium:
+class BrowserSession:
+    """What both test browsers share: polling a page, saving a screenshot, ending the process.
+
+    Subclasses set ``proc`` (the browser, in a process group of its own), ``ws``
+    (its control socket) and give ``eval(expression)``.
+    """
+
+    def wait_for(self, expression: str, timeout_s: float = 30.0, every_s: float = 0.1):
+        """Evaluate ``expression`` until it is truthy; its value, or None at the timeout."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            v = self.eval(expression)
+            if v:
+                return v
+            time.sleep(every_s)
+        return None
+
+    @staticmethod
+    def _save(data: bytes, path) -> bytes:
+        if path is not None:
+            with open(path, "wb") as f:
+                f.write(data)
+        return data
+
+    def kill(self) -> None:
+        """End the browser at once (as closing its window would end its connections)."""
+        ws = getattr(self, "ws", None)
+        if ws is not None:
+            try:
+                ws.close()
+            except Exception:
+                pass
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        self.proc.wait(timeout=10)
+
+
+class Chromium(BrowserSession):
     """One headless browser with one page; every call has a timeout."""
 
     def __init__(self, profile_dir, width: int = 1280, height: int = 900, timeout_s: float = 60.0):
@@ -89,39 +129,10 @@ class Chromium:
             return None
         return r["result"].get("value")
 
-    def wait_for(self, expression: str, timeout_s: float = 30.0, every_s: float = 0.1):
-        """Evaluate ``expression`` until it is truthy; its value, or None at the timeout."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            v = self.eval(expression)
-            if v:
-                return v
-            time.sleep(every_s)
-        return None
-
     def screenshot(self, path=None, clip: dict | None = None) -> bytes:
         import base64
 
         params = {"format": "png"}
         if clip:
             params["clip"] = {**clip, "scale": 1}
-        data = base64.b64decode(self.call("Page.captureScreenshot", **params)["data"])
-        if path is not None:
-            with open(path, "wb") as f:
-                f.write(data)
-        return data
-
-    def kill(self) -> None:
-        """End the browser at once (as closing its window would end its connections)."""
-        ws = getattr(self, "ws", None)
-        if ws is not None:
-            try:
-                ws.close()
-            except Exception:
-                pass
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        self.proc.wait(timeout=10)
+        return self._save(base64.b64decode(self.call("Page.captureScreenshot", **params)["data"]), path)

@@ -51,9 +51,11 @@ def test_the_file_is_versioned_json_with_one_row_per_frame(motion):
 @pytest.mark.parametrize("extra", [["--smoother", "l1"], ["--crop", "auto"],
                                    ["--smoother", "kalman", "--crop", "auto"]])
 def test_detect_then_motion_file_renders_what_one_command_renders(clip, motion, tmp_path, extra):
-    one, two = tmp_path / "one.mp4", tmp_path / "two.mp4"
-    assert run_cli(clip, "-o", one, "-q", *extra)[0] == 0
-    code, text = run_cli(clip, "-o", two, "-q", "--motion-file", motion, *extra)
+    # FFV1 (lossless): the frames compared are the stabilizer's own (x264 now and then encodes the
+    # same pictures differently within one process).
+    one, two = tmp_path / "one.mkv", tmp_path / "two.mkv"
+    assert run_cli(clip, "-o", one, "-q", "--codec", "ffv1", *extra)[0] == 0
+    code, text = run_cli(clip, "-o", two, "-q", "--codec", "ffv1", "--motion-file", motion, *extra)
     assert code == 0, text
     a, b = read_frames(one), read_frames(two)
     assert len(a) == len(b) == 90 and all(np.array_equal(x, y) for x, y in zip(a, b))
