@@ -63,9 +63,9 @@ class SinkOptions:
 
 
 #: CPU time x264 (zerolatency, crf 20) spends per pixel, ns, by preset, measured on this
-#: project's 2-core machine at 640x360, 1280x720 and 1920x1080 (the larger figure of the three
-#: sizes above 640x360; see the closing note of issue 14). Faster presets cost bitrate:
-#: superfast +57 %, ultrafast +130 % at 1080p on the synthetic hand-held clip.
+#: project's 2-core machine at 640x360, 1280x720 and 1920x1080 (the larger figure of the
+#: sizes above 640x360; see the note on issue 14). Faster presets cost bitrate: +38 % superfast
+#: at 720p, +61 % ultrafast at 1080p in benchmarks/latency.py's live runs.
 X264_NS_PER_PIXEL = {"veryfast": 19.0, "superfast": 14.0, "ultrafast": 7.5}
 #: Share of the machine's CPU a live encoder may take: decoding, the stabilization and the
 #: frame hand-overs need the rest, with head room so a slow frame does not start a queue.
