@@ -249,10 +249,10 @@ def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
 @click.argument("trace")
 @click.option("--listen", default="127.0.0.1:8765", show_default=True, metavar="HOST:PORT",
               help="Address to serve the page at; any host but the loopback is guarded by a random token.")
-@click.option("--crop", type=click.FloatRange(min=0, max=50), default=10.0, show_default=True, metavar="PERCENT",
-              help="Crop of the run, for the budget lines.")
+@click.option("--crop", type=click.FloatRange(min=0, max=50), default=None, metavar="PERCENT",
+              help="Crop of the run, for the budget lines [default: from the trace's header, else 10].")
 @click.option("--size", callback=_parse_size, default=None, metavar="WxH",
-              help="Frame size of the run, for the budget lines (left out without it).")
+              help="Frame size of the run, for the budget lines [default: from the trace's header].")
 @click.option("--no-browser", is_flag=True, help="Only print the URL; do not open a browser.")
 def view(trace, listen, crop, size, no_browser):
     """Chart a saved trace (CSV or JSON) in the live view's page, for a finished run.
@@ -264,7 +264,7 @@ def view(trace, listen, crop, size, no_browser):
     import signal
     import time
 
-    from .diagnostics.dump import read_trace
+    from .diagnostics.dump import read_trace, read_trace_meta
     from .view import parse_address, serve_trace
     from .view.address import token_for
 
@@ -273,7 +273,12 @@ def view(trace, listen, crop, size, no_browser):
     except StabError as e:
         raise click.BadParameter(str(e), param_hint="--listen") from None
     columns = _guarded(read_trace, trace)
-    name = os.path.basename(trace)
+    meta = _guarded(read_trace_meta, trace)  # what made the trace: nothing to re-type
+    if size is None and meta.get("width") and meta.get("height"):
+        size = (int(meta["width"]), int(meta["height"]))
+    if crop is None:
+        crop = float(meta.get("crop_percent", 10.0))
+    name = os.path.basename(meta.get("input") or trace)
     try:
         server = serve_trace(columns, name, address, crop, size, token_for(address))
     except StabError as e:
