@@ -367,16 +367,7 @@ def write_stats_json(target, latency) -> None:
     """``--stats-json``: the figures of ``--stats``, as JSON, through the run's output rule."""
     import json
 
-    from .io.target import write_reason
-
-    try:
-        with open(target.write_path, "w") as f:
-            json.dump(latency.as_dict(), f, indent=2)
-            f.write("\n")
-        target.commit()
-    except OSError as e:
-        target.discard()
-        raise StabError(f"{target.path} (--stats-json): write failed ({write_reason(e)})") from None
+    target.write_bytes((json.dumps(latency.as_dict(), indent=2) + "\n").encode())
 
 
 def open_view(address: str, input: str, config) -> object:

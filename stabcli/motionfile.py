@@ -100,18 +100,8 @@ def loads(data: bytes, name: str = "motion file"):
 
 def write_motion(target, motion, config, input_name: str) -> None:
     """Write the file through the output rule (``target``: a :class:`~stabcli.io.target.Target`)."""
-    from .io.target import write_reason
-
     data = dumps(motion, config, input_name)
-    if target.path.endswith(".gz"):
-        data = gzip.compress(data, mtime=0)
-    try:
-        with open(target.write_path, "wb") as f:
-            f.write(data)
-        target.commit()
-    except OSError as e:
-        target.discard()
-        raise StabError(f"{target.path}: write failed ({write_reason(e)})") from None
+    target.write_bytes(gzip.compress(data, mtime=0) if target.path.endswith(".gz") else data)
 
 
 def read_motion(path: str, config, info) -> object:

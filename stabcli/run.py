@@ -92,11 +92,6 @@ def is_file_target(output: str) -> bool:
     return not written_in_place(output)
 
 
-def check_paths(input_spec: str, output: str, overwrite: bool) -> Target:
-    """Check one output on its own (see :func:`stabcli.io.target.plan_targets`); its :class:`Target`."""
-    return plan_targets(input_spec, [("-o", output)], overwrite)[0]
-
-
 class DownstreamClosed(Exception):
     """The video's reader went away (a closed pipe or connection): the run ends quietly."""
 

@@ -177,6 +177,17 @@ class Target:
         self._rename(partial, aside)
         raise StabError(f"{self.path}: {why}; left it alone and kept this run's file as {aside}")
 
+    def write_bytes(self, data: bytes) -> str:
+        """Write a small file whole (stats, a motion file) and put it in place; StabError naming it if that fails."""
+        try:
+            with open(self.write_path, "wb") as f:
+                f.write(data)
+        except OSError as e:
+            self.discard()
+            where = f"{self.path} ({self.role})" if self.role != "-o" else self.path
+            raise StabError(f"{where}: write failed ({write_reason(e)})") from None
+        return self.commit()
+
     def discard(self) -> None:
         """Remove the partial file (nothing worth keeping); the target is left as it was."""
         if self.in_place or self.committed:
@@ -234,13 +245,9 @@ def _check_file(target: Target, where: str) -> None:
     # though abspath() would tidy ``nodir/..`` away.
     parent = os.path.dirname(path) or "."
     if not os.path.isdir(parent):
-        role = f" ({role_text(target)})" if target.role != "-o" else ""
+        role = f" (for {target.role})" if target.role != "-o" else ""
         raise StabError(f"{parent}: output folder does not exist{role}")
     probe_create(target.write_path, target)
-
-
-def role_text(target: Target) -> str:
-    return f"for {target.role}"
 
 
 def probe_create(path: str, target: Target | None = None) -> None:
@@ -255,7 +262,7 @@ def probe_create(path: str, target: Target | None = None) -> None:
         os.close(os.open(path, os.O_WRONLY | os.O_CREAT, 0o644))
     except OSError as e:
         folder = os.path.dirname(path)
-        role = f" ({role_text(target)})" if target is not None and target.role != "-o" else ""
+        role = f" (for {target.role})" if target is not None and target.role != "-o" else ""
         raise StabError(f"{folder}: cannot create the output there{role} ({write_reason(e)})") from None
     if not existed:
         os.remove(path)
