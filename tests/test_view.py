@@ -204,8 +204,20 @@ def test_cli_view_serves_the_run_and_says_where(tmp_path, clip):
         line = proc.stderr.readline()
         m = re.fullmatch(r"view: (http://127\.0\.0\.1:(\d+)/)\n", line)
         assert m, line
+        # The picture is asked for while the run lasts: once the stream has ended the process
+        # closes its socket and exits, and a request then may meet a reset, not an answer.
+        picture: list = []
+        def ask():
+            for _ in range(10):  # 204: no picture within the server's 2 s wait (a slow start), ask again
+                picture[:] = [_get(m.group(1) + "frame.jpg?after=0", timeout=5)]
+                if picture[0][0] != 204:
+                    return
+
+        asker = threading.Thread(target=ask)
+        asker.start()
         events = _events(m.group(1) + "events")
-        code, _, jpeg = _get(m.group(1) + "frame.jpg?after=0", timeout=5)
+        asker.join(timeout=30)
+        code, _, jpeg = picture[0]
         assert proc.wait(timeout=60) == 0
     finally:
         if proc.poll() is None:
@@ -221,7 +233,7 @@ def test_cli_view_serves_the_run_and_says_where(tmp_path, clip):
     final = [d for n, d in events if n == "status"][-1]
     # --realtime is live: on a loaded machine a stale frame may be skipped, and is counted.
     assert final["ended"] and final["frames"] + final["dropped"] == 90 and final["frames"] == len(rows)
-    assert code in (200, 410)  # the newest picture, or "ended" when the run was already over
+    assert code == 200 and jpeg[:2] == b"\xff\xd8"  # a JPEG picture of the run
     assert len(read_frames(out)) == final["frames"]
 
 
