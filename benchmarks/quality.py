@@ -6,7 +6,7 @@ Clips: every video in ``../shared/videos`` (beside the repo; skipped with a
 message when absent) and every ``.mp4`` in ``sample_videos/``; ``--clips DIR``
 replaces both with the videos in DIR.
 
-For each clip it runs ``stabcli.run.stabilize_file`` once per smoother
+For each clip it runs ``stabcli.job.stabilize_file`` once per smoother
 (config built as ``stabilize`` builds it from its defaults: time constant,
 crop and analysis width from the config dataclasses, gaussian lag 15,
 similarity motion, replicate border),
@@ -161,7 +161,7 @@ def mp4_copy(clip: str, inp: str, workdir: str) -> str:
 
 
 def run_stabcli(inp: str, out: str, mode: str, fps: float, trace_dir: str | None, clip: str) -> Row:
-    from stabcli.run import stabilize_file
+    from stabcli.job import stabilize_file
 
     records: list = []
     res = stabilize_file(inp, out, build_stab_config(mode), overwrite=True, on_frame=records.append)
@@ -408,7 +408,7 @@ def main(argv=None) -> int:
 
     # Import all of stabcli now: the run then measures one version of it even if files change meanwhile.
     import stabcli.cli  # noqa: F401
-    import stabcli.run  # noqa: F401
+    import stabcli.job  # noqa: F401
     from stabcli.smoothing import REGISTRY
 
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]

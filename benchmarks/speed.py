@@ -6,7 +6,7 @@ clip in ``../shared/videos`` when that folder exists) this measures:
 * the *ceiling*: PyAV decode and re-encode with stabcli's encoder settings,
   the decoded pictures handed to the encoder as they are. stabcli does the
   same decode and encode around its own work, so it cannot be faster;
-* stabcli end to end (``stabcli.run.stabilize_file``, default configuration:
+* stabcli end to end (``stabcli.job.stabilize_file``, default configuration:
   the planar YUV path for a 4:2:0 input);
 * the same two through BGR ndarrays (the ceiling converting to BGR and back,
   stabcli with ``planar=False``), to show what the planar path saves;
@@ -240,7 +240,7 @@ def child_ceiling(inp: str, out: str, path: str = "direct") -> dict:
 
 def child_stabcli(inp: str, out: str, path: str = "auto") -> dict:
     """stabcli end to end, with the default configuration (``bgr``: the planar YUV path turned off)."""
-    from stabcli.run import stabilize_file
+    from stabcli.job import stabilize_file
 
     res = stabilize_file(inp, out, overwrite=True, planar=False if path == "bgr" else None)
     return {"frames": res.frames_out, "fallbacks": res.stats.fallback_frames, "limited": res.stats.limited}
@@ -263,7 +263,7 @@ def child_push(inp: str, picture: str = "yuv420p") -> dict:
     src = open_source(inp, SourceOptions(copy_audio=False))
     if picture == "yuv420p":
         from stabcli.io.sinks import SinkOptions
-        from stabcli.run import planar_path_fits
+        from stabcli.job import planar_path_fits
 
         if planar_path_fits(src, src.info, SinkOptions()):
             src.picture = "yuv420p"  # as stabilize_file does for a 4:2:0 input and encoder
@@ -299,7 +299,7 @@ def child_vidstab_py(inp: str, out: str) -> dict:
     return {}
 
 
-CHILD_IMPORTS = ["av", "cv2", "numpy", "stabcli.io", "stabcli.pipeline", "stabcli.run"]
+CHILD_IMPORTS = ["av", "cv2", "numpy", "stabcli.io", "stabcli.pipeline", "stabcli.job"]
 
 
 def child_main(kind: str, args: list[str]) -> None:

@@ -16,9 +16,11 @@ _LAZY = {
     "Stabilizer": "pipeline", "stabilize_frames": "pipeline", "FrameRecord": "trace",
     "StabilizerConfig": "config", "FeatureConfig": "config", "MotionConfig": "config", "MotionModel": "config",
     "SmoothingConfig": "config", "RenderConfig": "config", "Border": "config",
+    "PlannedStabilizer": "offline", "stabilize_two_pass": "offline", "stabilize_file": "job",
 }
 
-__all__ = ["Stabilizer", "stabilize_frames", "StabilizerConfig", "FeatureConfig", "MotionConfig",
+__all__ = ["Stabilizer", "stabilize_frames", "PlannedStabilizer", "stabilize_two_pass", "stabilize_file",
+           "StabilizerConfig", "FeatureConfig", "MotionConfig",
            "MotionModel", "SmoothingConfig", "RenderConfig", "Border", "FrameRecord", "__version__"]
 
 

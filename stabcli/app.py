@@ -215,7 +215,7 @@ def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
     from .config import FeatureConfig, MotionConfig, MotionModel, StabilizerConfig
     from .io.target import plan_targets
     from .motionfile import motion_file_name, write_motion
-    from .run import detect_file
+    from .offline import detect_file
 
     if not motion_file_name(output):
         raise click.BadParameter(f"{output}: a motion file ends in .json or .json.gz", param_hint="-o")

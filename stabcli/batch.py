@@ -2,7 +2,7 @@
 
 A batch is a list of :class:`Job` (one input, one output, optional trace and
 plot folder), planned up front by :func:`plan_jobs` so that name clashes are
-refused before any work. Each job runs :func:`stabcli.run.stabilize_file`
+refused before any work. Each job runs :func:`stabcli.job.stabilize_file`
 through :func:`run_job`, which never raises: a bad file is a
 :class:`JobResult` with ``status="failed"`` and the one-line message, and the
 other files go on.
@@ -348,7 +348,7 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
     should_stop : polled before the file starts and as frames are written; once
         it says yes the run stops as on Ctrl-C (output finalised and kept).
     """
-    from .run import stabilize_file
+    from .job import stabilize_file
 
     result = JobResult(job.index, job.label, job.output, "ok")
     if should_stop and should_stop():

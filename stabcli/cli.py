@@ -477,7 +477,7 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
     Several files, a folder or a pattern (*.mp4) with -o FOLDER/ is a batch:
     each INPUT gives FOLDER/NAME_stab.EXT, --jobs files at a time.
     """
-    from .run import stabilize_file  # keeps --help fast
+    from .job import stabilize_file  # keeps --help fast
 
     if codec is not None:
         try:
@@ -486,10 +486,6 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
             raise click.BadParameter(str(e), param_hint="--codec") from None
     if input_format == "rawvideo" and not (size and pix_fmt and fps):
         raise click.UsageError("--input-format rawvideo needs --size WxH, --pix-fmt and --fps")
-    if (live or realtime) and smoother in ("gaussian", "lag", "l1"):
-        raise click.UsageError(f"--live/--realtime need a causal smoother (kalman, tripod or none), not {smoother}")
-    if (live or realtime) and crop == "auto":
-        raise click.UsageError("--live/--realtime cannot use --crop auto (it reads the input twice)")
     if delay and smoother != "planner":
         raise click.BadParameter(f"only the planner smoother takes a delay, not {smoother}", param_hint="--delay")
     try:
@@ -497,7 +493,11 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
                               ignore)
     except ValueError as e:  # the config's own checks (every stage validates itself)
         raise click.UsageError(str(e)) from None
-    from .twopass import needs_two_passes
+    from .modes import live_refusal, needs_two_passes
+
+    why = live_refusal(config, fps or 30.0) if (live or realtime) else None
+    if why:
+        raise click.UsageError(f"--live/--realtime: {why}")
 
     if show_tracks and (needs_two_passes(config) or motion_file):
         raise click.UsageError("--show-tracks draws what a one-pass run tracks; not available with l1, --crop auto "

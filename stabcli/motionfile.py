@@ -51,7 +51,7 @@ def _analysis(config) -> dict:
 
 
 def dumps(motion, config, input_name: str) -> bytes:
-    """A :class:`~stabcli.twopass.MotionPass` as the file's bytes (see the module docstring)."""
+    """A :class:`~stabcli.offline.MotionPass` as the file's bytes (see the module docstring)."""
     from . import __version__
 
     rows = []
@@ -67,8 +67,8 @@ def dumps(motion, config, input_name: str) -> bytes:
 
 
 def loads(data: bytes, name: str = "motion file"):
-    """The :class:`~stabcli.twopass.MotionPass` and the header (everything but the rows) of a file's bytes."""
-    from .twopass import MotionPass
+    """The :class:`~stabcli.offline.MotionPass` and the header (everything but the rows) of a file's bytes."""
+    from .offline import MotionPass
 
     if data[:2] == b"\x1f\x8b":
         data = gzip.decompress(data)

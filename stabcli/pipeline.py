@@ -1,28 +1,45 @@
-"""The stabilizer: the one place that knows the order of the stages.
+"""The one-pass stabilizer: the one place that knows the order of the stages.
 
-frame -> analysis copy -> motion estimate -> raw path -> smoother (with its
+frame -> analysis picture -> motion estimate -> raw path -> smoother (with its
 declared look-ahead) -> correction limited by the crop budget -> warp.
+
+The planned second pass of the offline modes is another, smaller class
+(:class:`stabcli.offline.PlannedStabilizer`): its path is already known, so
+it has no estimator, smoother or limiter.
 """
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from .config import StabilizerConfig
-from .geometry import limit_correction
+from .frames import Delivery, FrameClock, FrameInterface, Output
+from .modes import look_ahead
 from .motion import MotionEstimate, MotionEstimator, analysis_gray
-from .picture import YUV420
 from .render import Renderer
 from .render.budget import BudgetLimiter
 from .smoothing import Smoothed, is_offline, make_smoother
-from .trace import FrameRecord, RunStats
+from .trace import FrameRecord
 
 
-class Stabilizer:
+@dataclass
+class _Held:
+    """A frame inside the stabilizer, waiting for the smoother's answer."""
+
+    index: int
+    time_s: float
+    frame: object
+    estimate: MotionEstimate
+    raw: np.ndarray
+    tracks: tuple | None
+    tag: object
+
+
+class Stabilizer(FrameInterface):
     """Frame-by-frame video stabilizer.
 
     Parameters
@@ -39,10 +56,6 @@ class Stabilizer:
     on_output : callable, optional
         Called as ``on_output(record, source_frame, stabilized_frame)`` for each
         output frame (side-by-side and track overlays).
-    plan : stabcli.twopass.Plan, optional
-        The second pass of a two-pass run: motion, smooth path and zoom of
-        every frame are already known (from :func:`stabcli.twopass.plan_path`),
-        so each frame is only warped, with no look-ahead.
 
     Examples
     --------
@@ -54,173 +67,93 @@ class Stabilizer:
     With the default causal smoother every call returns the stabilized
     version of the frame it was given. A look-ahead smoother (``lag_frames``
     > 0) returns the frame from ``lag_frames`` calls ago, ``None`` until it has
-    one, and :meth:`flush` gives the rest at the end.
+    one, and :meth:`flush` gives the rest at the end. :meth:`push_tagged`
+    returns :class:`~stabcli.frames.Output` objects that carry a tag of the
+    caller's with each frame (the frame loop tags frames with their pts).
+    The offline smoothers (``l1``) need the whole path first: see
+    :mod:`stabcli.offline`.
     """
 
     def __init__(self, config: StabilizerConfig | None = None, fps: float = 30.0,
                  on_frame: Callable[[FrameRecord], None] | None = None, record_tracks: bool = False,
-                 on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None,
-                 plan=None):
+                 on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None):
         self.config = config or StabilizerConfig()
-        if not (fps > 0 and math.isfinite(fps)):
-            raise ValueError(f"fps must be a positive number, not {fps!r}")
-        self.fps = float(fps)
-        self.on_frame = on_frame
+        self.clock = FrameClock(fps)
+        self.fps = self.clock.fps
         self.record_tracks = record_tracks
-        self.on_output = on_output
-        self.plan = plan
-        self.stats = RunStats()
+        self._deliver = Delivery(on_frame, on_output)
+        self.stats = self._deliver.stats
         self.estimator = MotionEstimator(self.config.features, self.config.motion)
         self._smoother = None
         self._renderer: Renderer | None = None
-        self._size: tuple[int, int] | None = None
+        self._limiter: BudgetLimiter | None = None
         self._raw = np.zeros(4)
-        self._last_time: float | None = None
-        self._n_in = 0
-        #: frames finished so far; output k is input k
-        self.frames_out = 0
-        # Frames waiting for the smoother's look-ahead: (index, time, frame, estimate, raw path)
-        self._pending: deque = deque()
+        self._held: deque[_Held] = deque()
 
     @property
     def frame_size(self) -> tuple[int, int] | None:
         """(width, height) of the stream, once the first frame is in."""
-        return self._size
+        return self.clock.size
 
     @property
     def lag_frames(self) -> int:
-        """Frames held back before output (0 for the live smoothers and for a planned second pass)."""
-        if self.plan is not None:
-            return 0
-        if self._smoother is None and self._size is None:
-            # Not built yet: ask a throwaway one, so the real one is sized from the first frame.
-            return make_smoother(self.config.smoothing, self.fps, zoom=self.config.render.zoom).lag_frames
-        return self._get_smoother().lag_frames
-
-    def _get_smoother(self):
+        """Frames held back before output (0 for the live smoothers)."""
         if self._smoother is None:
-            self._smoother = make_smoother(self.config.smoothing, self.fps, self._size or (640, 480),
-                                           self.config.render.zoom)
-            if is_offline(self._smoother) and self.plan is None:
-                raise ValueError(f"the {self.config.smoothing.method} smoother needs the whole motion path "
-                                 f"first: run it in two passes (stabcli.twopass.stabilize_two_pass, or "
-                                 f"Stabilizer(plan=stabcli.twopass.plan_path(...)))")
-        return self._smoother
+            return look_ahead(self.config.smoothing, self.fps)
+        return self._smoother.lag_frames
 
-    def process(self, frame: np.ndarray, time_s: float | None = None,
-                luma: np.ndarray | None = None) -> np.ndarray | None:
-        """Stabilize one frame (H x W x 3 uint8 BGR, H x W gray, or a :class:`~stabcli.picture.YUV420`);
-        returns a frame of the same size and kind.
+    def _start(self, size: tuple[int, int]) -> None:
+        """Size the stages on the first frame."""
+        render = self.config.render
+        smoother = make_smoother(self.config.smoothing, self.fps, size, render.zoom)
+        if is_offline(smoother):
+            raise ValueError(f"the {self.config.smoothing.method} smoother needs the whole motion path first: "
+                             f"run it in two passes (stabcli.offline.stabilize_two_pass, or "
+                             f"PlannedStabilizer(stabcli.offline.plan_path(...)))")
+        self._smoother = smoother
+        self._renderer = Renderer(render, size)
+        self._limiter = BudgetLimiter(self._renderer.zoom, size, self.fps, max_zoom=render.max_zoom)
 
-        ``luma`` (H x W uint8) is the picture the motion is measured on; by default the
-        Y plane of a YUV420 frame, else the gray of a BGR one. A caller that decodes YUV
-        and renders BGR passes the decoded Y plane, so the analysis is the same either way.
-        """
-        out = self.push(frame, time_s, luma)
-        return out[-1] if out else None
-
-    def push(self, frame: np.ndarray, time_s: float | None = None,
-             luma: np.ndarray | None = None) -> list[np.ndarray]:
-        """Feed one frame (see :meth:`process`); return every frame that is now final, in order."""
-        idx, time_s, dt, gray_scale = self._accept(frame, time_s, luma)
-        if self.plan is not None:
-            if idx >= len(self.plan):
-                raise ValueError(f"the plan covers {len(self.plan)} frames; frame {idx} is beyond it")
-            est, raw, path = self.plan.estimates[idx], self.plan.raw[idx], self.plan.path[idx]
-            self._pending.append((idx, time_s, frame, est, raw, None))
-            return [self._finish(Smoothed(idx, path))]
-        est, tracks = self._estimate(gray_scale)
-        smoother = self._get_smoother()
-        if est.scene_cut:
-            smoother.reset(self._raw)
-        self._raw = self._raw + est.params
-        self._pending.append((idx, time_s, frame, est, self._raw.copy(), tracks))
-        return [self._finish(s) for s in smoother.push(self._raw, dt)]
-
-    def analyze(self, frame: np.ndarray, time_s: float | None = None,
-                luma: np.ndarray | None = None) -> tuple[MotionEstimate, float]:
-        """First pass of a two-pass run: the motion into this frame and the time step, no picture out."""
-        _, _, dt, gray_scale = self._accept(frame, time_s, luma)
-        est, _ = self._estimate(gray_scale)
-        return est, dt
-
-    def _accept(self, frame: np.ndarray, time_s: float | None, luma: np.ndarray | None = None):
-        """Check a frame, size the stages on the first one; (index, time, dt, analysis copy)."""
-        if isinstance(frame, YUV420):
-            default_luma = frame.y
-        else:
-            default_luma = frame = np.asarray(frame)
-            if frame.ndim not in (2, 3) or frame.dtype != np.uint8:
-                raise ValueError(f"expected an HxW or HxWxC uint8 frame, got {frame.dtype} {frame.shape}")
-        h, w = frame.shape[:2]
-        if luma is None:
-            luma = default_luma
-        elif luma.shape[:2] != (h, w):
-            raise ValueError(f"luma is {luma.shape[1]}x{luma.shape[0]}, the frame {w}x{h}")
-        if self._size is None:
-            self._size = (w, h)
-            self._renderer = Renderer(self.config.render, self._size)
-            zoom = self.plan.zoom if self.plan is not None else self._renderer.zoom
-            self._limiter = BudgetLimiter(zoom, self._size, self.fps,
-                                          max_zoom=None if self.plan is not None else self.config.render.max_zoom)
-        elif (w, h) != self._size:
-            raise ValueError(f"frame size changed from {self._size[0]}x{self._size[1]} to {w}x{h}")
-        idx = self._n_in
-        self._n_in += 1
-        if time_s is None:
-            time_s = idx / self.fps
-        dt = (time_s - self._last_time) if self._last_time is not None else 1.0 / self.fps
-        if not (0 < dt < 10):
-            dt = 1.0 / self.fps
-        self._last_time = time_s
-        if self.plan is not None:
-            return idx, time_s, dt, None
-        return idx, time_s, dt, analysis_gray(luma, self.config.features.analysis_width)
-
-    def _estimate(self, gray_scale) -> tuple[MotionEstimate, tuple | None]:
-        gray, scale = gray_scale
+    def push_tagged(self, frame, time_s: float | None = None, luma: np.ndarray | None = None,
+                    tag=None) -> list[Output]:
+        """Feed one frame with the caller's ``tag``; every :class:`~stabcli.frames.Output` now final, in order."""
+        frame, luma, idx, time_s, dt = self.clock.accept(frame, time_s, luma)
+        if self._smoother is None:
+            self._start(self.clock.size)
+        gray, scale = analysis_gray(luma, self.config.features.analysis_width)
         est = self.estimator.estimate(gray, scale)
         tracks = None
         if self.record_tracks and self.estimator.last_tracks is not None:
             a, b, inl = self.estimator.last_tracks
             tracks = (a * scale, b * scale, inl.copy())
-        return est, tracks
+        if est.scene_cut:
+            self._smoother.reset(self._raw)
+        self._raw = self._raw + est.params
+        self._held.append(_Held(idx, time_s, frame, est, self._raw.copy(), tracks, tag))
+        return [self._finish(s) for s in self._smoother.push(self._raw, dt)]
 
-    def flush(self) -> list[np.ndarray]:
-        """End of stream: the frames a look-ahead smoother still holds."""
-        if self._smoother is None or self.plan is not None:
+    def flush_tagged(self) -> list[Output]:
+        """End of stream: the frames a look-ahead smoother still holds, as outputs."""
+        if self._smoother is None:
             return []
         return [self._finish(s) for s in self._smoother.flush()]
 
-    def _finish(self, sm: Smoothed) -> np.ndarray:
-        # Counted as soon as taken, so an interrupt inside the warp below still leaves
-        # frames_out = the index of the next output (run.py maps outputs to pts by it).
-        while self._pending and self._pending[0][0] < sm.index:
-            # Released by the smoother inside a push() an interrupt cut short: lost, skipped.
-            self._pending.popleft()
-            self.frames_out += 1
-        idx, time_s, frame, est, raw, tracks = self._pending.popleft()
-        self.frames_out += 1
-        assert idx == sm.index, "smoother broke its ordering contract"
-        wanted = sm.path - raw
-        if self.plan is not None:
-            # The plan was limited to its zoom with the whole clip in view; only
-            # the exact geometry check is left (the plan's is linearised).
-            corr, factor = limit_correction(wanted, self.plan.zoom, self._size)
-            factor *= self.plan.factor[idx]
-        else:
-            corr, factor, usage = self._limiter.apply(wanted)
-            self._smoother.applied(idx, raw + corr, usage)
-        out = self._renderer.warp(frame, corr, zoom=self._limiter.zoom)
-        rec = FrameRecord(idx, time_s, est.params, raw, sm.path, corr, factor, sm.gain, sm.innovation,
-                          est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut, tracks,
-                          zoom=self._limiter.zoom)
-        self.stats.add(rec)
-        if self.on_frame is not None:
-            self.on_frame(rec)
-        if self.on_output is not None:
-            self.on_output(rec, frame, out)
-        return out
+    def _finish(self, sm: Smoothed) -> Output:
+        while self._held and self._held[0].index < sm.index:
+            # Released by the smoother inside a push() an interrupt cut short: lost, skipped
+            # (its tag goes with it, so the frames after it keep theirs).
+            self._held.popleft()
+        held = self._held.popleft()
+        assert held.index == sm.index, "smoother broke its ordering contract"
+        corr, factor, usage = self._limiter.apply(sm.path - held.raw)
+        self._smoother.applied(held.index, held.raw + corr, usage)
+        zoom = self._limiter.zoom
+        out = self._renderer.warp(held.frame, corr, zoom=zoom)
+        est = held.estimate
+        rec = FrameRecord(held.index, held.time_s, est.params, held.raw, sm.path, corr, factor, sm.gain,
+                          sm.innovation, est.features, est.tracked, est.inliers, est.method, est.failure,
+                          est.scene_cut, held.tracks, zoom=zoom)
+        return self._deliver(rec, held.frame, out, held.tag)
 
 
 def stabilize_frames(frames, config: StabilizerConfig | None = None, fps: float = 30.0, on_frame=None):
@@ -231,4 +164,4 @@ def stabilize_frames(frames, config: StabilizerConfig | None = None, fps: float 
     yield from stab.flush()
 
 
-__all__ = ["Stabilizer", "stabilize_frames", "MotionEstimate"]
+__all__ = ["Stabilizer", "stabilize_frames", "MotionEstimate", "Output"]

@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from stabcli.app import main
 from stabcli.diagnostics import TraceWriter
-from stabcli.run import stabilize_file
+from stabcli.job import stabilize_file
 from stabcli.synth import write_clip
 
 from .conftest import FPS

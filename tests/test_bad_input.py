@@ -530,7 +530,7 @@ def test_file_size_limit_does_not_kill_an_embedding_program(tmp_path, sample):
     script = ("import signal, sys\n"
               "signal.signal(signal.SIGXFSZ, signal.SIG_DFL)\n"
               "from stabcli.errors import StabError\n"
-              "from stabcli.run import stabilize_file\n"
+              "from stabcli.job import stabilize_file\n"
               "try:\n"
               f"    stabilize_file({str(sample)!r}, {str(out)!r})\n"
               "except StabError as e:\n"

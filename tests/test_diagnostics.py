@@ -29,7 +29,7 @@ from stabcli.diagnostics.overlay import PALETTE
 from stabcli.diagnostics.plots import RAW_COLOR, SMOOTH_COLOR
 from stabcli.errors import StabError
 from stabcli.io import StreamInfo
-from stabcli.run import stabilize_file
+from stabcli.job import stabilize_file
 from stabcli.synth import shaky_clip, write_clip
 from stabcli.trace import FrameRecord
 

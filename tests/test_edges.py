@@ -261,7 +261,7 @@ def test_a_failing_figure_is_named_and_the_video_stays(tmp_path, clip):
 
 
 def test_a_tap_failing_mid_run_is_dropped_and_the_video_kept(tmp_path, clip):
-    from stabcli.run import stabilize_file
+    from stabcli.job import stabilize_file
 
     class Breaks:
         needs_tracks = False

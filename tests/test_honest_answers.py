@@ -237,7 +237,7 @@ def test_http_source_that_hangs_up_early_is_an_error_with_the_counts(tmp_path):
 
 def test_http_source_that_stalls_says_so(tmp_path):
     from stabcli.io.sources import SourceOptions
-    from stabcli.run import stabilize_file
+    from stabcli.job import stabilize_file
 
     server = _ThirdServer(open(build(tmp_path / "in.mkv", n=90), "rb").read(), stall=True)
     try:
@@ -393,7 +393,7 @@ def test_udp_input_keeps_its_first_frames_and_fps_leaves_out_the_waits(tmp_path)
     import time
 
     from stabcli.io.sources import SourceOptions
-    from stabcli.run import stabilize_file
+    from stabcli.job import stabilize_file
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -459,7 +459,7 @@ def _record(failure=None, limit=1.0):
 
 def test_summary_names_fallbacks_without_blanked_figures_and_counts_real_holds():
     from stabcli.cli import summary_line
-    from stabcli.run import RunResult
+    from stabcli.job import RunResult
 
     r = RunResult(frames_out=4, seconds=1.0)
     for rec in (_record("weak consensus (12/40) contradicted"), _record("weak consensus (9/31) contradicted"),

@@ -11,10 +11,11 @@ from stabcli import RenderConfig, SmoothingConfig, Stabilizer, StabilizerConfig
 from stabcli.cli import main
 from stabcli.geometry import frame_warp, window_inside
 from stabcli.metrics import jitter_px
+from stabcli.offline import detect_motion, plan_path, stabilize_two_pass
+from stabcli.render.zoom_plan import ease_factors
 from stabcli.smoothing import Stream
 from stabcli.smoothing.l1 import WEIGHTS, L1Smoother, solve_path, solve_window
 from stabcli.synth import shaky_clip
-from stabcli.twopass import detect_motion, ease_factors, plan_path, stabilize_two_pass
 
 from .conftest import FPS, SIZE, probe, read_frames
 
@@ -236,7 +237,7 @@ def test_cli_offline_modes_refuse_a_pipe_in_one_line(tmp_path, handheld, args):
 
 def test_one_jolt_does_not_set_the_crop_of_the_whole_clip():
     from stabcli.motion import MotionEstimate
-    from stabcli.twopass import MotionPass
+    from stabcli.offline import MotionPass
 
     def plan_for(motion):
         est = [MotionEstimate(m, "lk") for m in motion]
@@ -258,7 +259,7 @@ def test_one_jolt_does_not_set_the_crop_of_the_whole_clip():
 
 def test_shake_beyond_the_budget_is_eased_and_never_shows_a_border():
     from stabcli.motion import MotionEstimate
-    from stabcli.twopass import MotionPass
+    from stabcli.offline import MotionPass
 
     rough = np.diff(shaky_path(300, seed=10) * [6.0, 6.0, 3.0, 3.0], axis=0, prepend=0)  # ~40 px shake
     est = [MotionEstimate(m, "lk") for m in rough]

@@ -6,10 +6,10 @@ import pytest
 
 from stabcli import RenderConfig, Stabilizer
 from stabcli.geometry import frame_warp
+from stabcli.job import stabilize_file
 from stabcli.metrics import jitter_px
 from stabcli.picture import YUV420, chroma_warp, warp_yuv420
 from stabcli.render import Renderer
-from stabcli.run import stabilize_file
 from stabcli.synth import make_canvas, write_clip
 
 from .conftest import FPS, read_frames

@@ -9,9 +9,10 @@ import pytest
 
 from stabcli import RenderConfig, SmoothingConfig, Stabilizer, StabilizerConfig
 from stabcli.metrics import frame_shifts, jitter_px
+from stabcli.modes import needs_two_passes
+from stabcli.offline import stabilize_two_pass
 from stabcli.smoothing import REGISTRY
 from stabcli.synth import pan_profile, shaky_clip
-from stabcli.twopass import needs_two_passes, stabilize_two_pass
 
 from .conftest import FPS, SIZE
 
@@ -105,8 +106,7 @@ def test_adaptive_zoom_grows_under_violent_shake_and_relaxes_after():
     frames = wild + calm
     zooms = []
     cfg = StabilizerConfig().with_(render=RenderConfig(max_zoom=1.3))
-    st = Stabilizer(cfg, fps=FPS)
-    st.on_frame = lambda r: zooms.append(st._limiter.zoom)
+    st = Stabilizer(cfg, fps=FPS, on_frame=lambda r: zooms.append(r.zoom))  # the zoom each frame was shown at
     out = [st.process(f) for f in frames]
     base = RenderConfig().zoom
     assert max(zooms[:90]) > base + 0.1  # it took more crop while the shake needed it

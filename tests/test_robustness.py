@@ -67,15 +67,13 @@ def test_odd_frame_size_is_encoded(tmp_path):
 
 
 def test_an_interrupt_inside_push_keeps_outputs_aligned_with_inputs(handheld):
-    """run.py maps output k to input k through frames_out; a frame lost mid-warp must not shift the rest."""
+    """A frame lost inside an interrupted warp takes only itself: every later output keeps its own tag."""
     from stabcli import SmoothingConfig
 
-    recs = []
-    st = Stabilizer(StabilizerConfig().with_(smoothing=SmoothingConfig(method="lag", lag_frames=5)), fps=30,
-                    on_frame=recs.append)
+    st = Stabilizer(StabilizerConfig().with_(smoothing=SmoothingConfig(method="lag", lag_frames=5)), fps=30)
     frames = handheld[0][:40]
-    for f in frames[:20]:
-        st.push(f)
+    for i, f in enumerate(frames[:20]):
+        st.push_tagged(f, tag=i)
     warp, calls = st._renderer.warp, []
 
     def interrupted(*a, **k):
@@ -86,11 +84,9 @@ def test_an_interrupt_inside_push_keeps_outputs_aligned_with_inputs(handheld):
 
     st._renderer.warp = interrupted
     try:
-        st.push(frames[20])
+        st.push_tagged(frames[20], tag=20)
     except KeyboardInterrupt:
         pass
-    outs = st.flush()
-    first = st.frames_out - len(outs)
-    # The flushed outputs are the frames right after the lost one, in order, and counted so.
-    assert [r.index for r in recs[-len(outs):]] == list(range(first, first + len(outs)))
-    assert first == 16 and len(outs) == 5  # frame 15 was lost inside the interrupted warp
+    outs = st.flush_tagged()
+    # Frame 15 was lost inside the interrupted warp; the flushed ones are 16-20, each with its own tag.
+    assert [o.tag for o in outs] == [o.record.index for o in outs] == [16, 17, 18, 19, 20]

@@ -6,8 +6,8 @@ import pytest
 
 from stabcli import SmoothingConfig, StabilizerConfig
 from stabcli.errors import StabError
+from stabcli.job import stabilize_file
 from stabcli.metrics import jitter_px
-from stabcli.run import stabilize_file
 from stabcli.score import psnr_db, score_pair, stability_score
 from stabcli.synth import write_clip
 

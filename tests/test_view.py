@@ -29,7 +29,7 @@ from stabcli.diagnostics import TraceWriter
 from stabcli.errors import StabError
 from stabcli.io.sinks import SinkOptions
 from stabcli.io.sources import StreamInfo
-from stabcli.run import stabilize_file
+from stabcli.job import stabilize_file
 from stabcli.synth import write_clip
 from stabcli.view import ViewAddress, ViewTap, parse_address
 from stabcli.view.address import token_for, view_url

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stabcli.run import stabilize_file
+from stabcli.job import stabilize_file
 from stabcli.synth import shaky_clip, write_clip
 from stabcli.view import ViewTap
 

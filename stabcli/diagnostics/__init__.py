@@ -6,7 +6,7 @@
 * :mod:`.overlay`: videos for eyes: tracked features over the source, and
   original beside stabilized.
 
-Every class here is a *tap* for :func:`stabcli.run.stabilize_file`: it has
+Every class here is a *tap* for :func:`stabcli.job.stabilize_file`: it has
 ``start(info)``, ``frame(record, source_image, output_image)``, ``close()``
 and ``needs_tracks``.
 """

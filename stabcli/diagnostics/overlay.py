@@ -1,6 +1,6 @@
 """Diagnostic videos: tracked features over the source, and source beside output.
 
-Both are taps for :func:`stabcli.run.stabilize_file`. Like the main output,
+Both are taps for :func:`stabcli.job.stabilize_file`. Like the main output,
 each video is a :class:`~stabcli.io.target.Target`: written to a hidden
 partial file beside it and put in place when the tap is closed (end of input
 or interrupt), so the target is either absent or a playable video. Audio is

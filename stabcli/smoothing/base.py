@@ -45,7 +45,7 @@ class Smoother(Protocol):
 
 
 #: Smoothers that need the whole raw path before answering declare this look-ahead;
-#: they run in two passes over a file (see :mod:`stabcli.twopass`), never on a live feed.
+#: they run in two passes over a file (see :mod:`stabcli.offline`), never on a live feed.
 WHOLE_STREAM = 2**31 - 1
 
 

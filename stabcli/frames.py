@@ -1,0 +1,129 @@
+"""What every stabilizer does to a frame around its own work: check it, count it, time it, hand it on.
+
+Both stabilizers (the one-pass :class:`~stabcli.pipeline.Stabilizer` and the
+planned second pass, :class:`~stabcli.offline.PlannedStabilizer`) take frames
+the same way and give back :class:`Output` objects the same way, so the frame
+loop (:mod:`stabcli.stream`) drives either without knowing which it has.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .picture import YUV420
+from .trace import FrameRecord, RunStats
+
+
+@dataclass(frozen=True)
+class Output:
+    """One finished frame: the picture, what was done to it, and the tag its input came with.
+
+    The tag is the caller's (the frame loop passes the frame's pts and read
+    time): outputs may come later than their input (a look-ahead smoother) or
+    be lost inside an interrupted call, and the tag travels with the frame
+    instead of being matched back by counting.
+    """
+
+    image: np.ndarray
+    record: FrameRecord
+    tag: object = None
+
+
+class FrameClock:
+    """Index, time and time step of each frame; every frame must have the first one's size.
+
+    ``time_s`` None means the frame has no timestamp: it is taken as
+    ``index / fps``. A step that is not a plausible frame period (a jump, a
+    reset, a repeated timestamp) counts as ``1 / fps``.
+    """
+
+    def __init__(self, fps: float):
+        if not (fps > 0 and math.isfinite(fps)):
+            raise ValueError(f"fps must be a positive number, not {fps!r}")
+        self.fps = float(fps)
+        self.size: tuple[int, int] | None = None
+        self.count = 0
+        self._last: float | None = None
+
+    def accept(self, frame, time_s: float | None, luma: np.ndarray | None):
+        """Check one frame; ``(frame, luma, index, time_s, dt_s)``.
+
+        ``luma`` (H x W uint8) is the picture the motion is measured on; by
+        default the Y plane of a :class:`~stabcli.picture.YUV420`, else the
+        frame itself (a BGR frame is converted by the analysis).
+        """
+        if isinstance(frame, YUV420):
+            default_luma = frame.y
+        else:
+            default_luma = frame = np.asarray(frame)
+            if frame.ndim not in (2, 3) or frame.dtype != np.uint8:
+                raise ValueError(f"expected an HxW or HxWxC uint8 frame, got {frame.dtype} {frame.shape}")
+        h, w = frame.shape[:2]
+        if luma is None:
+            luma = default_luma
+        elif luma.shape[:2] != (h, w):
+            raise ValueError(f"luma is {luma.shape[1]}x{luma.shape[0]}, the frame {w}x{h}")
+        if self.size is None:
+            self.size = (w, h)
+        elif (w, h) != self.size:
+            raise ValueError(f"frame size changed from {self.size[0]}x{self.size[1]} to {w}x{h}")
+        idx = self.count
+        self.count += 1
+        if time_s is None or time_s != time_s:
+            time_s = idx / self.fps
+        dt = (time_s - self._last) if self._last is not None else 1.0 / self.fps
+        if not (0 < dt < 10):
+            dt = 1.0 / self.fps
+        self._last = time_s
+        return frame, luma, idx, time_s, dt
+
+
+class Delivery:
+    """Where a finished frame goes: the run's totals, the record callback, the picture callback."""
+
+    def __init__(self, on_frame: Callable[[FrameRecord], None] | None = None,
+                 on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None):
+        self.stats = RunStats()
+        self.on_frame = on_frame
+        self.on_output = on_output
+
+    def __call__(self, rec: FrameRecord, source, image, tag) -> Output:
+        self.stats.add(rec)
+        if self.on_frame is not None:
+            self.on_frame(rec)
+        if self.on_output is not None:
+            self.on_output(rec, source, image)
+        return Output(image, rec, tag)
+
+
+class FrameInterface:
+    """``process``/``push``/``flush`` for a stabilizer that provides ``push_tagged``/``flush_tagged``."""
+
+    def push_tagged(self, frame, time_s=None, luma=None, tag=None) -> list[Output]:
+        raise NotImplementedError
+
+    def flush_tagged(self) -> list[Output]:
+        return []
+
+    def process(self, frame, time_s: float | None = None, luma: np.ndarray | None = None):
+        """Stabilize one frame (H x W x 3 uint8 BGR, H x W gray, or a :class:`~stabcli.picture.YUV420`);
+        returns a frame of the same size and kind (``None`` while a look-ahead fills).
+
+        ``luma`` (H x W uint8) is the picture the motion is measured on; by default the
+        Y plane of a YUV420 frame, else the gray of a BGR one. A caller that decodes YUV
+        and renders BGR passes the decoded Y plane, so the analysis is the same either way.
+        """
+        out = self.push_tagged(frame, time_s, luma)
+        return out[-1].image if out else None
+
+    def push(self, frame, time_s: float | None = None, luma: np.ndarray | None = None) -> list:
+        """Feed one frame (see :meth:`process`); return every frame that is now final, in order."""
+        return [o.image for o in self.push_tagged(frame, time_s, luma)]
+
+    def flush(self) -> list:
+        """End of stream: the frames a look-ahead smoother still holds."""
+        return [o.image for o in self.flush_tagged()]
