@@ -113,7 +113,7 @@ def split_mode(mode: str) -> tuple[str, int]:
 def build_stab_config(mode: str):
     """Config for ``mode`` exactly as ``stabilize --smoother MODE`` builds it (gaussian, lag: --lag 15;
     ``planner@N``: --smoother planner --delay N)."""
-    from stabcli.cli import build_config
+    from stabcli.settings import build_config
 
     d = cli_defaults()
     name, delay = split_mode(mode)

@@ -79,4 +79,4 @@ def stabilize() -> None:
 
 def toolbox() -> None:
     """The ``stabcli`` command (score, plot, ...)."""
-    sys.exit(_run("stabcli", "app"))
+    sys.exit(_run("stabcli", "cli.tools"))

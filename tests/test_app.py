@@ -6,7 +6,7 @@ import pathlib
 import pytest
 from click.testing import CliRunner
 
-from stabcli.app import main
+from stabcli.cli.tools import main
 from stabcli.diagnostics import TraceWriter
 from stabcli.job import stabilize_file
 from stabcli.synth import write_clip

@@ -938,7 +938,7 @@ def test_batch_bar_ends_once(tmp_path, clips):
 
 
 def test_long_names_keep_the_end_that_tells_them_apart(tmp_path, sample):
-    from stabcli.progress import bar_label
+    from stabcli.cli.display import bar_label
 
     a, b = "drone_flight_2024_05_12_morning_session_take_1.mp4", "drone_flight_2024_05_12_morning_session_take_2.mp4"
     assert bar_label(a) != bar_label(b) and len(bar_label(a)) == 40 and bar_label(a).endswith("take_1.mp4")

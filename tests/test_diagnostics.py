@@ -413,7 +413,7 @@ def test_gain_figure_only_where_there_is_a_gain(tmp_path, handheld, smoother, ga
     tap = PlotTap(tmp_path / "plots", smoother=smoother)
     cfg = StabilizerConfig().with_(smoothing=SmoothingConfig(method=smoother))
     if smoother == "l1":
-        from stabcli.cli import build_config
+        from stabcli.settings import build_config
 
         cfg = build_config("l1", 0.4, 15, "similarity", None, "replicate", 640)
     stabilize_file(str(src), str(tmp_path / "out.mp4"), cfg, taps=[tap])
@@ -445,7 +445,7 @@ def test_traces_say_what_made_them_and_the_zoom_of_every_frame(tmp_path, handhel
 
 
 def test_plot_needs_no_retyped_size_or_crop(tmp_path, handheld):
-    from stabcli.app import main as app
+    from stabcli.cli.tools import main as app
 
     src = tmp_path / "in.mp4"
     write_clip(str(src), handheld[0][:30], FPS)

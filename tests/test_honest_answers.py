@@ -458,7 +458,7 @@ def _record(failure=None, limit=1.0):
 
 
 def test_summary_names_fallbacks_without_blanked_figures_and_counts_real_holds():
-    from stabcli.cli import summary_line
+    from stabcli.cli.display import summary_line
     from stabcli.job import RunResult
 
     r = RunResult(frames_out=4, seconds=1.0)
@@ -506,7 +506,7 @@ def test_score_black_border_is_never_negative(tmp_path):
 
 
 def test_score_table_says_why_stability_can_fall_while_jitter_falls():
-    from stabcli.app import SCORE_ROWS, score_table
+    from stabcli.cli.tools import SCORE_ROWS, score_table
 
     r = {"frames": 60, "fps": 30.0, "input_stability": 0.065, "stability": 0.053, "input_jitter_px": 12.6,
          "jitter_px": 5.2}

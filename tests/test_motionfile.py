@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from stabcli.app import main as app
+from stabcli.cli.tools import main as app
 from stabcli.synth import shaky_clip, write_clip
 
 from .conftest import FPS, read_frames

@@ -376,7 +376,7 @@ def test_a_client_that_never_reads_does_not_stall_the_run(tmp_path, clip):
 def test_stabcli_view_charts_a_saved_trace(tmp_path, clip):
     trace = tmp_path / "run.json"
     stabilize_file(str(clip), str(tmp_path / "o.mp4"), taps=[TraceWriter(trace)])
-    proc = subprocess.Popen([sys.executable, "-m", "stabcli.app", "view", str(trace), "--listen", "127.0.0.1:0",
+    proc = subprocess.Popen([sys.executable, "-m", "stabcli.cli.tools", "view", str(trace), "--listen", "127.0.0.1:0",
                              "--no-browser", "--size", "320x180"], stderr=subprocess.PIPE, text=True, cwd=str(REPO))
     try:
         line = proc.stderr.readline()
@@ -397,7 +397,7 @@ def test_stabcli_view_charts_a_saved_trace(tmp_path, clip):
 
 
 def test_stabcli_view_of_a_missing_trace_is_one_line(tmp_path):
-    from stabcli.app import main
+    from stabcli.cli.tools import main
 
     res = CliRunner().invoke(main, ["view", str(tmp_path / "nope.csv"), "--no-browser", "--listen", "127.0.0.1:0"])
     assert res.exit_code == 1

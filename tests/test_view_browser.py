@@ -197,7 +197,7 @@ def test_stabcli_view_charts_a_finished_run_in_the_browser(tmp_path, clip):
     trace = tmp_path / "run.csv"
     stabilize_file(str(clip), str(tmp_path / "o.mp4"), taps=[TraceWriter(trace)], max_frames=90)
     browser = open_browser("chromium", tmp_path / "profile", 1280, 900)
-    proc = subprocess.Popen([sys.executable, "-m", "stabcli.app", "view", str(trace), "--listen", "127.0.0.1:0",
+    proc = subprocess.Popen([sys.executable, "-m", "stabcli.cli.tools", "view", str(trace), "--listen", "127.0.0.1:0",
                              "--no-browser", "--size", "640x360"], stderr=subprocess.PIPE, text=True, cwd=str(REPO))
     try:
         url = re.match(r"view: (\S+)", proc.stderr.readline()).group(1)

@@ -26,12 +26,12 @@ import sys
 
 import click
 
-from . import __version__
-from .errors import StabError
+from .. import __version__
+from ..errors import StabError
 
 
 def _fail(message: str, code: int = 1) -> None:
-    from .entry import say
+    from ..entry import say
 
     say(f"stabcli: error: {message}")
     sys.exit(code)
@@ -139,7 +139,7 @@ def score(input, output, as_json, max_frames):
     All motion is measured on the pictures (phase correlation + ECC), so any
     stabilizer's output can be scored.
     """
-    from .score import score_pair  # keeps --help fast
+    from ..score import score_pair  # keeps --help fast
 
     r = _guarded(score_pair, input, output, max_frames=max_frames)
     if r["frames_differ"]:
@@ -173,9 +173,9 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite):
     motion, path, gain, features and summary figures to DIR and prints
     their paths.
     """
-    from .diagnostics.dump import read_trace, read_trace_meta
-    from .diagnostics.plots import figure_paths, plot_all
-    from .io.target import plan_targets
+    from ..diagnostics.dump import read_trace, read_trace_meta
+    from ..diagnostics.plots import figure_paths, plot_all
+    from ..io.target import plan_targets
 
     columns = _guarded(read_trace, trace)
     # A trace says what made it (stabcli.diagnostics.dump.trace_meta): nothing to re-type.
@@ -212,10 +212,10 @@ def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
     smoother, any crop) renders from it without tracking again. The format
     is versioned JSON, described in stabcli/motionfile.py.
     """
-    from .config import FeatureConfig, MotionConfig, MotionModel, StabilizerConfig
-    from .io.target import plan_targets
-    from .motionfile import motion_file_name, write_motion
-    from .offline import detect_file
+    from ..config import FeatureConfig, MotionConfig, MotionModel, StabilizerConfig
+    from ..io.target import plan_targets
+    from ..motionfile import motion_file_name, write_motion
+    from ..offline import detect_file
 
     if not motion_file_name(output):
         raise click.BadParameter(f"{output}: a motion file ends in .json or .json.gz", param_hint="-o")
@@ -226,7 +226,7 @@ def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
     if not quiet:
         from tqdm import tqdm
 
-        from .cli import _Stderr
+        from .common import _Stderr
 
         bar = tqdm(unit="frame", desc=f"{os.path.basename(input)} motion", file=_Stderr(), mininterval=0.5,
                    total=max_frames)
@@ -238,7 +238,7 @@ def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
             bar.close()
     _guarded(write_motion, target, motion, config, input)
     if not quiet:
-        from .entry import say
+        from ..entry import say
 
         fell = sum(e.failure is not None for e in motion.estimates)
         say(f"stabcli: {len(motion)} frames ({motion.size[0]}x{motion.size[1]}, {motion.fps:g} fps), "
@@ -264,9 +264,9 @@ def view(trace, listen, crop, size, no_browser):
     import signal
     import time
 
-    from .diagnostics.dump import read_trace, read_trace_meta
-    from .view import parse_address, serve_trace
-    from .view.address import token_for
+    from ..diagnostics.dump import read_trace, read_trace_meta
+    from ..view import parse_address, serve_trace
+    from ..view.address import token_for
 
     try:
         address = parse_address(listen)

@@ -1,4 +1,4 @@
-"""Command line: options -> config -> library call; errors -> one line + exit code.
+"""``stabilize``: options -> config -> :func:`stabcli.job.stabilize_file`; errors -> one line + exit code.
 
 Exit codes: 0 done; 1 runtime error (one line on stderr); 2 usage error;
 130 interrupted (the output still holds every frame written so far).
@@ -6,20 +6,34 @@ Exit codes: 0 done; 1 runtime error (one line on stderr); 2 usage error;
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 
 import click
 
-from . import __version__
-from .config import Border, FeatureConfig, MotionConfig, MotionModel, RenderConfig, SmoothingConfig, StabilizerConfig
-from .entry import CLOSED_STD_FDS, say
-from .errors import StabError
-from .io.sinks import FORMATS, SinkOptions, check_codec
-from .io.sources import RAW_PIX_FMTS, SourceOptions
-from .io.writer import STALL_TIMEOUT_S
-from .smoothing import REGISTRY, is_offline
+from .. import __version__
+from ..config import Border, FeatureConfig, MotionModel, RenderConfig, SmoothingConfig
+from ..entry import CLOSED_STD_FDS, say
+from ..errors import StabError
+from ..io.sinks import FORMATS, SinkOptions, check_codec
+from ..io.sources import RAW_PIX_FMTS, SourceOptions
+from ..io.writer import STALL_TIMEOUT_S
+from ..settings import OptionError, build_config
+from ..smoothing import REGISTRY
+from .batch import run_batch
+from .common import (
+    FiniteFloatRange,
+    StabCommand,
+    _discard,
+    _fail,
+    _Stderr,
+    given_settings,
+    parse_crop,
+    parse_ignore,
+    parse_size,
+)
+from .display import summary_line
+from .outputs import check_outputs, open_view, plan_outputs, write_stats_json
 
 EPILOG = """\b
 Examples:
@@ -34,353 +48,6 @@ Examples:
   stabilize cam.mp4 -o /dev/null --format nut --realtime --view 0.0.0.0:8765
   stabilize a.mp4 b.mov clips/ -o steady/ --jobs 2 --skip-existing
 """
-
-
-class FiniteFloatRange(click.FloatRange):
-    """A FloatRange that also refuses nan: NaN compares false with both bounds, so FloatRange lets it in."""
-
-    def convert(self, value, param, ctx):
-        number = super().convert(value, param, ctx)
-        if not math.isfinite(number):
-            self.fail(f"{value!r} is not a finite number", param, ctx)
-        return number
-
-
-#: What an FFmpeg user types, and the stabcli spelling of it (an option, or a sentence).
-FFMPEG_HABITS = {
-    "-c:v": "--codec", "-vcodec": "--codec", "-codec:v": "--codec", "-c": "--codec", "-codec": "--codec",
-    "-r": "--fps", "-s": "--size", "-pix_fmt": "--pix-fmt", "-an": "--no-audio", "-f": "--format",
-    "-vframes": "--max-frames", "-frames:v": "--max-frames",
-    **dict.fromkeys(("-q:v", "-qscale:v", "-qscale"), "stabilize's quality setting is --crf (0-63, lower is better)"),
-    "-b:v": "stabilize encodes at a constant quality, not a bitrate: use --crf (lower is better)",
-    "-c:a": "audio is copied as it is; --no-audio drops it", "-acodec": "audio is copied as it is; --no-audio drops it",
-}
-
-
-FLAGS = ("--no-audio",)
-
-
-def ffmpeg_habit(token: str, next_token: str | None, known: set[str]) -> str | None:
-    """The stabcli spelling of an FFmpeg-style option ``token`` (``-crf``), or None if it is not one."""
-    value = f" {next_token}" if next_token and not next_token.startswith("-") else ""
-    if token == "-i":
-        return f"-i: stabilize takes its input without -i: stabilize{value or ' IN'} -o OUT"
-    if "--" + token[1:] in known:
-        return f"{token}: stabilize's long options take two dashes: --{token[1:]}{value}"
-    hint = FFMPEG_HABITS.get(token)
-    if hint is None:
-        return None
-    if hint.startswith("--"):
-        return f"{token} is FFmpeg's spelling; stabilize's is {hint}{'' if hint in FLAGS else value}"
-    return f"{token}: {hint}"
-
-
-class OneLineUsageError(click.UsageError):
-    """A usage error shown as the one line a script reads, with where to look."""
-
-    def show(self, file=None) -> None:
-        line = " ".join(self.format_message().split())
-        say(f"stabilize: error: {line} (stabilize --help lists the options)")
-
-
-class StabCommand(click.Command):
-    """The stabilize command: every usage error in one line; FFmpeg spellings answered with ours."""
-
-    def make_context(self, info_name, args, parent=None, **extra):
-        args = list(args)
-        try:
-            return super().make_context(info_name, list(args), parent=parent, **extra)
-        except click.NoSuchOption as e:
-            raise OneLineUsageError(self._habit(args, e.option_name) or e.format_message()) from None
-        except click.UsageError as e:
-            raise OneLineUsageError(e.format_message()) from None
-
-    def invoke(self, ctx):
-        try:
-            return super().invoke(ctx)
-        except OneLineUsageError:
-            raise
-        except click.UsageError as e:
-            raise OneLineUsageError(e.format_message()) from None
-
-    def _habit(self, args: list[str], option: str) -> str | None:
-        """What the user meant by the token that Click read as the unknown ``option``."""
-        known = {name for p in self.params for name in getattr(p, "opts", ())}
-        for i, token in enumerate(args):
-            if token == "--":
-                break
-            # Click reads -crf as -c -r -f and -q:v as -q -: -v: the token holds the unknown letter.
-            single = token.startswith("-") and not token.startswith("--") and token not in known
-            if single and (token == option or (len(token) > 2 and option[1:] in token[1:])):
-                return ffmpeg_habit(token.split("=")[0], args[i + 1] if i + 1 < len(args) else None, known)
-        return None
-
-
-def parse_size(ctx, param, value):
-    if value is None:
-        return None
-    try:
-        w, h = (int(v) for v in value.lower().split("x"))
-        if w < 2 or h < 2 or w > 16384 or h > 16384:
-            raise ValueError
-        return w, h
-    except ValueError:
-        raise click.BadParameter(f"{value!r} is not WIDTHxHEIGHT (e.g. 1280x720)") from None
-
-
-def _fail(message: str, code: int = 1, bar=None) -> None:
-    """Print ``message`` as the one error line on stderr and exit with ``code``.
-
-    A progress bar still on screen is cleared first rather than left above the
-    error, and a message that spans lines (an FFmpeg log, a chained error) is
-    joined into one: scripts read the error as the last line of stderr.
-    """
-    if bar is not None:
-        bar.leave = False
-        try:
-            bar.close()
-        except (OSError, ValueError):
-            pass
-    line = " ".join(str(message).split())
-    say(f"stabilize: error: {line}")
-    sys.exit(code)
-
-
-def parse_ignore(ctx, param, values):
-    """``--ignore x,y,w,h`` (repeatable): rectangles in pixels of the input."""
-    rects = []
-    for v in values or ():
-        try:
-            r = tuple(int(p) for p in v.split(","))
-            if len(r) != 4 or min(r) < 0 or r[2] == 0 or r[3] == 0:
-                raise ValueError
-        except ValueError:
-            raise click.BadParameter(f"{v!r} is not x,y,w,h in pixels (e.g. 0,0,320,40)") from None
-        rects.append(r)
-    return tuple(rects)
-
-
-class _Stderr:
-    """stderr for progress bars: once a write fails (closed, full, | head gone) the bar goes quiet.
-
-    Progress is chatter: it must never fail a run, nor be taken for the
-    video's reader leaving (which a failed write to stdout means).
-    """
-
-    def __init__(self):
-        self.broken = False
-
-    def write(self, text: str) -> None:
-        if self.broken or sys.stderr is None:
-            return
-        try:
-            sys.stderr.write(text)
-        except (OSError, ValueError):
-            self.broken = True
-
-    def flush(self) -> None:
-        if self.broken or sys.stderr is None:
-            return
-        try:
-            sys.stderr.flush()
-        except (OSError, ValueError):
-            self.broken = True
-
-    def isatty(self) -> bool:
-        try:
-            return bool(sys.stderr) and sys.stderr.isatty()
-        except (OSError, ValueError):
-            return False
-
-
-def parse_crop(ctx, param, value):
-    """``--crop``: a percentage, ``auto``, or None (the default of the smoother chosen)."""
-    if value is None or str(value).lower() == "auto":
-        return None if value is None else "auto"
-    try:
-        crop = float(value)
-    except ValueError:
-        raise click.BadParameter(f"{value!r} is not a percentage or auto") from None
-    if not 0 <= crop <= 50:
-        raise click.BadParameter(f"{value} is not between 0 and 50")
-    return crop
-
-
-#: Smoothers whose default crop is the automatic one (they run in two passes anyway).
-AUTO_CROP_DEFAULT = ("l1",)
-
-
-def build_config(smoother: str, smoothing: float, lag: int, motion: str, crop: float | str | None, border: str,
-                 analysis_width: int, max_zoom: float | None = None, delay: int = 0,
-                 ignore: tuple = ()) -> StabilizerConfig:
-    """The config ``stabilize`` runs with; ``crop`` is a percentage, ``"auto"`` or None (the smoother's default)."""
-    if crop is None:
-        crop = "auto" if smoother in AUTO_CROP_DEFAULT else RenderConfig.crop_percent
-    auto = crop == "auto"
-    # auto: the crop percentage is the budget's default bound (--max-zoom raises it).
-    percent = RenderConfig.crop_percent if auto else float(crop)
-    render = RenderConfig(crop_percent=percent, border=Border(border))
-    if max_zoom is not None and max_zoom < render.zoom and not auto:
-        raise click.BadParameter(f"{max_zoom:g} is below the zoom of --crop {percent:g} ({render.zoom:.3f})",
-                                 param_hint="--max-zoom")
-    if auto and max_zoom is not None:
-        # The bound of the automatic crop is --max-zoom itself, even when below the default crop's.
-        if max_zoom > 2.0:
-            raise click.BadParameter(f"{max_zoom:g}: with --crop auto the zoom is at most 2 (a 50 % crop)",
-                                     param_hint="--max-zoom")
-        percent = 100.0 * (1.0 - 1.0 / max_zoom)
-        max_zoom = None
-    if is_offline(smoother) and not auto:
-        if percent <= 0:
-            raise click.BadParameter(f"the {smoother} smoother needs a crop budget: --crop above 0, or auto",
-                                     param_hint="--crop")
-        if max_zoom is not None:
-            raise click.BadParameter(f"with {smoother} the zoom is planned for the whole clip: use --crop auto "
-                                     f"--max-zoom {max_zoom:g} (its bound) or a fixed --crop", param_hint="--max-zoom")
-    return StabilizerConfig(
-        features=FeatureConfig(analysis_width=analysis_width, ignore_px=ignore),
-        motion=MotionConfig(model=MotionModel(motion)),
-        smoothing=SmoothingConfig(method=smoother, time_constant_s=smoothing, lag_frames=lag, delay_frames=delay),
-        render=RenderConfig(crop_percent=percent, border=Border(border), max_zoom=max_zoom, auto_crop=auto),
-    )
-
-
-def given_settings(ctx: click.Context) -> frozenset[str]:
-    """The encoder settings typed on the command line: an encoder that cannot honour one is refused, not silent."""
-    from click.core import ParameterSource
-
-    return frozenset(name for name in ("crf", "preset")
-                     if ctx.get_parameter_source(name) not in (None, ParameterSource.DEFAULT))
-
-
-def check_outputs(outputs, sink_opts: SinkOptions, given, quiet: bool) -> None:
-    """Try the container and encoder of every video output in memory; exit 2 with one line if one cannot work.
-
-    ``outputs`` holds ``(label, path, options or None)``: how the user named it
-    (``-o x.mp4``), where it goes, and its own options (None: ``sink_opts``).
-    """
-    from .errors import SettingError
-    from .io.encoding import check_output
-
-    for label, path, opts in outputs:
-        try:
-            plan = check_output(path, opts or sink_opts, given, label)
-        except SettingError as e:
-            _fail(str(e), 2)
-        for warning in plan.warnings:  # about the user's own setting: said even with -q
-            say(f"stabilize: warning: {warning}")
-        if not quiet:
-            for note in plan.notes:
-                say(f"stabilize: note: {note}")
-
-
-def summary_line(result, auto_crop: bool = False) -> str:
-    from .trace import HELD_CUT
-
-    st = result.stats
-    parts = [f"{result.frames_out} frames in {result.seconds:.1f} s ({result.fps:.1f} fps)",
-             f"correction mean {st.corr_mean_px:.1f} px, max {st.corr_max_px:.1f} px"]
-    if auto_crop:
-        crop = f"automatic crop {100 * (1 - 1 / result.zoom):.1f} % (zoom {result.zoom:.3f})"
-        if result.zoom_wanted > result.zoom + 1e-3:
-            # At its bound, the clip's shake was eased off rather than held: say what would hold it.
-            more = (f"--max-zoom {result.zoom_wanted:.2f} would hold it" if result.zoom_wanted < 2.0 - 1e-3
-                    else "even --max-zoom 2 would not hold it all")
-            crop += f", at its bound: the shake needed more, eased off instead ({more})"
-        parts.append(crop)
-    if st.fallback_frames:
-        reasons = ", ".join(f"{k}: {v}" for k, v in st.fallbacks.most_common(3))
-        parts.append(f"{st.fallback_frames} frames fell back ({reasons})")
-    else:
-        parts.append("no fallbacks")
-    if st.limited:
-        parts.append(f"{st.limited} frames held by the crop budget (over {100 * HELD_CUT:.0f} % of their "
-                     f"correction cut)")
-    if result.decode_errors:
-        parts.append(f"{result.decode_errors} damaged packets skipped")
-    if result.dropped:
-        parts.append(f"{result.dropped} stale live frames skipped")
-    return "; ".join(parts)
-
-
-def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir, plot_format, show_tracks,
-                 compare):
-    """Every file this run writes, checked together before any work; the video's target and the taps.
-
-    One rule for all (:mod:`stabcli.io.target`): never the input, never each
-    other, never an existing file without -y, partial then put in place.
-    Returns ``(video target, stats target or None, taps)``.
-    """
-    from .diagnostics.plots import figure_paths
-    from .io.target import plan_targets
-
-    if transforms:
-        from .diagnostics.dump import trace_format
-
-        try:
-            trace_format(transforms)
-        except StabError as e:
-            raise click.BadParameter(str(e), param_hint="--transforms") from None
-    wanted = [("-o", output), ("--stats-json", stats_json), ("--transforms", transforms),
-              ("--show-tracks", show_tracks), ("--compare", compare)]
-    if plot_dir:
-        wanted += [("--plot", p) for p in figure_paths(plot_dir, plot_format, smoother=config.smoothing.method)]
-    wanted = [(role, path) for role, path in wanted if path]
-    try:
-        if plot_dir:
-            os.makedirs(plot_dir, exist_ok=True)
-        targets = plan_targets(input, wanted, overwrite)
-    except StabError as e:
-        _fail(str(e))
-    except OSError as e:
-        _fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
-    by_role = {}
-    for t in targets:
-        by_role.setdefault(t.role, []).append(t)
-    taps: list = []
-    from .diagnostics import CompareTap, PlotTap, TraceWriter, TrackOverlayTap
-
-    try:
-        writer = None
-        if transforms:
-            writer = TraceWriter(by_role["--transforms"][0], config)
-            taps.append(writer)
-        if plot_dir:
-            title = "camera" if input.isdigit() else os.path.basename(input)
-            # A trace on stdout cannot be read back: the plots then keep their own copy.
-            dump = writer if transforms != "-" else None
-            taps.append(PlotTap(plot_dir, title=title, ext=plot_format, crop_percent=config.render.crop_percent,
-                                dump=dump, targets=by_role["--plot"], smoother=config.smoothing.method))
-        if show_tracks:
-            taps.append(TrackOverlayTap(by_role["--show-tracks"][0]))
-        if compare:
-            taps.append(CompareTap(by_role["--compare"][0]))
-    except (StabError, OSError) as e:
-        for tap in taps:
-            tap.abort()
-        _fail(str(e))
-    stats = by_role.get("--stats-json", [None])[0]
-    return by_role["-o"][0], stats, taps
-
-
-def write_stats_json(target, latency) -> None:
-    """``--stats-json``: the figures of ``--stats``, as JSON, through the run's output rule."""
-    import json
-
-    target.write_bytes((json.dumps(latency.as_dict(), indent=2) + "\n").encode())
-
-
-def open_view(address: str, input: str, config) -> object:
-    """The live view's tap, listening already (a port in use is a usage error); its URL on stderr."""
-    from .view import ViewTap
-
-    try:
-        view = ViewTap(address, crop_percent=config.render.crop_percent,
-                       title="camera " + input if input.isdigit() else os.path.basename(input))
-    except StabError as e:
-        raise click.BadParameter(str(e), param_hint="--view") from None
-    say(f"view: {view.url}")  # even with -q: the page cannot be found without it
-    return view
 
 
 @click.command(cls=StabCommand, epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
@@ -477,7 +144,7 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
     Several files, a folder or a pattern (*.mp4) with -o FOLDER/ is a batch:
     each INPUT gives FOLDER/NAME_stab.EXT, --jobs files at a time.
     """
-    from .job import stabilize_file  # keeps --help fast
+    from ..job import stabilize_file  # keeps --help fast
 
     if codec is not None:
         try:
@@ -491,9 +158,11 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
     try:
         config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom, delay,
                               ignore)
+    except OptionError as e:
+        raise click.BadParameter(str(e), param_hint=e.option) from None
     except ValueError as e:  # the config's own checks (every stage validates itself)
         raise click.UsageError(str(e)) from None
-    from .modes import live_refusal, needs_two_passes
+    from ..modes import live_refusal, needs_two_passes
 
     why = live_refusal(config, fps or 30.0) if (live or realtime) else None
     if why:
@@ -506,7 +175,7 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
         raise click.UsageError("--motion-file plans the whole clip ahead; not available with --live/--realtime")
     from click.core import ParameterSource
 
-    from . import batch
+    from .. import batch
 
     if plot_format and not plot_dir and \
             click.get_current_context().get_parameter_source("plot_format") != ParameterSource.DEFAULT:
@@ -558,7 +227,7 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
     source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
                                 copy_audio=not no_audio, stream=stream_index)
 
-    from .progress import advance, bar_label
+    from .display import advance, bar_label
 
     bar = None
     name = bar_label(input)
@@ -668,76 +337,3 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
         for line in errors:
             say(f"stabilize: error: {line}")
         sys.exit(1)
-
-
-def _discard(*targets) -> None:
-    """The run failed before its outputs were finished: remove their partial files."""
-    for t in targets:
-        if t is None:
-            continue
-        try:
-            (getattr(t, "abort", None) or t.discard)()
-        except Exception:
-            pass
-
-
-def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster, quiet,
-              given=frozenset()) -> int:
-    """Batch mode: plan, run (here or on a cluster), print the table; the exit code.
-
-    0 all done or skipped; 1 any file failed; 2 a setting that cannot work; 130 interrupted.
-    """
-    import time
-
-    from . import batch
-    from .errors import SettingError
-
-    try:
-        jobs = batch.plan_jobs(inputs, output, suffix, out_ext, transforms, plot_dir)
-    except SettingError as e:
-        _fail(str(e), 2)
-    except StabError as e:
-        _fail(str(e))
-    # One try per container the batch writes (the inputs' own extensions, or --ext).
-    by_ext = {os.path.splitext(j.output)[1].lower(): j.output for j in jobs}
-    check_outputs([(f"--ext {out_ext}" if out_ext else f"{path}", path, None) for path in by_ext.values()],
-                  settings.sink_opts, given, quiet)
-    try:
-        for folder in filter(None, (output, transforms, plot_dir)):
-            os.makedirs(folder, exist_ok=True)
-    except StabError as e:
-        _fail(str(e))
-    except OSError as e:
-        _fail(f"{e.filename or output}: {e.strerror or e}")
-    display = None if quiet else batch.BatchDisplay(jobs, file=_Stderr())
-    t0 = time.perf_counter()
-    try:
-        if cluster:
-            results, interrupted = batch.run_on_cluster(jobs, settings, cluster, observer=display)
-        else:
-            results, interrupted = batch.run_local(jobs, settings, n_jobs, observer=display)
-    except StabError as e:
-        _fail(str(e), bar=display.overall if display else None)
-    finally:
-        if display is not None:
-            display.close()
-    seconds = time.perf_counter() - t0
-    for r in results:
-        for warning in r.warnings:
-            say(f"stabilize: warning: {warning}")
-    if quiet:
-        # Failures are not progress chatter: named even with -q.
-        for r in results:
-            if r.status == "failed":
-                say(f"stabilize: error: {r.message}")
-    else:
-        for line in batch.summary_table(results):
-            say(line)
-        say(f"stabilize: {batch.totals_line(results, seconds)}; wrote {output}")
-    if interrupted:
-        return 130
-    return 1 if any(r.status == "failed" for r in results) else 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    main()

@@ -1,0 +1,183 @@
+"""Run a batch on this machine: in this process, or a pool of spawned worker processes.
+
+Workers ignore SIGINT and die with their parent; the runner stops them
+through a shared flag that a running file sees at its next frame.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from .job import JobResult, NullObserver, _failed, run_job
+from .plan import BatchSettings, Job
+
+# Worker-process globals, set once per process by _init_worker.
+_STOP = None
+
+
+_QUEUE = None
+
+
+_ORPHANED = None  # threading.Event: the batch process died (see _die_with_parent)
+
+
+_BUSY = None  # threading.Event: a file is being stabilized
+
+
+_PPID = 0  # the batch process
+
+
+#: Seconds an orphaned worker lets its running file finalise before it exits.
+ORPHAN_GRACE_S = 30.0
+
+
+def _die_with_parent() -> None:
+    """A worker never outlives the batch process, however that process ends (SIGKILL included).
+
+    Linux sends the worker SIGTERM the moment its parent dies (PR_SET_PDEATHSIG),
+    which a running file takes as a clean stop (finalised and kept). A worker
+    left waiting for its next task would then wait for ever (other workers hold
+    the task pipe open), so a watchdog thread also notices the new parent:
+    it stops the running file as the batch's stop flag would, lets it finish
+    (at most :data:`ORPHAN_GRACE_S`), and ends the process.
+    """
+    import signal
+    import sys
+    import threading
+
+    ppid = os.getppid()
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == ppid:
+            time.sleep(0.2)
+        _ORPHANED.set()
+        deadline = time.monotonic() + ORPHAN_GRACE_S
+        while _BUSY.is_set() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="stabcli-orphan-watch", daemon=True).start()
+
+
+def _orphaned() -> bool:
+    """The batch process is gone (asked directly too: the watchdog looks only every 0.2 s)."""
+    return _ORPHANED.is_set() or os.getppid() != _PPID
+
+
+def _init_worker(stop, queue) -> None:
+    import signal
+    import threading
+
+    global _STOP, _QUEUE, _ORPHANED, _BUSY, _PPID
+    _STOP, _QUEUE, _PPID = stop, queue, os.getppid()
+    _ORPHANED, _BUSY = threading.Event(), threading.Event()
+    # Ctrl-C, a closed terminal (SIGHUP) and Ctrl-\ reach the whole process group; the parent
+    # turns them into the stop flag, so an idle worker is not killed mid-handshake and a busy
+    # one finalises its file instead of dying. SIGTERM stays: it is how the parent's death
+    # reaches a worker (_die_with_parent), and a run treats it as a clean stop.
+    for name in ("SIGINT", "SIGHUP", "SIGQUIT"):
+        signal.signal(getattr(signal, name), signal.SIG_IGN)
+    _die_with_parent()
+
+
+def _pool_task(job: Job, settings: BatchSettings) -> JobResult:
+    _BUSY.set()
+    try:
+        return run_job(job, settings, report=lambda i, kind, n: _QUEUE.put((i, kind, n)),
+                       should_stop=lambda: _STOP.is_set() or _orphaned())
+    finally:
+        _BUSY.clear()
+
+
+def _drain(queue, observer, timeout: float) -> None:
+    import queue as queue_mod
+
+    try:
+        item = queue.get(timeout=timeout)
+        while True:
+            index, kind, n = item
+            (observer.started if kind == "start" else observer.advanced)(index, n)
+            item = queue.get_nowait()
+    except queue_mod.Empty:
+        pass
+
+
+def run_local(jobs: list[Job], settings: BatchSettings, n_jobs: int | None = None,
+              observer=None) -> tuple[list[JobResult], bool]:
+    """Run ``jobs`` on this machine, ``n_jobs`` files at a time (default: one per core).
+
+    Returns the results in job order and whether the batch was interrupted.
+    """
+    observer = observer or NullObserver()
+    n_jobs = max(1, min(n_jobs or os.cpu_count() or 1, len(jobs)))
+    if n_jobs == 1:
+        return _run_in_process(jobs, settings, observer)
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    from dataclasses import replace
+
+    settings = replace(settings, cv_threads=1 if settings.cv_threads is None else settings.cv_threads)
+    ctx = mp.get_context("spawn")
+    stop, queue = ctx.Event(), ctx.Queue()
+    results: dict[int, JobResult] = {}
+    interrupted = False
+    from ..signals import stop_on_signals
+
+    # SIGTERM and SIGHUP to the batch stop it as Ctrl-C does (stabcli.signals): the flag is set,
+    # queued files are cancelled, running ones finalise, and the pool is waited for.
+    with stop_on_signals(), cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_init_worker,
+                                                   initargs=(stop, queue)) as pool:
+        pending = {}
+        try:
+            for job in jobs:
+                pending[pool.submit(_pool_task, job, settings)] = job
+        except KeyboardInterrupt:
+            interrupted = True
+            stop.set()
+        while pending:
+            try:
+                _drain(queue, observer, 0.1)
+                for fut in [f for f in pending if f.done()]:
+                    job = pending.pop(fut)
+                    results[job.index] = _outcome(fut, job, "worker process died")
+                    observer.finished(job.index, results[job.index])
+            except KeyboardInterrupt:
+                # Not-started files see the flag and return at once; running ones finalise.
+                interrupted = True
+                stop.set()
+    return [results[j.index] for j in jobs], interrupted
+
+
+def _run_in_process(jobs, settings, observer) -> tuple[list[JobResult], bool]:
+    results: list[JobResult] = []
+
+    def report(i, kind, n):
+        (observer.started if kind == "start" else observer.advanced)(i, n)
+
+    for job in jobs:
+        if results and results[-1].status == "interrupted":
+            res = JobResult(job.index, job.label, job.output, "cancelled")
+        else:
+            try:
+                res = run_job(job, settings, report=report)
+            except KeyboardInterrupt:  # between two files, or in an input's open
+                res = JobResult(job.index, job.label, job.output, "interrupted")
+        results.append(res)
+        observer.finished(job.index, res)
+    return results, any(r.status == "interrupted" for r in results)
+
+
+def _outcome(fut, job: Job, lost: str) -> JobResult:
+    try:
+        return fut.result()
+    except Exception as e:  # the worker itself died (crash, OOM kill), not the file's own error
+        return _failed(JobResult(job.index, job.label, job.output, "failed"), f"{lost} ({type(e).__name__}: {e})",
+                       job)

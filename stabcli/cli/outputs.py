@@ -1,0 +1,113 @@
+"""Every file a ``stabilize`` run writes, checked and planned before the first frame."""
+
+from __future__ import annotations
+
+import os
+
+import click
+
+from ..entry import say
+from ..errors import StabError
+from ..io.sinks import SinkOptions
+from .common import _fail
+
+
+def check_outputs(outputs, sink_opts: SinkOptions, given, quiet: bool) -> None:
+    """Try the container and encoder of every video output in memory; exit 2 with one line if one cannot work.
+
+    ``outputs`` holds ``(label, path, options or None)``: how the user named it
+    (``-o x.mp4``), where it goes, and its own options (None: ``sink_opts``).
+    """
+    from ..errors import SettingError
+    from ..io.encoding import check_output
+
+    for label, path, opts in outputs:
+        try:
+            plan = check_output(path, opts or sink_opts, given, label)
+        except SettingError as e:
+            _fail(str(e), 2)
+        for warning in plan.warnings:  # about the user's own setting: said even with -q
+            say(f"stabilize: warning: {warning}")
+        if not quiet:
+            for note in plan.notes:
+                say(f"stabilize: note: {note}")
+
+
+def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir, plot_format, show_tracks,
+                 compare):
+    """Every file this run writes, checked together before any work; the video's target and the taps.
+
+    One rule for all (:mod:`stabcli.io.target`): never the input, never each
+    other, never an existing file without -y, partial then put in place.
+    Returns ``(video target, stats target or None, taps)``.
+    """
+    from ..diagnostics.plots import figure_paths
+    from ..io.target import plan_targets
+
+    if transforms:
+        from ..diagnostics.dump import trace_format
+
+        try:
+            trace_format(transforms)
+        except StabError as e:
+            raise click.BadParameter(str(e), param_hint="--transforms") from None
+    wanted = [("-o", output), ("--stats-json", stats_json), ("--transforms", transforms),
+              ("--show-tracks", show_tracks), ("--compare", compare)]
+    if plot_dir:
+        wanted += [("--plot", p) for p in figure_paths(plot_dir, plot_format, smoother=config.smoothing.method)]
+    wanted = [(role, path) for role, path in wanted if path]
+    try:
+        if plot_dir:
+            os.makedirs(plot_dir, exist_ok=True)
+        targets = plan_targets(input, wanted, overwrite)
+    except StabError as e:
+        _fail(str(e))
+    except OSError as e:
+        _fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
+    by_role = {}
+    for t in targets:
+        by_role.setdefault(t.role, []).append(t)
+    taps: list = []
+    from ..diagnostics import CompareTap, PlotTap, TraceWriter, TrackOverlayTap
+
+    try:
+        writer = None
+        if transforms:
+            writer = TraceWriter(by_role["--transforms"][0], config)
+            taps.append(writer)
+        if plot_dir:
+            title = "camera" if input.isdigit() else os.path.basename(input)
+            # A trace on stdout cannot be read back: the plots then keep their own copy.
+            dump = writer if transforms != "-" else None
+            taps.append(PlotTap(plot_dir, title=title, ext=plot_format, crop_percent=config.render.crop_percent,
+                                dump=dump, targets=by_role["--plot"], smoother=config.smoothing.method))
+        if show_tracks:
+            taps.append(TrackOverlayTap(by_role["--show-tracks"][0]))
+        if compare:
+            taps.append(CompareTap(by_role["--compare"][0]))
+    except (StabError, OSError) as e:
+        for tap in taps:
+            tap.abort()
+        _fail(str(e))
+    stats = by_role.get("--stats-json", [None])[0]
+    return by_role["-o"][0], stats, taps
+
+
+def write_stats_json(target, latency) -> None:
+    """``--stats-json``: the figures of ``--stats``, as JSON, through the run's output rule."""
+    import json
+
+    target.write_bytes((json.dumps(latency.as_dict(), indent=2) + "\n").encode())
+
+
+def open_view(address: str, input: str, config) -> object:
+    """The live view's tap, listening already (a port in use is a usage error); its URL on stderr."""
+    from ..view import ViewTap
+
+    try:
+        view = ViewTap(address, crop_percent=config.render.crop_percent,
+                       title="camera " + input if input.isdigit() else os.path.basename(input))
+    except StabError as e:
+        raise click.BadParameter(str(e), param_hint="--view") from None
+    say(f"view: {view.url}")  # even with -q: the page cannot be found without it
+    return view
