@@ -84,6 +84,8 @@ class RunResult:
     live: bool = False
     #: --crop auto stopped at its bound: the zoom it would have chosen with more room (0: it did not)
     zoom_wanted: float = 0.0
+    #: the input as opened (:class:`~stabcli.io.StreamInfo`): size, fps, declared frames
+    info: object = None
 
     @property
     def fps(self) -> float:
@@ -170,7 +172,7 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
             raise
         sink_opts, notes = _live_sink_options(sink_opts or SinkOptions(), info, live)
         result = RunResult(output=target.path, zoom=_zoom_of(stab), planar=bool(planar), notes=notes, live=live,
-                           zoom_wanted=getattr(getattr(stab, "plan", None), "zoom_wanted", 0.0))
+                           zoom_wanted=getattr(getattr(stab, "plan", None), "zoom_wanted", 0.0), info=info)
         _write(src, info, stab, target, sink_opts, taps, result,
                t0, live, realtime, max_frames, progress, stall_timeout_s, should_stop, input_spec)
         return result

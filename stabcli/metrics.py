@@ -29,32 +29,47 @@ def align(prev: np.ndarray, curr: np.ndarray, win: np.ndarray) -> tuple[float, f
     return float(moved[0]), float(moved[1]), float(np.arctan2(warp[1, 0], warp[0, 0]))
 
 
-def frame_shifts(frames, width: int = 320, border: float = 0.15) -> np.ndarray:
-    """Frame-to-frame translation (N-1, 2) of the picture centre, in full-resolution pixels.
+class CentreShifts:
+    """Motion of the picture centre from frame to frame, fed one gray frame at a time (constant memory).
 
     Only the centre of each frame is compared (``border`` trimmed from each
-    side) so that a moving frame edge does not take part.
+    side) so that a moving frame edge does not take part; at most ``width``
+    pixels wide, the motion given in full-resolution pixels.
     """
-    prev = None
-    win = None
-    out = []
-    scale = 1.0
-    for f in frames:
-        g = f if f.ndim == 2 else cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)
-        h, w = g.shape
-        y0, x0 = int(h * border), int(w * border)
-        g = g[y0:h - y0, x0:w - x0]
-        if g.shape[1] > width:
-            scale = g.shape[1] / width
-            g = cv2.resize(g, (width, round(g.shape[0] / scale)), interpolation=cv2.INTER_AREA)
+
+    def __init__(self, width: int = 320, border: float = 0.15):
+        self.width, self.border = width, border
+        self._prev = None
+        self._win = None
+
+    def push(self, gray: np.ndarray) -> tuple[float, float, float] | None:
+        """``(dx_px, dy_px, da_rad)`` from the previous frame to ``gray``; None for the first frame."""
+        h, w = gray.shape
+        y0, x0 = int(h * self.border), int(w * self.border)
+        g = gray[y0:h - y0, x0:w - x0]
+        scale = 1.0
+        if g.shape[1] > self.width:
+            scale = g.shape[1] / self.width
+            g = cv2.resize(g, (self.width, round(g.shape[0] / scale)), interpolation=cv2.INTER_AREA)
         g = g.astype(np.float32)
-        if win is None:
-            win = cv2.createHanningWindow(g.shape[::-1], cv2.CV_32F)
-        if prev is not None:
-            dx, dy, _ = align(prev, g, win)
-            out.append((dx * scale, dy * scale))
-        prev = g
-    return np.array(out, dtype=np.float64).reshape(-1, 2)
+        if self._win is None:
+            self._win = cv2.createHanningWindow(g.shape[::-1], cv2.CV_32F)
+        prev, self._prev = self._prev, g
+        if prev is None:
+            return None
+        dx, dy, da = align(prev, g, self._win)
+        return dx * scale, dy * scale, da
+
+
+def gray_of(frame: np.ndarray) -> np.ndarray:
+    return frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+
+
+def frame_shifts(frames, width: int = 320, border: float = 0.15) -> np.ndarray:
+    """Frame-to-frame translation (N-1, 2) of the picture centre, in full-resolution pixels (:class:`CentreShifts`)."""
+    meter = CentreShifts(width, border)
+    moves = (meter.push(gray_of(f)) for f in frames)
+    return np.array([m[:2] for m in moves if m is not None], dtype=np.float64).reshape(-1, 2)
 
 
 def highpass_residual(path: np.ndarray, fps: float, cutoff_s: float = 0.2) -> np.ndarray:
@@ -68,6 +83,14 @@ def highpass_residual(path: np.ndarray, fps: float, cutoff_s: float = 0.2) -> np
     return path - low
 
 
+def trimmed_jitter(path: np.ndarray, fps: float, cutoff_s: float = 0.2, trim: int = 5) -> np.ndarray:
+    """:func:`highpass_residual` of ``path`` without ``trim`` frames at each end (the low-pass is one-sided there)."""
+    res = highpass_residual(path, fps, cutoff_s)
+    if len(res) > 2 * trim + 2:
+        res = res[trim:-trim]
+    return res
+
+
 def jitter_px(frames, fps: float, cutoff_s: float = 0.2, trim: int = 5) -> float:
     """RMS high-frequency camera motion of a clip, in pixels (x and y together).
 
@@ -76,8 +99,5 @@ def jitter_px(frames, fps: float, cutoff_s: float = 0.2, trim: int = 5) -> float
     ``trim`` frames at each end are ignored (the low-pass is one-sided there).
     """
     shifts = frame_shifts(frames)
-    path = np.vstack([[0.0, 0.0], np.cumsum(shifts, axis=0)])
-    res = highpass_residual(path, fps, cutoff_s)
-    if len(res) > 2 * trim + 2:
-        res = res[trim:-trim]
+    res = trimmed_jitter(np.vstack([[0.0, 0.0], np.cumsum(shifts, axis=0)]), fps, cutoff_s, trim)
     return float(np.sqrt((res**2).sum(axis=1).mean()))

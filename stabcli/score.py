@@ -77,7 +77,7 @@ import numpy as np
 from .errors import StabError
 from .io import open_source
 from .io.sources import SourceOptions
-from .metrics import align, highpass_residual
+from .metrics import CentreShifts, gray_of, trimmed_jitter
 
 #: Pixels whose largest channel is below this count as black (H.264 lifts pure black to ~1-4).
 BLACK_MAX = 12
@@ -100,41 +100,26 @@ class ClipMeter:
     """
 
     def __init__(self, width: int = 320, border: float = 0.15):
-        self.width, self.border = width, border
-        self._prev = None
+        self._shifts = CentreShifts(width, border)
         self._prev_luma = None
-        self._win = None
         self.motion: list[tuple[float, float, float]] = []  # (dx_px, dy_px, da_rad) per frame pair
         self.psnr_db: list[float] = []
         self.ring_black: list[float] = []
 
     def push(self, img: np.ndarray) -> None:
-        luma = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        luma = gray_of(img)
         self.ring_black.append(ring_black_share(img))
         if self._prev_luma is not None:
             self.psnr_db.append(psnr_db(self._prev_luma, luma))
         self._prev_luma = luma
-        h, w = luma.shape
-        y0, x0 = int(h * self.border), int(w * self.border)
-        g = luma[y0:h - y0, x0:w - x0]
-        scale = 1.0
-        if g.shape[1] > self.width:
-            scale = g.shape[1] / self.width
-            g = cv2.resize(g, (self.width, round(g.shape[0] / scale)), interpolation=cv2.INTER_AREA)
-        g = g.astype(np.float32)
-        if self._win is None:
-            self._win = cv2.createHanningWindow(g.shape[::-1], cv2.CV_32F)
-        if self._prev is not None:
-            dx, dy, da = align(self._prev, g, self._win)
-            self.motion.append((dx * scale, dy * scale, da))
-        self._prev = g
+        move = self._shifts.push(luma)
+        if move is not None:
+            self.motion.append(move)
 
     def result(self, fps: float) -> dict:
         m = np.array(self.motion, np.float64).reshape(-1, 3)
         path = np.vstack([np.zeros((1, 3)), np.cumsum(m, axis=0)])
-        res = highpass_residual(path, fps, CUTOFF_S)
-        if len(res) > 2 * TRIM + 2:
-            res = res[TRIM:-TRIM]
+        res = trimmed_jitter(path, fps, CUTOFF_S, TRIM)
         st = [stability_score(m[:, i]) for i in range(3)]
         return {
             "stability": float(np.mean(st[:2])),

@@ -120,8 +120,15 @@ def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
     assert res.returncode == 1 and "output folder does not exist" in one_error(res.stderr)
     res = cli(clip, "-o", tmp_path / "out.mp4", "--stats-json", stats, "-q", "-y")
     assert res.returncode == 0, res.stderr
-    assert json.loads(stats.read_text())["frames"] == N
-    assert leftovers(tmp_path) == []
+    doc = json.loads(stats.read_text())
+    assert doc["frames"] == N and leftovers(tmp_path) == []
+    # Self-describing: what made it, as a trace's header says, and the summary's numbers.
+    assert (doc["format"], doc["version"]) == ("stabcli-stats", 1)
+    meta = doc["meta"]
+    assert (meta["input"], meta["frames"], meta["smoother"], meta["crop_percent"]) == (str(clip), N, "kalman", 10.0)
+    assert meta["width"] > 0 and meta["fps"] == FPS and "stabcli" in meta
+    run = doc["run"]
+    assert run["frames_out"] == N and run["zoom"] == pytest.approx(1 / 0.9) and run["interrupted"] is False
 
 
 def test_stats_json_on_a_full_disk_is_one_line_and_the_video_stays(tmp_path, clip):
@@ -286,6 +293,28 @@ def test_a_tap_failing_mid_run_is_dropped_and_the_video_kept(tmp_path, clip):
     result = stabilize_file(str(clip), str(out), taps=[Breaks()])
     assert result.tap_errors == [f"{Breaks.path}: no space left on device"]
     assert Breaks.aborted and probe(out)["frames"] == N
+
+
+def test_a_trace_failing_mid_run_leaves_no_partial_file(tmp_path, clip):
+    """The real tap, its real partial file: a full disk at frame 10 removes it; the video is whole."""
+    from stabcli.diagnostics import TraceWriter
+    from stabcli.job import stabilize_file
+
+    out, trace = tmp_path / "out.mp4", tmp_path / "trace.csv"
+    video, trace_target = plan_targets(str(clip), [("-o", str(out)), ("--transforms", str(trace))], False)
+    writer = TraceWriter(trace_target)
+    real_add = writer.add
+
+    def add(record):
+        if record.index == 10:
+            assert leftovers(tmp_path)  # the trace's partial file is there, with 10 rows in it
+            raise OSError(28, "No space left on device")
+        real_add(record)
+
+    writer.add = add
+    result = stabilize_file(str(clip), video, taps=[writer])
+    assert result.tap_errors == [f"{trace}: no space left on device"]
+    assert not trace.exists() and leftovers(tmp_path) == [] and probe(out)["frames"] == N
 
 
 # --- 6. a receiver that stops reading ------------------------------------------------------------

@@ -42,6 +42,56 @@ def advance(bar, n: int) -> None:
         bar.update(n - bar.n)
 
 
+class RunProgress:
+    """The progress bars of one run: one, or pass 1 (motion) then pass 2 (warp) for an offline mode.
+
+    A bar is made at the first frame of its pass, not when the input opens: a
+    run refused before any frame (a pipe for two passes, an output that cannot
+    open) leaves no 0 % bar above its error. When pass 2 starts, pass 1's bar
+    is drawn complete and stays above it.
+    """
+
+    def __init__(self, label: str, quiet: bool, two_pass: bool, file=None):
+        self.label = label
+        self.quiet = quiet
+        self.two_pass = two_pass
+        self.file = file
+        self.total: int | None = None
+        self.bar = None
+        self._phase: str | None = None
+
+    def on_start(self, info, max_frames: int | None) -> None:
+        """The input is open: the bars' total (the declared frame count, or ``max_frames``)."""
+        n = info.frame_count
+        self.total = min(n, max_frames) if n and max_frames else n or max_frames
+
+    def _advance(self, phase: str, desc: str, n: int) -> None:
+        if self.quiet:
+            return
+        if self._phase != phase:
+            if self.bar is not None:
+                advance(self.bar, self.bar.total or self.bar.n)
+                self.bar.close()
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, unit="frame", desc=desc, file=self.file, dynamic_ncols=True,
+                            mininterval=0.5)
+            self._phase = phase
+        advance(self.bar, n)
+
+    def analysed(self, n: int) -> None:
+        """Pass 1 has measured the motion of ``n`` frames."""
+        self._advance("motion", f"{self.label} pass 1/2 (motion)", n)
+
+    def written(self, n: int) -> None:
+        """``n`` frames are written."""
+        self._advance("warp", f"{self.label} pass 2/2 (warp)" if self.two_pass else self.label, n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def summary_line(result, auto_crop: bool = False) -> str:
     st = result.stats
     parts = [f"{result.frames_out} frames in {result.seconds:.1f} s ({result.fps:.1f} fps)",

@@ -93,11 +93,31 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
     return by_role["-o"][0], stats, taps
 
 
-def write_stats_json(target, latency) -> None:
-    """``--stats-json``: the figures of ``--stats``, as JSON, through the run's output rule."""
+#: ``--stats-json``'s format name and version (the keys of version 1 only ever get company)
+STATS_FORMAT, STATS_VERSION = "stabcli-stats", 1
+
+
+def write_stats_json(target, result, config) -> None:
+    """``--stats-json``: what made the run (as a trace's header), the ``--stats`` figures and the run's totals.
+
+    The figures of ``--stats`` stay at the top level (``frames``, ``fps``,
+    ``work_ms``, ...), as they always were; ``meta`` is the trace header
+    (:func:`~stabcli.diagnostics.dump.trace_meta`) and ``run`` the summary line's numbers.
+    """
     import json
 
-    target.write_bytes((json.dumps(latency.as_dict(), indent=2) + "\n").encode())
+    from ..diagnostics.dump import trace_meta
+
+    st = result.stats
+    doc = {"format": STATS_FORMAT, "version": STATS_VERSION, "meta": trace_meta(config, result.info)}
+    doc.update(result.latency.as_dict())
+    doc["run"] = {"frames_in": result.frames_in, "frames_out": result.frames_out, "zoom": result.zoom,
+                  "fallback_frames": st.fallback_frames, "fallbacks": dict(st.fallbacks), "limited": st.limited,
+                  "scene_cuts": st.scene_cuts, "correction_mean_px": st.corr_mean_px,
+                  "correction_max_px": st.corr_max_px, "live": result.live, "planar": result.planar,
+                  "interrupted": result.interrupted, "decode_errors": result.decode_errors,
+                  "warnings": list(result.warnings)}
+    target.write_bytes((json.dumps(doc, indent=2) + "\n").encode())
 
 
 def open_view(address: str, input: str, config) -> object:

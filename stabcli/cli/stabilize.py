@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import sys
+from types import SimpleNamespace
 
 import click
 
@@ -32,7 +33,7 @@ from .common import (
     parse_ignore,
     parse_size,
 )
-from .display import summary_line
+from .display import RunProgress, bar_label, summary_line
 from .outputs import check_outputs, open_view, plan_outputs, write_stats_json
 
 EPILOG = """\b
@@ -130,11 +131,7 @@ Examples:
               help="Batch: run each file as a task on a Dask scheduler (tcp://host:8786); paths must be on "
                    "storage the workers share. Needs pip install stabcli[cluster].")
 @click.version_option(__version__, prog_name="stabilize")
-def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, fps, live, realtime, show_stats,
-         stats_json, stall_timeout, overwrite, smoother, smoothing_s, lag, delay, ignore, motion, crop, motion_file,
-         max_zoom, border, analysis_width,
-         codec, crf, preset, no_audio, max_frames, transforms, plot_dir, plot_format, show_tracks, compare, view_at,
-         quiet, n_jobs, suffix, out_ext, skip_existing, cluster):
+def main(**options):
     """Stabilize a shaky video frame by frame (no look-ahead by default).
 
     INPUT is a video file, - for stdin, a camera (0, /dev/video0) or an URL
@@ -144,179 +141,168 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
     Several files, a folder or a pattern (*.mp4) with -o FOLDER/ is a batch:
     each INPUT gives FOLDER/NAME_stab.EXT, --jobs files at a time.
     """
-    from ..job import stabilize_file  # keeps --help fast
+    o = SimpleNamespace(**options)
+    given = given_settings(click.get_current_context())
+    config = _config(o)
+    from .. import batch
 
-    if codec is not None:
+    if batch.is_batch(list(o.inputs), o.output):
+        sys.exit(_run_batch(o, config, given))
+    batch_only = {"--jobs": o.n_jobs, "--ext": o.out_ext, "--skip-existing": o.skip_existing, "--cluster": o.cluster}
+    if any(batch_only.values()):
+        names = ", ".join(k for k, v in batch_only.items() if v)
+        raise click.UsageError(f"{names}: only for a batch (several inputs, a folder, or -o FOLDER/)")
+    _run_one(o, config, given)
+
+
+def _config(o):
+    """The run's config, every setting that cannot work refused first (exit 2, one line)."""
+    from click.core import ParameterSource
+
+    from ..modes import live_refusal, needs_two_passes
+
+    if o.codec is not None:
         try:
-            check_codec(codec)
+            check_codec(o.codec)
         except StabError as e:
             raise click.BadParameter(str(e), param_hint="--codec") from None
-    if input_format == "rawvideo" and not (size and pix_fmt and fps):
+    if o.input_format == "rawvideo" and not (o.size and o.pix_fmt and o.fps):
         raise click.UsageError("--input-format rawvideo needs --size WxH, --pix-fmt and --fps")
-    if delay and smoother != "planner":
-        raise click.BadParameter(f"only the planner smoother takes a delay, not {smoother}", param_hint="--delay")
+    if o.delay and o.smoother != "planner":
+        raise click.BadParameter(f"only the planner smoother takes a delay, not {o.smoother}", param_hint="--delay")
     try:
-        config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom, delay,
-                              ignore)
+        config = build_config(o.smoother, o.smoothing_s, o.lag, o.motion, o.crop, o.border, o.analysis_width,
+                              o.max_zoom, o.delay, o.ignore)
     except OptionError as e:
         raise click.BadParameter(str(e), param_hint=e.option) from None
     except ValueError as e:  # the config's own checks (every stage validates itself)
         raise click.UsageError(str(e)) from None
-    from ..modes import live_refusal, needs_two_passes
-
-    why = live_refusal(config, fps or 30.0) if (live or realtime) else None
+    why = live_refusal(config, o.fps or 30.0) if (o.live or o.realtime) else None
     if why:
         raise click.UsageError(f"--live/--realtime: {why}")
-
-    if show_tracks and (needs_two_passes(config) or motion_file):
+    if o.show_tracks and (needs_two_passes(config) or o.motion_file):
         raise click.UsageError("--show-tracks draws what a one-pass run tracks; not available with l1, --crop auto "
                                "or --motion-file")
-    if motion_file and (live or realtime):
+    if o.motion_file and (o.live or o.realtime):
         raise click.UsageError("--motion-file plans the whole clip ahead; not available with --live/--realtime")
-    from click.core import ParameterSource
-
-    from .. import batch
-
-    if plot_format and not plot_dir and \
+    if o.plot_format and not o.plot_dir and \
             click.get_current_context().get_parameter_source("plot_format") != ParameterSource.DEFAULT:
-        raise click.UsageError(f"--plot-format {plot_format}: figures are drawn only with --plot DIR; add it, "
+        raise click.UsageError(f"--plot-format {o.plot_format}: figures are drawn only with --plot DIR; add it, "
                                f"or leave --plot-format out")
-    if transforms == "-" and output == "-":
+    if o.transforms == "-" and o.output == "-":
         raise click.UsageError("--transforms - and -o -: the video and the trace cannot share stdout; "
                                "give one of them a file")
-    if batch.is_batch(list(inputs), output):
-        if transforms == "-":
-            raise click.UsageError("--transforms -: a batch writes one trace per file; give a folder")
-        batch_opts = {"--format": out_format, "--input-format": input_format, "--size": size, "--pix-fmt": pix_fmt,
-                      "--fps": fps, "--live": live, "--realtime": realtime, "--stats": show_stats,
-                      "--stats-json": stats_json, "--show-tracks": show_tracks, "--compare": compare,
-                      "--motion-file": motion_file, "--stream": stream_index is not None, "--view": view_at}
-        refused = [name for name, value in batch_opts.items() if value]
-        if refused:
-            raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
-        sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio)
-        settings = batch.BatchSettings(config=config, sink_opts=sink_opts, overwrite=overwrite,
-                                       skip_existing=skip_existing, max_frames=max_frames, plot_format=plot_format)
-        sys.exit(run_batch(list(inputs), output, settings, transforms, plot_dir, suffix, out_ext, n_jobs, cluster,
-                           quiet, given_settings(click.get_current_context())))
-    batch_only = {"--jobs": n_jobs, "--ext": out_ext, "--skip-existing": skip_existing, "--cluster": cluster}
-    if any(batch_only.values()):
-        names = ", ".join(k for k, v in batch_only.items() if v)
-        raise click.UsageError(f"{names}: only for a batch (several inputs, a folder, or -o FOLDER/)")
-    input = inputs[0]  # not a batch: exactly one
-    if transforms and os.path.isdir(transforms):
-        raise click.BadParameter(f"File {transforms!r} is a directory.", param_hint="'--transforms'")
-    fmt = FORMATS[out_format] if out_format else None
-    sink_opts = SinkOptions(codec=codec, crf=crf, preset=preset, copy_audio=not no_audio, format=fmt,
-                            live_preset=preset if "preset" in given_settings(click.get_current_context()) else "auto")
+    return config
+
+
+def _run_batch(o, config, given) -> int:
+    from .. import batch
+
+    if o.transforms == "-":
+        raise click.UsageError("--transforms -: a batch writes one trace per file; give a folder")
+    batch_opts = {"--format": o.out_format, "--input-format": o.input_format, "--size": o.size,
+                  "--pix-fmt": o.pix_fmt, "--fps": o.fps, "--live": o.live, "--realtime": o.realtime,
+                  "--stats": o.show_stats, "--stats-json": o.stats_json, "--show-tracks": o.show_tracks,
+                  "--compare": o.compare, "--motion-file": o.motion_file, "--stream": o.stream_index is not None,
+                  "--view": o.view_at}
+    refused = [name for name, value in batch_opts.items() if value]
+    if refused:
+        raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
+    sink_opts = SinkOptions(codec=o.codec, crf=o.crf, preset=o.preset, copy_audio=not o.no_audio)
+    settings = batch.BatchSettings(config=config, sink_opts=sink_opts, overwrite=o.overwrite,
+                                   skip_existing=o.skip_existing, max_frames=o.max_frames, plot_format=o.plot_format)
+    return run_batch(list(o.inputs), o.output, settings, o.transforms, o.plot_dir, o.suffix, o.out_ext, o.n_jobs,
+                     o.cluster, o.quiet, given)
+
+
+def _run_one(o, config, given) -> None:
+    """One input: check and plan every output, run, report; exits non-zero when something was not done."""
+    from ..job import stabilize_file  # keeps --help fast
+    from ..modes import needs_two_passes
+
+    input, output = o.inputs[0], o.output  # not a batch: exactly one
+    if o.transforms and os.path.isdir(o.transforms):
+        raise click.BadParameter(f"File {o.transforms!r} is a directory.", param_hint="'--transforms'")
+    fmt = FORMATS[o.out_format] if o.out_format else None
+    sink_opts = SinkOptions(codec=o.codec, crf=o.crf, preset=o.preset, copy_audio=not o.no_audio, format=fmt,
+                            live_preset=o.preset if "preset" in given else "auto")
     diag_opts = SinkOptions(copy_audio=False)  # what the overlay videos are written with
-    demuxer = {"y4m": "yuv4mpegpipe"}.get(input_format, input_format)
+    demuxer = {"y4m": "yuv4mpegpipe"}.get(o.input_format, o.input_format)
     if input == "-" and 0 in CLOSED_STD_FDS:
         _fail("stdin is closed; pipe a video into it (ffmpeg -i in.mp4 -f nut - | stabilize - -o out.mp4)", 2)
     if output == "-" and 1 in CLOSED_STD_FDS:
         _fail("stdout is closed; redirect it to a file or a pipe", 2)
     check_outputs([(f"-o {output}", output, None)]
-                  + [(f"{flag} {path}", path, diag_opts) for flag, path in (("--show-tracks", show_tracks),
-                                                                            ("--compare", compare)) if path],
-                  sink_opts, given_settings(click.get_current_context()), quiet)
+                  + [(f"{flag} {path}", path, diag_opts) for flag, path in (("--show-tracks", o.show_tracks),
+                                                                            ("--compare", o.compare)) if path],
+                  sink_opts, given, o.quiet)
     # The view first: a port in use is refused before any diagnostic file is made.
-    view = open_view(view_at, input, config) if view_at is not None else None
-    target, stats_target, taps = plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir,
-                                              plot_format, show_tracks, compare)
+    view = open_view(o.view_at, input, config) if o.view_at is not None else None
+    target, stats_target, taps = plan_outputs(input, output, o.overwrite, config, o.stats_json, o.transforms,
+                                              o.plot_dir, o.plot_format, o.show_tracks, o.compare)
     taps += [view] if view is not None else []
-    source_opts = SourceOptions(input_format=demuxer, size=size, pix_fmt=pix_fmt, fps=fps,
-                                copy_audio=not no_audio, stream=stream_index)
-
-    from .display import advance, bar_label
-
-    bar = None
-    name = bar_label(input)
-    total = None
-
-    def on_start(info):
-        nonlocal total
-        total = min(info.frame_count, max_frames) if info.frame_count and max_frames else info.frame_count or max_frames
-
-    def start_bar(desc: str):
-        # Made at the first frame, not when the input opens: a run refused before any frame
-        # (a pipe for two passes, an output that cannot open) leaves no 0 % bar above its error.
-        nonlocal bar
-        if bar is None and not quiet:
-            from tqdm import tqdm
-
-            bar = tqdm(total=total, unit="frame", desc=desc, file=_Stderr(), dynamic_ncols=True, mininterval=0.5)
-        return bar
-
-    def progress(n):
-        nonlocal bar
-        if n == 1 and two_pass and bar is not None:  # pass 1 done: its bar stays, complete, above pass 2's
-            advance(bar, bar.total or bar.n)
-            bar.close()
-            bar = None
-        if start_bar(f"{name} pass 2/2 (warp)" if two_pass else name) is not None:
-            advance(bar, n)
-
-    def analysis_progress(n):
-        if start_bar(f"{name} pass 1/2 (motion)") is not None:
-            advance(bar, n)
-
-    two_pass = needs_two_passes(config) and motion_file is None
-
+    source_opts = SourceOptions(input_format=demuxer, size=o.size, pix_fmt=o.pix_fmt, fps=o.fps,
+                                copy_audio=not o.no_audio, stream=o.stream_index)
+    bars = RunProgress(bar_label(input), o.quiet, needs_two_passes(config) and o.motion_file is None, _Stderr())
     try:
-        result = stabilize_file(input, target, config, sink_opts, overwrite=overwrite,
-                                progress=progress, on_start=on_start, max_frames=max_frames,
-                                source_opts=source_opts, live=True if live else None, realtime=realtime,
-                                taps=taps, analysis_progress=analysis_progress,
-                                stall_timeout_s=stall_timeout or None, motion_file=motion_file)
-        if bar is not None:
-            bar.close()
-        # Said even with -q: frames lost from a damaged input are not progress chatter.
-        for warning in result.warnings:
-            if warning != result.ended_early or result.live:  # not live: the error line below says it
-                say(f"stabilize: warning: {warning}")
-        if not quiet:
-            for note in result.notes:
-                say(f"stabilize: {note}")
-    except StabError as e:
+        result = stabilize_file(input, target, config, sink_opts, overwrite=o.overwrite, progress=bars.written,
+                                on_start=lambda info: bars.on_start(info, o.max_frames), max_frames=o.max_frames,
+                                source_opts=source_opts, live=True if o.live else None, realtime=o.realtime,
+                                taps=taps, analysis_progress=bars.analysed,
+                                stall_timeout_s=o.stall_timeout or None, motion_file=o.motion_file)
+    except BaseException as e:
         _discard(stats_target, *taps)
+        _fail_run(e, output, target, bars.bar)
+    bars.close()
+    _report(o, result, config, stats_target)
+
+
+def _fail_run(e: BaseException, output: str, target, bar) -> None:
+    """The one line (and exit code) for a run that failed before its video was complete."""
+    if isinstance(e, StabError):
         _fail(str(e), getattr(e, "exit_code", 1), bar=bar)
-    except KeyboardInterrupt as e:
-        _discard(stats_target, *taps)
+    if isinstance(e, KeyboardInterrupt):
         what = "interrupted" if getattr(e, "signame", "SIGINT") == "SIGINT" else f"stopped by {e.signame}"
         _fail(f"{what}; nothing written", 130, bar=bar)
-    except MemoryError:
-        _discard(stats_target, *taps)
+    if isinstance(e, MemoryError):
         _fail("out of memory", bar=bar)
-    except OSError as e:
-        _discard(stats_target, *taps)
+    if isinstance(e, OSError):
         # The user named the output, not the hidden file it is written to first.
         name = getattr(e, "filename", None)
         where = output if name is None or name == target.write_path else name
         _fail(f"{where}: {e.strerror or e}", bar=bar)
-    except Exception as e:  # never a traceback for the user; STABCLI_DEBUG=1 shows it
-        _discard(stats_target, *taps)
-        if os.environ.get("STABCLI_DEBUG"):
-            raise
-        _fail(f"internal error (please report it): {type(e).__name__}: {e}; STABCLI_DEBUG=1 shows the traceback",
-              bar=bar)
-    if bar is not None:
-        bar.close()
+    if not isinstance(e, Exception) or os.environ.get("STABCLI_DEBUG"):  # SystemExit; or asked for the traceback
+        raise e
+    # Never a traceback for the user; STABCLI_DEBUG=1 shows it.
+    _fail(f"internal error (please report it): {type(e).__name__}: {e}; STABCLI_DEBUG=1 shows the traceback", bar=bar)
+
+
+def _report(o, result, config, stats_target) -> None:
+    """Warnings, the summary, --stats and --stats-json; the exit code when not everything was done."""
+    output = o.output
+    # Said even with -q: frames lost from a damaged input are not progress chatter.
+    for warning in result.warnings:
+        if warning != result.ended_early or result.live:  # not live: the error line below says it
+            say(f"stabilize: warning: {warning}")
+    if not o.quiet:
+        for note in result.notes:
+            say(f"stabilize: {note}")
     if result.dropped_streams:
         say(f"stabilize: warning: not copied (container cannot hold them): {', '.join(result.dropped_streams)}")
     errors = list(result.tap_errors)
     if stats_target is not None:
         try:
-            write_stats_json(stats_target, result.latency)
+            write_stats_json(stats_target, result, config)
         except StabError as e:
             errors.append(str(e))
     if result.downstream_closed:
         for line in errors:
             say(f"stabilize: error: {line}")
         sys.exit(1 if errors else 0)  # the reader went away (| head, a closed player): nothing to report
-    if not quiet:
-        where = "stdout" if output == "-" else output
+    where = "stdout" if output == "-" else output
+    if not o.quiet:
         say(f"stabilize: {summary_line(result, config.render.auto_crop)}; wrote {where}")
-    if show_stats:
+    if o.show_stats:
         for line in result.latency.lines():
             say(f"stabilize: {line}")
     if result.interrupted:
@@ -330,7 +316,6 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
     if result.ended_early and not result.live:
         # The output is kept (complete and playable as far as the input went), but a script must not
         # take a third of a video for the whole of it.
-        where = "stdout" if output == "-" else output
         errors.append(f"{result.ended_early}; {where} holds the {result.frames_out} frames done")
     if errors:
         # The video is complete and in place; a diagnostics output (or the input's end) is not.

@@ -154,3 +154,13 @@ class ThreadedReader:
             self._cv.notify_all()
         self._thread.join(timeout=2.0)
         return not self._thread.is_alive()
+
+
+def array_items(frames, fps: float = 30.0):
+    """Items of pictures already in memory (an array source): frame ``i`` at pts ``i``, ``i / fps`` s.
+
+    For :func:`stabcli.stream.run_stream` without a container: tests, benchmarks,
+    a program that has its pictures from elsewhere.
+    """
+    for i, image in enumerate(frames):
+        yield Item(frame=Frame(image, i, i / fps), read_at=time.perf_counter())

@@ -130,11 +130,6 @@ class MotionEstimator:
         """Corners currently tracked, (N, 2) analysis pixels (for overlays)."""
         return self._pts.reshape(-1, 2)
 
-    def reset(self) -> None:
-        self._prev = None
-        self._prev_std = 0.0
-        self._pts = np.empty((0, 1, 2), np.float32)
-
     def estimate(self, gray: np.ndarray, scale: float = 1.0) -> MotionEstimate:
         """Motion from the previous frame to ``gray``.
 

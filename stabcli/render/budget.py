@@ -67,7 +67,3 @@ class BudgetLimiter:
         # Safety net for rotation/zoom corners the linear scaling misjudges.
         corr, f = limit_correction(corr, self.zoom, self.size)
         return corr, self._alpha * f, usage
-
-    def reset(self) -> None:
-        self._alpha = 1.0
-        self.zoom = self.base_zoom
