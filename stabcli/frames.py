@@ -33,6 +33,16 @@ class Output:
     tag: object = None
 
 
+class PlanMismatch(ValueError):
+    """A planned stabilizer was given a frame its plan does not have at that place.
+
+    The second pass of an offline run met a frame the first pass did not see
+    there (the file decoded otherwise, or is longer): it would get another
+    frame's correction, so the run stops before it.
+    """
+
+
+
 class FrameClock:
     """Index, time and time step of each frame; every frame must have the first one's size.
 

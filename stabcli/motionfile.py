@@ -30,12 +30,34 @@ from __future__ import annotations
 import gzip
 import json
 import os
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from .errors import StabError
 from .motion import MotionEstimate
+
+
+@dataclass
+class MotionPass:
+    """Pass 1: the motion into every frame of a clip, and nothing else."""
+
+    fps: float
+    size: tuple[int, int]
+    estimates: list[MotionEstimate]
+    dts: list[float]
+    times: list[float | None]  # each frame's timestamp (s) as pass 1 read it
+
+    def __len__(self) -> int:
+        return len(self.estimates)
+
+    @property
+    def raw(self) -> np.ndarray:
+        """The raw camera path: the running sum of the motions (``n x 4``)."""
+        if not self.estimates:
+            return np.zeros((0, 4))
+        return np.cumsum([e.params for e in self.estimates], axis=0)
+
 
 FORMAT = "stabcli-motion"
 VERSION = 1
@@ -51,7 +73,7 @@ def _analysis(config) -> dict:
 
 
 def dumps(motion, config, input_name: str) -> bytes:
-    """A :class:`~stabcli.offline.MotionPass` as the file's bytes (see the module docstring)."""
+    """A :class:`MotionPass` as the file's bytes (see the module docstring)."""
     from . import __version__
 
     rows = []
@@ -67,9 +89,7 @@ def dumps(motion, config, input_name: str) -> bytes:
 
 
 def loads(data: bytes, name: str = "motion file"):
-    """The :class:`~stabcli.offline.MotionPass` and the header (everything but the rows) of a file's bytes."""
-    from .offline import MotionPass
-
+    """The :class:`MotionPass` and the header (everything but the rows) of a file's bytes."""
     if data[:2] == b"\x1f\x8b":
         data = gzip.decompress(data)
     try:

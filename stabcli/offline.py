@@ -20,37 +20,18 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import motionfile
 from .config import StabilizerConfig
 from .errors import StabError
-from .frames import Delivery, FrameClock, FrameInterface, Output
+from .frames import Delivery, FrameClock, FrameInterface, Output, PlanMismatch
 from .geometry import limit_correction
 from .modes import needs_two_passes
 from .motion import MotionEstimate, MotionEstimator, analysis_gray
+from .motionfile import MotionPass
 from .render import Renderer
 from .render.zoom_plan import plan_zoom
 from .smoothing import Smoother, is_offline, make_smoother
 from .trace import FrameRecord
-
-
-@dataclass
-class MotionPass:
-    """Pass 1: the motion into every frame of a clip, and nothing else."""
-
-    fps: float
-    size: tuple[int, int]
-    estimates: list[MotionEstimate]
-    dts: list[float]
-    times: list[float | None]  # each frame's timestamp (s) as pass 1 read it
-
-    def __len__(self) -> int:
-        return len(self.estimates)
-
-    @property
-    def raw(self) -> np.ndarray:
-        """The raw camera path: the running sum of the motions (``n x 4``)."""
-        if not self.estimates:
-            return np.zeros((0, 4))
-        return np.cumsum([e.params for e in self.estimates], axis=0)
 
 
 @dataclass
@@ -149,8 +130,6 @@ def plan_path(motion: MotionPass, config: StabilizerConfig) -> Plan:
 def first_pass(input_spec: str, info, config: StabilizerConfig, source_opts, live: bool, max_frames: int | None,
                progress: Callable[[int], None] | None = None, motion_file: str | None = None) -> Plan:
     """The plan of an offline run: the motion of the whole file (measured now, or read from ``motion_file``)."""
-    from . import motionfile
-
     mode = f"the {config.smoothing.method} smoother" if is_offline(config.smoothing.method) else "--crop auto"
     try:  # a bad setting (l1 without a crop) fails now, not after a pass over the whole file
         make_smoother(config.smoothing, info.fps, (info.width, info.height), config.render.zoom)
@@ -167,10 +146,6 @@ def first_pass(input_spec: str, info, config: StabilizerConfig, source_opts, liv
     # plan from the very same numbers.
     motion, _ = motionfile.loads(motionfile.dumps(motion, config, info.name or input_spec))
     return plan_path(motion, config)
-
-
-class PlanMismatch(ValueError):
-    """Pass 2 was given a frame pass 1 did not see there (the file decoded otherwise, or is longer)."""
 
 
 class PlannedStabilizer(FrameInterface):

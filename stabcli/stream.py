@@ -26,11 +26,11 @@ from dataclasses import dataclass, field
 import av
 
 from .errors import StabError
+from .frames import PlanMismatch
 from .io.damage import TimeSpan
 from .io.target import write_reason, written_in_place
 from .io.writer import OutputStalled
 from .latency import LatencyStats
-from .offline import PlanMismatch
 from .signals import deferred_signals
 
 

@@ -18,7 +18,7 @@ def declared_frames(path: str) -> int | None:
         with av.open(path) as c:
             if not c.streams.video:
                 return None
-            from ..io.sources import pick_video_stream
+            from ..io.avsource import pick_video_stream
 
             v = pick_video_stream(c)[0]  # the stream a run stabilizes
             if v.frames:
