@@ -344,8 +344,8 @@ def _write(src, info, stab, target: Target, sink_opts: SinkOptions, taps: TapSet
 
 def planar_path_fits(src, info, sink_opts: SinkOptions) -> bool:
     """Can the frames stay in their YUV 4:2:0 planes from decoder to encoder?"""
-    from .io.sinks import resolve_codec
     from .io.avsource import AVSource
+    from .io.sinks import resolve_codec
 
     # Full-range input (yuvj420p, or color_range JPEG) stays on the BGR path: its planes would
     # reach an encoder that marks them limited range (washed-out blacks, clipped highlights).
