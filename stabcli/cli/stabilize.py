@@ -51,6 +51,11 @@ Examples:
 """
 
 
+def smoother_help() -> str:
+    """``--smoother``'s help: the registry's own descriptions, so a new smoother documents itself."""
+    return "Camera-path smoother. " + "; ".join(f"{name}: {desc}" for name, (_, desc) in sorted(REGISTRY.items())) + "."
+
+
 @click.command(cls=StabCommand, epilog=EPILOG, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
 @click.option("-o", "--output", required=True, metavar="OUT",
@@ -75,7 +80,7 @@ Examples:
               metavar="SECONDS", help="Give up on a pipe, device or network output whose reader takes no data for this long (0: wait for ever).")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
-              help="Camera-path smoother: kalman (causal, live), planner (crop-aware, causal; --delay frames ahead), lag (Kalman + RTS, --lag frames ahead), gaussian (--lag frames ahead), l1 (offline optimal path, two passes over a file), tripod (lock the view), none (baseline).")
+              help=smoother_help())
 @click.option("--smoothing", "smoothing_s", type=FiniteFloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
               metavar="SECONDS", help="Smoothing time constant of the kalman smoother (lag uses half its look-ahead).")
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",

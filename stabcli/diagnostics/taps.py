@@ -15,9 +15,28 @@ one that declares ``needs_pictures = False`` gets the pictures as they are.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 from ..errors import StabError
 from ..io.target import write_reason
 from ..picture import YUV420
+
+
+class Tap(Protocol):
+    """What a tap provides. Optional as well: ``abort()`` (remove what it wrote: the run or
+    the tap failed), ``path`` (the file it writes, named in messages), ``needs_pictures``
+    (False: YUV planes are fine, no BGR copy), ``needs_tracks`` (the tracked points in each
+    record) and ``watch(latency=, reader=)`` (the run's live figures, for the view).
+    """
+
+    def start(self, info) -> None:
+        """The input is open: ``info`` is its :class:`~stabcli.io.StreamInfo`."""
+
+    def frame(self, record, source_image, output_image) -> None:
+        """One output frame: its :class:`~stabcli.trace.FrameRecord`, the picture before and after."""
+
+    def close(self) -> None:
+        """The video is in place: finish (and put in place) what this tap writes."""
 
 
 def tap_name(tap) -> str:
@@ -46,7 +65,7 @@ def abort_tap(tap) -> None:
 class TapSet:
     """Fan a run's frames out to its taps; a failing tap is aborted and reported, never fatal."""
 
-    def __init__(self, taps):
+    def __init__(self, taps: list[Tap] | None):
         self.taps = list(taps or [])
         #: one line per tap that failed: "PATH: what went wrong"
         self.errors: list[str] = []
