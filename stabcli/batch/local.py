@@ -7,25 +7,26 @@ through a shared flag that a running file sees at its next frame.
 from __future__ import annotations
 
 import os
+import threading
 import time
+from dataclasses import dataclass, field
 
 from .job import JobResult, NullObserver, _failed, run_job
 from .plan import BatchSettings, Job
 
-# Worker-process globals, set once per process by _init_worker.
-_STOP = None
+
+@dataclass
+class _Worker:
+    """What a pool worker process knows, set once by :func:`_init_worker` (a process has one)."""
+
+    stop: object  # multiprocessing Event: the batch asks every file to stop
+    queue: object  # multiprocessing Queue: progress reports to the batch process
+    ppid: int  # the batch process
+    orphaned: threading.Event = field(default_factory=threading.Event)  # the batch process died
+    busy: threading.Event = field(default_factory=threading.Event)  # a file is being stabilized
 
 
-_QUEUE = None
-
-
-_ORPHANED = None  # threading.Event: the batch process died (see _die_with_parent)
-
-
-_BUSY = None  # threading.Event: a file is being stabilized
-
-
-_PPID = 0  # the batch process
+_WORKER: _Worker | None = None
 
 
 #: Seconds an orphaned worker lets its running file finalise before it exits.
@@ -44,7 +45,6 @@ def _die_with_parent() -> None:
     """
     import signal
     import sys
-    import threading
 
     ppid = os.getppid()
     if sys.platform.startswith("linux"):
@@ -58,9 +58,9 @@ def _die_with_parent() -> None:
     def watch() -> None:
         while os.getppid() == ppid:
             time.sleep(0.2)
-        _ORPHANED.set()
+        _WORKER.orphaned.set()
         deadline = time.monotonic() + ORPHAN_GRACE_S
-        while _BUSY.is_set() and time.monotonic() < deadline:
+        while _WORKER.busy.is_set() and time.monotonic() < deadline:
             time.sleep(0.1)
         os._exit(1)
 
@@ -69,16 +69,14 @@ def _die_with_parent() -> None:
 
 def _orphaned() -> bool:
     """The batch process is gone (asked directly too: the watchdog looks only every 0.2 s)."""
-    return _ORPHANED.is_set() or os.getppid() != _PPID
+    return _WORKER.orphaned.is_set() or os.getppid() != _WORKER.ppid
 
 
 def _init_worker(stop, queue) -> None:
     import signal
-    import threading
 
-    global _STOP, _QUEUE, _ORPHANED, _BUSY, _PPID
-    _STOP, _QUEUE, _PPID = stop, queue, os.getppid()
-    _ORPHANED, _BUSY = threading.Event(), threading.Event()
+    global _WORKER
+    _WORKER = _Worker(stop, queue, os.getppid())
     # Ctrl-C, a closed terminal (SIGHUP) and Ctrl-\ reach the whole process group; the parent
     # turns them into the stop flag, so an idle worker is not killed mid-handshake and a busy
     # one finalises its file instead of dying. SIGTERM stays: it is how the parent's death
@@ -89,12 +87,13 @@ def _init_worker(stop, queue) -> None:
 
 
 def _pool_task(job: Job, settings: BatchSettings) -> JobResult:
-    _BUSY.set()
+    w = _WORKER
+    w.busy.set()
     try:
-        return run_job(job, settings, report=lambda i, kind, n: _QUEUE.put((i, kind, n)),
-                       should_stop=lambda: _STOP.is_set() or _orphaned())
+        return run_job(job, settings, report=lambda i, kind, n: w.queue.put((i, kind, n)),
+                       should_stop=lambda: w.stop.is_set() or _orphaned())
     finally:
-        _BUSY.clear()
+        w.busy.clear()
 
 
 def _drain(queue, observer, timeout: float) -> None:
