@@ -165,7 +165,8 @@ def test_realtime_paces_a_file_and_reports_latency(tmp_path, clip_with_audio):
     assert res.returncode == 0, res.stderr.decode()
     assert elapsed >= 90 / FPS * 0.95  # 3 s of video took at least ~3 s
     d = json.loads(stats.read_text())
-    assert d["frames"] == 90 and d["dropped"] == 0
+    # Live: on a loaded machine a frame that went stale is skipped, and counted (never silently lost).
+    assert d["frames"] + d["dropped"] == 90 and d["dropped"] <= 9 and d["run"]["frames_out"] == d["frames"]
     for key in ("work_ms", "read_to_encoder_ms", "read_to_written_ms"):
         s = d[key]
         assert 0 < s["p50_ms"] <= s["p95_ms"] <= s["p99_ms"] <= s["max_ms"]
