@@ -347,7 +347,7 @@ class AVSource:
             img = self._keep_size(f.to_ndarray(format=self.picture))
             luma = self._keep_size(luma_of(f), count=False)
         pts = f.pts
-        t = float((pts - start) * tb) if pts is not None else float("nan")
+        t = float((pts - start) * tb) if pts is not None else None
         return Frame(img, pts, t, int(getattr(f, "rotation", 0) or 0), luma)
 
     def _keep_size(self, img: np.ndarray, count: bool = True) -> np.ndarray:

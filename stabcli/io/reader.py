@@ -88,7 +88,7 @@ class ThreadedReader:
                 if self._stop or (self.max_frames is not None and n >= self.max_frames):
                     break
                 n += 1
-                if self.realtime and fr.time_s == fr.time_s:
+                if self.realtime and fr.time_s is not None:
                     if t0 is None:
                         t0 = time.perf_counter() - fr.time_s
                     delay = t0 + fr.time_s - time.perf_counter()

@@ -52,7 +52,7 @@ class StreamInfo:
 class Frame:
     image: np.ndarray  # H x W x 3 uint8 BGR, or as SourceOptions.picture asks
     pts: int | None  # in ``StreamInfo.time_base``
-    time_s: float
+    time_s: float | None  # None: the frame has no timestamp
     rotation_deg: int = 0
     #: H x W uint8 picture the motion analysis sees (:func:`luma_of`), whatever ``image`` is;
     #: None where the source has no decoded frame to take it from (then the analysis makes it from ``image``)
