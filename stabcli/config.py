@@ -155,6 +155,8 @@ class SmoothingConfig:
         _check(self.steady_jitter_px >= 0, "steady threshold must be >= 0")
         _check(self.lag_frames >= 0, "lag must be >= 0 frames")
         _check(0 <= self.delay_frames <= 5, "delay must be 0 to 5 frames")
+        _check(self.delay_frames == 0 or self.method == "planner",
+               f"--delay: only the planner smoother takes a delay, not {self.method}")
         _check(self.lag_time_constant_s is None or self.lag_time_constant_s > 0, "lag time constant must be > 0 s")
 
 

@@ -173,8 +173,6 @@ def _config(o):
             raise click.BadParameter(str(e), param_hint="--codec") from None
     if o.input_format == "rawvideo" and not (o.size and o.pix_fmt and o.fps):
         raise click.UsageError("--input-format rawvideo needs --size WxH, --pix-fmt and --fps")
-    if o.delay and o.smoother != "planner":
-        raise click.BadParameter(f"only the planner smoother takes a delay, not {o.smoother}", param_hint="--delay")
     try:
         config = build_config(o.smoother, o.smoothing_s, o.lag, o.motion, o.crop, o.border, o.analysis_width,
                               o.max_zoom, o.delay, o.ignore)
