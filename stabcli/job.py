@@ -32,12 +32,12 @@ from dataclasses import dataclass, field, replace
 
 from .config import StabilizerConfig
 from .diagnostics.taps import TapSet
-from .errors import StabError
+from .errors import SettingError, StabError
 from .io.damage import input_warnings
 from .io.reader import ThreadedReader
 from .io.sinks import SinkOptions, live_preset, open_sink
 from .io.sources import SourceOptions, open_source
-from .io.target import Target, plan_targets, written_in_place
+from .io.target import Target, plan_targets
 from .io.writer import STALL_TIMEOUT_S, OutputStalled, ThreadedWriter
 from .latency import LatencyStats
 from .memory import check_look_ahead
@@ -90,11 +90,6 @@ class RunResult:
     @property
     def fps(self) -> float:
         return self.frames_out / self.seconds if self.seconds > 0 else 0.0
-
-
-def is_file_target(output: str) -> bool:
-    """A regular file (existing or to be made): written to a partial file, then put in place."""
-    return not written_in_place(output)
 
 
 def _set_signal(sig_name: str, handler):
@@ -203,7 +198,7 @@ def _stabilizer(input_spec, src, info, config: StabilizerConfig, source_opts, li
     if live:
         why = live_refusal(config, info.fps)
         if why:
-            raise StabError(why)
+            raise SettingError(f"{info.name or input_spec}: {why}")
     on_output = taps.frame if taps else None
     if needs_two_passes(config) or motion_file is not None:
         plan = first_pass(input_spec, info, config, source_opts or SourceOptions(), live, max_frames,
@@ -248,9 +243,11 @@ def _write(src, info, stab, target: Target, sink_opts: SinkOptions, taps: TapSet
     sink = writer = reader = None
     old_xfsz = None
 
-    def note_signal(name):
+    def note_signal(name: str | None):
+        """A stop: a signal's name, or None when ``should_stop`` asked for it."""
         result.interrupted = True
-        result.signal = result.signal or name
+        if name is not None:
+            result.signal = result.signal or name
         if writer is not None:
             writer.hurry()
 
@@ -271,14 +268,14 @@ def _write(src, info, stab, target: Target, sink_opts: SinkOptions, taps: TapSet
             if hasattr(tap, "watch"):  # the live view shows latency and live drops as they come
                 tap.watch(latency=lat, reader=reader)
         end = run_stream(reader, stab, writer, output, lat, progress, should_stop, on_stop=note_signal)
-        result.frames_in, result.frames_out = end.frames_in, end.frames_out
-        result.downstream_closed, result.stalled = end.downstream_closed, end.stalled
-        if end.plan_mismatch:
-            # The file decoded differently the second time (damage read otherwise): a frame past
-            # this point could get another frame's correction, so the output stops there.
-            result.warnings.append(f"{info.name or 'input'}: frame {end.frames_in} did not decode as in the "
-                                   f"first pass; the output stops there")
-        with deferred_signals(note_signal):
+        with deferred_signals(note_signal):  # at once: from here a signal must not cost the finished video
+            result.frames_in, result.frames_out = end.frames_in, end.frames_out
+            result.downstream_closed, result.stalled = end.downstream_closed, end.stalled
+            if end.plan_mismatch:
+                # The file decoded differently the second time (damage read otherwise): a frame past
+                # this point could get another frame's correction, so the output stops there.
+                result.warnings.append(f"{info.name or 'input'}: frame {end.frames_in} did not decode as in the "
+                                       f"first pass; the output stops there")
             result.dropped = lat.dropped = reader.dropped
             result.decode_errors = src.decode_errors
             if not (result.interrupted or result.downstream_closed or result.stalled):

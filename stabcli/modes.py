@@ -1,9 +1,9 @@
 """Which way a configuration runs: one pass or two, how far it looks ahead, whether it may run live.
 
-These rules were once spelled in three places (the CLI, the run, the
-planner's delay) with three different lists of names; they live here, and
-the lists are derived from the smoother registry, so a new smoother is
-classified by what it declares.
+The CLI (exit 2 before the first frame) and the job (library calls, inputs
+that turn out live) ask these functions; the lists of names in their
+messages come from the smoother registry, so a new smoother is classified
+by what it declares.
 """
 
 from __future__ import annotations
@@ -48,11 +48,19 @@ def live_refusal(config: StabilizerConfig, fps: float) -> str | None:
     Live means every frame is answered as it comes: no second pass over the
     input and no look-ahead beyond the delay the operator asked for.
     """
-    if config.render.auto_crop:
-        return "live runs cannot use --crop auto (it reads the input twice; give a crop, e.g. --crop 10)"
     sc = config.smoothing
+    if is_offline(sc.method):
+        return f"live runs need a causal smoother ({', '.join(causal_smoothers())}); {sc.method} needs the whole " \
+               f"input first"
     ahead = look_ahead(sc, fps)
     if ahead > live_delay_allowed(sc):
-        how = "needs the whole input first" if is_offline(sc.method) else f"looks {ahead} frames ahead"
-        return f"live runs need a causal smoother ({', '.join(causal_smoothers())}); {sc.method} {how}"
+        return f"live runs need a causal smoother ({', '.join(causal_smoothers())}); {sc.method} looks {ahead} " \
+               f"frames ahead"
+    if config.render.auto_crop:
+        return "live runs cannot use --crop auto (it reads the input twice; give a crop, e.g. --crop 10)"
     return None
+
+
+def one_pass_smoothers() -> list[str]:
+    """Registered smoothers that need no first pass (causal or with a bounded look-ahead)."""
+    return [name for name in sorted(REGISTRY) if not is_offline(name)]

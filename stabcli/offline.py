@@ -22,10 +22,10 @@ import numpy as np
 
 from . import motionfile
 from .config import StabilizerConfig
-from .errors import StabError
+from .errors import SettingError, StabError
 from .frames import Delivery, FrameClock, FrameInterface, Output, PlanMismatch
 from .geometry import limit_correction
-from .modes import needs_two_passes
+from .modes import one_pass_smoothers
 from .motion import MotionEstimate, MotionEstimator, analysis_gray
 from .motionfile import MotionPass
 from .render import Renderer
@@ -138,9 +138,9 @@ def first_pass(input_spec: str, info, config: StabilizerConfig, source_opts, liv
     if motion_file is not None:  # the first pass was run before (stabcli detect): the input is read once
         return plan_path(motionfile.read_motion(motion_file, config, info), config)
     if live or input_spec == "-" or not os.path.isfile(input_spec):
-        raise StabError(f"{info.name or input_spec}: {mode} reads the input twice; give it a file "
-                        f"(not a pipe, camera or stream), a --motion-file from `stabcli detect`, or use a "
-                        f"one-pass smoother (kalman, lag)")
+        raise SettingError(f"{info.name or input_spec}: {mode} reads the input twice; give it a file "
+                           f"(not a pipe, camera or stream), a --motion-file from `stabcli detect`, or use a "
+                           f"one-pass smoother ({', '.join(one_pass_smoothers())})")
     motion = detect_file(input_spec, config, source_opts, max_frames, progress)
     # Through the motion file's own format, so this run and `stabcli detect` + --motion-file
     # plan from the very same numbers.
@@ -213,4 +213,4 @@ def stabilize_two_pass(read: Callable[[], Iterable[np.ndarray]], config: Stabili
 
 
 __all__ = ["MotionPass", "Plan", "PlanMismatch", "PlannedStabilizer", "detect_motion", "detect_file",
-           "first_pass", "needs_two_passes", "plan_path", "smooth_path", "stabilize_two_pass"]
+           "first_pass", "plan_path", "smooth_path", "stabilize_two_pass"]

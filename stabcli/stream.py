@@ -9,7 +9,7 @@ a sink that throws them away (the tests do), as over a camera into a muxer.
 
 Stopping: an interrupt (Ctrl-C or any catchable stop signal, turned into
 ``KeyboardInterrupt`` by :mod:`stabcli.signals`), ``should_stop`` saying
-yes, the video's reader leaving (:class:`DownstreamClosed`) and an output
+yes (no exception involved), the video's reader leaving (:class:`DownstreamClosed`) and an output
 that takes no data (:class:`~stabcli.io.writer.OutputStalled`) all end the
 loop with what was written kept; an interrupt still flushes the frames a
 look-ahead smoother holds, with further signals deferred meanwhile.
@@ -69,8 +69,10 @@ class StreamEnd:
     frames_in: int = 0
     frames_out: int = 0  # handed to the writer
     span: TimeSpan = field(default_factory=TimeSpan)
-    #: a stop signal or should_stop ended it (the name of the signal, SIGINT for Ctrl-C)
+    #: a stop signal ended it: its name (SIGINT for Ctrl-C)
     signal: str | None = None
+    #: ``should_stop`` said yes (a batch being cancelled, a program's own stop)
+    stop_requested: bool = False
     downstream_closed: bool = False
     stalled: bool = False
     #: pass 2 met a frame pass 1 did not see there: the output stops before it
@@ -78,7 +80,8 @@ class StreamEnd:
 
     @property
     def interrupted(self) -> bool:
-        return self.signal is not None
+        """Stopped before the input's end, by a signal or on request (what was written is kept)."""
+        return self.signal is not None or self.stop_requested
 
 
 class NullWriter:
@@ -95,7 +98,7 @@ class NullWriter:
         self.packets += 1
 
 
-def run_stream(items: Iterable, stab, writer, output: str = "-", latency: LatencyStats | None = None,
+def run_stream(items: Iterable, stab, writer, output: str = "the output", latency: LatencyStats | None = None,
                progress: Callable[[int], None] | None = None, should_stop: Callable[[], bool] | None = None,
                on_stop: Callable[[str], None] | None = None) -> StreamEnd:
     """Run every item of ``items`` through ``stab`` into ``writer``.
@@ -109,15 +112,20 @@ def run_stream(items: Iterable, stab, writer, output: str = "-", latency: Latenc
     output : the output's name, for the messages of a failed write.
     latency : per-frame work and read-to-encoder times are added to it.
     progress : called with the number of frames written after each one.
-    should_stop : polled once per frame; yes stops the run as Ctrl-C does.
-    on_stop : called with the signal's name as soon as a stop is noticed (the
-        writer is told to hurry), and again for signals deferred during the flush.
+    should_stop : polled once per frame; yes ends the loop as Ctrl-C does (the
+        frames a look-ahead holds are flushed), with no signal involved.
+    on_stop : called as soon as a stop is noticed (so the writer can hurry),
+        with the signal's name, or None for a requested stop; and again for
+        signals deferred during the flush.
     """
     end = StreamEnd()
     lat = latency or LatencyStats()
 
-    def stopped(name: str) -> None:
-        end.signal = end.signal or name
+    def stopped(name: str | None) -> None:
+        if name is None:
+            end.stop_requested = True
+        else:
+            end.signal = end.signal or name
         if on_stop is not None:
             on_stop(name)
 
@@ -140,7 +148,8 @@ def run_stream(items: Iterable, stab, writer, output: str = "-", latency: Latenc
                     continue
                 fr = item.frame
                 if should_stop is not None and should_stop():
-                    raise KeyboardInterrupt
+                    stopped(None)
+                    break
                 end.frames_in += 1  # counted before the work: an interrupt inside it still read the frame
                 w0 = time.perf_counter()
                 try:
@@ -152,7 +161,11 @@ def run_stream(items: Iterable, stab, writer, output: str = "-", latency: Latenc
                 lat.work.add((time.perf_counter() - w0) * 1e3)
                 end.span.add(fr.time_s)
                 emit(outs)
-            emit(stab.flush_tagged())
+            if end.stop_requested:
+                with deferred_signals(stopped):
+                    emit(stab.flush_tagged())
+            else:
+                emit(stab.flush_tagged())
         except KeyboardInterrupt as e:
             stopped(getattr(e, "signame", "SIGINT"))
             with deferred_signals(stopped):

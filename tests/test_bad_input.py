@@ -907,7 +907,7 @@ def test_two_passes_over_a_fifo_are_refused(tmp_path, streamable):
     t = threading.Thread(target=lambda: open(fifo, "wb").write(Path(sample).read_bytes()), daemon=True)
     t.start()
     res = stab(fifo, "-o", tmp_path / "out.mp4", "--smoother", "l1")
-    line = refused(res, code=1)
+    line = refused(res, code=2)
     assert "reads the input twice; give it a file" in line
     if t.is_alive():  # let the writer finish, whatever was read
         with open(fifo, "rb") as f:

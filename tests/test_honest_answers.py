@@ -363,7 +363,7 @@ def test_live_on_a_file_is_paced_not_decimated(tmp_path):
     assert "a file, not a live feed: --live reads it at its own frame rate" in line
     assert elapsed >= 1.4  # paced
     d = json.loads(stats.read_text())
-    assert d["frames"] + d["dropped"] == 45 and d["dropped"] <= 9  # not ~90 % dropped as "stale" (a loaded machine may skip a few)
+    assert d["frames"] + d["dropped"] == 45 and d["dropped"] <= 9  # not ~90 % "stale"; load may skip a few
 
 
 # --------------------------------------------------------------------------- 22: UDP input start-up

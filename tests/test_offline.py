@@ -230,7 +230,7 @@ def test_cli_offline_modes_refuse_a_pipe_in_one_line(tmp_path, handheld, args):
                           "--input-format", "rawvideo", "--size", f"{SIZE[0]}x{SIZE[1]}", "--pix-fmt", "bgr24",
                           "--fps", "30"], input=raw, capture_output=True, timeout=60)
     lines = [ln for ln in res.stderr.decode().splitlines() if ln.strip()]
-    assert res.returncode == 1 and len(lines) == 1, res.stderr
+    assert res.returncode == 2 and len(lines) == 1, res.stderr  # a setting this input cannot take
     assert "reads the input twice" in lines[0]
     assert not (tmp_path / "x.mp4").exists()
 

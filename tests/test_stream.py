@@ -51,7 +51,7 @@ def test_should_stop_ends_the_loop_and_keeps_what_the_look_ahead_held(handheld):
         return len(seen) > 12
 
     end = run_stream(array_items(frames, FPS), Stabilizer(LAG, FPS), sink, should_stop=stop)
-    assert end.interrupted and end.frames_in == 12
+    assert end.interrupted and end.stop_requested and end.signal is None and end.frames_in == 12
     assert sink.pts == list(range(12))  # the 5 frames still inside the smoother were flushed, not lost
 
 
