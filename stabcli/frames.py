@@ -110,15 +110,48 @@ class Delivery:
         return Output(image, rec, tag)
 
 
-class FrameInterface:
-    """``process``/``push``/``flush`` for a stabilizer that provides ``push_tagged``/``flush_tagged``."""
+def frame_record(index: int, time_s: float, estimate, raw: np.ndarray, path: np.ndarray, correction: np.ndarray,
+                 factor: float, zoom: float, smoothed=None, tracks: tuple | None = None) -> FrameRecord:
+    """The record of one output frame: what was measured (``estimate``), wanted (``path``) and done.
+
+    ``smoothed`` is the smoother's :class:`~stabcli.smoothing.Smoothed` (its
+    gain and innovation), None where no smoother ran (a planned pass).
+    """
+    nan = np.full(4, np.nan)
+    gain = smoothed.gain if smoothed is not None else nan
+    innovation = smoothed.innovation if smoothed is not None else nan
+    return FrameRecord(index, time_s, estimate.params, raw, path, correction, factor, gain, innovation,
+                       estimate.features, estimate.tracked, estimate.inliers, estimate.method, estimate.failure,
+                       estimate.scene_cut, tracks, zoom=zoom)
+
+
+class StabilizerBase:
+    """What both stabilizers share: config, clock, delivery of finished frames, and the frame-level API.
+
+    A subclass provides ``push_tagged`` (and ``flush_tagged`` if it holds frames back);
+    ``process``, ``push`` and ``flush`` are defined here in terms of them.
+    """
+
+    lag_frames = 0
+
+    def __init__(self, config, fps: float, on_frame: Callable[[FrameRecord], None] | None = None,
+                 on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None):
+        self.config = config
+        self.clock = FrameClock(fps)
+        self.fps = self.clock.fps
+        self._deliver = Delivery(on_frame, on_output)
+        self.stats = self._deliver.stats
+
+    @property
+    def frame_size(self) -> tuple[int, int] | None:
+        """(width, height) of the stream, once the first frame is in."""
+        return self.clock.size
 
     def push_tagged(self, frame, time_s=None, luma=None, tag=None) -> list[Output]:
         raise NotImplementedError
 
     def flush_tagged(self) -> list[Output]:
         return []
-
     def process(self, frame, time_s: float | None = None, luma: np.ndarray | None = None):
         """Stabilize one frame (H x W x 3 uint8 BGR, H x W gray, or a :class:`~stabcli.picture.YUV420`);
         returns a frame of the same size and kind (``None`` while a look-ahead fills).

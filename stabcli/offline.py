@@ -23,7 +23,7 @@ import numpy as np
 from . import motionfile
 from .config import StabilizerConfig
 from .errors import SettingError, StabError
-from .frames import Delivery, FrameClock, FrameInterface, Output, PlanMismatch
+from .frames import FrameClock, Output, PlanMismatch, StabilizerBase, frame_record
 from .geometry import limit_correction
 from .modes import one_pass_smoothers
 from .motion import MotionEstimate, MotionEstimator, analysis_gray
@@ -148,7 +148,7 @@ def first_pass(input_spec: str, info, config: StabilizerConfig, source_opts, liv
     return plan_path(motion, config)
 
 
-class PlannedStabilizer(FrameInterface):
+class PlannedStabilizer(StabilizerBase):
     """Pass 2: every frame's path and the zoom come from a :class:`Plan`; each frame is only warped.
 
     Same interface as :class:`~stabcli.pipeline.Stabilizer` (``process``,
@@ -157,22 +157,12 @@ class PlannedStabilizer(FrameInterface):
     end) raises :class:`PlanMismatch`: it would get another frame's correction.
     """
 
-    lag_frames = 0
-
     def __init__(self, plan: Plan, config: StabilizerConfig | None = None, fps: float = 30.0,
                  on_frame: Callable[[FrameRecord], None] | None = None,
                  on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None):
+        super().__init__(config or StabilizerConfig(), fps, on_frame, on_output)
         self.plan = plan
-        self.config = config or StabilizerConfig()
-        self.clock = FrameClock(fps)
-        self.fps = self.clock.fps
-        self._deliver = Delivery(on_frame, on_output)
-        self.stats = self._deliver.stats
         self._renderer: Renderer | None = None
-
-    @property
-    def frame_size(self) -> tuple[int, int] | None:
-        return self.clock.size
 
     def push_tagged(self, frame, time_s: float | None = None, luma: np.ndarray | None = None,
                     tag=None) -> list[Output]:
@@ -189,10 +179,7 @@ class PlannedStabilizer(FrameInterface):
         # geometry check is left (the plan's is linearised).
         corr, factor = limit_correction(path - raw, plan.zoom, self.clock.size)
         out = self._renderer.warp(frame, corr, zoom=plan.zoom)
-        nan = np.full(4, np.nan)
-        rec = FrameRecord(idx, time_s, est.params, raw, path, corr, factor * plan.factor[idx], nan, nan,
-                          est.features, est.tracked, est.inliers, est.method, est.failure, est.scene_cut,
-                          zoom=plan.zoom)
+        rec = frame_record(idx, time_s, est, raw, path, corr, factor * plan.factor[idx], plan.zoom)
         return [self._deliver(rec, frame, out, tag)]
 
 

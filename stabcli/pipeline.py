@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import StabilizerConfig
-from .frames import Delivery, FrameClock, FrameInterface, Output
+from .frames import Output, StabilizerBase, frame_record
 from .modes import look_ahead
 from .motion import MotionEstimate, MotionEstimator, analysis_gray
 from .render import Renderer
@@ -39,7 +39,7 @@ class _Held:
     tag: object
 
 
-class Stabilizer(FrameInterface):
+class Stabilizer(StabilizerBase):
     """Frame-by-frame video stabilizer.
 
     Parameters
@@ -77,23 +77,14 @@ class Stabilizer(FrameInterface):
     def __init__(self, config: StabilizerConfig | None = None, fps: float = 30.0,
                  on_frame: Callable[[FrameRecord], None] | None = None, record_tracks: bool = False,
                  on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None):
-        self.config = config or StabilizerConfig()
-        self.clock = FrameClock(fps)
-        self.fps = self.clock.fps
+        super().__init__(config or StabilizerConfig(), fps, on_frame, on_output)
         self.record_tracks = record_tracks
-        self._deliver = Delivery(on_frame, on_output)
-        self.stats = self._deliver.stats
         self.estimator = MotionEstimator(self.config.features, self.config.motion)
         self._smoother = None
         self._renderer: Renderer | None = None
         self._limiter: BudgetLimiter | None = None
         self._raw = np.zeros(4)
         self._held: deque[_Held] = deque()
-
-    @property
-    def frame_size(self) -> tuple[int, int] | None:
-        """(width, height) of the stream, once the first frame is in."""
-        return self.clock.size
 
     @property
     def lag_frames(self) -> int:
@@ -149,10 +140,8 @@ class Stabilizer(FrameInterface):
         self._smoother.applied(held.index, held.raw + corr, usage)
         zoom = self._limiter.zoom
         out = self._renderer.warp(held.frame, corr, zoom=zoom)
-        est = held.estimate
-        rec = FrameRecord(held.index, held.time_s, est.params, held.raw, sm.path, corr, factor, sm.gain,
-                          sm.innovation, est.features, est.tracked, est.inliers, est.method, est.failure,
-                          est.scene_cut, held.tracks, zoom=zoom)
+        rec = frame_record(held.index, held.time_s, held.estimate, held.raw, sm.path, corr, factor, zoom,
+                           smoothed=sm, tracks=held.tracks)
         return self._deliver(rec, held.frame, out, held.tag)
 
 
