@@ -11,3 +11,27 @@ class SettingError(StabError):
     """
 
     exit_code = 2
+
+
+def is_internal(e: BaseException) -> bool:
+    """A failure no user can act on (a bug): shown as "internal error", with a traceback under STABCLI_DEBUG=1."""
+    return isinstance(e, Exception) and not isinstance(e, (StabError, MemoryError, OSError))
+
+
+def failure_line(e: BaseException, where: str = "file", write_path: str | None = None) -> tuple[str, int]:
+    """The one line and exit code that say what stopped a command (never a traceback).
+
+    ``where`` is what the user named (the output, a job's input): an OSError on
+    the hidden partial file ``write_path`` is reported under that name.
+    """
+    if isinstance(e, StabError):
+        return str(e), getattr(e, "exit_code", 1)
+    if isinstance(e, KeyboardInterrupt):
+        name = getattr(e, "signame", "SIGINT")
+        return ("interrupted" if name == "SIGINT" else f"stopped by {name}"), 130
+    if isinstance(e, MemoryError):
+        return "out of memory", 1
+    if isinstance(e, OSError):
+        name = getattr(e, "filename", None)
+        return f"{where if name is None or name == write_path else name}: {e.strerror or e}", 1
+    return f"internal error (please report it): {type(e).__name__}: {e}", 1

@@ -7,7 +7,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from ..errors import StabError
+from ..errors import failure_line
 from .plan import BatchSettings, Job
 from .resume import output_is_complete, playable_frames
 
@@ -114,14 +114,8 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
         run = stabilize_file(job.input, target, settings.config, settings.sink_opts, overwrite=overwrite,
                              progress=progress, on_start=on_start, max_frames=settings.max_frames, taps=taps,
                              live=False, should_stop=should_stop)
-    except StabError as e:
-        return _failed(result, str(e), job)
-    except MemoryError:
-        return _failed(result, "out of memory", job)
-    except OSError as e:
-        return _failed(result, f"{getattr(e, 'filename', None) or job.label}: {e.strerror or e}", job)
-    except Exception as e:  # one file's bug must not end the batch; it is reported with its type
-        return _failed(result, f"internal error (please report it): {type(e).__name__}: {e}", job)
+    except Exception as e:  # one file's failure (a bug too) must not end the batch: its one line
+        return _failed(result, failure_line(e, job.label)[0], job)
     result.frames, result.seconds, result.warnings = run.frames_out, run.seconds, list(run.warnings)
     if run.interrupted:
         result.status = "interrupted"

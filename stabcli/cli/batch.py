@@ -6,7 +6,7 @@ import os
 
 from ..entry import say
 from ..errors import StabError
-from .common import _fail, _Stderr
+from .common import QuietStderr, fail
 from .display import BatchDisplay, summary_table, totals_line
 from .outputs import check_outputs
 
@@ -25,9 +25,9 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
     try:
         jobs = batch.plan_jobs(inputs, output, suffix, out_ext, transforms, plot_dir)
     except SettingError as e:
-        _fail(str(e), 2)
+        fail(str(e), 2)
     except StabError as e:
-        _fail(str(e))
+        fail(str(e))
     # One try per container the batch writes (the inputs' own extensions, or --ext).
     by_ext = {os.path.splitext(j.output)[1].lower(): j.output for j in jobs}
     check_outputs([(f"--ext {out_ext}" if out_ext else f"{path}", path, None) for path in by_ext.values()],
@@ -36,10 +36,10 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
         for folder in filter(None, (output, transforms, plot_dir)):
             os.makedirs(folder, exist_ok=True)
     except StabError as e:
-        _fail(str(e))
+        fail(str(e))
     except OSError as e:
-        _fail(f"{e.filename or output}: {e.strerror or e}")
-    display = None if quiet else BatchDisplay(jobs, file=_Stderr())
+        fail(f"{e.filename or output}: {e.strerror or e}")
+    display = None if quiet else BatchDisplay(jobs, file=QuietStderr())
     t0 = time.perf_counter()
     try:
         if cluster:
@@ -47,7 +47,7 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
         else:
             results, interrupted = batch.run_local(jobs, settings, n_jobs, observer=display)
     except StabError as e:
-        _fail(str(e), bar=display.overall if display else None)
+        fail(str(e), bar=display.overall if display else None)
     finally:
         if display is not None:
             display.close()

@@ -106,7 +106,7 @@ def parse_size(ctx, param, value):
         raise click.BadParameter(f"{value!r} is not WIDTHxHEIGHT (e.g. 1280x720)") from None
 
 
-def _fail(message: str, code: int = 1, bar=None) -> None:
+def fail(message: str, code: int = 1, bar=None, prog: str = "stabilize") -> None:
     """Print ``message`` as the one error line on stderr and exit with ``code``.
 
     A progress bar still on screen is cleared first rather than left above the
@@ -120,7 +120,7 @@ def _fail(message: str, code: int = 1, bar=None) -> None:
         except (OSError, ValueError):
             pass
     line = " ".join(str(message).split())
-    say(f"stabilize: error: {line}")
+    say(f"{prog}: error: {line}")
     sys.exit(code)
 
 
@@ -138,7 +138,7 @@ def parse_ignore(ctx, param, values):
     return tuple(rects)
 
 
-class _Stderr:
+class QuietStderr:
     """stderr for progress bars: once a write fails (closed, full, | head gone) the bar goes quiet.
 
     Progress is chatter: it must never fail a run, nor be taken for the
@@ -192,7 +192,7 @@ def given_settings(ctx: click.Context) -> frozenset[str]:
                      if ctx.get_parameter_source(name) not in (None, ParameterSource.DEFAULT))
 
 
-def _discard(*targets) -> None:
+def discard_all(*targets) -> None:
     """The run failed before its outputs were finished: remove their partial files."""
     for t in targets:
         if t is None:

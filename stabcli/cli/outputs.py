@@ -9,7 +9,7 @@ import click
 from ..entry import say
 from ..errors import StabError
 from ..io.sinks import SinkOptions
-from .common import _fail
+from .common import fail
 
 
 def check_outputs(outputs, sink_opts: SinkOptions, given, quiet: bool) -> None:
@@ -25,7 +25,7 @@ def check_outputs(outputs, sink_opts: SinkOptions, given, quiet: bool) -> None:
         try:
             plan = check_output(path, opts or sink_opts, given, label)
         except SettingError as e:
-            _fail(str(e), 2)
+            fail(str(e), 2)
         for warning in plan.warnings:  # about the user's own setting: said even with -q
             say(f"stabilize: warning: {warning}")
         if not quiet:
@@ -61,9 +61,9 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
             os.makedirs(plot_dir, exist_ok=True)
         targets = plan_targets(input, wanted, overwrite)
     except StabError as e:
-        _fail(str(e))
+        fail(str(e))
     except OSError as e:
-        _fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
+        fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
     by_role = {}
     for t in targets:
         by_role.setdefault(t.role, []).append(t)
@@ -88,7 +88,7 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
     except (StabError, OSError) as e:
         for tap in taps:
             tap.abort()
-        _fail(str(e))
+        fail(str(e))
     stats = by_role.get("--stats-json", [None])[0]
     return by_role["-o"][0], stats, taps
 

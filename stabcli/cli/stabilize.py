@@ -15,7 +15,7 @@ import click
 from .. import __version__
 from ..config import Border, FeatureConfig, MotionModel, RenderConfig, SmoothingConfig
 from ..entry import CLOSED_STD_FDS, say
-from ..errors import StabError
+from ..errors import StabError, failure_line, is_internal
 from ..io.sinks import FORMATS, SinkOptions, check_codec
 from ..io.sources import RAW_PIX_FMTS, SourceOptions
 from ..io.writer import STALL_TIMEOUT_S
@@ -24,10 +24,10 @@ from ..smoothing import REGISTRY
 from .batch import run_batch
 from .common import (
     FiniteFloatRange,
+    QuietStderr,
     StabCommand,
-    _discard,
-    _fail,
-    _Stderr,
+    discard_all,
+    fail,
     given_settings,
     parse_crop,
     parse_ignore,
@@ -232,9 +232,9 @@ def _run_one(o, config, given) -> None:
     diag_opts = SinkOptions(copy_audio=False)  # what the overlay videos are written with
     demuxer = {"y4m": "yuv4mpegpipe"}.get(o.input_format, o.input_format)
     if input == "-" and 0 in CLOSED_STD_FDS:
-        _fail("stdin is closed; pipe a video into it (ffmpeg -i in.mp4 -f nut - | stabilize - -o out.mp4)", 2)
+        fail("stdin is closed; pipe a video into it (ffmpeg -i in.mp4 -f nut - | stabilize - -o out.mp4)", 2)
     if output == "-" and 1 in CLOSED_STD_FDS:
-        _fail("stdout is closed; redirect it to a file or a pipe", 2)
+        fail("stdout is closed; redirect it to a file or a pipe", 2)
     check_outputs([(f"-o {output}", output, None)]
                   + [(f"{flag} {path}", path, diag_opts) for flag, path in (("--show-tracks", o.show_tracks),
                                                                             ("--compare", o.compare)) if path],
@@ -246,7 +246,7 @@ def _run_one(o, config, given) -> None:
     taps += [view] if view is not None else []
     source_opts = SourceOptions(input_format=demuxer, size=o.size, pix_fmt=o.pix_fmt, fps=o.fps,
                                 copy_audio=not o.no_audio, stream=o.stream_index)
-    bars = RunProgress(bar_label(input), o.quiet, needs_two_passes(config) and o.motion_file is None, _Stderr())
+    bars = RunProgress(bar_label(input), o.quiet, needs_two_passes(config) and o.motion_file is None, QuietStderr())
     try:
         result = stabilize_file(input, target, config, sink_opts, overwrite=o.overwrite, progress=bars.written,
                                 on_start=lambda info: bars.on_start(info, o.max_frames), max_frames=o.max_frames,
@@ -254,7 +254,7 @@ def _run_one(o, config, given) -> None:
                                 taps=taps, analysis_progress=bars.analysed,
                                 stall_timeout_s=o.stall_timeout or None, motion_file=o.motion_file)
     except BaseException as e:
-        _discard(stats_target, *taps)
+        discard_all(stats_target, *taps)
         _fail_run(e, output, target, bars.bar)
     bars.close()
     _report(o, result, config, stats_target)
@@ -262,22 +262,14 @@ def _run_one(o, config, given) -> None:
 
 def _fail_run(e: BaseException, output: str, target, bar) -> None:
     """The one line (and exit code) for a run that failed before its video was complete."""
-    if isinstance(e, StabError):
-        _fail(str(e), getattr(e, "exit_code", 1), bar=bar)
+    if not isinstance(e, Exception | KeyboardInterrupt) or (is_internal(e) and os.environ.get("STABCLI_DEBUG")):
+        raise e  # SystemExit; or the traceback asked for
+    line, code = failure_line(e, output, target.write_path)
     if isinstance(e, KeyboardInterrupt):
-        what = "interrupted" if getattr(e, "signame", "SIGINT") == "SIGINT" else f"stopped by {e.signame}"
-        _fail(f"{what}; nothing written", 130, bar=bar)
-    if isinstance(e, MemoryError):
-        _fail("out of memory", bar=bar)
-    if isinstance(e, OSError):
-        # The user named the output, not the hidden file it is written to first.
-        name = getattr(e, "filename", None)
-        where = output if name is None or name == target.write_path else name
-        _fail(f"{where}: {e.strerror or e}", bar=bar)
-    if not isinstance(e, Exception) or os.environ.get("STABCLI_DEBUG"):  # SystemExit; or asked for the traceback
-        raise e
-    # Never a traceback for the user; STABCLI_DEBUG=1 shows it.
-    _fail(f"internal error (please report it): {type(e).__name__}: {e}; STABCLI_DEBUG=1 shows the traceback", bar=bar)
+        line += "; nothing written"
+    elif is_internal(e):
+        line += "; STABCLI_DEBUG=1 shows the traceback"
+    fail(line, code, bar=bar)
 
 
 def _report(o, result, config, stats_target) -> None:

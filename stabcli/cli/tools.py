@@ -27,44 +27,22 @@ import sys
 import click
 
 from .. import __version__
-from ..errors import StabError
+from ..errors import StabError, failure_line, is_internal
+from .common import fail, parse_size
 
 
 def _fail(message: str, code: int = 1) -> None:
-    from ..entry import say
-
-    say(f"stabcli: error: {message}")
-    sys.exit(code)
+    fail(message, code, prog="stabcli")
 
 
 def _guarded(fn, *args, **kw):
     """Run a library call; turn every failure into one line on stderr and an exit code."""
     try:
         return fn(*args, **kw)
-    except StabError as e:
-        _fail(str(e))
-    except KeyboardInterrupt:
-        _fail("interrupted", 130)
-    except MemoryError:
-        _fail("out of memory")
-    except OSError as e:
-        _fail(f"{getattr(e, 'filename', None) or 'file'}: {e.strerror or e}")
-    except Exception as e:  # never a traceback for the user
-        if os.environ.get("STABCLI_DEBUG"):
+    except (Exception, KeyboardInterrupt) as e:  # never a traceback for the user
+        if is_internal(e) and os.environ.get("STABCLI_DEBUG"):
             raise
-        _fail(f"{type(e).__name__}: {e}")
-
-
-def _parse_size(ctx, param, value):
-    if value is None:
-        return None
-    try:
-        w, h = (int(v) for v in value.lower().split("x"))
-    except ValueError:
-        raise click.BadParameter(f"{value!r} is not WIDTHxHEIGHT, e.g. 1280x720") from None
-    if w <= 0 or h <= 0:
-        raise click.BadParameter(f"{value!r}: width and height must be positive")
-    return w, h
+        _fail(*failure_line(e))
 
 
 @click.group(name="stabcli", context_settings={"help_option_names": ["-h", "--help"]})
@@ -162,7 +140,7 @@ def score(input, output, as_json, max_frames):
 @click.option("--crop", type=click.FloatRange(min=0, max=50), default=None, metavar="PERCENT",
               help="Crop of the run, for the budget lines [default: the trace's own record of the zoom used, "
                    "else 10].")
-@click.option("--size", callback=_parse_size, default=None, metavar="WxH",
+@click.option("--size", callback=parse_size, default=None, metavar="WxH",
               help="Frame size of the run, for the budget lines [default: from the trace's header; left out "
                    "for an older trace without it].")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace figures already in DIR.")
@@ -226,9 +204,9 @@ def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
     if not quiet:
         from tqdm import tqdm
 
-        from .common import _Stderr
+        from .common import QuietStderr
 
-        bar = tqdm(unit="frame", desc=f"{os.path.basename(input)} motion", file=_Stderr(), mininterval=0.5,
+        bar = tqdm(unit="frame", desc=f"{os.path.basename(input)} motion", file=QuietStderr(), mininterval=0.5,
                    total=max_frames)
     try:
         motion = _guarded(detect_file, input, config, max_frames=max_frames,
@@ -251,7 +229,7 @@ def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
               help="Address to serve the page at; any host but the loopback is guarded by a random token.")
 @click.option("--crop", type=click.FloatRange(min=0, max=50), default=None, metavar="PERCENT",
               help="Crop of the run, for the budget lines [default: from the trace's header, else 10].")
-@click.option("--size", callback=_parse_size, default=None, metavar="WxH",
+@click.option("--size", callback=parse_size, default=None, metavar="WxH",
               help="Frame size of the run, for the budget lines [default: from the trace's header].")
 @click.option("--no-browser", is_flag=True, help="Only print the URL; do not open a browser.")
 def view(trace, listen, crop, size, no_browser):
