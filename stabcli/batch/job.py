@@ -36,32 +36,15 @@ class JobResult:
 
 def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> tuple:
     """The job's video target and its taps, every file checked together (:func:`stabcli.io.target.plan_targets`)."""
-    from ..diagnostics.plots import figure_paths
+    from ..diagnostics.files import diagnostics_wanted, make_taps, title_of
     from ..io.target import plan_targets
 
-    wanted = [("-o", job.output)]
-    if job.transforms:
-        wanted.append(("--transforms", job.transforms))
+    wanted = diagnostics_wanted(settings.config, job.transforms, job.plot_dir, settings.plot_format)
     if job.plot_dir:
         os.makedirs(job.plot_dir, exist_ok=True)
-        wanted += [("--plot", p) for p in figure_paths(job.plot_dir, settings.plot_format,
-                                                        smoother=settings.config.smoothing.method)]
-    targets = plan_targets(job.input, wanted, overwrite)
-    taps: list = []
-    writer = None
-    if job.transforms:
-        from ..diagnostics import TraceWriter
-
-        writer = TraceWriter(targets[1], settings.config)
-        taps.append(writer)
-    if job.plot_dir:
-        from ..diagnostics import PlotTap
-
-        taps.append(PlotTap(job.plot_dir, title=os.path.basename(job.input), ext=settings.plot_format,
-                            crop_percent=settings.config.render.crop_percent, dump=writer,
-                            targets=[t for t in targets if t.role == "--plot"],
-                            smoother=settings.config.smoothing.method))
-    return targets[0], taps
+    targets = plan_targets(job.input, [("-o", job.output)] + wanted, overwrite)
+    return targets[0], make_taps(targets[1:], settings.config, title_of(job.input), job.plot_dir,
+                                 settings.plot_format)
 
 
 def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int], None] | None = None,

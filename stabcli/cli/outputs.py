@@ -41,7 +41,7 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
     other, never an existing file without -y, partial then put in place.
     Returns ``(video target, stats target or None, taps)``.
     """
-    from ..diagnostics.plots import figure_paths
+    from ..diagnostics.files import diagnostics_wanted, make_taps, title_of
     from ..io.target import plan_targets
 
     if transforms:
@@ -51,11 +51,8 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
             trace_format(transforms)
         except StabError as e:
             raise click.BadParameter(str(e), param_hint="--transforms") from None
-    wanted = [("-o", output), ("--stats-json", stats_json), ("--transforms", transforms),
-              ("--show-tracks", show_tracks), ("--compare", compare)]
-    if plot_dir:
-        wanted += [("--plot", p) for p in figure_paths(plot_dir, plot_format, smoother=config.smoothing.method)]
-    wanted = [(role, path) for role, path in wanted if path]
+    wanted = [("-o", output)] + ([("--stats-json", stats_json)] if stats_json else [])
+    wanted += diagnostics_wanted(config, transforms, plot_dir, plot_format, show_tracks, compare)
     try:
         if plot_dir:
             os.makedirs(plot_dir, exist_ok=True)
@@ -64,33 +61,12 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
         fail(str(e))
     except OSError as e:
         fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
-    by_role = {}
-    for t in targets:
-        by_role.setdefault(t.role, []).append(t)
-    taps: list = []
-    from ..diagnostics import CompareTap, PlotTap, TraceWriter, TrackOverlayTap
-
+    video, stats = targets[0], (targets[1] if stats_json else None)
     try:
-        writer = None
-        if transforms:
-            writer = TraceWriter(by_role["--transforms"][0], config)
-            taps.append(writer)
-        if plot_dir:
-            title = "camera" if input.isdigit() else os.path.basename(input)
-            # A trace on stdout cannot be read back: the plots then keep their own copy.
-            dump = writer if transforms != "-" else None
-            taps.append(PlotTap(plot_dir, title=title, ext=plot_format, crop_percent=config.render.crop_percent,
-                                dump=dump, targets=by_role["--plot"], smoother=config.smoothing.method))
-        if show_tracks:
-            taps.append(TrackOverlayTap(by_role["--show-tracks"][0]))
-        if compare:
-            taps.append(CompareTap(by_role["--compare"][0]))
+        taps = make_taps(targets[1 + bool(stats_json):], config, title_of(input), plot_dir, plot_format)
     except (StabError, OSError) as e:
-        for tap in taps:
-            tap.abort()
         fail(str(e))
-    stats = by_role.get("--stats-json", [None])[0]
-    return by_role["-o"][0], stats, taps
+    return video, stats, taps
 
 
 #: ``--stats-json``'s format name and version (the keys of version 1 only ever get company)
