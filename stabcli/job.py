@@ -28,7 +28,7 @@ import os
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 from .config import StabilizerConfig
 from .diagnostics.taps import TapSet
@@ -39,57 +39,14 @@ from .io.sinks import SinkOptions, live_preset, open_sink
 from .io.sources import SourceOptions, open_source
 from .io.target import Target, plan_targets
 from .io.writer import STALL_TIMEOUT_S, OutputStalled, ThreadedWriter
-from .latency import LatencyStats
 from .memory import check_look_ahead
 from .modes import live_refusal, needs_two_passes
 from .offline import PlannedStabilizer, first_pass
 from .pipeline import Stabilizer
+from .result import RunResult
 from .signals import deferred_signals, stop_on_signals
 from .stream import DownstreamClosed, run_stream, writing
-from .trace import FrameRecord, RunStats
-
-
-@dataclass
-class RunResult:
-    frames_in: int = 0
-    frames_out: int = 0
-    seconds: float = 0.0
-    stats: RunStats = field(default_factory=RunStats)
-    latency: LatencyStats = field(default_factory=LatencyStats)
-    decode_errors: int = 0
-    dropped: int = 0  # live frames skipped because processing fell behind
-    interrupted: bool = False
-    #: the stop signal that ended the run (SIGINT for Ctrl-C), if one did
-    signal: str | None = None
-    #: the output took no data for the stall limit (its reader stopped reading)
-    stalled: bool = False
-    #: one line per diagnostics output that failed ("PATH: reason"); the video was kept
-    tap_errors: list[str] = field(default_factory=list)
-    #: what was chosen for the user (a live encoder preset), one sentence each
-    notes: list[str] = field(default_factory=list)
-    downstream_closed: bool = False
-    dropped_streams: list[str] = field(default_factory=list)
-    output: str = ""
-    #: frames the input's container declares but that did not decode (truncated or damaged file)
-    frames_missing: int = 0
-    #: magnification of the output (1 / (1 - crop)); chosen per clip by --crop auto
-    zoom: float = 1.0
-    #: the frames stayed in their YUV 4:2:0 planes from decoder to encoder (stabcli.picture)
-    planar: bool = False
-    #: what the user should know about the input beyond the summary, one sentence each
-    warnings: list[str] = field(default_factory=list)
-    #: the one of ``warnings`` that says the input stopped before its declared end ("" if it did not)
-    ended_early: str = ""
-    #: the run was live (frames dropped when late, no look-ahead)
-    live: bool = False
-    #: --crop auto stopped at its bound: the zoom it would have chosen with more room (0: it did not)
-    zoom_wanted: float = 0.0
-    #: the input as opened (:class:`~stabcli.io.StreamInfo`): size, fps, declared frames
-    info: object = None
-
-    @property
-    def fps(self) -> float:
-        return self.frames_out / self.seconds if self.seconds > 0 else 0.0
+from .trace import FrameRecord
 
 
 def _set_signal(sig_name: str, handler):
@@ -151,94 +108,119 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
     :mod:`stabcli.signals`) ends the run as Ctrl-C does: the output is
     finalised and kept, ``RunResult.interrupted`` is set.
     """
-    target = output if isinstance(output, Target) else plan_targets(input_spec, [("-o", output)], overwrite)[0]
-    taps = taps if isinstance(taps, TapSet) else TapSet(taps)
+    run = _Run(input_spec, output if isinstance(output, Target) else
+               plan_targets(input_spec, [("-o", output)], overwrite)[0],
+               config or StabilizerConfig(), sink_opts or SinkOptions(), source_opts, taps if isinstance(taps, TapSet)
+               else TapSet(taps), live, realtime, planar, max_frames, stall_timeout_s, motion_file, on_frame,
+               progress, on_start, analysis_progress, should_stop)
     with stop_on_signals():
-        src, info, live, realtime, planar = _open_input(input_spec, source_opts, sink_opts or SinkOptions(), live,
-                                                        realtime, planar)
+        _open_input(run)
         try:
             if on_start:
-                on_start(info)
-            t0 = time.perf_counter()
-            stab = _stabilizer(input_spec, src, info, config or StabilizerConfig(), source_opts, live, max_frames,
-                               analysis_progress, motion_file, planar, on_frame, taps)
+                on_start(run.info)
+            run.t0 = time.perf_counter()
+            run.stab = _stabilizer(run)
         except BaseException:
-            src.close()
+            run.src.close()
             raise
-        sink_opts, notes = _live_sink_options(sink_opts or SinkOptions(), info, live)
-        result = RunResult(output=target.path, zoom=_zoom_of(stab), planar=bool(planar), notes=notes, live=live,
-                           zoom_wanted=getattr(getattr(stab, "plan", None), "zoom_wanted", 0.0), info=info)
-        _write(src, info, stab, target, sink_opts, taps, result,
-               t0, live, realtime, max_frames, progress, stall_timeout_s, should_stop, input_spec)
-        return result
+        notes = _live_sink_options(run)
+        plan = getattr(run.stab, "plan", None)
+        run.result = RunResult(output=run.target.path, zoom=plan.zoom if plan is not None else run.config.render.zoom,
+                               planar=bool(run.planar), notes=notes, live=run.live,
+                               zoom_wanted=getattr(plan, "zoom_wanted", 0.0), info=run.info)
+        _write(run)
+        return run.result
 
 
-def _open_input(input_spec, source_opts, sink_opts: SinkOptions, live, realtime, planar):
-    """Open the input; decide live/realtime and the render path: ``(src, info, live, realtime, planar)``."""
-    src = open_source(input_spec, source_opts or SourceOptions(copy_audio=sink_opts.copy_audio))
-    info = src.info
-    live = bool(info.live or realtime) if live is None else (live or realtime)
-    if live and not realtime and not info.live and os.path.isfile(input_spec):
+@dataclass
+class _Run:
+    """One call of :func:`stabilize_file`: what was asked, then what was opened for it."""
+
+    input_spec: str
+    target: Target
+    config: StabilizerConfig
+    sink_opts: SinkOptions
+    source_opts: SourceOptions | None
+    taps: TapSet
+    live: bool | None
+    realtime: bool
+    planar: bool | None
+    max_frames: int | None
+    stall_timeout_s: float | None
+    motion_file: str | None
+    on_frame: Callable | None
+    progress: Callable | None
+    on_start: Callable | None
+    analysis_progress: Callable | None
+    should_stop: Callable | None
+    src: object = None
+    info: object = None
+    stab: object = None
+    result: RunResult | None = None
+    t0: float = 0.0
+
+
+def _open_input(run: _Run) -> None:
+    """Open the input; decide live/realtime and the render path."""
+    run.src = src = open_source(run.input_spec, run.source_opts or SourceOptions(copy_audio=run.sink_opts.copy_audio))
+    run.info = info = src.info
+    run.live = bool(info.live or run.realtime) if run.live is None else (run.live or run.realtime)
+    if run.live and not run.realtime and not info.live and os.path.isfile(run.input_spec):
         # A file decodes far faster than real time: "live", it would drop ~90 % of its frames as
         # stale. Paced at its own rate it behaves as the feed it stands in for.
-        realtime = True
-        getattr(src, "notes", []).append(f"{info.name or input_spec}: a file, not a live feed: --live reads it "
-                                         f"at its own frame rate (as --realtime does) instead of dropping the "
+        run.realtime = True
+        getattr(src, "notes", []).append(f"{info.name or run.input_spec}: a file, not a live feed: --live reads "
+                                         f"it at its own frame rate (as --realtime does) instead of dropping the "
                                          f"frames decoded faster than that")
-    if planar is None:
-        planar = planar_path_fits(src, info, sink_opts)
-    if planar:
+    if run.planar is None:
+        run.planar = planar_path_fits(src, info, run.sink_opts)
+    if run.planar:
         src.picture = "yuv420p"
-    return src, info, live, realtime, planar
 
 
-def _stabilizer(input_spec, src, info, config: StabilizerConfig, source_opts, live, max_frames, analysis_progress,
-                motion_file, planar, on_frame, taps):
+def _stabilizer(run: _Run):
     """The stabilizer of this run: planned (offline modes, after their first pass) or one-pass."""
-    if live:
+    info, config, taps = run.info, run.config, run.taps
+    if run.live:
         why = live_refusal(config, info.fps)
         if why:
-            raise SettingError(f"{info.name or input_spec}: {why}")
+            raise SettingError(f"{info.name or run.input_spec}: {why}")
     on_output = taps.frame if taps else None
-    if needs_two_passes(config) or motion_file is not None:
-        plan = first_pass(input_spec, info, config, source_opts or SourceOptions(), live, max_frames,
-                          analysis_progress, motion_file)
-        stab = PlannedStabilizer(plan, config, info.fps, on_frame=on_frame, on_output=on_output)
+    if needs_two_passes(config) or run.motion_file is not None:
+        plan = first_pass(run.input_spec, info, config, run.source_opts or SourceOptions(), run.live,
+                          run.max_frames, run.analysis_progress, run.motion_file)
+        stab = PlannedStabilizer(plan, config, info.fps, on_frame=run.on_frame, on_output=on_output)
     else:
-        stab = Stabilizer(config, fps=info.fps, on_frame=on_frame, on_output=on_output,
+        stab = Stabilizer(config, fps=info.fps, on_frame=run.on_frame, on_output=on_output,
                           record_tracks=any(getattr(t, "needs_tracks", False) for t in taps.taps))
     # The look-ahead's frames must fit in memory: refused now, not killed hours in.
-    note = check_look_ahead(stab.lag_frames, info.width, info.height, bool(planar))
+    note = check_look_ahead(stab.lag_frames, info.width, info.height, bool(run.planar))
     if note:
-        getattr(src, "notes", []).append(note)
+        getattr(run.src, "notes", []).append(note)
     return stab
 
 
-def _zoom_of(stab) -> float:
-    plan = getattr(stab, "plan", None)
-    return plan.zoom if plan is not None else stab.config.render.zoom
-
-
-def _live_sink_options(sink_opts: SinkOptions, info, live: bool) -> tuple[SinkOptions, list[str]]:
-    """Low-latency encoding for a live run, with the x264 preset the machine can hold (said in a note)."""
-    if not live:
-        return sink_opts, []
+def _live_sink_options(run: _Run) -> list[str]:
+    """Low-latency encoding for a live run, with the x264 preset the machine can hold; the notes to say."""
+    if not run.live:
+        return []
     notes = []
-    sink_opts = replace(sink_opts, live=True)
-    if sink_opts.live_preset and (sink_opts.codec or "libx264") == "libx264":
-        preset = sink_opts.live_preset
+    opts, info = replace(run.sink_opts, live=True), run.info
+    if opts.live_preset and (opts.codec or "libx264") == "libx264":
+        preset = opts.live_preset
         if preset == "auto":
             preset = live_preset(info.width, info.height, info.fps)
             notes.append(f"live: x264 preset {preset} for {info.width}x{info.height} at {info.fps:g} fps "
                          f"(--preset chooses another)")
-        sink_opts = replace(sink_opts, preset=preset)
-    return sink_opts, notes
+        opts = replace(opts, preset=preset)
+    run.sink_opts = opts
+    return notes
 
 
-def _write(src, info, stab, target: Target, sink_opts: SinkOptions, taps: TapSet, result: RunResult, t0: float,
-           live: bool, realtime: bool, max_frames, progress, stall_timeout_s, should_stop, input_spec) -> None:
+def _write(run: _Run) -> None:
     """Open the output, run the frame loop, finalise and put the video in place, then the diagnostics."""
-    output = target.path
+    src, info, stab, target, taps, result = run.src, run.info, run.stab, run.target, run.taps, run.result
+    output, t0 = target.path, run.t0
     lat = result.latency
     sink = writer = reader = None
     old_xfsz = None
@@ -252,9 +234,9 @@ def _write(src, info, stab, target: Target, sink_opts: SinkOptions, taps: TapSet
             writer.hurry()
 
     try:
-        sink = open_sink(target.write_path, info, sink_opts)
+        sink = open_sink(target.write_path, info, run.sink_opts)
         writer = ThreadedWriter(sink, on_written=lambda s: lat.to_written.add(s * 1e3),
-                                stall_timeout_s=stall_timeout_s if target.in_place else None)
+                                stall_timeout_s=run.stall_timeout_s if target.in_place else None)
         result.dropped_streams = list(sink.dropped_streams)
         result.warnings += getattr(src, "notes", []) + getattr(sink, "notes", [])
         taps.start(info)
@@ -263,53 +245,13 @@ def _write(src, info, stab, target: Target, sink_opts: SinkOptions, taps: TapSet
         # and cleaned up, not kill the process and leave a corrupt partial file.
         # CPython ignores SIGXFSZ already; an embedding application may not.
         old_xfsz = _set_signal("SIGXFSZ", signal.SIG_IGN)
-        reader = ThreadedReader(src, live=live, realtime=realtime, max_frames=max_frames).start()
+        reader = ThreadedReader(src, live=run.live, realtime=run.realtime, max_frames=run.max_frames).start()
         for tap in taps.taps:
             if hasattr(tap, "watch"):  # the live view shows latency and live drops as they come
                 tap.watch(latency=lat, reader=reader)
-        end = run_stream(reader, stab, writer, output, lat, progress, should_stop, on_stop=note_signal)
+        end = run_stream(reader, stab, writer, output, lat, run.progress, run.should_stop, on_stop=note_signal)
         with deferred_signals(note_signal):  # at once: from here a signal must not cost the finished video
-            result.frames_in, result.frames_out = end.frames_in, end.frames_out
-            result.downstream_closed, result.stalled = end.downstream_closed, end.stalled
-            if end.plan_mismatch:
-                # The file decoded differently the second time (damage read otherwise): a frame past
-                # this point could get another frame's correction, so the output stops there.
-                result.warnings.append(f"{info.name or 'input'}: frame {end.frames_in} did not decode as in the "
-                                       f"first pass; the output stops there")
-            result.dropped = lat.dropped = reader.dropped
-            result.decode_errors = src.decode_errors
-            if not (result.interrupted or result.downstream_closed or result.stalled):
-                stopped = (max_frames is not None and result.frames_in + result.dropped >= max_frames
-                           ) or end.plan_mismatch
-                result.frames_missing, said = input_warnings(info, src, result.frames_in + result.dropped,
-                                                             end.span, stopped)
-                result.ended_early = next((w for w in said if ": ended early" in w), "")
-                result.warnings += said
-            if not result.stalled:
-                try:
-                    with writing(output):
-                        writer.close()
-                except DownstreamClosed:
-                    result.downstream_closed = True
-                except OutputStalled:
-                    result.stalled = True
-            if result.stalled:
-                raise OutputStalled(writer.stall_timeout_s)
-            # Counted by the sink: an interrupt between handing a frame over and counting it must not
-            # make the summary one short of what the file holds.
-            result.frames_out = getattr(sink, "frames_written", result.frames_out)
-            if not (result.interrupted or result.downstream_closed) and getattr(sink, "timestamps_repaired", 0):
-                result.warnings.append(f"{info.name or 'input'}: {sink.timestamps_repaired} damaged or "
-                                       f"discontinuous timestamps replaced to keep the output playable")
-            # The wait for a sender to start is in open_source(), before t0; the wait that told a live
-            # feed had ended (no data for the timeout) is not work either.
-            result.seconds = lat.seconds = max(0.0, time.perf_counter() - t0 - getattr(src, "idle_s", 0.0))
-            lat.frames = result.frames_out
-            if target.is_file:
-                _put_in_place(target, result.frames_out, input_spec)
-            # The video is safe; diagnostics come after it, so none of theirs can cost it.
-            taps.close()
-            result.tap_errors = taps.errors
+            _finish(run, end, sink, writer, reader)
     except BaseException as e:
         if writer is not None:
             writer.abort()
@@ -337,6 +279,52 @@ def _write(src, info, stab, target: Target, sink_opts: SinkOptions, taps: TapSet
             src.close()
         if old_xfsz is not None:
             signal.signal(signal.SIGXFSZ, old_xfsz)
+
+
+def _finish(run: _Run, end, sink, writer, reader) -> None:
+    """After the loop (signals deferred): account for the input, close the video, put it in place, then the taps."""
+    src, info, target, result, lat = run.src, run.info, run.target, run.result, run.result.latency
+    result.frames_in, result.frames_out = end.frames_in, end.frames_out
+    result.downstream_closed, result.stalled = end.downstream_closed, end.stalled
+    if end.plan_mismatch:
+        # The file decoded differently the second time (damage read otherwise): a frame past
+        # this point could get another frame's correction, so the output stops there.
+        result.warnings.append(f"{info.name or 'input'}: frame {end.frames_in} did not decode as in the "
+                               f"first pass; the output stops there")
+    result.dropped = lat.dropped = reader.dropped
+    result.decode_errors = src.decode_errors
+    if not (result.interrupted or result.downstream_closed or result.stalled):
+        stopped = (run.max_frames is not None and result.frames_in + result.dropped >= run.max_frames
+                   ) or end.plan_mismatch
+        result.frames_missing, said = input_warnings(info, src, result.frames_in + result.dropped, end.span,
+                                                     stopped)
+        result.ended_early = next((w for w in said if ": ended early" in w), "")
+        result.warnings += said
+    if not result.stalled:
+        try:
+            with writing(target.path):
+                writer.close()
+        except DownstreamClosed:
+            result.downstream_closed = True
+        except OutputStalled:
+            result.stalled = True
+    if result.stalled:
+        raise OutputStalled(writer.stall_timeout_s)
+    # Counted by the sink: an interrupt between handing a frame over and counting it must not
+    # make the summary one short of what the file holds.
+    result.frames_out = getattr(sink, "frames_written", result.frames_out)
+    if not (result.interrupted or result.downstream_closed) and getattr(sink, "timestamps_repaired", 0):
+        result.warnings.append(f"{info.name or 'input'}: {sink.timestamps_repaired} damaged or "
+                               f"discontinuous timestamps replaced to keep the output playable")
+    # The wait for a sender to start is in open_source(), before t0; the wait that told a live
+    # feed had ended (no data for the timeout) is not work either.
+    result.seconds = lat.seconds = max(0.0, time.perf_counter() - run.t0 - getattr(src, "idle_s", 0.0))
+    lat.frames = result.frames_out
+    if target.is_file:
+        _put_in_place(target, result.frames_out, run.input_spec)
+    # The video is safe; diagnostics come after it, so none of theirs can cost it.
+    run.taps.close()
+    result.tap_errors = run.taps.errors
 
 
 def planar_path_fits(src, info, sink_opts: SinkOptions) -> bool:

@@ -19,6 +19,7 @@ PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "stabcli"
 RANKS = {
     # Plain data and rules: no pictures, no files.
     "errors": 0, "geometry": 0, "trace": 0, "latency": 0, "signals": 0, "memory": 0, "picture": 0, "config": 0,
+    "result": 0,
     # The stages, each on its own.
     "motion": 1, "smoothing": 1, "render": 1, "metrics": 1, "synth": 1,
     # What every stabilizer shares, and the rules of the modes.
