@@ -85,7 +85,7 @@ class StreamEnd:
 
 
 class NullWriter:
-    """A writer that keeps nothing: counts what it is given (benchmarks, tests, a dry run)."""
+    """A writer that keeps nothing, only counts: the loop measured or tested without a container."""
 
     def __init__(self):
         self.frames = 0

@@ -23,8 +23,8 @@ single run does on Ctrl-C) and a file not yet started sees before it opens
 anything (``status="cancelled"``, no output written).
 
 Progress goes to an *observer* (``started(i, total_frames)``,
-``advanced(i, frames_done)``, ``finished(i, result)``); :class:`BatchDisplay`
-is the tqdm one used by the CLI, :class:`NullObserver` the default.
+``advanced(i, frames_done)``, ``finished(i, result)``): the command line's
+is :class:`stabcli.cli.display.BatchDisplay` (tqdm), :class:`NullObserver` the default.
 """
 
 from .cluster import run_on_cluster

@@ -9,8 +9,8 @@ left behind, or compare runs) lives under ``stabcli``::
 
     stabcli score shaky.mp4 steady.mp4            # the standard metrics, as a table
     stabcli score shaky.mp4 steady.mp4 --json     # ... as JSON, for scripts
-    stabcli plot run.csv -o plots/ --size 1280x720 --crop 10
-    stabcli view run.csv --size 1280x720          # the live view's charts of a finished run
+    stabcli plot run.csv -o plots/                 # size and crop read from the trace's header
+    stabcli view run.csv                          # the live view's charts of a finished run
 
 Exit codes: 0 done; 1 a file is missing, unreadable, not a video or not a
 trace (one line on stderr, never a traceback; ``STABCLI_DEBUG=1`` shows
