@@ -1,0 +1,167 @@
+"""Replay cached raw motion through the live smoothers: a path-level quality estimate in seconds.
+
+    python benchmarks/replay.py [--motion DIR] [--modes kalman,planner,planner@2,lag] [--frames 100]
+                                [--bands] [--zoom 1.111]
+
+Exploration only: the figures that count come from ``benchmarks/quality.py``
+(encoded output, independent phase-correlation metric). This script skips
+tracking and encoding: it reads the motion each clip's first pass measured
+(``stabcli detect CLIP -o DIR/NAME.json``; ``--detect`` makes the missing
+ones from the shared clips and the samples), rebuilds the raw path, and runs
+each smoother exactly as the pipeline does (push, the crop budget limiter,
+``applied``). The score is the path-level counterpart of ratio@1x: the RMS
+high-pass (``stabcli.metrics.highpass_residual``, x and y) of the raw path
+over that of the shown path (raw + limited correction), both in input pixels,
+so a larger crop does not flatter a mode.
+
+``--bands`` adds, per clip and mode, the RMS of the shown path's residual in
+frequency bands (0.2-1, 1-3, 3-8 and 8-15 Hz) over the raw path's, so one
+sees *where* a mode keeps the shake. ``cut`` is the number of frames the
+limiter cut back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+SHARED = os.path.normpath(os.path.join(REPO, "..", "shared", "videos"))
+SAMPLES = os.path.join(REPO, "sample_videos")
+BANDS = ((0.2, 1.0), (1.0, 3.0), (3.0, 8.0), (8.0, 15.0))
+
+
+def detect_missing(folder: str, frames: int) -> None:
+    """Run ``stabcli detect`` on every shared clip and sample that has no motion file in ``folder`` yet."""
+    os.makedirs(folder, exist_ok=True)
+    clips = [p for p in sorted(glob.glob(os.path.join(SHARED, "*.*"))) if not p.endswith(".md")]
+    clips += sorted(glob.glob(os.path.join(SAMPLES, "*.mp4")))
+    for clip in clips:
+        dst = os.path.join(folder, os.path.splitext(os.path.basename(clip))[0] + ".json")
+        if not os.path.exists(dst):
+            subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()", "detect", clip, "-o", dst, "--max-frames",
+                            str(frames), "-q"], check=False)
+
+
+def load(path: str):
+    """(raw path n x 4, scene-cut flags, dt per frame, fps, (w, h)) of a motion file."""
+    from stabcli.motionfile import loads
+
+    with open(path, "rb") as f:
+        motion, _ = loads(f.read(), path)
+    params = np.array([e.params for e in motion.estimates])
+    cuts = np.array([e.scene_cut for e in motion.estimates])
+    return params, cuts, np.array(motion.dts), motion.fps, motion.size
+
+
+def replay(params, cuts, dts, fps, size, smoothing, zoom: float, smoother=None):
+    """Shown path (n x 4), raw path (n x 4) and limiter factors, as the pipeline would make them."""
+    from stabcli.render.budget import BudgetLimiter
+    from stabcli.smoothing import make_smoother
+
+    sm = smoother or make_smoother(smoothing, fps, size, zoom)
+    lim = BudgetLimiter(zoom, size, fps)
+    raw = np.zeros(4)
+    raws, shown, factor = [], {}, {}
+    pending = {}
+
+    def finish(s):
+        r = pending.pop(s.index)
+        corr, f, usage = lim.apply(s.path - r)
+        sm.applied(s.index, r + corr, usage)
+        shown[s.index] = r + corr
+        factor[s.index] = f
+
+    for p, cut, dt in zip(params, cuts, dts):
+        if cut:
+            sm.reset(raw)
+        raw = raw + p
+        pending[len(raws)] = raw.copy()
+        raws.append(raw.copy())
+        for s in sm.push(raw, dt):
+            finish(s)
+    for s in sm.flush():
+        finish(s)
+    n = len(raws)
+    return np.array([shown[i] for i in range(n)]), np.array(raws), np.array([factor[i] for i in range(n)])
+
+
+def hf(path: np.ndarray, fps: float, trim: int = 5) -> float:
+    from stabcli.metrics import highpass_residual
+
+    res = highpass_residual(path[:, :2], fps)[trim:-trim]
+    return float(np.sqrt((res**2).sum(1).mean()))
+
+
+def band_rms(path: np.ndarray, fps: float, lo: float, hi: float, trim: int = 5) -> float:
+    """RMS of the x/y path's content between ``lo`` and ``hi`` Hz (FFT of the detrended path)."""
+    x = path[:, :2] - path[:, :2].mean(0)
+    t = np.arange(len(x))
+    for k in range(2):
+        x[:, k] -= np.polyval(np.polyfit(t, x[:, k], 1), t)
+    spec = np.fft.rfft(x, axis=0)
+    f = np.fft.rfftfreq(len(x), 1 / fps)
+    spec[(f < lo) | (f >= hi)] = 0
+    y = np.fft.irfft(spec, len(x), axis=0)[trim:-trim]
+    return float(np.sqrt((y**2).sum(1).mean()))
+
+
+def smoothing_for(mode: str):
+    from stabcli.config import SmoothingConfig
+
+    name, _, delay = mode.partition("@")
+    return replace(SmoothingConfig(), method=name, delay_frames=int(delay or 0))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--motion", default="/tmp/stabcli-replay/motion", help="folder of motion files")
+    ap.add_argument("--detect", action="store_true", help="make the missing motion files first")
+    ap.add_argument("--modes", default="kalman,planner,planner@2,lag")
+    ap.add_argument("--frames", type=int, default=100, help="first N frames of each clip (0: all)")
+    ap.add_argument("--zoom", type=float, default=1 / 0.9, help="crop magnification (default: 10 %% crop)")
+    ap.add_argument("--bands", action="store_true", help="per-band residual share")
+    args = ap.parse_args(argv)
+    if args.detect:
+        detect_missing(args.motion, max(args.frames, 300))
+    files = sorted(glob.glob(os.path.join(args.motion, "*.json")))
+    if not files:
+        print(f"no motion files in {args.motion} (run with --detect)")
+        return 1
+    modes = args.modes.split(",")
+    table = {m: [] for m in modes}
+    print(f"{'clip':26s}" + "".join(f"{m:>14s}" for m in modes) + "   (ratio raw/shown HF; cut frames)")
+    for path in files:
+        params, cuts, dts, fps, size = load(path)
+        if args.frames:
+            params, cuts, dts = params[: args.frames], cuts[: args.frames], dts[: args.frames]
+        cells, bands = [], []
+        for m in modes:
+            shown, raw, factor = replay(params, cuts, dts, fps, size, smoothing_for(m), args.zoom)
+            r = hf(raw, fps) / max(hf(shown, fps), 1e-9)
+            table[m].append(r)
+            cells.append(f"{r:8.2f} ({int((factor < 1).sum()):3d})")
+            if args.bands:
+                bands.append([band_rms(shown, fps, lo, hi) / max(band_rms(raw, fps, lo, hi), 1e-9)
+                              for lo, hi in BANDS])
+        name = os.path.splitext(os.path.basename(path))[0][:26]
+        print(f"{name:26s}" + "".join(f"{c:>14s}" for c in cells))
+        if args.bands:
+            _, raw, _ = replay(params, cuts, dts, fps, size, smoothing_for("none"), args.zoom)
+            rawb = " ".join(f"{band_rms(raw, fps, lo, hi):6.2f}" for lo, hi in BANDS)
+            print(f"  raw px per band {rawb}")
+            for m, b in zip(modes, bands):
+                print(f"  {m:14s} kept " + " ".join(f"{v:6.2f}" for v in b))
+    print(f"{'median':26s}" + "".join(f"{np.median(table[m]):14.2f}" for m in modes))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
