@@ -133,7 +133,7 @@ class SmoothingConfig:
     method: str = "kalman"
     # 0.4 s: corner frequency 1/(2 pi 0.4) = 0.4 Hz, below hand shake
     # (1.5-12 Hz) and vehicle vibration, while a deliberate pan that eases in
-    # over ~1 s is followed within ~0.2 s (pinned in tests/test_quality.py).
+    # over ~1 s is followed within ~0.45 s (pinned in tests/test_quality.py).
     time_constant_s: float = 0.4
     # Below this residual jitter (px RMS, full resolution) the feed counts as
     # steady and is passed through instead of "smoothed" (the original design

@@ -162,11 +162,16 @@ def test_hovering_drone_loses_5x_its_jitter_with_half_a_second_of_delay(hover):
     assert hover_reduction(hover, method="lag") >= 5
 
 
-@pytest.mark.xfail(reason="issue 16's bar, not met yet at zero delay: kalman 4.96x, planner 3.6x "
+def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_the_default(hover):
+    """Issue 16's bar for the live default (kalman with a damped velocity: 8.4x; the plain
+    constant-velocity model, kalman-cv, sat at the bar with 4.96x)."""
+    assert hover_reduction(hover) >= 5
+
+
+@pytest.mark.xfail(reason="issue 16's bar, not met by the planner at zero delay: 3.6x "
                           "(the crop budget, 9 px high here, binds while the position hold drifts)")
-@pytest.mark.parametrize("method", ["kalman", "planner"])
-def test_hovering_drone_loses_5x_its_jitter_at_zero_delay(hover, method):
-    assert hover_reduction(hover, method=method) >= 5
+def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_the_planner(hover):
+    assert hover_reduction(hover, method="planner") >= 5
 
 
 def test_live_feed_takes_the_planner_with_a_delay(tmp_path, clip_with_audio):

@@ -65,7 +65,10 @@ def test_slow_pan_is_followed_and_loses_its_shake():
     lags = range(0, 20)
     err = [np.std(shown[k:] - intended[:n - k]) for k in lags]
     lag_s = int(np.argmin(err)) / FPS
-    assert lag_s < 0.3, f"output trails the pan by {lag_s:.2f} s"
+    # The live default's damped velocity trails a pan by about its time constant (0.4 s):
+    # the price of never moving more than the camera (tests/test_smoothers.py); the plain
+    # constant-velocity model (kalman-cv) trailed by 0.2 s but moved 1.4x the camera at 0.3 Hz.
+    assert lag_s < 0.5, f"output trails the pan by {lag_s:.2f} s"
     # It followed the whole pan (the picture did not stay put against the crop limit).
     assert abs(shown[-1] - intended[-1]) < 10.0
     assert jitter_px(out, FPS) * 3 <= jitter_px(frames, FPS)

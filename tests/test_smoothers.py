@@ -80,14 +80,46 @@ def test_unknown_smoother_is_rejected_by_name_when_the_config_is_built():
         SmoothingConfig(method="wobble")
 
 
-def test_kalman_follows_a_steady_pan_without_lag():
-    """The original constant-position filter trailed every pan; a CV model does not."""
+def test_kalman_follows_a_steady_pan():
+    """The original constant-position filter trailed every pan by ever more; the damped
+    velocity follows it at the pan's speed, half a second behind (the price of a response
+    <= 1, below); the plain constant-velocity model has no lag at all."""
     t = np.arange(240) / FPS
     path = np.zeros((240, 4))
     path[:, 0] = 150.0 * t  # 150 px/s
-    sm = make_smoother(SmoothingConfig(), FPS)
-    out = np.array([sm.push(p, 1 / FPS)[0].path[0] for p in path])
-    assert np.abs(out[120:] - path[120:, 0]).max() < 0.5
+    for name, lag_s in (("kalman", 0.6), ("kalman-cv", 0.01)):
+        # steady_jitter_px=0: a pan with no shake at all is a "steady feed" the filter would pass through.
+        sm = make_smoother(SmoothingConfig(method=name, steady_jitter_px=0), FPS)
+        out = np.array([sm.push(p, 1 / FPS)[0].path[0] for p in path])
+        np.testing.assert_allclose(np.diff(out[150:]), 150.0 / FPS, rtol=1e-3)  # at the pan's speed
+        assert (path[150:, 0] - out[150:]).max() < lag_s * 150.0
+
+
+def response(name, f_hz, amp=3.0):
+    """Gain of smoother ``name`` on a sine of ``f_hz`` (output amplitude / input amplitude)."""
+    n = int(max(8 / f_hz, 6) * FPS) + 60
+    t = np.arange(n) / FPS
+    path = np.zeros((n, 4))
+    path[:, 0] = amp * np.sin(2 * np.pi * f_hz * t + 0.3)
+    _, out, _ = run(name, path, steady_jitter_px=0)
+    y, k = np.array([s.path[0] for s in out]), n // 3
+    basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
+    co = np.linalg.lstsq(basis, y[k:], rcond=None)[0]
+    return float(np.hypot(co[0], co[1]) / amp)
+
+
+FREQS = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0, 8.0, 12.0, 14.9)
+
+
+def test_default_smoother_never_moves_more_than_the_camera():
+    """Response <= 1 from 0.1 to 15 Hz for the live default: at no frequency does the
+    output shake more than the input (the plain constant-velocity kalman, the negative
+    control, peaks at 1.4 near 0.3 Hz), and hand shake from 2 Hz is cut at least 10x."""
+    default = SmoothingConfig().method
+    gains = {f: response(default, f) for f in FREQS}
+    assert max(gains.values()) <= 1.0, gains
+    assert all(g < 0.1 for f, g in gains.items() if f >= 2.0), gains
+    assert response("kalman-cv", 0.3) > 1.3
 
 
 def test_kalman_passes_a_steady_feed_through():
@@ -110,9 +142,10 @@ def test_kalman_is_fps_invariant():
         out = np.array([sm.push(p, 1 / fps)[0].path[0] for p in path])
         at = (t >= 2.0) & (t < 5.0)
         res[fps] = np.interp(np.arange(2.0, 5.0, 0.1), t[at], out[at])
-    # Within discretisation (half a frame of phase at 15 fps is ~1 px here); a
-    # filter tuned in frames instead of seconds would differ by tens of px.
-    np.testing.assert_allclose(res[15.0], res[60.0], atol=2.5)
+    # Within discretisation (half a frame of phase at 15 fps is ~1 px here, the damped
+    # velocity's lag adds ~1 px more); a filter tuned in frames instead of seconds would
+    # differ by tens of px.
+    np.testing.assert_allclose(res[15.0], res[60.0], atol=3.0)
 
 
 def test_lag_smoother_with_zero_lag_still_answers_every_frame():

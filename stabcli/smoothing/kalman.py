@@ -12,14 +12,27 @@ and lets shake through falling off only as 1/f; the second stage rolls it off
 as 1/f^2 while the velocity feed-forward keeps a steady pan lag-free (a
 second CV stage would add its own velocity state and overshoot every stop).
 
+The velocity is damped: the model lets it decay with a memory of one time
+constant (``v <- exp(-dt / tau) v`` per step, a first-order Gauss-Markov
+velocity, Singer 1970). A filter that follows a ramp with no lag at all
+(type 2, the plain constant-velocity model) must amplify some slow motion:
+its error to a ramp vanishes, so near zero frequency ``|H|^2 ~ 1 + 2 e2 w^2``
+with ``e2`` its (positive) lag to a constant acceleration. The plain model
+moved 1.41 times as much as the camera at 0.3 Hz (and made two real clips
+shakier than their input); the damped one stays <= 1 from 0.1 to 15 Hz
+(pinned in tests/test_smoothers.py) and removes more at 1-2 Hz, for a lag of
+about half a second on a steady pan that the crop budget absorbs. The plain
+model stays registered as ``kalman-cv``.
+
 Answers to the original design's weaknesses:
 
 * Bandwidth in seconds. With measurement variance ``R`` per frame and
   white-noise acceleration of density ``q``, the steady CV filter is a
   second-order loop with natural frequency ``(q / (R dt)) ** 0.25``;
   ``q = R dt / tau**4`` fixes it at ``1/tau`` rad/s whatever the fps.
-* Pans. The CV model follows a constant-speed pan with zero lag; while a
-  pan starts or stops, the crop budget is kept by the pipeline's
+* Pans. The velocity state follows a pan, so it is not trailed by the
+  whole time constant as the original design's; while a pan starts or
+  stops, the crop budget is kept by the pipeline's
   :class:`~stabcli.render.budget.BudgetLimiter`, which blends towards the
   raw path and so never adds motion. (Raising the filter's bandwidth near the
   budget edge was tried: it rings at the shake frequency and made real
@@ -38,19 +51,25 @@ from .base import Smoothed, Stream, register
 
 #: Stage-2 time constant as a share of stage 1's.
 STAGE2_RATIO = 0.67
+#: Memory of the damped velocity, as a share of the time constant: 1 keeps the response
+#: <= 1 (0.98 at most, near 0.1 Hz); 1.5 peaked at 1.02, 0.75 lagged pans more for no gain
+#: on the replayed real clips (benchmarks/replay.py: median 1.67 for 0.75, 1 and the plain model).
+VELOCITY_MEMORY = 1.0
 #: Time constants (s) of the innovation mean and variance (jitter) estimates.
 MEAN_WINDOW_S = 0.2
 VAR_WINDOW_S = 1.5
 
 
-def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float) -> np.ndarray:
+def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float, phi: float = 1.0) -> np.ndarray:
     """Constant-velocity prediction, in place for every axis; returns F.
 
-    ``x = F x`` and ``P = F P F' + Q`` with ``F = [[1, dt], [0, 1]]`` and the
+    ``x = F x`` and ``P = F P F' + Q`` with ``F = [[1, dt], [0, phi]]`` (``phi``
+    < 1: the velocity decays, see the module docstring) and the
     white-noise-acceleration ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]``.
     """
-    F = np.array([[1.0, dt], [0.0, 1.0]])
+    F = np.array([[1.0, dt], [0.0, phi]])
     x[:, 0] += dt * x[:, 1]
+    x[:, 1] *= phi
     P[:] = F @ P @ F.T
     P[:, 0, 0] += q * dt**3 / 3.0
     P[:, 0, 1] += q * dt**2 / 2.0
@@ -77,10 +96,15 @@ def initial_state(raw: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 class KalmanSmoother:
+    """Two-stage causal Kalman; ``velocity_memory`` (share of the time constant; None: the
+    plain constant-velocity model) is how long the velocity state persists."""
+
     lag_frames = 0
 
-    def __init__(self, cfg: SmoothingConfig, fps: float, axis_px: np.ndarray):
+    def __init__(self, cfg: SmoothingConfig, fps: float, axis_px: np.ndarray,
+                 velocity_memory: float | None = VELOCITY_MEMORY):
         self.cfg = cfg
+        self.velocity_memory = velocity_memory
         self.fps = fps
         self.axis_px = axis_px
         self._n = 0
@@ -107,7 +131,8 @@ class KalmanSmoother:
         dt = float(dt_s) if dt_s > 0 else 1.0 / self.fps
         tau = self.cfg.time_constant_s
         x = self._x
-        cv_predict(x, self._P, dt, dt / tau**4)
+        phi = 1.0 if self.velocity_memory is None else float(np.exp(-dt / (self.velocity_memory * tau)))
+        cv_predict(x, self._P, dt, dt / tau**4, phi)
         nu, S, K = cv_update(x, self._P, raw)
         self._track_jitter(nu, S, dt)
 
@@ -155,6 +180,12 @@ class KalmanSmoother:
         return []
 
 
-@register("kalman", "causal two-stage constant-velocity Kalman filter; zero look-ahead (live default)")
+@register("kalman", "causal two-stage Kalman filter, damped velocity (response <= 1); zero look-ahead (live default)")
 def _make(cfg: SmoothingConfig, stream: Stream) -> KalmanSmoother:
     return KalmanSmoother(cfg, stream.fps, stream.axis_px)
+
+
+@register("kalman-cv", "the previous live default: kalman with a plain constant-velocity model (no pan lag, "
+                       "but moves up to 1.4x the camera near 0.3 Hz)")
+def _make_cv(cfg: SmoothingConfig, stream: Stream) -> KalmanSmoother:
+    return KalmanSmoother(cfg, stream.fps, stream.axis_px, velocity_memory=None)

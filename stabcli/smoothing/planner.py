@@ -172,7 +172,8 @@ class PlannerSmoother:
         self.box_a = tune.rotation_share * min(margin[0] / self.half[1], margin[1] / self.half[0])
         self.box_s = tune.scale_share * min(margin[0] / self.half[0], margin[1] / self.half[1])
         self.cropped = z > 1.0
-        self._kf = KalmanSmoother(replace(cfg, time_constant_s=tune.velocity_tau_s), stream.fps, self.scale)
+        self._kf = KalmanSmoother(replace(cfg, time_constant_s=tune.velocity_tau_s), stream.fps, self.scale,
+                                  velocity_memory=None)
         self._dt = 1.0 / stream.fps
         self._n = 0  # frames pushed
         self._next_out = 0
