@@ -1,6 +1,6 @@
 """Stabilization quality on real clips: stabcli smoothers against ffmpeg vid.stab and deshake.
 
-    python benchmarks/quality.py [--clips DIR] [--modes kalman,planner,planner@2,lag,l1] [--quick]
+    python benchmarks/quality.py [--clips DIR] [--modes kalman,planner,planner@2,lag,l1,kalman/6.5] [--quick]
 
 Clips: every video in ``../shared/videos`` (beside the repo; skipped with a
 message when absent) and every ``.mp4`` in ``sample_videos/``; ``--clips DIR``
@@ -104,21 +104,23 @@ def cli_defaults() -> dict:
                 crop=None, border="replicate", analysis_width=FeatureConfig.analysis_width)
 
 
-def split_mode(mode: str) -> tuple[str, int]:
-    """``planner@2`` -> ("planner", 2): a smoother with ``--delay 2``; a plain name has delay 0."""
-    name, _, delay = mode.partition("@")
-    return name, int(delay or 0)
+def split_mode(mode: str) -> tuple[str, int, float | None]:
+    """``planner@2`` -> ("planner", 2, None): a smoother with ``--delay 2``; ``kalman/6.5`` -> ("kalman", 0,
+    6.5): with ``--crop 6.5`` (to compare at another tool's crop); a plain name has delay 0, the default crop."""
+    head, _, crop = mode.partition("/")
+    name, _, delay = head.partition("@")
+    return name, int(delay or 0), float(crop) if crop else None
 
 
 def build_stab_config(mode: str):
     """Config for ``mode`` exactly as ``stabilize --smoother MODE`` builds it (gaussian, lag: --lag 15;
-    ``planner@N``: --smoother planner --delay N)."""
+    ``planner@N``: --smoother planner --delay N; ``NAME/PCT``: --crop PCT)."""
     from stabcli.cli import build_config
 
     d = cli_defaults()
-    name, delay = split_mode(mode)
-    return build_config(name, d["smoothing"], d["lag"], d["motion"], d["crop"], d["border"], d["analysis_width"],
-                        delay=delay)
+    name, delay, crop = split_mode(mode)
+    return build_config(name, d["smoothing"], d["lag"], d["motion"], d["crop"] if crop is None else crop, d["border"],
+                        d["analysis_width"], delay=delay)
 
 
 def code_state() -> str:
@@ -171,7 +173,7 @@ def run_stabcli(inp: str, out: str, mode: str, fps: float, trace_dir: str | None
     row = Row(clip, mode, frames=res.frames_out, fps=res.fps, seconds=res.seconds, fallbacks=st.fallback_frames,
               limited=st.limited, fallback_reasons=dict(st.fallbacks), zoom=res.zoom)
     if trace_dir:
-        qu.write_trace_csv(os.path.join(trace_dir, f"{clip}.{mode}.csv"), records)
+        qu.write_trace_csv(os.path.join(trace_dir, f"{clip}.{mode.replace('/', '_crop')}.csv"), records)
     row.trace = asdict(qu.summarize_trace(records, fps))
     return row
 
@@ -412,7 +414,8 @@ def main(argv=None) -> int:
     from stabcli.smoothing import REGISTRY
 
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    bad = [m for m in modes if split_mode(m)[0] not in REGISTRY or not 0 <= split_mode(m)[1] <= 5]
+    bad = [m for m in modes if split_mode(m)[0] not in REGISTRY or not 0 <= split_mode(m)[1] <= 5
+           or not 0 <= (split_mode(m)[2] or 0) < 50]
     if bad:
         ap.error(f"unknown smoother(s) {', '.join(bad)} (choose from {', '.join(sorted(REGISTRY))})")
     baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
@@ -489,7 +492,7 @@ def main(argv=None) -> int:
             order += ff
             for m in order:
                 tasks.append(dict(clip=name, mode=m, inp=inp, fps=info["fps"], info=info, trace_dir=args.trace,
-                                  out=None if m == "input" else os.path.join(work, f"{name}.{m}.mp4"),
+                                  out=None if m == "input" else os.path.join(work, f"{name}.{m.replace('/', '_crop')}.mp4"),
                                   workdir=tmp.name, keep=bool(args.out)))
 
         def done(row: Row, task: dict) -> None:
