@@ -243,12 +243,42 @@ def plot_motion(trace: dict, title: str = ""):
     return fig
 
 
-def plot_gain(trace: dict, title: str = ""):
-    """Kalman position gain per axis, and the innovation in x and y (px), against frame."""
+def budget_use(t: dict, budget_px) -> tuple[np.ndarray, np.ndarray]:
+    """Share of the crop budget (x/y translation) the wanted and the applied correction use, per frame."""
+    bx, by = (np.maximum(np.asarray(b, float), 1e-9) for b in budget_px)
+    wanted = np.maximum(np.abs(t["smooth_x_px"] - t["raw_x_px"]) / bx, np.abs(t["smooth_y_px"] - t["raw_y_px"]) / by)
+    applied = np.maximum(np.abs(t["corr_x_px"]) / bx, np.abs(t["corr_y_px"]) / by)
+    return wanted, applied
+
+
+def _draw_budget_use(ax, t: dict, budget_px) -> None:
+    if budget_px is None:
+        ax.text(0.5, 0.5, "no frame size: budget unknown", transform=ax.transAxes, ha="center", va="center",
+                color="0.4")
+    else:
+        wanted, applied = budget_use(t, budget_px)
+        ax.plot(t["frame"], wanted, color="0.6", linewidth=0.9, label="wanted")
+        ax.plot(t["frame"], applied, color="0.2", linewidth=1.2, label="applied")
+        ax.axhline(1.0, color=BUDGET_COLOR, linestyle="--", linewidth=1.0, label="the crop's edge")
+        from ..trace import HELD_CUT
+
+        held = float(np.mean(t["limit_factor"] < 1.0 - HELD_CUT)) if len(t["limit_factor"]) else 0.0
+        ax.set_title(f"crop budget used (x/y translation); held by it on {100 * held:.0f} % of the frames",
+                     fontsize="medium")
+    _mark_cuts(ax, t)
+    ax.set_ylabel("share of the budget")
+
+
+def plot_gain(trace: dict, title: str = "", crop_percent: float | None = 10.0,
+              size: tuple[int, int] | None = None):
+    """Kalman position gain per axis (the IMM's: its models' gains weighted by their probabilities,
+    so it shows how hard the filter smoothed), the innovation in x and y (px), and the share of the
+    crop budget used, against frame (budget as in :func:`plot_path`)."""
     _check(trace)
-    fig, axes = _figure(2, 1, (11, 6), title, "Kalman filter")
+    fig, axes = _figure(3, 1, (11, 8.5), title, "Kalman filter and crop budget")
     _draw_gain(axes[0, 0], trace)
     _draw_innovation(axes[1, 0], trace)
+    _draw_budget_use(axes[2, 0], trace, budget_from_trace(trace, crop_percent, size))
     _finish(axes)
     return fig
 
@@ -309,7 +339,7 @@ def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0
 
 
 #: Smoothers that record a Kalman gain: the others get no gain figure (it would be empty).
-GAIN_SMOOTHERS = ("kalman", "lag")
+GAIN_SMOOTHERS = ("kalman", "kalman-cv", "imm", "planner", "lag")
 
 
 def figure_names(smoother: str | None = None, trace: dict | None = None) -> tuple[str, ...]:
@@ -354,7 +384,7 @@ def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_perce
     figures = {
         "motion": lambda: plot_motion(trace, title),
         "path": lambda: plot_path(trace, title, crop_percent, size),
-        "gain": lambda: plot_gain(trace, title),
+        "gain": lambda: plot_gain(trace, title, crop_percent, size),
         "features": lambda: plot_features(trace, title),
         "summary": lambda: plot_summary(trace, title, crop_percent, size),
     }

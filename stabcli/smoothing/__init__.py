@@ -7,7 +7,8 @@ leaves before frame t+1 arrives. The pipeline buffers exactly that many
 frames and nothing else.
 """
 
-from . import kalman as _kalman  # noqa: F401  (registers "kalman")
+from . import imm as _imm  # noqa: F401  (registers "imm")
+from . import kalman as _kalman  # noqa: F401  (registers "kalman", "kalman-cv")
 from . import l1 as _l1  # noqa: F401  (registers "l1")
 from . import lag as _lag  # noqa: F401  (registers "lag", "tripod")
 from . import planner as _planner  # noqa: F401  (registers "planner")
