@@ -187,7 +187,8 @@ def child_smoothers(width: str, height: str, seconds: str) -> dict:
     truth = synth.shaky_path(n, FPS, shake_px=0.01 * w, shake_deg=0.4, pan_px_per_s=0.05 * w, seed=1)
     path = np.stack([-truth.x_px, -truth.y_px, -truth.angle_rad, np.zeros(n)], 1)
     out = {}
-    for label, cfg in (("kalman", SmoothingConfig()), ("planner", SmoothingConfig(method="planner")),
+    for label, cfg in (("kalman", SmoothingConfig()), ("kalman-cv", SmoothingConfig(method="kalman-cv")),
+                       ("imm", SmoothingConfig(method="imm")), ("planner", SmoothingConfig(method="planner")),
                        ("planner --delay 2", SmoothingConfig(method="planner", delay_frames=2))):
         passes = []
         for _ in range(3):
