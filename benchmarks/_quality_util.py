@@ -172,17 +172,24 @@ def _filter_path(p: str) -> str:
 VIDSTAB_PRE = "format=yuv420p,"
 
 
-def run_vidstab(inp: str, out: str, trf: str) -> tuple[float, float]:
+def run_vidstab(inp: str, out: str, trf: str, crop_percent: float | None = None) -> tuple[float, float]:
     """vid.stab two-pass, default settings; returns (wall seconds of both passes, output magnification).
 
     The defaults include ``optzoom=1``: a static zoom just large enough that no
-    border shows, which vid.stab logs as ``Final zoom: P`` (percent).
+    border shows, which vid.stab logs as ``Final zoom: P`` (percent). With
+    ``crop_percent`` the zoom is fixed instead (``optzoom=0:zoom=P``) to the
+    magnification of that crop, stabcli's ``1 / (1 - crop)``: both tools at one crop.
     """
     t0 = time.perf_counter()
     _ffmpeg(["-i", inp, "-vf", f"{VIDSTAB_PRE}vidstabdetect=result={_filter_path(trf)}", "-f", "null", "-"])
-    log = _ffmpeg(["-i", inp, "-vf", f"{VIDSTAB_PRE}vidstabtransform=input={_filter_path(trf)}", *ENCODE, out],
-                  loglevel="info")
+    opts = f"input={_filter_path(trf)}"
+    if crop_percent is not None:
+        zoom = 1.0 / (1.0 - crop_percent / 100.0)
+        opts += f":optzoom=0:zoom={100.0 * (zoom - 1.0):.4f}"
+    log = _ffmpeg(["-i", inp, "-vf", f"{VIDSTAB_PRE}vidstabtransform={opts}", *ENCODE, out], loglevel="info")
     secs = time.perf_counter() - t0
+    if crop_percent is not None:
+        return secs, 1.0 / (1.0 - crop_percent / 100.0)
     m = re.findall(r"Final zoom:\s*(-?[0-9.]+)", log)
     return secs, (1.0 + float(m[-1]) / 100.0) if m else float("nan")
 

@@ -64,6 +64,17 @@ SHARED = os.path.normpath(os.path.join(REPO, "..", "shared", "videos"))
 SAMPLES = os.path.join(REPO, "sample_videos")
 STAB_MODES = ("kalman", "planner", "planner@2", "lag", "gaussian", "l1", "tripod", "none")
 FF_MODES = ("vidstab", "deshake")
+
+
+def is_ff(mode: str) -> bool:
+    """An ffmpeg baseline: ``vidstab``, ``deshake``, or ``vidstab/PCT`` (vid.stab at the zoom of a PCT % crop)."""
+    name, _, crop = mode.partition("/")
+    if name == "vidstab" and crop:
+        try:
+            return 0 < float(crop) < 50
+        except ValueError:
+            return False
+    return mode in FF_MODES
 QUICK_FRAMES = 150
 
 
@@ -193,8 +204,11 @@ def run_task(task: dict) -> Row:
             return Row(clip, mode, frames=sc["frames"], jitter_px=sc["jitter_px"], ratio=1.0, zoom=1.0, ratio_1x=1.0,
                        black_pct=100.0 * sc["black_border_share"], stability=sc["stability"],
                        cropping=sc["cropping_ratio"], distortion=sc["distortion"], itf_db=sc["itf_psnr_db"])
-        if mode in FF_MODES:
-            secs, zoom = qu.run_vidstab(inp, out, out + ".trf") if mode == "vidstab" else qu.run_deshake(inp, out)
+        if is_ff(mode):
+            # vidstab/PCT: vid.stab with its zoom fixed to stabcli's magnification at --crop PCT.
+            name, _, crop = mode.partition("/")
+            secs, zoom = (qu.run_vidstab(inp, out, out + ".trf", float(crop) if crop else None) if name == "vidstab"
+                          else qu.run_deshake(inp, out))
             row = Row(clip, mode, seconds=secs, zoom=zoom)
         else:
             try:
@@ -213,7 +227,7 @@ def run_task(task: dict) -> Row:
                             f"({native.strip().splitlines()[-1][:100]}); ran on a lossless .mp4 copy")
         sc = score_pair(inp, out)
         row.frames = row.frames or sc["frames"]
-        if mode in FF_MODES:
+        if is_ff(mode):
             row.fps = sc["frames"] / row.seconds if row.seconds > 0 else float("nan")
         row.jitter_px = sc["jitter_px"]
         row.ratio = sc["input_jitter_px"] / sc["jitter_px"] if sc["jitter_px"] > 0 else float("inf")
@@ -419,7 +433,7 @@ def main(argv=None) -> int:
     if bad:
         ap.error(f"unknown smoother(s) {', '.join(bad)} (choose from {', '.join(sorted(REGISTRY))})")
     baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
-    bad = [b for b in baselines if b not in FF_MODES]
+    bad = [b for b in baselines if not is_ff(b)]
     if bad:
         ap.error(f"unknown baseline(s) {', '.join(bad)} (choose from {', '.join(FF_MODES)})")
     if args.jobs < 1:
