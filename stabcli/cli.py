@@ -19,7 +19,7 @@ from .errors import StabError
 from .io.sinks import FORMATS, SinkOptions, check_codec
 from .io.sources import RAW_PIX_FMTS, SourceOptions
 from .io.writer import STALL_TIMEOUT_S
-from .smoothing import REGISTRY, is_offline
+from .smoothing import DELAY_SMOOTHERS, REGISTRY, is_offline
 
 EPILOG = """\b
 Examples:
@@ -413,7 +413,7 @@ def open_view(address: str, input: str, config) -> object:
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
               help="Look-ahead of the lag and gaussian smoothers; lag smooths with a time constant of half of it.")
 @click.option("--delay", type=click.IntRange(min=0, max=5), default=SmoothingConfig.delay_frames, show_default=True,
-              metavar="FRAMES", help="Frames the planner smoother waits for before showing one (0-5; 0 is live).")
+              metavar="FRAMES", help="Frames the kalman or planner smoother waits for before showing one (0-5; 0 is live).")
 @click.option("--ignore", multiple=True, callback=parse_ignore, metavar="X,Y,W,H",
               help="Leave this rectangle (pixels of the input) out of the motion fit: an overlay, logo or "
                    "hood fixed to the camera. Repeatable.")
@@ -490,8 +490,9 @@ def main(inputs, output, out_format, input_format, stream_index, size, pix_fmt, 
         raise click.UsageError(f"--live/--realtime need a causal smoother (kalman, tripod or none), not {smoother}")
     if (live or realtime) and crop == "auto":
         raise click.UsageError("--live/--realtime cannot use --crop auto (it reads the input twice)")
-    if delay and smoother != "planner":
-        raise click.BadParameter(f"only the planner smoother takes a delay, not {smoother}", param_hint="--delay")
+    if delay and smoother not in DELAY_SMOOTHERS:
+        raise click.BadParameter(f"only the {' and '.join(DELAY_SMOOTHERS)} smoothers take a delay, not {smoother}",
+                                 param_hint="--delay")
     try:
         config = build_config(smoother, smoothing_s, lag, motion, crop, border, analysis_width, max_zoom, delay,
                               ignore)

@@ -142,8 +142,8 @@ class SmoothingConfig:
     lag_frames: int = 15  # used by look-ahead smoothers only
     # Time constant of the lag smoother; None: half its look-ahead (see smoothing/lag.py).
     lag_time_constant_s: float | None = None
-    # Frames the planner waits for before showing one (--delay): 0 is live; each frame
-    # of look-ahead is measured, not predicted (33 ms at 30 fps).
+    # Frames the kalman or planner smoother waits for before showing one (--delay): 0 is
+    # live; each frame of look-ahead is measured, not predicted (33 ms at 30 fps).
     delay_frames: int = 0
 
     def __post_init__(self) -> None:

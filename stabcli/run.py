@@ -310,9 +310,11 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
         raise
     if note:
         getattr(src, "notes", []).append(note)
-    # The planner's --delay (at most 5 frames) is a live mode: the operator chose those frames.
+    # --delay (at most 5 frames, kalman or planner) is a live mode: the operator chose those frames.
+    from .smoothing import DELAY_SMOOTHERS
+
     sc = stab.config.smoothing
-    allowed = sc.delay_frames if sc.method == "planner" else 0
+    allowed = sc.delay_frames if sc.method in DELAY_SMOOTHERS else 0
     if live and stab.lag_frames > allowed:
         src.close()
         raise StabError(f"live input needs a causal smoother (kalman, planner or none); "

@@ -122,11 +122,11 @@ def test_cli_refuses_a_delay_outside_0_to_5_before_reading(tmp_path, bad):
     assert not (tmp_path / "o.mp4").exists()
 
 
-def test_cli_delay_needs_the_planner(tmp_path):
+def test_cli_delay_needs_the_kalman_or_planner_smoother(tmp_path):
     from .test_cli import run_cli
 
-    code, out = run_cli(tmp_path / "missing.mp4", "-o", tmp_path / "o.mp4", "--delay", "2")
-    assert code == 2 and "only the planner" in out
+    code, out = run_cli(tmp_path / "missing.mp4", "-o", tmp_path / "o.mp4", "--smoother", "lag", "--delay", "2")
+    assert code == 2 and "only the kalman and planner smoothers take a delay" in out
 
 
 def test_cli_planner_with_delay_steadies_a_clip(tmp_path, clip_with_audio):

@@ -97,11 +97,15 @@ def test_kalman_follows_a_steady_pan():
 
 def response(name, f_hz, amp=3.0):
     """Gain of smoother ``name`` on a sine of ``f_hz`` (output amplitude / input amplitude)."""
+    return response_with(name, f_hz, amp)
+
+
+def response_with(name, f_hz, amp=3.0, **cfg):
     n = int(max(8 / f_hz, 6) * FPS) + 60
     t = np.arange(n) / FPS
     path = np.zeros((n, 4))
     path[:, 0] = amp * np.sin(2 * np.pi * f_hz * t + 0.3)
-    _, out, _ = run(name, path, steady_jitter_px=0)
+    _, out, _ = run(name, path, steady_jitter_px=0, **cfg)
     y, k = np.array([s.path[0] for s in out]), n // 3
     basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
     co = np.linalg.lstsq(basis, y[k:], rcond=None)[0]
@@ -151,3 +155,23 @@ def test_kalman_is_fps_invariant():
 def test_lag_smoother_with_zero_lag_still_answers_every_frame():
     _, out, first = run("lag", shaky(60), lag_frames=0)
     assert [s.index for s in out] == list(range(60)) and first == 1
+
+
+@pytest.mark.parametrize("delay", range(6))
+def test_kalman_delay_is_declared_and_honoured(delay):
+    """--delay N with kalman: frame t leaves once frame t + N is in, every frame once, in order;
+    a constant path stays constant."""
+    sm, out, first = run("kalman", shaky(60), delay_frames=delay)
+    assert sm.lag_frames == delay and first == delay
+    assert [s.index for s in out] == list(range(60))
+    _, out, _ = run("kalman", np.tile([12.0, -3.0, 0.01, 0.0], (60, 1)), delay_frames=delay)
+    np.testing.assert_allclose([s.path for s in out], np.tile([12.0, -3.0, 0.01, 0.0], (60, 1)), atol=1e-9)
+
+
+@pytest.mark.parametrize("delay", (1, 2, 5))
+def test_kalman_with_a_delay_never_moves_more_than_the_camera(delay):
+    """The delayed kalman (damped model, fixed-lag RTS) keeps the response <= 1 from 0.1 to 15 Hz,
+    and cuts shake from 5 Hz at least 10x (the plain constant-velocity model peaked at 1.2)."""
+    gains = {f: response_with("kalman", f, delay_frames=delay) for f in FREQS}
+    assert max(gains.values()) <= 1.0, gains
+    assert all(g < 0.1 for f, g in gains.items() if f >= 5.0), gains

@@ -15,4 +15,9 @@ from . import planner as _planner  # noqa: F401  (registers "planner")
 from . import window as _window  # noqa: F401  (registers "none", "gaussian")
 from .base import REGISTRY, WHOLE_STREAM, Smoothed, Smoother, Stream, is_offline, make_smoother, register
 
-__all__ = ["REGISTRY", "WHOLE_STREAM", "Smoothed", "Smoother", "Stream", "is_offline", "make_smoother", "register"]
+#: Smoothers that take ``--delay`` (SmoothingConfig.delay_frames): a few measured frames of
+#: look-ahead, still a live mode.
+DELAY_SMOOTHERS = ("kalman", "planner")
+
+__all__ = ["DELAY_SMOOTHERS", "REGISTRY", "WHOLE_STREAM", "Smoothed", "Smoother", "Stream", "is_offline",
+           "make_smoother", "register"]

@@ -44,6 +44,8 @@ Answers to the original design's weaknesses:
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from ..config import SmoothingConfig
@@ -55,6 +57,11 @@ STAGE2_RATIO = 0.67
 #: <= 1 (0.98 at most, near 0.1 Hz); 1.5 peaked at 1.02, 0.75 lagged pans more for no gain
 #: on the replayed real clips (benchmarks/replay.py: median 1.67 for 0.75, 1 and the plain model).
 VELOCITY_MEMORY = 1.0
+#: ``--delay N``: time constant of the fixed-lag pass, as a share of ``--smoothing``. Replayed
+#: real clips (benchmarks/replay.py, median ratio; 0.3 / 0.4 / 0.5 s): delay 1 1.76 / 1.72 / 1.69,
+#: delay 2 1.88 / 1.81 / 1.78, delay 3 2.03 / 1.91 / 1.86 (the planner's --delay 2: 1.50); the plain
+#: constant-velocity model did as well only with a response up to 1.2.
+DELAY_TIME_SHARE = 0.75
 #: Time constants (s) of the innovation mean and variance (jitter) estimates.
 MEAN_WINDOW_S = 0.2
 VAR_WINDOW_S = 1.5
@@ -180,8 +187,17 @@ class KalmanSmoother:
         return []
 
 
-@register("kalman", "causal two-stage Kalman filter, damped velocity (response <= 1); zero look-ahead (live default)")
-def _make(cfg: SmoothingConfig, stream: Stream) -> KalmanSmoother:
+@register("kalman", "causal two-stage Kalman filter, damped velocity (response <= 1); zero look-ahead (live default), "
+                    "or --delay N frames (0-5)")
+def _make(cfg: SmoothingConfig, stream: Stream):
+    if cfg.delay_frames:
+        # --delay N: the same damped model, smoothed back over the N frames measured after
+        # the one shown (fixed-lag RTS, lag.py), at DELAY_TIME_SHARE of the time constant.
+        from .lag import FixedLagSmoother
+
+        tau = DELAY_TIME_SHARE * cfg.time_constant_s
+        return FixedLagSmoother(replace(cfg, lag_frames=cfg.delay_frames, lag_time_constant_s=tau), stream.fps,
+                                velocity_memory=VELOCITY_MEMORY)
     return KalmanSmoother(cfg, stream.fps, stream.axis_px)
 
 

@@ -19,9 +19,13 @@ from .kalman import cv_predict, cv_update, initial_state
 
 
 class FixedLagSmoother:
-    def __init__(self, cfg: SmoothingConfig, fps: float):
+    """Fixed-lag RTS over the causal filter's model; ``velocity_memory`` (share of the time
+    constant; None: the plain constant-velocity model) damps its velocity as in :mod:`.kalman`."""
+
+    def __init__(self, cfg: SmoothingConfig, fps: float, velocity_memory: float | None = None):
         self.cfg = cfg
         self.fps = fps
+        self.velocity_memory = velocity_memory
         # At least one frame: with none the window would be empty between pushes (and
         # a zero-lag RTS smoother is just the causal filter: use "kalman").
         self.lag_frames = max(1, cfg.lag_frames)
@@ -55,7 +59,8 @@ class FixedLagSmoother:
             self._pending_cut = False
             self._win.append([self._x.copy(), self._P.copy(), None, None, None, np.ones(4), np.zeros(4)])
         else:
-            F = cv_predict(self._x, self._P, dt, dt / self.tau**4)
+            phi = 1.0 if self.velocity_memory is None else float(np.exp(-dt / (self.velocity_memory * self.tau)))
+            F = cv_predict(self._x, self._P, dt, dt / self.tau**4, phi)
             last = self._win[-1]
             last[2], last[3], last[4] = F, self._x.copy(), self._P.copy()
             nu, _, K = cv_update(self._x, self._P, raw)
