@@ -129,14 +129,15 @@ def test_cli_delay_needs_the_kalman_or_planner_smoother(tmp_path):
     assert code == 2 and "only the kalman and planner smoothers take a delay" in out
 
 
-def test_cli_planner_with_delay_steadies_a_clip(tmp_path, clip_with_audio):
+@pytest.mark.parametrize("smoother", ["planner", "kalman"])
+def test_cli_delay_steadies_a_clip(tmp_path, clip_with_audio, smoother):
     from stabcli.metrics import jitter_px
 
     from .conftest import FPS, probe, read_frames
     from .test_cli import run_cli
 
     out = tmp_path / "steady.mp4"
-    code, text = run_cli(clip_with_audio, "-o", out, "-q", "--smoother", "planner", "--delay", "2")
+    code, text = run_cli(clip_with_audio, "-o", out, "-q", "--smoother", smoother, "--delay", "2")
     assert code == 0, text
     assert probe(out)["frames"] == probe(clip_with_audio)["frames"]
     assert jitter_px(read_frames(out), FPS) * 3 <= jitter_px(read_frames(clip_with_audio), FPS)
