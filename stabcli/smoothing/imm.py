@@ -18,11 +18,15 @@ spent on lag. The effective position gain (the models' gains weighted by
 their probabilities) is recorded as the frame's gain, so the trace and
 ``stabcli plot`` show how hard it smoothed at each frame.
 
-Measured (benchmarks/replay.py, first 100 frames of the real clips, 10 %
-crop): median ratio 1.75 against 1.67 for ``kalman``; steadier on the
-violent, vehicle and drone clips, less steady on the gentle ones. Response
-on sines <= 1 from 0.1 to 15 Hz (tests/test_smoothers.py). The crop budget
-itself is kept by the pipeline's limiter, as for ``kalman``.
+Measured (benchmarks/quality.py, first 100 frames of the 12 real clips and
+samples, 10 % crop): median ratio@1x 1.45 against 1.41 for ``kalman``,
+steadier on 6 clips (drone, violent hand-held, indoor, the two pans with
+walking), less steady on 6 (the sharpest loss: ``car_speedbumps``, 0.95
+against 1.28); not a clear enough margin to be the default. On real clips the
+mix moves little (the gain figure of ``stabcli plot`` shows it): both models
+explain one frame's innovation about equally well. Response on sines <= 1
+from 0.1 to 15 Hz (tests/test_smoothers.py). The crop budget itself is kept
+by the pipeline's limiter, as for ``kalman``.
 """
 
 from __future__ import annotations
