@@ -81,9 +81,8 @@ def test_unknown_smoother_is_rejected_by_name_when_the_config_is_built():
 
 
 def test_kalman_follows_a_steady_pan():
-    """The original constant-position filter trailed every pan by ever more; the damped
-    velocity follows it at the pan's speed, half a second behind (the price of a response
-    <= 1, below); the plain constant-velocity model has no lag at all."""
+    """The damped velocity follows a steady pan at the pan's speed, about half a second behind
+    (the price of a response <= 1, below); the plain constant-velocity model has no lag at all."""
     t = np.arange(240) / FPS
     path = np.zeros((240, 4))
     path[:, 0] = 150.0 * t  # 150 px/s

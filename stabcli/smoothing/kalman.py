@@ -1,16 +1,14 @@
 """Causal Kalman smoother: the live default (zero look-ahead).
 
-Stage 1 is a constant-velocity Kalman filter per path axis (x, y, angle,
-log-scale), state ``[position, velocity]`` (Kalman 1960). A constant-velocity
-model follows a steady pan with no steady-state lag, which the original
-constant-position design could not: its gain settled to a constant and it
-trailed every deliberate turn.
+Stage 1 is a Kalman filter per path axis (x, y, angle, log-scale), state
+``[position, velocity]`` (Kalman 1960), its velocity damped (below).
 
 Stage 2 smooths stage 1's position once more with a first-order filter whose
-prediction uses stage 1's velocity. One CV stage has a zero in its response
+prediction uses stage 1's velocity. One stage has a zero in its response
 and lets shake through falling off only as 1/f; the second stage rolls it off
-as 1/f^2 while the velocity feed-forward keeps a steady pan lag-free (a
-second CV stage would add its own velocity state and overshoot every stop).
+as 1/f^2 while the velocity feed-forward keeps it from adding a lag of its own
+(a second velocity stage would add its own velocity state and overshoot every
+stop).
 
 The velocity is damped: the model lets it decay with a memory of one time
 constant (``v <- exp(-dt / tau) v`` per step, a first-order Gauss-Markov
@@ -20,8 +18,10 @@ its error to a ramp vanishes, so near zero frequency ``|H|^2 ~ 1 + 2 e2 w^2``
 with ``e2`` its (positive) lag to a constant acceleration. The plain model
 moved 1.41 times as much as the camera at 0.3 Hz (and made two real clips
 shakier than their input); the damped one stays <= 1 from 0.1 to 15 Hz
-(pinned in tests/test_smoothers.py) and removes more at 1-2 Hz, for a lag of
-about half a second on a steady pan that the crop budget absorbs. The plain
+(pinned in tests/test_smoothers.py) and removes more at 1-2 Hz (0.20 of the
+shake left at 1 Hz against 0.41), for a lag of about half a second on a steady
+pan, which spends crop budget. On the real clips (benchmarks/quality.py) it is
+steadier than the plain model on 8 of 12, less on the pan clip. The plain
 model stays registered as ``kalman-cv``.
 
 Answers to the original design's weaknesses:
@@ -30,9 +30,8 @@ Answers to the original design's weaknesses:
   white-noise acceleration of density ``q``, the steady CV filter is a
   second-order loop with natural frequency ``(q / (R dt)) ** 0.25``;
   ``q = R dt / tau**4`` fixes it at ``1/tau`` rad/s whatever the fps.
-* Pans. The velocity state follows a pan, so it is not trailed by the
-  whole time constant as the original design's; while a pan starts or
-  stops, the crop budget is kept by the pipeline's
+* Pans. The output moves at the pan's speed, about 0.5 s behind at the
+  default 0.4 s; while a pan starts or stops, the crop budget is kept by the pipeline's
   :class:`~stabcli.render.budget.BudgetLimiter`, which blends towards the
   raw path and so never adds motion. (Raising the filter's bandwidth near the
   budget edge was tried: it rings at the shake frequency and made real
