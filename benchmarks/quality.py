@@ -1,6 +1,6 @@
 """Stabilization quality on real clips: stabcli smoothers against ffmpeg vid.stab and deshake.
 
-    python benchmarks/quality.py [--clips DIR] [--modes kalman,planner,planner@2,lag,l1] [--quick]
+    python benchmarks/quality.py [--clips DIR] [--modes kalman,planner,planner@2,lag,l1,kalman/6.5] [--quick]
 
 Clips: every video in ``../shared/videos`` (beside the repo; skipped with a
 message when absent) and every ``.mp4`` in ``sample_videos/``; ``--clips DIR``
@@ -64,6 +64,17 @@ SHARED = os.path.normpath(os.path.join(REPO, "..", "shared", "videos"))
 SAMPLES = os.path.join(REPO, "sample_videos")
 STAB_MODES = ("kalman", "planner", "planner@2", "lag", "gaussian", "l1", "tripod", "none")
 FF_MODES = ("vidstab", "deshake")
+
+
+def is_ff(mode: str) -> bool:
+    """An ffmpeg baseline: ``vidstab``, ``deshake``, or ``vidstab/PCT`` (vid.stab at the zoom of a PCT % crop)."""
+    name, _, crop = mode.partition("/")
+    if name == "vidstab" and crop:
+        try:
+            return 0 < float(crop) < 50
+        except ValueError:
+            return False
+    return mode in FF_MODES
 QUICK_FRAMES = 150
 
 
@@ -104,21 +115,23 @@ def cli_defaults() -> dict:
                 crop=None, border="replicate", analysis_width=FeatureConfig.analysis_width)
 
 
-def split_mode(mode: str) -> tuple[str, int]:
-    """``planner@2`` -> ("planner", 2): a smoother with ``--delay 2``; a plain name has delay 0."""
-    name, _, delay = mode.partition("@")
-    return name, int(delay or 0)
+def split_mode(mode: str) -> tuple[str, int, float | None]:
+    """``planner@2`` -> ("planner", 2, None): a smoother with ``--delay 2``; ``kalman/6.5`` -> ("kalman", 0,
+    6.5): with ``--crop 6.5`` (to compare at another tool's crop); a plain name has delay 0, the default crop."""
+    head, _, crop = mode.partition("/")
+    name, _, delay = head.partition("@")
+    return name, int(delay or 0), float(crop) if crop else None
 
 
 def build_stab_config(mode: str):
     """Config for ``mode`` exactly as ``stabilize --smoother MODE`` builds it (gaussian, lag: --lag 15;
-    ``planner@N``: --smoother planner --delay N)."""
+    ``planner@N``: --smoother planner --delay N; ``NAME/PCT``: --crop PCT)."""
     from stabcli.settings import build_config
 
     d = cli_defaults()
-    name, delay = split_mode(mode)
-    return build_config(name, d["smoothing"], d["lag"], d["motion"], d["crop"], d["border"], d["analysis_width"],
-                        delay=delay)
+    name, delay, crop = split_mode(mode)
+    return build_config(name, d["smoothing"], d["lag"], d["motion"], d["crop"] if crop is None else crop, d["border"],
+                        d["analysis_width"], delay=delay)
 
 
 def code_state() -> str:
@@ -171,7 +184,7 @@ def run_stabcli(inp: str, out: str, mode: str, fps: float, trace_dir: str | None
     row = Row(clip, mode, frames=res.frames_out, fps=res.fps, seconds=res.seconds, fallbacks=st.fallback_frames,
               limited=st.limited, fallback_reasons=dict(st.fallbacks), zoom=res.zoom)
     if trace_dir:
-        qu.write_trace_csv(os.path.join(trace_dir, f"{clip}.{mode}.csv"), records)
+        qu.write_trace_csv(os.path.join(trace_dir, f"{clip}.{mode.replace('/', '_crop')}.csv"), records)
     row.trace = asdict(qu.summarize_trace(records, fps))
     return row
 
@@ -191,8 +204,11 @@ def run_task(task: dict) -> Row:
             return Row(clip, mode, frames=sc["frames"], jitter_px=sc["jitter_px"], ratio=1.0, zoom=1.0, ratio_1x=1.0,
                        black_pct=100.0 * sc["black_border_share"], stability=sc["stability"],
                        cropping=sc["cropping_ratio"], distortion=sc["distortion"], itf_db=sc["itf_psnr_db"])
-        if mode in FF_MODES:
-            secs, zoom = qu.run_vidstab(inp, out, out + ".trf") if mode == "vidstab" else qu.run_deshake(inp, out)
+        if is_ff(mode):
+            # vidstab/PCT: vid.stab with its zoom fixed to stabcli's magnification at --crop PCT.
+            name, _, crop = mode.partition("/")
+            secs, zoom = (qu.run_vidstab(inp, out, out + ".trf", float(crop) if crop else None) if name == "vidstab"
+                          else qu.run_deshake(inp, out))
             row = Row(clip, mode, seconds=secs, zoom=zoom)
         else:
             try:
@@ -211,7 +227,7 @@ def run_task(task: dict) -> Row:
                             f"({native.strip().splitlines()[-1][:100]}); ran on a lossless .mp4 copy")
         sc = score_pair(inp, out)
         row.frames = row.frames or sc["frames"]
-        if mode in FF_MODES:
+        if is_ff(mode):
             row.fps = sc["frames"] / row.seconds if row.seconds > 0 else float("nan")
         row.jitter_px = sc["jitter_px"]
         row.ratio = sc["input_jitter_px"] / sc["jitter_px"] if sc["jitter_px"] > 0 else float("inf")
@@ -412,11 +428,12 @@ def main(argv=None) -> int:
     from stabcli.smoothing import REGISTRY
 
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    bad = [m for m in modes if split_mode(m)[0] not in REGISTRY or not 0 <= split_mode(m)[1] <= 5]
+    bad = [m for m in modes if split_mode(m)[0] not in REGISTRY or not 0 <= split_mode(m)[1] <= 5
+           or not 0 <= (split_mode(m)[2] or 0) < 50]
     if bad:
         ap.error(f"unknown smoother(s) {', '.join(bad)} (choose from {', '.join(sorted(REGISTRY))})")
     baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
-    bad = [b for b in baselines if b not in FF_MODES]
+    bad = [b for b in baselines if not is_ff(b)]
     if bad:
         ap.error(f"unknown baseline(s) {', '.join(bad)} (choose from {', '.join(FF_MODES)})")
     if args.jobs < 1:
@@ -489,7 +506,7 @@ def main(argv=None) -> int:
             order += ff
             for m in order:
                 tasks.append(dict(clip=name, mode=m, inp=inp, fps=info["fps"], info=info, trace_dir=args.trace,
-                                  out=None if m == "input" else os.path.join(work, f"{name}.{m}.mp4"),
+                                  out=None if m == "input" else os.path.join(work, f"{name}.{m.replace('/', '_crop')}.mp4"),
                                   workdir=tmp.name, keep=bool(args.out)))
 
         def done(row: Row, task: dict) -> None:

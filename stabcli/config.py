@@ -133,7 +133,7 @@ class SmoothingConfig:
     method: str = "kalman"
     # 0.4 s: corner frequency 1/(2 pi 0.4) = 0.4 Hz, below hand shake
     # (1.5-12 Hz) and vehicle vibration, while a deliberate pan that eases in
-    # over ~1 s is followed within ~0.2 s (pinned in tests/test_quality.py).
+    # over ~1 s is followed within ~0.45 s (pinned in tests/test_quality.py).
     time_constant_s: float = 0.4
     # Below this residual jitter (px RMS, full resolution) the feed counts as
     # steady and is passed through instead of "smoothed" (the original design
@@ -142,8 +142,8 @@ class SmoothingConfig:
     lag_frames: int = 15  # used by look-ahead smoothers only
     # Time constant of the lag smoother; None: half its look-ahead (see smoothing/lag.py).
     lag_time_constant_s: float | None = None
-    # Frames the planner waits for before showing one (--delay): 0 is live; each frame
-    # of look-ahead is measured, not predicted (33 ms at 30 fps).
+    # Frames the kalman or planner smoother waits for before showing one (--delay): 0 is
+    # live; each frame of look-ahead is measured, not predicted (33 ms at 30 fps).
     delay_frames: int = 0
 
     def __post_init__(self) -> None:
@@ -155,8 +155,10 @@ class SmoothingConfig:
         _check(self.steady_jitter_px >= 0, "steady threshold must be >= 0")
         _check(self.lag_frames >= 0, "lag must be >= 0 frames")
         _check(0 <= self.delay_frames <= 5, "delay must be 0 to 5 frames")
-        _check(self.delay_frames == 0 or self.method == "planner",
-               f"--delay: only the planner smoother takes a delay, not {self.method}")
+        from .smoothing import DELAY_SMOOTHERS
+
+        _check(self.delay_frames == 0 or self.method in DELAY_SMOOTHERS,
+               f"--delay: only the {' and '.join(DELAY_SMOOTHERS)} smoothers take a delay, not {self.method}")
         _check(self.lag_time_constant_s is None or self.lag_time_constant_s > 0, "lag time constant must be > 0 s")
 
 

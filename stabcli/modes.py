@@ -9,7 +9,7 @@ by what it declares.
 from __future__ import annotations
 
 from .config import SmoothingConfig, StabilizerConfig
-from .smoothing import REGISTRY, is_offline, make_smoother
+from .smoothing import DELAY_SMOOTHERS, REGISTRY, is_offline, make_smoother
 
 
 def needs_two_passes(config: StabilizerConfig) -> bool:
@@ -27,8 +27,8 @@ def look_ahead(cfg: SmoothingConfig, fps: float) -> int:
 
 
 def live_delay_allowed(cfg: SmoothingConfig) -> int:
-    """Frames of delay a live run accepts for ``cfg``: the planner's ``--delay`` (chosen by the operator), else 0."""
-    return cfg.delay_frames if cfg.method == "planner" else 0
+    """Frames of delay a live run accepts for ``cfg``: its ``--delay`` (chosen by the operator), else 0."""
+    return cfg.delay_frames if cfg.method in DELAY_SMOOTHERS else 0
 
 
 def causal_smoothers() -> list[str]:

@@ -122,21 +122,22 @@ def test_cli_refuses_a_delay_outside_0_to_5_before_reading(tmp_path, bad):
     assert not (tmp_path / "o.mp4").exists()
 
 
-def test_cli_delay_needs_the_planner(tmp_path):
+def test_cli_delay_needs_the_kalman_or_planner_smoother(tmp_path):
     from .test_cli import run_cli
 
-    code, out = run_cli(tmp_path / "missing.mp4", "-o", tmp_path / "o.mp4", "--delay", "2")
-    assert code == 2 and "only the planner" in out
+    code, out = run_cli(tmp_path / "missing.mp4", "-o", tmp_path / "o.mp4", "--smoother", "lag", "--delay", "2")
+    assert code == 2 and "only the kalman and planner smoothers take a delay" in out
 
 
-def test_cli_planner_with_delay_steadies_a_clip(tmp_path, clip_with_audio):
+@pytest.mark.parametrize("smoother", ["planner", "kalman"])
+def test_cli_delay_steadies_a_clip(tmp_path, clip_with_audio, smoother):
     from stabcli.metrics import jitter_px
 
     from .conftest import FPS, probe, read_frames
     from .test_cli import run_cli
 
     out = tmp_path / "steady.mp4"
-    code, text = run_cli(clip_with_audio, "-o", out, "-q", "--smoother", "planner", "--delay", "2")
+    code, text = run_cli(clip_with_audio, "-o", out, "-q", "--smoother", smoother, "--delay", "2")
     assert code == 0, text
     assert probe(out)["frames"] == probe(clip_with_audio)["frames"]
     assert jitter_px(read_frames(out), FPS) * 3 <= jitter_px(read_frames(clip_with_audio), FPS)
@@ -162,11 +163,16 @@ def test_hovering_drone_loses_5x_its_jitter_with_half_a_second_of_delay(hover):
     assert hover_reduction(hover, method="lag") >= 5
 
 
-@pytest.mark.xfail(reason="issue 16's bar, not met yet at zero delay: kalman 4.96x, planner 3.6x "
+def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_the_default(hover):
+    """Issue 16's bar for the live default (kalman with a damped velocity: 8.4x; the plain
+    constant-velocity model, kalman-cv, sat at the bar with 4.96x)."""
+    assert hover_reduction(hover) >= 5
+
+
+@pytest.mark.xfail(reason="issue 16's bar, not met by the planner at zero delay: 3.6x "
                           "(the crop budget, 9 px high here, binds while the position hold drifts)")
-@pytest.mark.parametrize("method", ["kalman", "planner"])
-def test_hovering_drone_loses_5x_its_jitter_at_zero_delay(hover, method):
-    assert hover_reduction(hover, method=method) >= 5
+def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_the_planner(hover):
+    assert hover_reduction(hover, method="planner") >= 5
 
 
 def test_live_feed_takes_the_planner_with_a_delay(tmp_path, clip_with_audio):

@@ -86,7 +86,7 @@ def smoother_help() -> str:
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
               help="Look-ahead of the lag and gaussian smoothers; lag smooths with a time constant of half of it.")
 @click.option("--delay", type=click.IntRange(min=0, max=5), default=SmoothingConfig.delay_frames, show_default=True,
-              metavar="FRAMES", help="Frames the planner smoother waits for before showing one (0-5; 0 is live).")
+              metavar="FRAMES", help="Frames the kalman or planner smoother waits for before showing one (0-5; 0 is live).")
 @click.option("--ignore", multiple=True, callback=parse_ignore, metavar="X,Y,W,H",
               help="Leave this rectangle (pixels of the input) out of the motion fit: an overlay, logo or "
                    "hood fixed to the camera. Repeatable.")

@@ -7,11 +7,17 @@ leaves before frame t+1 arrives. The pipeline buffers exactly that many
 frames and nothing else.
 """
 
-from . import kalman as _kalman  # noqa: F401  (registers "kalman")
+from . import imm as _imm  # noqa: F401  (registers "imm")
+from . import kalman as _kalman  # noqa: F401  (registers "kalman", "kalman-cv")
 from . import l1 as _l1  # noqa: F401  (registers "l1")
 from . import lag as _lag  # noqa: F401  (registers "lag", "tripod")
 from . import planner as _planner  # noqa: F401  (registers "planner")
 from . import window as _window  # noqa: F401  (registers "none", "gaussian")
 from .base import REGISTRY, WHOLE_STREAM, Smoothed, Smoother, Stream, is_offline, make_smoother, register
 
-__all__ = ["REGISTRY", "WHOLE_STREAM", "Smoothed", "Smoother", "Stream", "is_offline", "make_smoother", "register"]
+#: Smoothers that take ``--delay`` (SmoothingConfig.delay_frames): a few measured frames of
+#: look-ahead, still a live mode.
+DELAY_SMOOTHERS = ("kalman", "planner")
+
+__all__ = ["DELAY_SMOOTHERS", "REGISTRY", "WHOLE_STREAM", "Smoothed", "Smoother", "Stream", "is_offline",
+           "make_smoother", "register"]

@@ -1,16 +1,28 @@
 """Causal Kalman smoother: the live default (zero look-ahead).
 
-Stage 1 is a constant-velocity Kalman filter per path axis (x, y, angle,
-log-scale), state ``[position, velocity]`` (Kalman 1960). A constant-velocity
-model follows a steady pan with no steady-state lag, which the original
-constant-position design could not: its gain settled to a constant and it
-trailed every deliberate turn.
+Stage 1 is a Kalman filter per path axis (x, y, angle, log-scale), state
+``[position, velocity]`` (Kalman 1960), its velocity damped (below).
 
 Stage 2 smooths stage 1's position once more with a first-order filter whose
-prediction uses stage 1's velocity. One CV stage has a zero in its response
+prediction uses stage 1's velocity. One stage has a zero in its response
 and lets shake through falling off only as 1/f; the second stage rolls it off
-as 1/f^2 while the velocity feed-forward keeps a steady pan lag-free (a
-second CV stage would add its own velocity state and overshoot every stop).
+as 1/f^2 while the velocity feed-forward keeps it from adding a lag of its own
+(a second velocity stage would add its own velocity state and overshoot every
+stop).
+
+The velocity is damped: the model lets it decay with a memory of one time
+constant (``v <- exp(-dt / tau) v`` per step, a first-order Gauss-Markov
+velocity, Singer 1970). A filter that follows a ramp with no lag at all
+(type 2, the plain constant-velocity model) must amplify some slow motion:
+its error to a ramp vanishes, so near zero frequency ``|H|^2 ~ 1 + 2 e2 w^2``
+with ``e2`` its (positive) lag to a constant acceleration. The plain model
+moved 1.41 times as much as the camera at 0.3 Hz (and made two real clips
+shakier than their input); the damped one stays <= 1 from 0.1 to 15 Hz
+(pinned in tests/test_smoothers.py) and removes more at 1-2 Hz (0.20 of the
+shake left at 1 Hz against 0.41), for a lag of about half a second on a steady
+pan, which spends crop budget. On the real clips (benchmarks/quality.py) it is
+steadier than the plain model on 8 of 12, less on the pan clip. The plain
+model stays registered as ``kalman-cv``.
 
 Answers to the original design's weaknesses:
 
@@ -18,8 +30,8 @@ Answers to the original design's weaknesses:
   white-noise acceleration of density ``q``, the steady CV filter is a
   second-order loop with natural frequency ``(q / (R dt)) ** 0.25``;
   ``q = R dt / tau**4`` fixes it at ``1/tau`` rad/s whatever the fps.
-* Pans. The CV model follows a constant-speed pan with zero lag; while a
-  pan starts or stops, the crop budget is kept by the pipeline's
+* Pans. The output moves at the pan's speed, about 0.5 s behind at the
+  default 0.4 s; while a pan starts or stops, the crop budget is kept by the pipeline's
   :class:`~stabcli.render.budget.BudgetLimiter`, which blends towards the
   raw path and so never adds motion. (Raising the filter's bandwidth near the
   budget edge was tried: it rings at the shake frequency and made real
@@ -31,6 +43,8 @@ Answers to the original design's weaknesses:
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from ..config import SmoothingConfig
@@ -38,19 +52,30 @@ from .base import Smoothed, Stream, register
 
 #: Stage-2 time constant as a share of stage 1's.
 STAGE2_RATIO = 0.67
+#: Memory of the damped velocity, as a share of the time constant: 1 keeps the response
+#: <= 1 (0.98 at most, near 0.1 Hz); 1.5 peaked at 1.02, 0.75 lagged pans more for no gain
+#: on the replayed real clips (benchmarks/replay.py: median 1.67 for 0.75, 1 and the plain model).
+VELOCITY_MEMORY = 1.0
+#: ``--delay N``: time constant of the fixed-lag pass, as a share of ``--smoothing``. Replayed
+#: real clips (benchmarks/replay.py, median ratio; 0.3 / 0.4 / 0.5 s): delay 1 1.76 / 1.72 / 1.69,
+#: delay 2 1.88 / 1.81 / 1.78, delay 3 2.03 / 1.91 / 1.86 (the planner's --delay 2: 1.50); the plain
+#: constant-velocity model did as well only with a response up to 1.2.
+DELAY_TIME_SHARE = 0.75
 #: Time constants (s) of the innovation mean and variance (jitter) estimates.
 MEAN_WINDOW_S = 0.2
 VAR_WINDOW_S = 1.5
 
 
-def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float) -> np.ndarray:
+def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float, phi: float = 1.0) -> np.ndarray:
     """Constant-velocity prediction, in place for every axis; returns F.
 
-    ``x = F x`` and ``P = F P F' + Q`` with ``F = [[1, dt], [0, 1]]`` and the
+    ``x = F x`` and ``P = F P F' + Q`` with ``F = [[1, dt], [0, phi]]`` (``phi``
+    < 1: the velocity decays, see the module docstring) and the
     white-noise-acceleration ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]``.
     """
-    F = np.array([[1.0, dt], [0.0, 1.0]])
+    F = np.array([[1.0, dt], [0.0, phi]])
     x[:, 0] += dt * x[:, 1]
+    x[:, 1] *= phi
     P[:] = F @ P @ F.T
     P[:, 0, 0] += q * dt**3 / 3.0
     P[:, 0, 1] += q * dt**2 / 2.0
@@ -77,10 +102,15 @@ def initial_state(raw: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 class KalmanSmoother:
+    """Two-stage causal Kalman; ``velocity_memory`` (share of the time constant; None: the
+    plain constant-velocity model) is how long the velocity state persists."""
+
     lag_frames = 0
 
-    def __init__(self, cfg: SmoothingConfig, fps: float, axis_px: np.ndarray):
+    def __init__(self, cfg: SmoothingConfig, fps: float, axis_px: np.ndarray,
+                 velocity_memory: float | None = VELOCITY_MEMORY):
         self.cfg = cfg
+        self.velocity_memory = velocity_memory
         self.fps = fps
         self.axis_px = axis_px
         self._n = 0
@@ -107,7 +137,8 @@ class KalmanSmoother:
         dt = float(dt_s) if dt_s > 0 else 1.0 / self.fps
         tau = self.cfg.time_constant_s
         x = self._x
-        cv_predict(x, self._P, dt, dt / tau**4)
+        phi = 1.0 if self.velocity_memory is None else float(np.exp(-dt / (self.velocity_memory * tau)))
+        cv_predict(x, self._P, dt, dt / tau**4, phi)
         nu, S, K = cv_update(x, self._P, raw)
         self._track_jitter(nu, S, dt)
 
@@ -155,6 +186,21 @@ class KalmanSmoother:
         return []
 
 
-@register("kalman", "causal two-stage constant-velocity Kalman filter; zero look-ahead (live default)")
-def _make(cfg: SmoothingConfig, stream: Stream) -> KalmanSmoother:
+@register("kalman", "causal two-stage Kalman filter, damped velocity (response <= 1); zero look-ahead (live default), "
+                    "or --delay N frames (0-5)")
+def _make(cfg: SmoothingConfig, stream: Stream):
+    if cfg.delay_frames:
+        # --delay N: the same damped model, smoothed back over the N frames measured after
+        # the one shown (fixed-lag RTS, lag.py), at DELAY_TIME_SHARE of the time constant.
+        from .lag import FixedLagSmoother
+
+        tau = DELAY_TIME_SHARE * cfg.time_constant_s
+        return FixedLagSmoother(replace(cfg, lag_frames=cfg.delay_frames, lag_time_constant_s=tau), stream.fps,
+                                velocity_memory=VELOCITY_MEMORY)
     return KalmanSmoother(cfg, stream.fps, stream.axis_px)
+
+
+@register("kalman-cv", "the previous live default: kalman with a plain constant-velocity model (no pan lag, "
+                       "but moves up to 1.4x the camera near 0.3 Hz)")
+def _make_cv(cfg: SmoothingConfig, stream: Stream) -> KalmanSmoother:
+    return KalmanSmoother(cfg, stream.fps, stream.axis_px, velocity_memory=None)
