@@ -1,8 +1,9 @@
-"""Live latency of stabcli: per-frame work and read-to-written time, paced at 30 fps. One table.
+"""Live latency of stabcli: per-frame work and read-to-written time, paced at the clip's rate. One table.
 
-For each size (640x360, 1280x720 and 1920x1080 by default) a synthetic shaky
-clip of ``--seconds`` seconds at 30 fps is rendered with :mod:`stabcli.synth`
-and written as H.264 in Matroska (``synth.write_clip``). Then, each in a
+For each feed (640x360, 640x360 at 60 fps, 1280x720 and 1920x1080 by default;
+``WxH`` runs at ``--fps``, ``WxH@FPS`` at its own rate) a synthetic shaky clip
+of ``--seconds`` seconds is rendered with :mod:`stabcli.synth` and written as
+H.264 in Matroska (``synth.write_clip``). Then, each in a
 fresh process, the CLI rehearses a live feed from it::
 
     stabilize CLIP -o OUT --realtime --stats-json J -q
@@ -32,8 +33,9 @@ with the codec's time base (an MP4 input into an MPEG-TS pipe used to fail
 when the muxer changed the stream's time base at its header).
 
 The targets checked are those of the project's issue: stabilization work
-p99 <= 10 ms at 720p and <= 20 ms at 1080p; read->written p99 under one frame
-period (33.3 ms) at 720p30. Latencies only cover the frames that were
+p99 <= 10 ms at 720p30 and <= 20 ms at 1080p30; read->written p99 under one
+frame period at 720p30 (33.3 ms) and at 640x360@60 (16.7 ms), and <= 50 ms at
+1080p30 with no frame dropped. Latencies only cover the frames that were
 delivered, so a target met while frames were dropped is flagged.
 
 The cost of the live view (``--view``) is measured at 1280x720 when that
@@ -51,7 +53,8 @@ run with a page gives the live latency with the view, for the table's
 
 Usage::
 
-    python benchmarks/latency.py [--seconds N] [--sizes 640x360,1280x720,1920x1080] [--profile] [--smoothers-only]
+    python benchmarks/latency.py [--seconds N] [--sizes 640x360,640x360@60,1280x720,1920x1080] [--fps 30]
+                                 [--profile] [--smoothers-only]
     python benchmarks/latency.py --view-only [--view-pairs 3]    # only the --view cost at 720p
 
 First, each live smoother's own time per frame (``push`` + ``applied``, the
@@ -89,13 +92,12 @@ from _util import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-FPS = 30
-DEFAULT_SIZES = "640x360,1280x720,1920x1080"
-PERIOD_MS = 1000.0 / FPS
-# (width, height) -> p99 limit of the stabilization work, ms (the issue's targets).
-WORK_P99_TARGET_MS = {(1280, 720): 10.0, (1920, 1080): 20.0}
-# Sizes at which read->written p99 must stay under one frame period.
-WRITTEN_P99_TARGET_SIZES = {(1280, 720)}
+FPS = 30  # of a feed given as WxH, unless --fps says otherwise
+DEFAULT_SIZES = "640x360,640x360@60,1280x720,1920x1080"
+# (width, height, fps) -> p99 limit of the stabilization work, ms (the issue's targets).
+WORK_P99_TARGET_MS = {(1280, 720, 30): 10.0, (1920, 1080, 30): 20.0}
+# (width, height, fps) -> p99 limit of read->written, ms: one frame period, 50 ms at 1080p30.
+WRITTEN_P99_TARGET_MS = {(1280, 720, 30): 1000 / 30, (640, 360, 60): 1000 / 60, (1920, 1080, 30): 50.0}
 BASELINE_ARGS = ["--smoother", "none", "--crop", "0"]
 OUTPUTS = ("file", "pipe")
 
@@ -104,27 +106,28 @@ OUTPUTS = ("file", "pipe")
 # Child side: each function runs in a fresh interpreter and returns a JSON-able dict.
 # --------------------------------------------------------------------------------------------
 
-def child_render(width: str, height: str, seconds: str, out: str) -> dict:
+def child_render(width: str, height: str, seconds: str, out: str, fps: str = str(FPS)) -> dict:
     """Render a shaky clip with :mod:`stabcli.synth` and write it with ``synth.write_clip``.
 
     Rendered without noise (drawing it at 1080p is slow); a cycled bank of
     noise frames (``speed.noise_bank``) is added with a saturating add. Shake
-    and pan are proportional to the width, as in ``benchmarks/speed.py``.
+    and pan are proportional to the width, as in ``benchmarks/speed.py``; the
+    same camera path (in seconds) at any frame rate.
     """
     import cv2
     from speed import noise_bank
 
     from stabcli import synth
 
-    w, h = int(width), int(height)
-    n = max(2, round(float(seconds) * FPS))
-    path = synth.shaky_path(n, FPS, shake_px=0.01 * w, shake_deg=0.4, pan_px_per_s=0.05 * w, seed=1)
+    w, h, rate = int(width), int(height), float(fps)
+    n = max(2, round(float(seconds) * rate))
+    path = synth.shaky_path(n, rate, shake_px=0.01 * w, shake_deg=0.4, pan_px_per_s=0.05 * w, seed=1)
     span = int(abs(path.x_px).max() + abs(path.y_px).max()) + 2
     canvas = synth.make_canvas(int(w * 1.6) + 2 * span, int(h * 1.6) + 2 * span, seed=1)
     noise = noise_bank(w, h)
     frames = (cv2.add(img, noise[i % len(noise)], dtype=cv2.CV_8U)
               for i, img in enumerate(synth.render(canvas, path, (w, h), noise_sigma=0.0)))
-    written = synth.write_clip(out, frames, fps=FPS)
+    written = synth.write_clip(out, frames, fps=rate)
     return {"frames": written}
 
 
@@ -243,6 +246,7 @@ class Run:
     """One live run of the CLI: its settings, its process figures, and the --stats-json it wrote."""
 
     size: tuple[int, int]
+    fps: float
     output: str  # "file" or "pipe"
     baseline: bool
     load1: float
@@ -254,12 +258,15 @@ class Run:
     preset: str | None = None
     #: output bitrate of a file run, Mbit/s (the compression the live preset costs)
     mbps: float | None = None
+    #: run with the stabcli of --before-checkout
+    before: bool = False
 
     @property
     def label(self) -> str:
         w, h = self.size
         forced = f" --preset {self.preset}" if self.preset else ""
-        return f"{w}x{h} {self.output}{' baseline' if self.baseline else ''}{forced}"
+        return (f"{feed_name(w, h, self.fps)} {self.output}{' baseline' if self.baseline else ''}{forced}"
+                f"{' (before)' if self.before else ''}")
 
 
 def stabilize_cmd(clip: str, out: str, stats_json: str, baseline: bool) -> list[str]:
@@ -270,18 +277,20 @@ def stabilize_cmd(clip: str, out: str, stats_json: str, baseline: bool) -> list[
     return cmd + (BASELINE_ARGS if baseline else [])
 
 
-def live_run(clip: str, tmp: str, size: tuple[int, int], output: str, baseline: bool,
-             preset: str | None = None) -> Run:
+def live_run(clip: str, tmp: str, size: tuple[int, int], fps: float, output: str, baseline: bool,
+             preset: str | None = None, checkout: str | None = None) -> Run:
+    """One paced run; ``checkout``: run the stabcli of that directory instead of this checkout's."""
     w, h = size
-    tag = f"{w}x{h}.{output}.{'base' if baseline else 'stab'}.{preset or 'auto'}"
+    tag = f"{w}x{h}@{fps:g}.{output}.{'base' if baseline else 'stab'}.{preset or 'auto'}.{'before' if checkout else 'now'}"
     stats_json = os.path.join(tmp, f"{tag}.json")
     out = os.path.join(tmp, f"{tag}.mp4") if output == "file" else "-"
-    run = Run(size, output, baseline, os.getloadavg()[0], preset=preset)
+    run = Run(size, fps, output, baseline, os.getloadavg()[0], preset=preset, before=bool(checkout))
     cmd = stabilize_cmd(clip, out, stats_json, baseline) + (["--preset", preset] if preset else [])
+    cwd = checkout or str(ROOT)
     if output == "pipe":
-        m, run.stdout_bytes = run_measured_drained(cmd, cwd=str(ROOT))
+        m, run.stdout_bytes = run_measured_drained(cmd, cwd=cwd)
     else:
-        m = run_measured(cmd, cwd=str(ROOT))
+        m = run_measured(cmd, cwd=cwd)
     run.measured = m
     if not m.ok:
         run.note = failure(m)
@@ -294,7 +303,7 @@ def live_run(clip: str, tmp: str, size: tuple[int, int], output: str, baseline: 
             run.note = "nothing came out of stdout"
     if output == "file" and os.path.exists(out):
         if run.stats and run.stats.get("seconds"):
-            run.mbps = os.path.getsize(out) * 8 / 1e6 / (run.stats["frames"] / FPS or 1)
+            run.mbps = os.path.getsize(out) * 8 / 1e6 / (run.stats["frames"] / fps or 1)
         os.remove(out)  # ~10 s of 1080p each: do not let them pile up in /tmp
     return run
 
@@ -449,7 +458,7 @@ def view_cost(clip: str, tmp: str, pairs: int) -> list[str]:
                              f"{med[mode][1] / base[1]:.3f}; work p50 {med[mode][2] / base[2]:.3f}")
     m, stats, page = view_run(clip, tmp, "view + page", realtime=True)
     if stats is not None:
-        run = Run(VIEW_SIZE, "file view", False, os.getloadavg()[0], m, stats)
+        run = Run(VIEW_SIZE, FPS, "file view", False, os.getloadavg()[0], m, stats)
         lines.append("  paced (--realtime) with a page, the table's columns:")
         lines.append(format_table(HEADER, [table_row(run)]))
     return lines
@@ -476,16 +485,17 @@ def target_lines(runs: list[Run]) -> list[str]:
     """PASS/MISS per target and output, for the default (stabilizing) runs."""
     lines = []
     for run in runs:
-        if run.baseline or run.preset:
+        if run.baseline or run.preset or run.before:
             continue
         w, h = run.size
+        feed = (w, h, round(run.fps))
         checks = []
-        if run.size in WORK_P99_TARGET_MS:
-            checks.append(("stabilization work p99", "work_ms", WORK_P99_TARGET_MS[run.size], "<="))
-        if run.size in WRITTEN_P99_TARGET_SIZES:
-            checks.append(("read->written p99", "read_to_written_ms", PERIOD_MS, "<"))
+        if feed in WORK_P99_TARGET_MS:
+            checks.append(("stabilization work p99", "work_ms", WORK_P99_TARGET_MS[feed], "<="))
+        if feed in WRITTEN_P99_TARGET_MS:
+            checks.append(("read->written p99", "read_to_written_ms", WRITTEN_P99_TARGET_MS[feed], "<="))
         for name, key, limit, op in checks:
-            head = f"{name} at {w}x{h} ({run.output}) {op} {limit:.1f} ms:"
+            head = f"{name} at {feed_name(w, h, run.fps)} ({run.output}) {op} {limit:.1f} ms:"
             if run.stats is None:
                 lines.append(f"  {head} NO DATA ({run.note})")
                 continue
@@ -499,29 +509,38 @@ def target_lines(runs: list[Run]) -> list[str]:
 def print_latency_table(rows: list[list[str]], runs: list[Run]) -> None:
     print()
     print(format_table(HEADER, rows))
-    print(f"  fps = frames out / run time (paced at {FPS}); dropped = stale frames skipped by the live reader;"
-          f" ms per frame; read->enc = read -> handed to the encoder; cpu s = user+system of the process,"
-          f" all threads; load1 = 1-min load average before the run")
+    print("  fps = frames out / run time (paced at the clip's rate); dropped = stale frames skipped by the live reader;"
+          " ms per frame; read->enc = read -> handed to the encoder; cpu s = user+system of the process,"
+          " all threads; load1 = 1-min load average before the run")
     print()
     print("targets (default stabilizing runs):")
     lines = target_lines(runs)
-    print("\n".join(lines) if lines else "  none of the target sizes (1280x720, 1920x1080) was run")
+    print("\n".join(lines) if lines else "  none of the target feeds (640x360@60, 1280x720, 1920x1080) was run")
 
 
-def parse_sizes(text: str) -> list[tuple[int, int]]:
+def feed_name(w: int, h: int, fps: float) -> str:
+    return f"{w}x{h}" if fps == FPS else f"{w}x{h}@{fps:g}"
+
+
+def parse_sizes(text: str, fps: float = FPS) -> list[tuple[int, int, float]]:
+    """``WxH`` (at ``fps``) or ``WxH@FPS``, comma-separated: (width, height, fps) each."""
     sizes = []
     for part in text.split(","):
-        w, h = (int(v) for v in part.strip().lower().split("x"))
-        if w < 16 or h < 16 or w % 2 or h % 2:
+        size, _, rate = part.strip().lower().partition("@")
+        w, h = (int(v) for v in size.split("x"))
+        r = float(rate) if rate else fps
+        if w < 16 or h < 16 or w % 2 or h % 2 or not 1 <= r <= 240:
             raise ValueError(part)
-        sizes.append((w, h))
+        sizes.append((w, h, r))
     return sizes
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seconds", type=float, default=10.0, help="length of each clip (and run) in seconds [10]")
-    p.add_argument("--sizes", default=DEFAULT_SIZES, help=f"comma-separated WIDTHxHEIGHT, even sides [{DEFAULT_SIZES}]")
+    p.add_argument("--sizes", default=DEFAULT_SIZES,
+                   help=f"comma-separated WIDTHxHEIGHT[@FPS], even sides [{DEFAULT_SIZES}]")
+    p.add_argument("--fps", type=float, default=FPS, help=f"frame rate of a feed given without @FPS [{FPS}]")
     p.add_argument("--profile", action="store_true",
                    help="also cProfile Stabilizer.push over 200 frames of the largest clip")
     p.add_argument("--smoothers-only", action="store_true",
@@ -533,14 +552,25 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="also run each size's file output with --preset PRESET (e.g. veryfast, the live preset "
                         "before it was chosen for the machine), beside the default")
     p.add_argument("--no-baseline", action="store_true", help="leave out the --smoother none --crop 0 runs")
+    p.add_argument("--outputs", default=",".join(OUTPUTS), help=f"which outputs to run, of {','.join(OUTPUTS)} "
+                   f"[{','.join(OUTPUTS)}]")
+    p.add_argument("--no-view", action="store_true", help="leave out the --view cost at 1280x720")
+    p.add_argument("--before-checkout", default=None, metavar="DIR",
+                   help="also run each feed's file output with the stabcli of another checkout (e.g. an export "
+                        "of the commit before a change: `git archive REV | tar -x -C DIR`), before this one's")
     p.add_argument("--child", nargs="+", metavar="ARG", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.seconds <= 0:
         p.error("--seconds must be > 0")
+    args.outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
+    if not args.outputs or set(args.outputs) - set(OUTPUTS):
+        p.error(f"--outputs: a comma-separated list of {', '.join(OUTPUTS)}")
+    if args.before_checkout and not os.path.isdir(os.path.join(args.before_checkout, "stabcli")):
+        p.error(f"--before-checkout: {args.before_checkout} holds no stabcli/ package")
     try:
-        args.sizes = parse_sizes(args.sizes)
+        args.sizes = parse_sizes(args.sizes, args.fps)
     except ValueError:
-        p.error(f"--sizes: {args.sizes!r} is not a list of WIDTHxHEIGHT with even sides, e.g. {DEFAULT_SIZES}")
+        p.error(f"--sizes: {args.sizes!r} is not a list of WIDTHxHEIGHT[@FPS] with even sides, e.g. {DEFAULT_SIZES}")
     return args
 
 
@@ -555,10 +585,10 @@ def main(argv: list[str] | None = None) -> int:
     print(env.report.get("line", failure(env)) + f", {os.cpu_count()} CPUs")
     print(f"stabcli: {ROOT} at {git_revision(str(ROOT))}, source fingerprint {fingerprint}")
     print(f"start: load average {'%.2f %.2f %.2f' % os.getloadavg()}")
-    print(f"live rehearsal: stabilize CLIP -o OUT --realtime --stats-json J -q; {FPS} fps, {args.seconds:g} s"
+    print(f"live rehearsal: stabilize CLIP -o OUT --realtime --stats-json J -q; {args.seconds:g} s"
           f" per run; file = .mp4, pipe = '-o - --format mpegts' drained at once; baseline adds"
           f" {' '.join(BASELINE_ARGS)}")
-    big = max(args.sizes, key=lambda s: s[0] * s[1])
+    big = max(args.sizes, key=lambda s: s[0] * s[1])[:2]
     m = run_child("smoothers", str(big[0]), str(big[1]), str(args.seconds))
     print("\n".join(smoother_lines(m.report, big)) if m.ok else f"smoother timing: {failure(m)}", flush=True)
     if args.smoothers_only:
@@ -569,27 +599,33 @@ def main(argv: list[str] | None = None) -> int:
     view_lines: list[str] = []
     largest_clip = None
     if args.view_only:
-        args.sizes = [VIEW_SIZE]
+        args.sizes = [(*VIEW_SIZE, FPS)]
     with tempfile.TemporaryDirectory(prefix="stabcli-latency-") as tmp:
-        for w, h in args.sizes:
-            clip = os.path.join(tmp, f"synth_{w}x{h}.mkv")
-            m = run_child("render", str(w), str(h), str(args.seconds), clip)
+        for w, h, fps in args.sizes:
+            name = feed_name(w, h, fps)
+            clip = os.path.join(tmp, f"synth_{w}x{h}@{fps:g}.mkv")
+            m = run_child("render", str(w), str(h), str(args.seconds), clip, str(fps))
             if not m.ok:
-                print(f"rendering {w}x{h}: {failure(m)}")
-                rows.append([f"{w}x{h}", f"no clip: {failure(m)}"])
+                print(f"rendering {name}: {failure(m)}")
+                rows.append([name, f"no clip: {failure(m)}"])
                 continue
-            print(f"rendered {w}x{h}: {m.report.get('frames')} frames in {m.seconds:.1f} s", flush=True)
-            if (w, h) == VIEW_SIZE:
+            print(f"rendered {name}: {m.report.get('frames')} frames in {m.seconds:.1f} s", flush=True)
+            if (w, h) == VIEW_SIZE and fps == FPS and not args.no_view:
                 view_lines = view_cost(clip, tmp, max(1, args.view_pairs))
             if args.view_only:
                 continue
             for baseline in (False,) if args.no_baseline else (False, True):
-                for output in OUTPUTS:
-                    run = live_run(clip, tmp, (w, h), output, baseline)
+                for output in args.outputs:
+                    if args.before_checkout and not baseline and output == "file":
+                        # The code before a change, first, on the same clip and in the same run.
+                        run = live_run(clip, tmp, (w, h), fps, output, baseline, checkout=args.before_checkout)
+                        runs.append(run)
+                        rows.append(table_row(run))
+                    run = live_run(clip, tmp, (w, h), fps, output, baseline)
                     runs.append(run)
                     rows.append(table_row(run))
                     if args.before_preset and not baseline and output == "file":
-                        run = live_run(clip, tmp, (w, h), output, baseline, args.before_preset)
+                        run = live_run(clip, tmp, (w, h), fps, output, baseline, args.before_preset)
                         runs.append(run)
                         rows.append(table_row(run))
             if largest_clip is None or w * h > largest_clip[1][0] * largest_clip[1][1]:
