@@ -208,6 +208,96 @@ def child_smoothers(width: str, height: str, seconds: str) -> dict:
     return {"frames": n, "smoothers": out}
 
 
+#: Stages timed inside Stabilizer.push by ``--stages``, in the order they run.
+STAGES = ("analysis copy", "checks", "LK", "detect", "fit", "phase", "warp")
+
+
+def child_stages(clip: str, out: str, cv_threads: str, x264_threads: str) -> dict:
+    """A paced live run (``stabilize_file(..., realtime=True)``, decoder and encoder threads running)
+    with each stage of ``Stabilizer.push`` timed per frame.
+
+    The stages are timed by wrapping the functions that do them (the analysis
+    copy, the blank/cut checks, LK forward + backward, corner detection, the
+    RANSAC fit, phase correlation, the warp); "other" is the rest of ``push``
+    (smoother, limiter, records). The thread's own CPU time beside each push's
+    wall time tells work from waiting for a core (with OpenCV's worker threads,
+    ``cv_threads`` != 1, CPU spent on them is not the thread's).
+    """
+    import types
+    from collections import defaultdict
+
+    import cv2
+    import numpy as np
+
+    import stabcli.motion.estimator as est_mod
+    import stabcli.pipeline as pl
+    from stabcli.io.sinks import SinkOptions
+    from stabcli.render import warp as warp_mod
+    from stabcli.run import stabilize_file
+
+    if cv_threads != "default":
+        cv2.setNumThreads(int(cv_threads))
+    cur: dict[str, float] = defaultdict(float)
+    frames: list[dict] = []
+
+    def timed(fn, label):
+        def inner(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                cur[label] += time.perf_counter() - t0
+        return inner
+
+    # The estimator's cv2, with the calls it makes wrapped; the real module stays untouched.
+    proxy = types.SimpleNamespace(**{k: getattr(cv2, k) for k in dir(cv2) if not k.startswith("__")})
+    proxy.calcOpticalFlowPyrLK = timed(cv2.calcOpticalFlowPyrLK, "LK")
+    for name in ("estimateAffinePartial2D", "estimateAffine2D", "findHomography"):
+        setattr(proxy, name, timed(getattr(cv2, name), "fit"))
+    for name in ("meanStdDev", "compareHist", "calcHist", "normalize"):
+        setattr(proxy, name, timed(getattr(cv2, name), "checks"))
+    est_mod.cv2 = proxy
+    est_mod.detect_bucketed = timed(est_mod.detect_bucketed, "detect")
+    est_mod.MotionEstimator._phase = timed(est_mod.MotionEstimator._phase, "phase")
+    pl.analysis_gray = timed(pl.analysis_gray, "analysis copy")
+    warp_mod.Renderer.warp = timed(warp_mod.Renderer.warp, "warp")
+    push = pl.Stabilizer.push
+
+    def push_timed(self, *a, **k):
+        cur.clear()
+        t0, c0 = time.perf_counter(), time.thread_time()
+        try:
+            return push(self, *a, **k)
+        finally:
+            rec = dict(cur)
+            rec["push"] = time.perf_counter() - t0
+            rec["push cpu"] = time.thread_time() - c0
+            frames.append(rec)
+
+    pl.Stabilizer.push = push_timed
+    extra = {} if x264_threads == "default" else {"threads": x264_threads}
+    res = stabilize_file(clip, out, sink_opts=SinkOptions(extra=extra), overwrite=True, realtime=True)
+    table = {k: np.array([f.get(k, 0.0) for f in frames]) * 1e3 for k in (*STAGES, "push", "push cpu")}
+    table["other"] = table["push"] - sum(table[k] for k in STAGES)
+    slow = table["push"] >= np.percentile(table["push"], 99)
+    stats = {k: {"p50": float(np.percentile(table[k], 50)), "p99": float(np.percentile(table[k], 99)),
+                 "mean": float(table[k].mean()), "slow mean": float(table[k][slow].mean())}
+             for k in (*STAGES, "other", "push", "push cpu")}
+    lat = res.latency.as_dict()
+    return {"frames": len(frames), "slow": int(slow.sum()), "stages": stats, "dropped": lat["dropped"],
+            "written_p99": lat["read_to_written_ms"]["p99_ms"], "work_p99": lat["work_ms"]["p99_ms"]}
+
+
+def stage_lines(report: dict, label: str) -> list[str]:
+    st = report["stages"]
+    rows = [[k, f"{v['p50']:.2f}", f"{v['p99']:.2f}", f"{v['mean']:.2f}", f"{v['slow mean']:.2f}"]
+            for k, v in st.items()]
+    head = [f"{label}: stage", "p50 ms", "p99 ms", "mean ms", f"mean in the slowest 1 % ({report['slow']})"]
+    return [format_table(head, rows),
+            f"  {report['frames']} frames, {report['dropped']} dropped; work p99 {report['work_p99']:.1f} ms, "
+            f"read->written p99 {report['written_p99']:.1f} ms"]
+
+
 def smoother_lines(report: dict, size: tuple[int, int]) -> list[str]:
     sm = report["smoothers"]
     base = sm["kalman"]["p99_ms"]
@@ -225,7 +315,8 @@ CHILD_IMPORTS = ["av", "cv2", "numpy", "stabcli.io", "stabcli.pipeline", "stabcl
 
 def child_main(kind: str, args: list[str]) -> None:
     sys.path.insert(0, str(ROOT))  # this checkout, even if another stabcli is installed
-    job = {"render": child_render, "env": child_env, "profile": child_profile, "smoothers": child_smoothers}[kind]
+    job = {"render": child_render, "env": child_env, "profile": child_profile, "smoothers": child_smoothers,
+           "stages": child_stages}[kind]
     for name in CHILD_IMPORTS:
         importlib.import_module(name)
     report = job(*args)
@@ -558,6 +649,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--before-checkout", default=None, metavar="DIR",
                    help="also run each feed's file output with the stabcli of another checkout (e.g. an export "
                         "of the commit before a change: `git archive REV | tar -x -C DIR`), before this one's")
+    p.add_argument("--stages", action="store_true",
+                   help="only time the stages inside Stabilizer.push per frame, in paced live runs (file output) "
+                        "of each feed, once per --threads setting")
+    p.add_argument("--threads", default="default:default", metavar="CV:X264[,CV:X264...]",
+                   help="with --stages: OpenCV threads (cv2.setNumThreads) and x264 threads of each run, "
+                        "'default' for the library's own [default:default]")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="with --stages: run each setting N times, in turn, and print the medians [1]")
     p.add_argument("--child", nargs="+", metavar="ARG", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.seconds <= 0:
@@ -572,6 +671,57 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     except ValueError:
         p.error(f"--sizes: {args.sizes!r} is not a list of WIDTHxHEIGHT[@FPS] with even sides, e.g. {DEFAULT_SIZES}")
     return args
+
+
+def stages_main(args: argparse.Namespace, t_start: float, fingerprint: str) -> int:
+    """``--stages``: per-stage tables, then per feed and setting the medians over ``--repeat`` runs taken in turn."""
+    import statistics
+
+    summary: list[list[str]] = []
+    with tempfile.TemporaryDirectory(prefix="stabcli-stages-") as tmp:
+        for w, h, fps in args.sizes:
+            name = feed_name(w, h, fps)
+            clip = os.path.join(tmp, f"synth_{w}x{h}@{fps:g}.mkv")
+            m = run_child("render", str(w), str(h), str(args.seconds), clip, str(fps))
+            if not m.ok:
+                print(f"rendering {name}: {failure(m)}")
+                continue
+            settings = args.threads.split(",")
+            got: dict[str, list[dict]] = {s: [] for s in settings}
+            for _ in range(args.repeat):
+                for setting in settings:  # in turn, so a load change hits every setting alike
+                    cv, x264 = setting.split(":")
+                    load = os.getloadavg()[0]
+                    m = run_child("stages", clip, os.path.join(tmp, "out.mp4"), cv, x264)
+                    label = f"{name}, OpenCV threads {cv}, x264 threads {x264}, load1 {load:.2f}"
+                    if args.repeat == 1 or not m.ok:
+                        print()
+                        print("\n".join(stage_lines(m.report, label)) if m.ok else f"{label}: {failure(m)}",
+                              flush=True)
+                    if m.ok:
+                        got[setting].append(dict(m.report, load=load))
+            for setting, reps in got.items():
+                if not reps:
+                    continue
+
+                def med(f, reps=reps):
+                    return statistics.median(f(r) for r in reps)
+
+                summary.append([name, setting, str(len(reps)), f"{med(lambda r: r['stages']['push']['p50']):.1f}",
+                                f"{med(lambda r: r['stages']['push']['p99']):.1f}",
+                                f"{med(lambda r: r['stages']['push cpu']['p50']):.1f}",
+                                f"{med(lambda r: r['stages']['LK']['p99']):.1f}",
+                                f"{med(lambda r: r['stages']['warp']['p99']):.1f}",
+                                f"{med(lambda r: r['written_p99']):.1f}", f"{med(lambda r: r['dropped']):g}",
+                                f"{med(lambda r: r['load']):.2f}"])
+    if summary:
+        print()
+        print(format_table(["feed", "cv:x264 threads", "runs", "push p50", "push p99", "push cpu p50", "LK p99",
+                            "warp p99", "read->written p99", "dropped", "load1"], summary))
+        print("  medians over the runs, taken in turn; ms")
+    print()
+    print_end(str(ROOT / "stabcli"), fingerprint, t_start, f"git {git_revision(str(ROOT))}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -600,6 +750,8 @@ def main(argv: list[str] | None = None) -> int:
     largest_clip = None
     if args.view_only:
         args.sizes = [(*VIEW_SIZE, FPS)]
+    if args.stages:
+        return stages_main(args, t_start, fingerprint)
     with tempfile.TemporaryDirectory(prefix="stabcli-latency-") as tmp:
         for w, h, fps in args.sizes:
             name = feed_name(w, h, fps)
