@@ -68,19 +68,39 @@ class LatencyStats:
     dropped: int = 0
     frames: int = 0
     seconds: float = 0.0
+    #: the run was live (paced by its source, stale frames dropped); a file run reads ahead
+    live: bool = False
+    #: the input's frame rate (0: unknown)
+    feed_fps: float = 0.0
 
     def as_dict(self) -> dict:
         return {"frames": self.frames, "dropped": self.dropped, "seconds": self.seconds,
                 "fps": self.frames / self.seconds if self.seconds > 0 else 0.0,
+                "live": self.live, "feed_fps": self.feed_fps,
                 "work_ms": self.work.summary(), "read_to_encoder_ms": self.to_encoder.summary(),
                 "read_to_written_ms": self.to_written.summary()}
 
     def lines(self) -> list[str]:
+        """The ``--stats`` lines: throughput, then each latency's percentiles.
+
+        A live run is judged against its frame period (the time the next frame
+        arrives in); a file run is read ahead as fast as the work goes, so its
+        read-to-written time is mostly the queue, not a delay anyone sees.
+        """
         d = self.as_dict()
-        out = [f"stats: {d['frames']} frames, {d['fps']:.1f} fps achieved, {d['dropped']} dropped"]
+        rate = f"{d['fps']:.1f} fps achieved"
+        if self.feed_fps > 0:
+            period = 1000.0 / self.feed_fps
+            rate += (f" (the feed's {self.feed_fps:g} fps: one frame every {period:.1f} ms)" if self.live
+                     else f", {d['fps'] / self.feed_fps:.2f}x the clip's {self.feed_fps:g} fps")
+        dropped = f", {d['dropped']} dropped" if self.live else ""  # a file run waits for the work, drops none
+        out = [f"stats: {'live' if self.live else 'file'} run: {d['frames']} frames, {rate}{dropped}"]
         for key, label in (("work_ms", "stabilization work"), ("read_to_encoder_ms", "read -> encoder"),
                            ("read_to_written_ms", "read -> written")):
             s = d[key]
             out.append(f"stats: {label:18s} p50 {s['p50_ms']:7.2f}  p95 {s['p95_ms']:7.2f}  "
                        f"p99 {s['p99_ms']:7.2f}  max {s['max_ms']:7.2f} ms")
+        if not self.live:
+            out.append("stats: (a file is read ahead of the work: read -> written is the queue; "
+                       "--realtime rehearses a live feed)")
         return out

@@ -335,6 +335,7 @@ def _stabilize(input_spec, target: Target, config, sink_opts, on_frame, progress
                        planar=bool(planar), notes=notes, live=live,
                        zoom_wanted=getattr(plan, "zoom_wanted", 0.0))
     lat = result.latency
+    lat.live, lat.feed_fps = live, info.fps or 0.0
     sink = writer = None
     reader = None
     old_xfsz = None

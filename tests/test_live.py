@@ -169,7 +169,15 @@ def test_realtime_paces_a_file_and_reports_latency(tmp_path, clip_with_audio):
     for key in ("work_ms", "read_to_encoder_ms", "read_to_written_ms"):
         s = d[key]
         assert 0 < s["p50_ms"] <= s["p95_ms"] <= s["p99_ms"] <= s["max_ms"]
-    assert b"p99" in res.stderr
+    assert d["live"] is True and d["feed_fps"] == FPS
+    err = res.stderr.decode()
+    # The live figures are judged against the frame period; a file run says it is one.
+    assert "stats: live run: 90 frames" in err and "one frame every 33.3 ms), 0 dropped" in err, err
+    assert "stabilization work p50" in err and "read -> written" in err and "p99" in err
+    res = stabilize_cmd(clip_with_audio, "-o", tmp_path / "f.mp4", "-q", "--stats")
+    err = res.stderr.decode()
+    assert res.returncode == 0 and "stats: file run: 90 frames" in err and "x the clip's 30 fps" in err, err
+    assert "read -> written is the queue" in err
 
 
 def test_live_rejects_a_look_ahead_smoother(clip_with_audio, tmp_path):
