@@ -59,10 +59,12 @@ class FeatureConfig:
     # Analysis width: 640 px keeps LK cheap at 1080p/4K while leaving enough
     # detail for sub-pixel tracking; the warp itself is done at full size.
     analysis_width: int = 640
-    # 200 corners: RANSAC on a similarity needs few, but foreground movers and
-    # blur eat many; 300 cost 15 % more tracking time and changed no measured
-    # jitter on the shared real clips.
-    max_corners: int = 200
+    # 120 corners: RANSAC on a similarity needs few, but foreground movers and
+    # blur eat many. 300 cost 15 % more tracking time than 200 and changed no
+    # measured jitter on the shared real clips. 120 with the 11 px LK window
+    # below: 0.55x the motion estimate's CPU of 200 corners and 15 px, and
+    # every real clip's output jitter within 1.5 % (one 11 % lower; issue 14).
+    max_corners: int = 120
     # Bucketing grid: one textured object can own at most one cell's share.
     grid_cols: int = 6
     grid_rows: int = 4
@@ -95,11 +97,13 @@ class MotionConfig:
     """Pyramidal Lucas-Kanade tracking and the robust fit between frames."""
 
     model: MotionModel = MotionModel.SIMILARITY
-    # 15 px window, 4 levels (16x): follows ~100 px/frame at the 640 px
+    # 11 px window, 4 levels (16x): follows ~80 px/frame at the 640 px
     # analysis size (violent hand shake); beyond that phase correlation takes
-    # over. A 21 px window cost 15 % more CPU for no jitter change on the
-    # shared real clips; 3 levels lost the 70 px jolts of tests/test_motion.py.
-    lk_window_px: int = 15
+    # over. A 21 px window cost 15 % more CPU than 15 px for no jitter change
+    # on the shared real clips; 11 px alone 0.7x the estimate's CPU of 15 px,
+    # every clip's jitter within 1.5 % (issue 14). 3 levels lost the 70 px
+    # jolts of tests/test_motion.py.
+    lk_window_px: int = 11
     lk_levels: int = 4
     # Forward-backward check (Kalal et al. 2010): a point tracked back must
     # land within this many analysis pixels of where it started.

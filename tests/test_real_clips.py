@@ -20,8 +20,6 @@ ZOOM = 1 / 0.9  # the default crop scales every remaining motion by this much
 #: Clips where the causal default is known to come out shakier than its input, and why.
 #: strict: the day one passes, the marker must go (and the README's limits with it).
 KNOWN = {
-    "car_speedbumps_1000x750.mp4": "two motion layers (dashboard and road) with motion blur at 15 fps: "
-                                   "the features' consensus and the dense measure disagree on a third of the frames",
     "foreman_face_pan_352x288.mp4": "a face filling the frame moves on its own; its motion is taken for the camera's",
 }
 
