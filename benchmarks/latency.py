@@ -11,6 +11,9 @@ fresh process, the CLI rehearses a live feed from it::
 * ``file``: OUT is an .mp4 file;
 * ``pipe``: OUT is ``-`` with ``--format mpegts``, its stdout drained by a
   reader thread as fast as it can (the bytes are thrown away);
+* ``fast``: the file figures beside the live ones: OUT an .mp4 file, without
+  ``--realtime`` (read as fast as the work goes, file x264 preset veryfast),
+  so fps is the rate stabcli holds and read->written is mostly the queue;
 * ``baseline``: each of the two again with ``--smoother none --crop 0``. The
   baseline still decodes, analyses the motion and encodes, but applies no
   correction, and with no crop zoom the warp is skipped altogether: the
@@ -99,7 +102,8 @@ WORK_P99_TARGET_MS = {(1280, 720, 30): 10.0, (1920, 1080, 30): 20.0}
 # (width, height, fps) -> p99 limit of read->written, ms: one frame period, 50 ms at 1080p30.
 WRITTEN_P99_TARGET_MS = {(1280, 720, 30): 1000 / 30, (640, 360, 60): 1000 / 60, (1920, 1080, 30): 50.0}
 BASELINE_ARGS = ["--smoother", "none", "--crop", "0"]
-OUTPUTS = ("file", "pipe")
+#: file and pipe: paced live runs; fast: the same clip to a file as fast as it goes (the file figures)
+OUTPUTS = ("file", "pipe", "fast")
 
 
 # --------------------------------------------------------------------------------------------
@@ -275,7 +279,10 @@ def child_stages(clip: str, out: str, cv_threads: str, x264_threads: str) -> dic
             frames.append(rec)
 
     pl.Stabilizer.push = push_timed
+    import resource
+
     extra = {} if x264_threads == "default" else {"threads": x264_threads}
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
     res = stabilize_file(clip, out, sink_opts=SinkOptions(extra=extra), overwrite=True, realtime=True)
     table = {k: np.array([f.get(k, 0.0) for f in frames]) * 1e3 for k in (*STAGES, "push", "push cpu")}
     table["other"] = table["push"] - sum(table[k] for k in STAGES)
@@ -284,7 +291,10 @@ def child_stages(clip: str, out: str, cv_threads: str, x264_threads: str) -> dic
                  "mean": float(table[k].mean()), "slow mean": float(table[k][slow].mean())}
              for k in (*STAGES, "other", "push", "push cpu")}
     lat = res.latency.as_dict()
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_ms = 1e3 * (ru.ru_utime - ru0.ru_utime + ru.ru_stime - ru0.ru_stime) / max(1, len(frames))
     return {"frames": len(frames), "slow": int(slow.sum()), "stages": stats, "dropped": lat["dropped"],
+            "process_cpu_ms": cpu_ms, "involuntary_switches": ru.ru_nivcsw - ru0.ru_nivcsw,
             "written_p99": lat["read_to_written_ms"]["p99_ms"], "work_p99": lat["work_ms"]["p99_ms"]}
 
 
@@ -294,7 +304,8 @@ def stage_lines(report: dict, label: str) -> list[str]:
             for k, v in st.items()]
     head = [f"{label}: stage", "p50 ms", "p99 ms", "mean ms", f"mean in the slowest 1 % ({report['slow']})"]
     return [format_table(head, rows),
-            f"  {report['frames']} frames, {report['dropped']} dropped; work p99 {report['work_p99']:.1f} ms, "
+            f"  {report['frames']} frames, {report['dropped']} dropped, process CPU {report['process_cpu_ms']:.1f} ms "
+            f"a frame (all threads); work p99 {report['work_p99']:.1f} ms, "
             f"read->written p99 {report['written_p99']:.1f} ms"]
 
 
@@ -338,7 +349,7 @@ class Run:
 
     size: tuple[int, int]
     fps: float
-    output: str  # "file" or "pipe"
+    output: str  # one of OUTPUTS
     baseline: bool
     load1: float
     measured: Measured | None = None
@@ -360,9 +371,10 @@ class Run:
                 f"{' (before)' if self.before else ''}")
 
 
-def stabilize_cmd(clip: str, out: str, stats_json: str, baseline: bool) -> list[str]:
+def stabilize_cmd(clip: str, out: str, stats_json: str, baseline: bool, realtime: bool = True) -> list[str]:
     """``python -m stabcli`` from the checkout's root: the checkout is what runs."""
-    cmd = [sys.executable, "-m", "stabcli", clip, "-o", out, "--realtime", "--stats-json", stats_json, "-q", "-y"]
+    cmd = [sys.executable, "-m", "stabcli", clip, "-o", out, "--stats-json", stats_json, "-q", "-y"]
+    cmd += ["--realtime"] if realtime else []
     if out == "-":
         cmd += ["--format", "mpegts"]
     return cmd + (BASELINE_ARGS if baseline else [])
@@ -374,9 +386,10 @@ def live_run(clip: str, tmp: str, size: tuple[int, int], fps: float, output: str
     w, h = size
     tag = f"{w}x{h}@{fps:g}.{output}.{'base' if baseline else 'stab'}.{preset or 'auto'}.{'before' if checkout else 'now'}"
     stats_json = os.path.join(tmp, f"{tag}.json")
-    out = os.path.join(tmp, f"{tag}.mp4") if output == "file" else "-"
+    out = "-" if output == "pipe" else os.path.join(tmp, f"{tag}.mp4")
     run = Run(size, fps, output, baseline, os.getloadavg()[0], preset=preset, before=bool(checkout))
-    cmd = stabilize_cmd(clip, out, stats_json, baseline) + (["--preset", preset] if preset else [])
+    cmd = stabilize_cmd(clip, out, stats_json, baseline, realtime=output != "fast")
+    cmd += ["--preset", preset] if preset else []
     cwd = checkout or str(ROOT)
     if output == "pipe":
         m, run.stdout_bytes = run_measured_drained(cmd, cwd=cwd)
@@ -392,7 +405,7 @@ def live_run(clip: str, tmp: str, size: tuple[int, int], fps: float, output: str
             run.stats = json.load(f)
         if output == "pipe" and run.stdout_bytes == 0:
             run.note = "nothing came out of stdout"
-    if output == "file" and os.path.exists(out):
+    if output != "pipe" and os.path.exists(out):
         if run.stats and run.stats.get("seconds"):
             run.mbps = os.path.getsize(out) * 8 / 1e6 / (run.stats["frames"] / fps or 1)
         os.remove(out)  # ~10 s of 1080p each: do not let them pile up in /tmp
@@ -713,11 +726,12 @@ def stages_main(args: argparse.Namespace, t_start: float, fingerprint: str) -> i
                                 f"{med(lambda r: r['stages']['LK']['p99']):.1f}",
                                 f"{med(lambda r: r['stages']['warp']['p99']):.1f}",
                                 f"{med(lambda r: r['written_p99']):.1f}", f"{med(lambda r: r['dropped']):g}",
+                                f"{med(lambda r: r['process_cpu_ms']):.1f}",
                                 f"{med(lambda r: r['load']):.2f}"])
     if summary:
         print()
         print(format_table(["feed", "cv:x264 threads", "runs", "push p50", "push p99", "push cpu p50", "LK p99",
-                            "warp p99", "read->written p99", "dropped", "load1"], summary))
+                            "warp p99", "read->written p99", "dropped", "process cpu/frame", "load1"], summary))
         print("  medians over the runs, taken in turn; ms")
     print()
     print_end(str(ROOT / "stabcli"), fingerprint, t_start, f"git {git_revision(str(ROOT))}")
@@ -768,7 +782,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             for baseline in (False,) if args.no_baseline else (False, True):
                 for output in args.outputs:
-                    if args.before_checkout and not baseline and output == "file":
+                    if args.before_checkout and not baseline and output != "pipe":
                         # The code before a change, first, on the same clip and in the same run.
                         run = live_run(clip, tmp, (w, h), fps, output, baseline, checkout=args.before_checkout)
                         runs.append(run)
