@@ -589,7 +589,7 @@ def target_lines(runs: list[Run]) -> list[str]:
     """PASS/MISS per target and output, for the default (stabilizing) runs."""
     lines = []
     for run in runs:
-        if run.baseline or run.preset or run.before:
+        if run.baseline or run.preset or run.before or run.output == "fast":  # targets are for live runs
             continue
         w, h = run.size
         feed = (w, h, round(run.fps))
