@@ -301,3 +301,49 @@ def test_live_runs_pick_an_x264_preset_the_machine_can_hold(tmp_path):
     assert res.returncode == 0, res.stderr
     assert _x264_subme(tmp_path / "mine.mp4") == 0
     assert run_cli(src, "-o", tmp_path / "file.mp4", "-q")[0] == 0 and _x264_subme(tmp_path / "file.mp4") == 2
+
+
+def _x264_setting(path, name: str) -> int:
+    import re
+
+    m = re.search(rb" " + name.encode() + rb"=(\d+)", open(path, "rb").read())
+    assert m, f"no x264 {name} in the stream"
+    return int(m.group(1))
+
+
+def test_live_encoder_gives_each_frame_out_at_once(tmp_path, clip_with_audio):
+    # Frame threads make x264 hold threads - 1 frames back (67 ms at 30 fps on two cores)
+    # before giving the first out; a live run uses slice threads, which hold none.
+    assert stabilize_cmd(clip_with_audio, "-o", tmp_path / "live.mp4", "-q", "--realtime").returncode == 0
+    assert _x264_setting(tmp_path / "live.mp4", "sliced_threads") == 1
+    assert _x264_setting(tmp_path / "live.mp4", "bframes") == 0
+
+
+def test_read_to_written_counts_the_frames_an_encoder_holds_back():
+    import time
+
+    from stabcli.io.writer import ThreadedWriter
+
+    class HoldsTwo:
+        """An encoder with two frames of delay: nothing out for the first two, then one a call."""
+
+        def __init__(self):
+            self.n = 0
+
+        def write(self, image, pts):
+            self.n += 1
+            time.sleep(0.02)
+            return 0 if self.n <= 2 else 1
+
+        def close(self):
+            pass
+
+    got = []
+    w = ThreadedWriter(HoldsTwo(), on_written=got.append)
+    for i in range(5):
+        w.write(None, i, time.perf_counter())
+        time.sleep(0.03)
+    w.close()
+    assert len(got) == 5  # the flush gave out the last two
+    # Frame 0 came out with the third write: two more frame periods than its own encode.
+    assert got[0] >= 0.06, got

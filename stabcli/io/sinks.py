@@ -91,7 +91,8 @@ def live_preset(width: int, height: int, fps: float, cores: int | None = None) -
 
 
 class Sink(Protocol):
-    def write(self, image: np.ndarray, pts: int | None) -> None: ...
+    def write(self, image: np.ndarray, pts: int | None) -> int | None:
+        """Encode one frame; the number of frames whose bytes went out (None: this one, at once)."""
 
     def copy_packet(self, packet: av.Packet) -> None: ...
 
@@ -164,7 +165,10 @@ class AVSink:
         if plan.qscale is not None:  # no crf: a fixed quantiser (FFmpeg's -q:v)
             self._v.codec_context.qscale = True
             self._v.codec_context.global_quality = plan.qscale
-        self._v.thread_type = "AUTO"
+        # Live: slice threads, as x264's zerolatency tuning means them. PyAV's AUTO asks FFmpeg
+        # for frame threads, and x264 then holds threads - 1 frames (2 on two cores: 67 ms at
+        # 30 fps) before the first comes out, a delay the operator sees and no queue shows.
+        self._v.thread_type = "SLICE" if opts.live else "AUTO"
         if info.rotation_deg:
             self._v.set_display_rotation(info.rotation_deg)
         self._copy = {}
@@ -207,7 +211,8 @@ class AVSink:
             elif plan.note:
                 self.notes.append(plan.note)
 
-    def write(self, image: np.ndarray, pts: int | None) -> None:
+    def write(self, image: np.ndarray, pts: int | None) -> int:
+        """Encode and mux one frame; returns how many video packets (frames) came out of the encoder."""
         w, h = self.size
         if isinstance(image, YUV420):
             # Planes straight to a 4:2:0 encoder: no colour conversion, and no copy when the
@@ -228,11 +233,12 @@ class AVSink:
         frame.pts, frame.time_base = pts, self._tb
         self._last_pts = pts
         self._n += 1
-        self._encode(frame)
+        out = self._encode(frame)
         self.frames_written += 1
         self.bytes_written_at = time.perf_counter()
+        return out
 
-    def _encode(self, frame) -> None:
+    def _encode(self, frame) -> int:
         """Encode ``frame`` (None: flush) and mux what comes out.
 
         The encoder opens on the first frame and the muxer writes its header
@@ -240,10 +246,12 @@ class AVSink:
         that do not go together fail with a bare EINVAL. FFmpeg's log says
         why, so it is listened to until the header is out, and said instead.
         """
+        n = 0
         if self._header_done:
             for packet in self._v.encode(frame):
                 self._c.mux(packet)
-            return
+                n += 1
+            return n
         from .fflog import listening
 
         try:
@@ -251,11 +259,13 @@ class AVSink:
                 for packet in self._v.encode(frame):
                     self._c.mux(packet)
                     self._header_done = True
+                    n += 1
         except av.error.FFmpegError as e:
             if said[0] and getattr(e, "errno", None) not in _DISK_ERRNOS:
                 raise StabError(f"encoder {self._codec!r} cannot write {self._c.format.name.split(',')[0]} "
                                 f"output: {said[0]} (choose another --codec or output container)") from None
             raise
+        return n
 
     def _rising(self, pts: int) -> int:
         """``pts`` made safe to mux: rising, and without jumps a damaged input makes.

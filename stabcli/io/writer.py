@@ -45,7 +45,8 @@ class ThreadedWriter:
     sink : the sink every call is made on, from the worker thread.
     max_queued : items waiting at most.
     on_written : called on the worker as ``on_written(seconds since read)``
-        after each frame has been encoded and muxed.
+        once each frame's bytes are out: an encoder that holds frames back
+        (x264's frame threads, B-frames) reports them later, and the delay counts.
     stall_timeout_s : seconds one sink call may block before the caller gets
         :class:`OutputStalled`; None waits for ever.
     """
@@ -62,6 +63,7 @@ class ThreadedWriter:
         self._stop = False
         self._closed = False
         self._busy_since: float | None = None  # monotonic time the current sink call began
+        self._held: deque = deque()  # read times of frames the encoder took but has not given out yet
         self._thread = threading.Thread(target=self._run, name="stabcli-writer", daemon=True)
         self._thread.start()
 
@@ -99,6 +101,14 @@ class ThreadedWriter:
             err, self._error = self._error, None
             raise err
 
+    def _written(self, n: int) -> None:
+        """``n`` more frames came out of the encoder, oldest first (no B-frames reorder a live stream)."""
+        now = time.perf_counter()
+        for _ in range(min(n, len(self._held))):
+            read_at = self._held.popleft()
+            if self.on_written is not None and read_at is not None:
+                self.on_written(now - read_at)
+
     def _run(self) -> None:
         while True:
             with self._cv:
@@ -110,13 +120,14 @@ class ThreadedWriter:
                 self._busy_since = time.monotonic()
             try:
                 if kind == "frame":
-                    self.sink.write(payload, pts)
-                    if self.on_written is not None and read_at is not None:
-                        self.on_written(time.perf_counter() - read_at)
+                    self._held.append(read_at)
+                    out = self.sink.write(payload, pts)
+                    self._written(len(self._held) if out is None else out)
                 elif kind == "packet":
                     self.sink.copy_packet(payload)
                 else:
                     self.sink.close()
+                    self._written(len(self._held))  # the encoder's flush gave out the rest
             except BaseException as e:  # handed to the caller's thread
                 with self._cv:
                     self._busy_since = None
