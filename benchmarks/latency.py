@@ -573,7 +573,7 @@ def ms4(s: dict) -> str:
 
 
 HEADER = ["run", "fps", "frames", "dropped", "work ms p50/p95/p99/max", "read->enc p99", "read->written ms p50/p95/p99/max",
-          "cpu s", "Mbit/s", "load1"]
+          "cpu s", "cpu ms/frame", "Mbit/s", "load1"]
 
 
 def table_row(run: Run) -> list[str]:
@@ -582,6 +582,7 @@ def table_row(run: Run) -> list[str]:
     s = run.stats
     return [run.label, f"{s['fps']:.1f}", str(s["frames"]), str(s["dropped"]), ms4(s["work_ms"]),
             f"{s['read_to_encoder_ms']['p99_ms']:.1f}", ms4(s["read_to_written_ms"]), f"{run.measured.cpu_s:.1f}",
+            f"{1000 * run.measured.cpu_s / max(1, s['frames']):.1f}",
             f"{run.mbps:.2f}" if run.mbps else "-", f"{run.load1:.2f}"]
 
 
@@ -615,7 +616,7 @@ def print_latency_table(rows: list[list[str]], runs: list[Run]) -> None:
     print(format_table(HEADER, rows))
     print("  fps = frames out / run time (paced at the clip's rate); dropped = stale frames skipped by the live reader;"
           " ms per frame; read->enc = read -> handed to the encoder; cpu s = user+system of the process,"
-          " all threads; load1 = 1-min load average before the run")
+          " all threads (per frame out: the cost that does not move with the load); load1 = 1-min load average before the run")
     print()
     print("targets (default stabilizing runs):")
     lines = target_lines(runs)
