@@ -59,10 +59,19 @@ Usage::
     python benchmarks/latency.py [--seconds N] [--sizes 640x360,640x360@60,1280x720,1920x1080] [--fps 30]
                                  [--profile] [--smoothers-only]
     python benchmarks/latency.py --view-only [--view-pairs 3]    # only the --view cost at 720p
+    python benchmarks/latency.py --stages --sizes 1280x720 [--threads default:default,1:1] [--repeat 3]
 
 First, each live smoother's own time per frame (``push`` + ``applied``, the
 fastest of three passes per frame) on the largest size's camera path, with
 the planner's target (p99 <= 1 ms) checked; ``--smoothers-only`` stops there.
+
+``--stages`` (with ``--threads CV:X264,...`` and ``--repeat N``) only runs
+each feed live in-process with every stage of ``Stabilizer.push`` timed per
+frame (analysis copy, blank/cut checks, LK, corner detection, the fit, phase
+correlation, the warp, the rest), p50/p99 and the mean in the slowest 1 %
+of frames, beside the push's own thread CPU time: a spike with little CPU is
+a wait for a core, not work. ``--before-checkout DIR`` runs each feed's file
+outputs with the stabcli of DIR first, in the same run.
 
 ``--profile`` adds a cProfile of ``Stabilizer.push`` over 200 frames of the
 largest clip (top entries by own time). The machine may be shared and has
