@@ -222,6 +222,7 @@ def _write(run: _Run) -> None:
     src, info, stab, target, taps, result = run.src, run.info, run.stab, run.target, run.taps, run.result
     output, t0 = target.path, run.t0
     lat = result.latency
+    lat.live, lat.feed_fps = run.live, info.fps or 0.0  # --stats reads a live run against the feed's period
     sink = writer = reader = None
     old_xfsz = None
 

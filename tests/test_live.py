@@ -170,7 +170,15 @@ def test_realtime_paces_a_file_and_reports_latency(tmp_path, clip_with_audio):
     for key in ("work_ms", "read_to_encoder_ms", "read_to_written_ms"):
         s = d[key]
         assert 0 < s["p50_ms"] <= s["p95_ms"] <= s["p99_ms"] <= s["max_ms"]
-    assert b"p99" in res.stderr
+    assert d["live"] is True and d["feed_fps"] == FPS
+    err = res.stderr.decode()
+    # The live figures are judged against the frame period; a file run says it is one.
+    assert "stats: live run: 90 frames" in err and "one frame every 33.3 ms), 0 dropped" in err, err
+    assert "stabilization work p50" in err and "read -> written" in err and "p99" in err
+    res = stabilize_cmd(clip_with_audio, "-o", tmp_path / "f.mp4", "-q", "--stats")
+    err = res.stderr.decode()
+    assert res.returncode == 0 and "stats: file run: 90 frames" in err and "x the clip's 30 fps" in err, err
+    assert "read -> written is the queue" in err
 
 
 def test_live_rejects_a_look_ahead_smoother(clip_with_audio, tmp_path):
@@ -294,3 +302,49 @@ def test_live_runs_pick_an_x264_preset_the_machine_can_hold(tmp_path):
     assert res.returncode == 0, res.stderr
     assert _x264_subme(tmp_path / "mine.mp4") == 0
     assert run_cli(src, "-o", tmp_path / "file.mp4", "-q")[0] == 0 and _x264_subme(tmp_path / "file.mp4") == 2
+
+
+def _x264_setting(path, name: str) -> int:
+    import re
+
+    m = re.search(rb" " + name.encode() + rb"=(\d+)", open(path, "rb").read())
+    assert m, f"no x264 {name} in the stream"
+    return int(m.group(1))
+
+
+def test_live_encoder_gives_each_frame_out_at_once(tmp_path, clip_with_audio):
+    # Frame threads make x264 hold threads - 1 frames back (67 ms at 30 fps on two cores)
+    # before giving the first out; a live run uses slice threads, which hold none.
+    assert stabilize_cmd(clip_with_audio, "-o", tmp_path / "live.mp4", "-q", "--realtime").returncode == 0
+    assert _x264_setting(tmp_path / "live.mp4", "sliced_threads") == 1
+    assert _x264_setting(tmp_path / "live.mp4", "bframes") == 0
+
+
+def test_read_to_written_counts_the_frames_an_encoder_holds_back():
+    import time
+
+    from stabcli.io.writer import ThreadedWriter
+
+    class HoldsTwo:
+        """An encoder with two frames of delay: nothing out for the first two, then one a call."""
+
+        def __init__(self):
+            self.n = 0
+
+        def write(self, image, pts):
+            self.n += 1
+            time.sleep(0.02)
+            return 0 if self.n <= 2 else 1
+
+        def close(self):
+            pass
+
+    got = []
+    w = ThreadedWriter(HoldsTwo(), on_written=got.append)
+    for i in range(5):
+        w.write(None, i, time.perf_counter())
+        time.sleep(0.03)
+    w.close()
+    assert len(got) == 5  # the flush gave out the last two
+    # Frame 0 came out with the third write: two more frame periods than its own encode.
+    assert got[0] >= 0.06, got

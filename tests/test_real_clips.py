@@ -20,15 +20,23 @@ ZOOM = 1 / 0.9  # the default crop scales every remaining motion by this much
 #: Clips where the causal default is known to come out shakier than its input, and why.
 #: strict: the day one passes, the marker must go (and the README's limits with it).
 KNOWN = {
-    "car_speedbumps_1000x750.mp4": "two motion layers (dashboard and road) with motion blur at 15 fps: "
-                                   "the features' consensus and the dense measure disagree on a third of the frames",
     "foreman_face_pan_352x288.mp4": "a face filling the frame moves on its own; its motion is taken for the camera's",
+}
+#: Clips whose measured result swings either way with any analysis setting: not strict.
+#: car_speedbumps: the independent metric follows the dashboard filling the lower half (fixed to
+#: the camera), not the road; ratio@1x over its first 90 frames went 0.64 / 0.83 / 1.06 / 1.14 for
+#: 200/15, 120/11, 200/11 and 120/15 corners/LK window (measured with stabilize_file at each setting, session 4).
+UNSTABLE = {
+    "car_speedbumps_1000x750.mp4": "the metric follows the dashboard fixed to the camera; swings with any setting",
 }
 
 
 def mark(clip):
-    reason = KNOWN.get(clip.name)
-    return pytest.param(clip, id=clip.name, marks=pytest.mark.xfail(strict=True, reason=reason) if reason else ())
+    if clip.name in KNOWN:
+        return pytest.param(clip, id=clip.name, marks=pytest.mark.xfail(strict=True, reason=KNOWN[clip.name]))
+    if clip.name in UNSTABLE:
+        return pytest.param(clip, id=clip.name, marks=pytest.mark.xfail(strict=False, reason=UNSTABLE[clip.name]))
+    return pytest.param(clip, id=clip.name)
 
 
 def head(path, n):
