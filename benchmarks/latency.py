@@ -697,6 +697,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def render_feed(tmp: str, w: int, h: int, fps: float, seconds: float):
+    """Render the synthetic hand-held clip of one feed into ``tmp``: ``(name, path, child result)``."""
+    name = feed_name(w, h, fps)
+    clip = os.path.join(tmp, f"synth_{w}x{h}@{fps:g}.mkv")
+    m = run_child("render", str(w), str(h), str(seconds), clip, str(fps))
+    if not m.ok:
+        print(f"rendering {name}: {failure(m)}")
+    return name, clip, m
+
+
 def stages_main(args: argparse.Namespace, t_start: float, fingerprint: str) -> int:
     """``--stages``: per-stage tables, then per feed and setting the medians over ``--repeat`` runs taken in turn."""
     import statistics
@@ -704,11 +714,8 @@ def stages_main(args: argparse.Namespace, t_start: float, fingerprint: str) -> i
     summary: list[list[str]] = []
     with tempfile.TemporaryDirectory(prefix="stabcli-stages-") as tmp:
         for w, h, fps in args.sizes:
-            name = feed_name(w, h, fps)
-            clip = os.path.join(tmp, f"synth_{w}x{h}@{fps:g}.mkv")
-            m = run_child("render", str(w), str(h), str(args.seconds), clip, str(fps))
+            name, clip, m = render_feed(tmp, w, h, fps, args.seconds)
             if not m.ok:
-                print(f"rendering {name}: {failure(m)}")
                 continue
             settings = args.threads.split(",")
             got: dict[str, list[dict]] = {s: [] for s in settings}
@@ -779,11 +786,8 @@ def main(argv: list[str] | None = None) -> int:
         return stages_main(args, t_start, fingerprint)
     with tempfile.TemporaryDirectory(prefix="stabcli-latency-") as tmp:
         for w, h, fps in args.sizes:
-            name = feed_name(w, h, fps)
-            clip = os.path.join(tmp, f"synth_{w}x{h}@{fps:g}.mkv")
-            m = run_child("render", str(w), str(h), str(args.seconds), clip, str(fps))
+            name, clip, m = render_feed(tmp, w, h, fps, args.seconds)
             if not m.ok:
-                print(f"rendering {name}: {failure(m)}")
                 rows.append([name, f"no clip: {failure(m)}"])
                 continue
             print(f"rendered {name}: {m.report.get('frames')} frames in {m.seconds:.1f} s", flush=True)
