@@ -117,12 +117,10 @@ def frame_record(index: int, time_s: float, estimate, raw: np.ndarray, path: np.
     ``smoothed`` is the smoother's :class:`~stabcli.smoothing.Smoothed` (its
     gain and innovation), None where no smoother ran (a planned pass).
     """
-    nan = np.full(4, np.nan)
-    gain = smoothed.gain if smoothed is not None else nan
-    innovation = smoothed.innovation if smoothed is not None else nan
-    return FrameRecord(index, time_s, estimate.params, raw, path, correction, factor, gain, innovation,
-                       estimate.features, estimate.tracked, estimate.inliers, estimate.method, estimate.failure,
-                       estimate.scene_cut, tracks, zoom=zoom)
+    filter_view = {} if smoothed is None else {"gain": smoothed.gain, "innovation": smoothed.innovation}
+    return FrameRecord(index, time_s, estimate.params, raw, path, correction, factor, estimate.features,
+                       estimate.tracked, estimate.inliers, estimate.method, estimate.failure, estimate.scene_cut,
+                       tracks=tracks, zoom=zoom, **filter_view)
 
 
 class StabilizerBase:

@@ -112,11 +112,8 @@ class Stabilizer(StabilizerBase):
         if self._smoother is None:
             self._start(self.clock.size)
         gray, scale = analysis_gray(luma, self.config.features.analysis_width)
-        est = self.estimator.estimate(gray, scale)
-        tracks = None
-        if self.record_tracks and self.estimator.last_tracks is not None:
-            a, b, inl = self.estimator.last_tracks
-            tracks = (a * scale, b * scale, inl.copy())
+        est = self.estimator.estimate(gray, scale, keep_tracks=self.record_tracks)
+        tracks = est.tracks
         if est.scene_cut:
             self._smoother.reset(self._raw)
         self._raw = self._raw + est.params

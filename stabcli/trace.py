@@ -22,14 +22,17 @@ class FrameRecord:
     smoothed_path: np.ndarray  # what the smoother wanted
     correction: np.ndarray  # what was applied (after the crop limit)
     limit_factor: float  # 1.0 = correction as wanted, < 1 = cut back by the crop budget
-    gain: np.ndarray
-    innovation: np.ndarray
     features: int
     tracked: int
     inliers: int
     method: str
     failure: str | None
     scene_cut: bool
+    #: The smoother's own view, per axis, where it has one (NaN where not: a planned pass, or a
+    #: smoother without a gain): the share of each new measurement it took, and measurement minus
+    #: prediction.
+    gain: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
+    innovation: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
     #: Only with ``Stabilizer(record_tracks=True)``: (previous (N, 2), current (N, 2),
     #: inlier mask (N,)) of the tracked points in full-resolution pixels.
     tracks: tuple | None = None

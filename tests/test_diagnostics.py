@@ -106,7 +106,8 @@ def test_fallback_reasons_are_in_the_trace(run):
 
 def _record(i: int, gain=np.nan, failure=None) -> FrameRecord:
     v = np.array([0.5 * i, -1.0, 1e-3, 0.0])
-    return FrameRecord(i, i / FPS, v, v, v, v, 1.0, np.full(4, gain), v, 200, 190, 180, "lk", failure, False)
+    return FrameRecord(i, i / FPS, v, v, v, v, 1.0, 200, 190, 180, "lk", failure, False, gain=np.full(4, gain),
+                       innovation=v)
 
 
 def test_json_trace_is_valid_after_every_frame_even_unclosed(tmp_path):

@@ -454,7 +454,7 @@ def _record(failure=None, limit=1.0):
     from stabcli.trace import FrameRecord
 
     z = np.zeros(4)
-    return FrameRecord(0, 0.0, z, z, z, z, limit, z, z, 100, 90, 80, "lk", failure, False)
+    return FrameRecord(0, 0.0, z, z, z, z, limit, 100, 90, 80, "lk", failure, False, gain=z, innovation=z)
 
 
 def test_summary_names_fallbacks_without_blanked_figures_and_counts_real_holds():

@@ -10,7 +10,7 @@ violent jolt must not stop a live feed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -39,6 +39,9 @@ class MotionEstimate:
     inliers: int = 0
     failure: str | None = None
     scene_cut: bool = False
+    #: With ``estimate(..., keep_tracks=True)``: the points the fit used, in full-resolution
+    #: pixels: (previous (N, 2), current (N, 2), inlier mask (N,)); None otherwise.
+    tracks: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
     def ok(self) -> bool:
@@ -117,9 +120,8 @@ class MotionEstimator:
             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
         )
         self._hann: np.ndarray | None = None
-        #: Points of the last estimate in analysis pixels, for overlays:
-        #: (previous (N, 2), current (N, 2), inlier mask (N,)), or None.
-        self.last_tracks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # The points the current frame's fit used, analysis pixels (see MotionEstimate.tracks).
+        self._tracks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._prev_std = 0.0
         # --ignore rectangles, input pixels; converted to analysis pixels per frame.
         self._ignore_px = np.array(self.fcfg.ignore_px, np.float64).reshape(-1, 4)
@@ -130,14 +132,22 @@ class MotionEstimator:
         """Corners currently tracked, (N, 2) analysis pixels (for overlays)."""
         return self._pts.reshape(-1, 2)
 
-    def estimate(self, gray: np.ndarray, scale: float = 1.0) -> MotionEstimate:
+    def estimate(self, gray: np.ndarray, scale: float = 1.0, keep_tracks: bool = False) -> MotionEstimate:
         """Motion from the previous frame to ``gray``.
 
-        ``scale`` converts analysis pixels to full-resolution pixels.
+        ``scale`` converts analysis pixels to full-resolution pixels. With
+        ``keep_tracks`` the estimate carries the points its fit used (overlays).
         """
+        self._tracks = None
+        est = self._estimate(gray, scale)
+        if keep_tracks and self._tracks is not None:
+            a, b, inl = self._tracks
+            est = replace(est, tracks=(a * scale, b * scale, inl.copy()))
+        return est
+
+    def _estimate(self, gray: np.ndarray, scale: float) -> MotionEstimate:
         prev, self._prev = self._prev, gray
         self._ignore = self._ignore_px / scale
-        self.last_tracks = None
         hist = _hist(gray)
         prev_hist, self._prev_hist = self._prev_hist, hist
         # Once per frame, by OpenCV: numpy's std() converts the picture to float64 first
@@ -215,7 +225,7 @@ class MotionEstimator:
             return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure="robust fit found no consensus")
         inl = inl.ravel().astype(bool)
         n_in = int(inl.sum())
-        self.last_tracks = (a, b, inl)
+        self._tracks = (a, b, inl)
         # Keep only inliers: outliers sit on movers and would drag the next fit.
         self._pts = b[inl].reshape(-1, 1, 2)
         if n_in < m.min_inliers:
