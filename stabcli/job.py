@@ -44,7 +44,7 @@ from .modes import live_refusal, needs_two_passes
 from .offline import PlannedStabilizer, first_pass
 from .pipeline import Stabilizer
 from .result import RunResult
-from .signals import deferred_signals, stop_on_signals
+from .signals import Stopped, deferred_signals, stop_on_signals
 from .stream import DownstreamClosed, run_stream, writing
 from .trace import FrameRecord
 
@@ -321,6 +321,14 @@ def _finish(run: _Run, end, sink, writer, reader) -> None:
     # feed had ended (no data for the timeout) is not work either.
     result.seconds = lat.seconds = max(0.0, time.perf_counter() - run.t0 - getattr(src, "idle_s", 0.0))
     lat.frames = result.frames_out
+    if target.is_file and result.frames_out == 0 and result.interrupted:
+        # Stopped before its first frame was written: nothing to keep, and nothing lost. A signal
+        # ends the command as one that came before the run ("interrupted; nothing written", 130).
+        target.discard()
+        run.taps.abort()
+        if result.signal is not None:
+            raise Stopped(signal.Signals[result.signal])
+        return
     if target.is_file:
         _put_in_place(target, result.frames_out, run.input_spec)
     # The video is safe; diagnostics come after it, so none of theirs can cost it.

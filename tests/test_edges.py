@@ -455,6 +455,26 @@ def _loading_ffmpeg(pid: int) -> bool:
         return False
 
 
+def test_a_stop_before_the_first_frame_leaves_nothing_and_is_an_interrupt(tmp_path, clip):
+    """A signal inside the frame loop before any frame was written: the run ends as one stopped
+    before it began (KeyboardInterrupt with the signal's name: "interrupted; nothing written", 130),
+    not as "no frame could be stabilized"; a requested stop returns an interrupted, empty result."""
+    from stabcli.job import stabilize_file
+    from stabcli.signals import Stopped
+
+    out = tmp_path / "out.mp4"
+
+    def signal_now():
+        raise Stopped(signal.SIGTERM)
+
+    with pytest.raises(KeyboardInterrupt) as stopped:
+        stabilize_file(str(clip), str(out), should_stop=signal_now)
+    assert stopped.value.signame == "SIGTERM" and not out.exists() and leftovers(tmp_path) == []
+    r = stabilize_file(str(clip), str(out), should_stop=lambda: True)
+    assert r.interrupted and r.signal is None and r.frames_out == 0
+    assert not out.exists() and leftovers(tmp_path) == []
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/maps")
 @pytest.mark.parametrize("delay", [0.0, 0.1, 0.3])
 def test_ctrl_c_at_start_up_is_one_line(tmp_path, clip, delay):
