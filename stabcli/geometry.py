@@ -92,25 +92,50 @@ def limit_correction(correction: np.ndarray, zoom: float, size: tuple[int, int],
     With ``zoom <= 1`` there is no budget and the correction is returned as is
     (the border policy fills what is uncovered).
     """
-    if zoom <= 1.0 or window_inside(frame_warp(correction, zoom, size), size):
+    if zoom <= 1.0 or _inside_many(correction, (1.0,), zoom, size)[0]:
         return correction, 1.0
     lo = _largest_inside(correction, zoom, size, 1.0, steps)
     return correction * lo, lo
 
 
+def _inside_many(correction: np.ndarray, alphas: np.ndarray, zoom: float, size: tuple[int, int]) -> np.ndarray:
+    """For each ``alpha``: does ``alpha * correction``, zoomed, sample only inside the frame?
+
+    :func:`window_inside` of :func:`frame_warp` for many scalings at once, in closed
+    form: an output corner ``q`` samples ``c + e^-ds R(-da) ((q - c) / zoom - t)``.
+    """
+    w, h = size
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    dx, dy, da, ds = (float(v) for v in correction[:4])
+    a = np.asarray(alphas, np.float64)[:, None]
+    ux = (np.array([0.0, w - 1, 0.0, w - 1]) - cx) / zoom - a * dx
+    uy = (np.array([0.0, 0.0, h - 1, h - 1]) - cy) / zoom - a * dy
+    s = np.exp(-a * ds)
+    c, n = s * np.cos(-a * da), s * np.sin(-a * da)
+    x, y = c * ux - n * uy + cx, n * ux + c * uy + cy
+    return ((x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)).all(axis=1)
+
+
+def _leading(ok: np.ndarray) -> int:
+    """How many of ``ok`` are true before the first false."""
+    return len(ok) if ok.all() else int(np.argmin(ok))
+
+
 def _largest_inside(correction: np.ndarray, zoom: float, size: tuple[int, int], hi: float, steps: int) -> float:
     """Largest ``alpha`` in ``[0, hi]`` (to ``hi / 2**steps``) keeping ``alpha * correction`` inside.
 
-    0 is always feasible: no correction with ``zoom >= 1`` samples inside the frame.
+    0 is always feasible: no correction with ``zoom >= 1`` samples inside the frame. Two
+    vectorised passes over a coarse and a fine grid (``2**steps`` points in all) find what
+    a bisection of ``steps`` steps would, for a tenth of its cost: this runs every frame.
     """
-    lo = 0.0
-    for _ in range(steps):
-        mid = 0.5 * (lo + hi)
-        if window_inside(frame_warp(correction * mid, zoom, size), size):
-            lo = mid
-        else:
-            hi = mid
-    return lo
+    n1 = 2 ** (steps // 2)
+    n2 = 2 ** (steps - steps // 2)
+    k = _leading(_inside_many(correction, hi * np.arange(1, n1 + 1) / n1, zoom, size))
+    lo = hi * k / n1
+    if k == n1:
+        return lo
+    fine = lo + hi / n1 * np.arange(1, n2 + 1) / n2
+    return lo + hi / n1 * _leading(_inside_many(correction, fine, zoom, size)) / n2
 
 
 def budget_usage(correction: np.ndarray, zoom: float, size: tuple[int, int], steps: int = 12) -> float:
@@ -123,6 +148,6 @@ def budget_usage(correction: np.ndarray, zoom: float, size: tuple[int, int], ste
         return 0.0
     if not np.any(correction):
         return 0.0
-    if window_inside(frame_warp(correction * 4.0, zoom, size), size):
+    if _inside_many(correction, (4.0,), zoom, size)[0]:
         return 0.25
     return 1.0 / max(_largest_inside(correction, zoom, size, 4.0, steps), 1e-6)
