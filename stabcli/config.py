@@ -105,8 +105,12 @@ class MotionConfig:
     # jolts of tests/test_motion.py.
     lk_window_px: int = 11
     lk_levels: int = 4
-    # Forward-backward check (Kalal et al. 2010): a point tracked back must
-    # land within this many analysis pixels of where it started.
+    # Forward-backward check (Kalal et al. 2010): each point is tracked back, and must land
+    # within fb_max_error_px analysis pixels of where it started. Off by default: the robust
+    # fit already rejects the points LK lost, and on the 12 real clips (first 100 frames) the
+    # median jitter ratio@1x was 1.41 with the check and 1.43 without, every clip within 3 %
+    # but car_speedbumps (+11 %), for half of LK's time (file runs 1.35x faster; issue 14).
+    backward_check: bool = False
     fb_max_error_px: float = 1.0
     ransac_threshold_px: float = 1.5
     min_inliers: int = 12

@@ -196,9 +196,11 @@ class MotionEstimator:
             self._pts = np.empty((0, 1, 2), np.float32)
             return MotionEstimate(ZERO, "hold", n_feat, failure=f"only {len(p0)} features")
         p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, curr, p0, None, **self._lk)
-        p0r, st_b, _ = cv2.calcOpticalFlowPyrLK(curr, prev, p1, None, **self._lk)
-        fb = np.linalg.norm((p0 - p0r).reshape(-1, 2), axis=1)
-        good = (st.ravel() == 1) & (st_b.ravel() == 1) & (fb < m.fb_max_error_px)
+        good = st.ravel() == 1
+        if m.backward_check:
+            p0r, st_b, _ = cv2.calcOpticalFlowPyrLK(curr, prev, p1, None, **self._lk)
+            fb = np.linalg.norm((p0 - p0r).reshape(-1, 2), axis=1)
+            good &= (st_b.ravel() == 1) & (fb < m.fb_max_error_px)
         h, w = curr.shape
         inside = (p1[:, 0, 0] >= 0) & (p1[:, 0, 0] < w) & (p1[:, 0, 1] >= 0) & (p1[:, 0, 1] < h)
         good &= inside
