@@ -496,9 +496,14 @@ def test_ctrl_c_at_start_up_is_one_line(tmp_path, clip, delay):
 
 def test_sigterm_during_the_first_pass_says_so(tmp_path, long_clip):
     proc = start(long_clip, "-o", tmp_path / "out.mp4", "--smoother", "l1")
-    time.sleep(2.5)
+    seen, deadline = "", time.time() + 60
+    while "pass 1/2" not in seen and time.time() < deadline:  # the first pass has begun (its bar)
+        ch = proc.stderr.read(1)
+        if not ch:
+            break
+        seen += ch
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=30)
+    err = seen + proc.communicate(timeout=30)[1]
     assert proc.returncode == 130, err
     lines = [ln for ln in err.splitlines() if "error" in ln]
     assert lines == ["stabilize: error: stopped by SIGTERM; nothing written"], err
