@@ -406,7 +406,7 @@ def test_legends_sit_beside_the_data_not_on_it(run):
 
 @pytest.mark.parametrize("smoother,gain", [("kalman", True), ("lag", True), ("l1", False), ("none", False)])
 def test_gain_figure_only_where_there_is_a_gain(tmp_path, handheld, smoother, gain):
-    from stabcli.diagnostics.plots import figure_paths
+    from stabcli.diagnostics.report import figure_paths
 
     src = tmp_path / "in.mp4"
     write_clip(str(src), handheld[0][:30], FPS)

@@ -152,7 +152,7 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite):
     their paths.
     """
     from ..diagnostics.dump import read_trace, read_trace_meta
-    from ..diagnostics.plots import figure_paths, plot_all
+    from ..diagnostics.report import figure_paths, plot_all
     from ..io.target import plan_targets
 
     columns = _guarded(read_trace, trace)

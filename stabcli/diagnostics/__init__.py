@@ -13,7 +13,8 @@ and ``needs_tracks``.
 
 from .dump import COLUMNS, TraceRecorder, TraceWriter, read_trace, record_row, trace_columns
 from .overlay import CompareTap, TrackOverlayTap
-from .plots import PlotTap, plot_all, plot_features, plot_gain, plot_motion, plot_path, plot_summary
+from .plots import plot_features, plot_gain, plot_motion, plot_path, plot_summary
+from .report import PlotTap, plot_all
 
 __all__ = ["COLUMNS", "TraceRecorder", "TraceWriter", "read_trace", "record_row", "trace_columns",
            "CompareTap", "TrackOverlayTap", "PlotTap", "plot_all", "plot_features", "plot_gain",

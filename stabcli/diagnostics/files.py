@@ -15,7 +15,7 @@ def diagnostics_wanted(config, transforms: str | None = None, plot_dir: str | No
                        plot_format: str = "png", show_tracks: str | None = None,
                        compare: str | None = None) -> list[tuple[str, str]]:
     """``(option, path)`` of every diagnostics file asked for (the figures of ``--plot`` one by one)."""
-    from .plots import figure_paths
+    from .report import figure_paths
 
     wanted = [("--transforms", transforms), ("--show-tracks", show_tracks), ("--compare", compare)]
     if plot_dir:

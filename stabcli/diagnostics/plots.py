@@ -13,7 +13,6 @@ the smoothed camera in green, the crop budget as dashed black lines.
 from __future__ import annotations
 
 import math
-import os
 import re
 from collections import Counter
 
@@ -27,7 +26,7 @@ BUDGET_COLOR = "black"
 FALLBACK_COLOR = "#d62728"
 AXIS_COLORS = {"x": "#1f77b4", "y": "#ff7f0e", "angle": "#9467bd", "scale": "#8c564b"}
 
-#: Figures written by :func:`plot_all`, in order (file name stems).
+#: Figures written by :func:`~stabcli.diagnostics.report.plot_all`, in order (file name stems).
 FIGURES = ("motion", "path", "gain", "features", "summary")
 
 
@@ -224,7 +223,8 @@ def _finish(axes) -> None:
         ax.set_xlabel("frame")
 
 
-def _check(t: dict) -> None:
+def require_frames(t: dict) -> None:
+    """Refuse a trace with no frames (one line, the plots would be empty)."""
     if len(t.get("frame", ())) == 0:
         raise StabError("the trace has no frames to plot")
 
@@ -235,7 +235,7 @@ def plot_motion(trace: dict, title: str = ""):
     Smoothed motion is the difference of the smoothed path from one frame to
     the next (what the steady camera moves per frame).
     """
-    _check(trace)
+    require_frames(trace)
     fig, axes = _figure(3, 1, (11, 7.5), title, "frame-to-frame motion")
     for ax, key in zip(axes[:, 0], ("x", "y", "angle")):
         _draw_motion(ax, trace, key)
@@ -274,7 +274,7 @@ def plot_gain(trace: dict, title: str = "", crop_percent: float | None = 10.0,
     """Kalman position gain per axis (the IMM's: its models' gains weighted by their probabilities,
     so it shows how hard the filter smoothed), the innovation in x and y (px), and the share of the
     crop budget used, against frame (budget as in :func:`plot_path`)."""
-    _check(trace)
+    require_frames(trace)
     fig, axes = _figure(3, 1, (11, 8.5), title, "Kalman filter and crop budget")
     _draw_gain(axes[0, 0], trace)
     _draw_innovation(axes[1, 0], trace)
@@ -292,7 +292,7 @@ def plot_path(trace: dict, title: str = "", crop_percent: float | None = 10.0,
     for an older trace, for frames of ``size`` (w, h) (:func:`budget_from_trace`);
     with no size, the budget lines are left out.
     """
-    _check(trace)
+    require_frames(trace)
     if budget_px is None:
         budget_px = budget_from_trace(trace, crop_percent, size)
     fig, axes = _figure(3, 2, (14, 8.5), title, "camera path and correction")
@@ -307,7 +307,7 @@ def plot_path(trace: dict, title: str = "", crop_percent: float | None = 10.0,
 
 def plot_features(trace: dict, title: str = ""):
     """Features, tracked points and inliers per frame; fallback frames marked with red x."""
-    _check(trace)
+    require_frames(trace)
     fig, axes = _figure(1, 1, (11, 4), title, "motion estimation")
     _draw_features(axes[0, 0], trace)
     _finish(axes)
@@ -317,7 +317,7 @@ def plot_features(trace: dict, title: str = ""):
 def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0,
                  size: tuple[int, int] | None = None, budget_px: tuple[float, float] | None = None):
     """One page with every panel: motion, path, correction, gain and features."""
-    _check(trace)
+    require_frames(trace)
     if budget_px is None:
         budget_px = budget_from_trace(trace, crop_percent, size)
     fig, axes = _figure(5, 2, (15, 17), title, "stabilization summary")
@@ -336,142 +336,3 @@ def plot_summary(trace: dict, title: str = "", crop_percent: float | None = 10.0
     _draw_features(axes[4, 1], trace)
     _finish(axes)
     return fig
-
-
-#: Smoothers that record a Kalman gain: the others get no gain figure (it would be empty).
-GAIN_SMOOTHERS = ("kalman", "kalman-cv", "imm", "planner", "lag")
-
-
-def figure_names(smoother: str | None = None, trace: dict | None = None) -> tuple[str, ...]:
-    """The figures drawn for a run of ``smoother`` (or, without one, for ``trace`` by what it holds).
-
-    :data:`FIGURES`, less ``gain`` where there is no Kalman gain to draw (l1, gaussian, tripod, none).
-    """
-    if smoother is not None:
-        gain = smoother in GAIN_SMOOTHERS
-    else:
-        gain = trace is None or has_gain(trace)
-    return FIGURES if gain else tuple(n for n in FIGURES if n != "gain")
-
-
-def figure_paths(out_dir, ext: str = "png", stem: str | None = None, smoother: str | None = None) -> list[str]:
-    """The files :func:`plot_all` writes into ``out_dir`` for ``smoother``, in :data:`FIGURES` order."""
-    ext = ext.lower().lstrip(".")
-    return [os.path.join(os.fspath(out_dir), f"{stem}_{name}.{ext}" if stem else f"{name}.{ext}")
-            for name in figure_names(smoother)]
-
-
-def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
-             size: tuple[int, int] | None = None, stem: str | None = None, dpi: int = 100,
-             targets: list | None = None, smoother: str | None = None) -> list[str]:
-    """Write every figure to ``out_dir`` (made if missing) and return the paths.
-
-    Files are ``motion``, ``path``, ``gain`` (where there is a Kalman gain), ``features`` and ``summary``
-    with extension ``ext`` (``png``, ``svg`` or ``pdf``), prefixed by
-    ``stem + "_"`` when given (several clips in one folder). ``targets``
-    (:class:`~stabcli.io.target.Target` for :func:`figure_paths`, checked
-    with a run's other outputs) says how each is written; without them an
-    existing figure is replaced. Each figure goes to a partial file first.
-    """
-    from ..io.target import Target
-
-    ext = ext.lower().lstrip(".")
-    if ext not in ("png", "svg", "pdf"):
-        raise ValueError(f"plot format must be png, svg or pdf, not {ext!r}")
-    _check(trace)
-    out_dir = os.fspath(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
-    figures = {
-        "motion": lambda: plot_motion(trace, title),
-        "path": lambda: plot_path(trace, title, crop_percent, size),
-        "gain": lambda: plot_gain(trace, title, crop_percent, size),
-        "features": lambda: plot_features(trace, title),
-        "summary": lambda: plot_summary(trace, title, crop_percent, size),
-    }
-    # The gain figure only where there is a gain (by the smoother the targets were planned for).
-    names = figure_names(smoother, trace)
-    if targets is None:
-        targets = [Target.single(os.path.join(out_dir, f"{stem}_{n}.{ext}" if stem else f"{n}.{ext}"), "--plot")
-                   for n in names]
-    for name, target in zip(names, targets):
-        try:
-            figures[name]().savefig(target.write_path, format=ext, dpi=dpi)
-        except OSError as e:
-            target.discard()
-            from ..io.target import write_reason
-
-            raise StabError(f"{target.path}: cannot write the figure ({write_reason(e)})") from None
-        except BaseException:
-            target.discard()
-            raise
-        target.commit()
-    return [t.path for t in targets]
-
-
-class PlotTap:
-    """Tap that draws :func:`plot_all` when the run closes.
-
-    Records the run in memory (a :class:`~.dump.TraceRecorder`), or, given
-    ``dump`` (a :class:`~.dump.TraceWriter` of the same run), re-reads that
-    file at the end instead, so memory stays flat on long runs.
-
-    Parameters
-    ----------
-    out_dir : str
-        Folder for the figures (made now, so a bad path fails before the run).
-    title : str
-        Names the clip in every figure title.
-    ext, crop_percent, stem : see :func:`plot_all`.
-    size : (int, int), optional
-        Frame size for the crop budget lines; taken from the stream when omitted.
-    dump : TraceWriter, optional
-        Read the trace back from this writer's file instead of keeping it in memory.
-    """
-
-    needs_tracks = False
-    needs_pictures = False  # numbers only: given the pictures as they are (no BGR copy made for it)
-
-    def __init__(self, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
-                 size: tuple[int, int] | None = None, stem: str | None = None, dump=None,
-                 targets: list | None = None, smoother: str | None = None):
-        from .dump import TraceRecorder
-
-        self.out_dir = os.fspath(out_dir)
-        try:
-            os.makedirs(self.out_dir, exist_ok=True)
-        except OSError as e:
-            raise StabError(f"{self.out_dir}: cannot create plot folder ({e.strerror or e})") from None
-        self.title, self.ext, self.crop_percent, self.size, self.stem = title, ext, crop_percent, size, stem
-        self.dump = dump
-        self.targets = targets
-        self.smoother = smoother  # the figures drawn: those planned for it (see figure_paths)
-        self._recorder = None if dump is not None else TraceRecorder()
-        self.paths: list[str] = []
-
-    def start(self, info) -> None:
-        if self.size is None:
-            self.size = (info.width, info.height)
-
-    def frame(self, record, source_image=None, output_image=None) -> None:
-        if self._recorder is not None:
-            self._recorder.add(record)
-
-    def abort(self) -> None:
-        """The run failed, or this tap did: draw nothing (figures are written only by :meth:`close`)."""
-        self._recorder = None
-        self.dump = None
-
-    def close(self) -> None:
-        if self._recorder is None and self.dump is None:
-            return
-        if self.dump is not None:
-            from .dump import read_trace
-
-            self.dump.close()  # idempotent; the file must be complete before it is read
-            trace = read_trace(self.dump.path)
-        else:
-            trace = self._recorder.columns()
-        if len(trace["frame"]):
-            self.paths = plot_all(trace, self.out_dir, self.title, self.ext, self.crop_percent, self.size, self.stem,
-                                  targets=self.targets, smoother=self.smoother)
-        self._recorder = self.dump = None  # drawn once
