@@ -112,7 +112,7 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
                plan_targets(input_spec, [("-o", output)], overwrite)[0],
                config or StabilizerConfig(), sink_opts or SinkOptions(), source_opts, taps if isinstance(taps, TapSet)
                else TapSet(taps), live, realtime, planar, max_frames, stall_timeout_s, motion_file, on_frame,
-               progress, on_start, analysis_progress, should_stop)
+               progress, analysis_progress, should_stop)
     with stop_on_signals():
         _open_input(run)
         try:
@@ -150,7 +150,6 @@ class _Run:
     motion_file: str | None
     on_frame: Callable | None
     progress: Callable | None
-    on_start: Callable | None
     analysis_progress: Callable | None
     should_stop: Callable | None
     src: object = None
