@@ -1,6 +1,6 @@
 """Stabilization quality on real clips: stabcli smoothers against ffmpeg vid.stab and deshake.
 
-    python benchmarks/quality.py [--clips DIR] [--modes kalman,planner,planner@2,lag,l1,kalman/6.5] [--quick]
+    python benchmarks/quality.py [--clips DIR] [--modes kalman,planner,planner@2,lag,l1,kalman/6.5,kalman:fixed] [--quick]
 
 Clips: every video in ``../shared/videos`` (beside the repo; skipped with a
 message when absent) and every ``.mp4`` in ``sample_videos/``; ``--clips DIR``
@@ -115,23 +115,27 @@ def cli_defaults() -> dict:
                 crop=None, border="replicate", analysis_width=FeatureConfig.analysis_width)
 
 
-def split_mode(mode: str) -> tuple[str, int, float | None]:
-    """``planner@2`` -> ("planner", 2, None): a smoother with ``--delay 2``; ``kalman/6.5`` -> ("kalman", 0,
-    6.5): with ``--crop 6.5`` (to compare at another tool's crop); a plain name has delay 0, the default crop."""
+def split_mode(mode: str) -> tuple[str, int, float | None, bool]:
+    """``planner@2`` -> ("planner", 2, None, True): a smoother with ``--delay 2``; ``kalman/6.5`` -> ("kalman",
+    0, 6.5, True): with ``--crop 6.5`` (to compare at another tool's crop); ``kalman:fixed`` -> (..., False):
+    with ``--no-auto-ignore``; a plain name has delay 0, the default crop, layer detection on."""
+    mode, _, flag = mode.partition(":")
+    if flag not in ("", "fixed"):
+        raise ValueError(f"mode {mode}:{flag}: the only flag is ':fixed' (--no-auto-ignore)")
     head, _, crop = mode.partition("/")
     name, _, delay = head.partition("@")
-    return name, int(delay or 0), float(crop) if crop else None
+    return name, int(delay or 0), float(crop) if crop else None, not flag
 
 
 def build_stab_config(mode: str):
     """Config for ``mode`` exactly as ``stabilize --smoother MODE`` builds it (gaussian, lag: --lag 15;
-    ``planner@N``: --smoother planner --delay N; ``NAME/PCT``: --crop PCT)."""
+    ``planner@N``: --smoother planner --delay N; ``NAME/PCT``: --crop PCT; ``NAME:fixed``: --no-auto-ignore)."""
     from stabcli.settings import build_config
 
     d = cli_defaults()
-    name, delay, crop = split_mode(mode)
+    name, delay, crop, auto_ignore = split_mode(mode)
     return build_config(name, d["smoothing"], d["lag"], d["motion"], d["crop"] if crop is None else crop, d["border"],
-                        d["analysis_width"], delay=delay)
+                        d["analysis_width"], delay=delay, auto_ignore=auto_ignore)
 
 
 def code_state() -> str:
@@ -428,8 +432,14 @@ def main(argv=None) -> int:
     from stabcli.smoothing import REGISTRY
 
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    bad = [m for m in modes if split_mode(m)[0] not in REGISTRY or not 0 <= split_mode(m)[1] <= 5
-           or not 0 <= (split_mode(m)[2] or 0) < 50]
+    def mode_ok(m):
+        try:
+            name, delay, crop, _ = split_mode(m)
+        except ValueError:
+            return False
+        return name in REGISTRY and 0 <= delay <= 5 and 0 <= (crop or 0) < 50
+
+    bad = [m for m in modes if not mode_ok(m)]
     if bad:
         ap.error(f"unknown smoother(s) {', '.join(bad)} (choose from {', '.join(sorted(REGISTRY))})")
     baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]

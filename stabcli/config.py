@@ -78,6 +78,9 @@ class FeatureConfig:
     # motion fit (--ignore): on-screen telemetry, a logo, a hood or a robot's own arm
     # move with the camera and would pull the estimate towards "no motion".
     ignore_px: tuple[tuple[int, int, int, int], ...] = ()
+    # Find such parts by themselves (--no-auto-ignore turns it off): cells of the frame
+    # whose points stay put while the rest shakes like a camera (stabcli.motion.fixed).
+    auto_ignore: bool = True
 
     def __post_init__(self) -> None:
         _check_finite(self)

@@ -26,7 +26,8 @@ AUTO_CROP_DEFAULT = ("l1",)
 def build_config(smoother: str = "kalman", smoothing: float = SmoothingConfig.time_constant_s,
                  lag: int = SmoothingConfig.lag_frames, motion: str = "similarity", crop: float | str | None = None,
                  border: str = "replicate", analysis_width: int = FeatureConfig.analysis_width,
-                 max_zoom: float | None = None, delay: int = 0, ignore: tuple = ()) -> StabilizerConfig:
+                 max_zoom: float | None = None, delay: int = 0, ignore: tuple = (),
+                 auto_ignore: bool = True) -> StabilizerConfig:
     """The config ``stabilize`` runs with for its options (defaults: the command's own).
 
     ``crop`` is a percentage, ``"auto"`` or None (the smoother's default: a
@@ -55,7 +56,7 @@ def build_config(smoother: str = "kalman", smoothing: float = SmoothingConfig.ti
             raise OptionError("--max-zoom", f"with {smoother} the zoom is planned for the whole clip: use --crop auto "
                                      f"--max-zoom {max_zoom:g} (its bound) or a fixed --crop")
     return StabilizerConfig(
-        features=FeatureConfig(analysis_width=analysis_width, ignore_px=ignore),
+        features=FeatureConfig(analysis_width=analysis_width, ignore_px=ignore, auto_ignore=auto_ignore),
         motion=MotionConfig(model=MotionModel(motion)),
         smoothing=SmoothingConfig(method=smoother, time_constant_s=smoothing, lag_frames=lag, delay_frames=delay),
         render=RenderConfig(crop_percent=percent, border=Border(border), max_zoom=max_zoom, auto_crop=auto),

@@ -39,6 +39,8 @@ class FrameRecord:
     #: magnification this frame was rendered with (1 / (1 - crop)); varies with --max-zoom,
     #: chosen per clip by --crop auto
     zoom: float = float("nan")
+    #: share of the frame found fixed to the camera and left out of the motion fit (--auto-ignore)
+    fixed_share: float = 0.0
 
 
 #: A frame counts as held by the crop budget when more than this share of its correction was cut:
@@ -67,6 +69,9 @@ class RunStats:
     fallbacks: Counter = field(default_factory=Counter)
     limited: int = 0
     scene_cuts: int = 0
+    #: frames with a part found fixed to the camera left out of the fit, and the largest share
+    fixed_frames: int = 0
+    fixed_share_max: float = 0.0
     _corr_sum: float = 0.0
     corr_max_px: float = 0.0
 
@@ -77,6 +82,9 @@ class RunStats:
         if rec.limit_factor < 1.0 - HELD_CUT:
             self.limited += 1
         self.scene_cuts += rec.scene_cut
+        if rec.fixed_share > 0:
+            self.fixed_frames += 1
+            self.fixed_share_max = max(self.fixed_share_max, rec.fixed_share)
         mag = float(np.hypot(rec.correction[0], rec.correction[1]))
         self._corr_sum += mag
         self.corr_max_px = max(self.corr_max_px, mag)

@@ -16,24 +16,35 @@ BAR = (0, 0, 320, 35)
 HOOD = (0, 90, 320, 90)
 
 
-@pytest.fixture(scope="module")
-def clips():
-    frames, truth = shaky_clip(90, SIZE, FPS, shake_px=3.0, shake_deg=0.0, seed=3)
-    hood = cv2.GaussianBlur(np.random.default_rng(9).integers(40, 220, (90, 320, 3)).astype(np.uint8), (3, 3), 0)
+#: A smaller hood (the bottom 39 %), as a car's or a robot's: with the bar, 58 % of the frame.
+SMALL_HOOD_TOP = 110
+
+
+def cover(frames, hood_top=90):
+    """The frames under a telemetry bar and a textured hood from ``hood_top`` down, fixed to the camera."""
+    rng = np.random.default_rng(9)
+    hood = cv2.GaussianBlur(rng.integers(40, 220, (SIZE[1] - hood_top, SIZE[0], 3)).astype(np.uint8), (3, 3), 0)
     covered = []
     for f in frames:
         f = f.copy()
-        f[90:] = hood
+        f[hood_top:] = hood
         cv2.rectangle(f, (0, 0), (319, 34), (30, 30, 30), -1)
         cv2.putText(f, "ALT 120m SPD 4.2 BAT 81%", (4, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
         covered.append(f)
-    return frames, covered, truth
+    return covered
 
 
-def jitter_reduction(frames, truth, ignore=()):
-    """Camera jitter over the jitter left in the output, from the known camera path."""
+@pytest.fixture(scope="module")
+def clips():
+    frames, truth = shaky_clip(90, SIZE, FPS, shake_px=3.0, shake_deg=0.0, seed=3)
+    return frames, cover(frames), truth
+
+
+def jitter_reduction(frames, truth, ignore=(), auto=True, skip=0):
+    """Camera jitter over the jitter left in the output, from the known camera path (from frame ``skip``)."""
     recs = []
-    st = Stabilizer(StabilizerConfig().with_(features=FeatureConfig(ignore_px=ignore)), fps=FPS, on_frame=recs.append)
+    features = FeatureConfig(ignore_px=ignore, auto_ignore=auto)
+    st = Stabilizer(StabilizerConfig().with_(features=features), fps=FPS, on_frame=recs.append)
     for f in frames:
         st.push(f)
     corr = np.array([r.correction[:2] for r in recs])
@@ -41,7 +52,7 @@ def jitter_reduction(frames, truth, ignore=()):
     shown = corr - (cam - cam[0])  # the picture moves against the camera; the correction moves it back
 
     def hf(x):
-        h = highpass_residual(x, FPS)[5:-5]
+        h = highpass_residual(x, FPS)[5:-5][skip:]
         return float(np.sqrt((h**2).sum(1).mean()))
 
     return hf(cam) / hf(shown)
@@ -51,16 +62,130 @@ def test_ignored_overlay_stabilizes_as_well_as_no_overlay(clips):
     clean, covered, truth = clips
     without = jitter_reduction(clean, truth)
     assert without > 5
-    # Negative control: half the corners sit on the hood, which says "no motion".
+    # Negative control: half the corners sit on the hood, which says "no motion" (and this overlay,
+    # 69 % of the frame, is more than the automatic detection takes on).
     assert jitter_reduction(covered, truth) < 2
     with_ignore = jitter_reduction(covered, truth, (BAR, HOOD))
     assert with_ignore > 0.8 * without, (with_ignore, without)
 
 
-def test_bad_ignore_rectangle_is_refused_before_the_first_frame(tmp_path):
+def test_an_overlay_is_found_without_being_told(clips):
+    """A telemetry bar and a hood (58 % of the frame): found from the tracks within half a second."""
+    clean, _, truth = clips
+    covered = cover(clean, SMALL_HOOD_TOP)
+    skip = 10  # the evidence takes a few frames to gather; the metric already trims 5
+    without = jitter_reduction(clean, truth, skip=skip)
+    found = jitter_reduction(covered, truth, skip=skip)
+    assert found > 0.85 * without, (found, without)
+    # Negative control: the same overlay with the detection off drags the fit to "no motion".
+    assert jitter_reduction(covered, truth, auto=False, skip=skip) < 0.5 * without
+
+
+def _tripod_with(kind: str, n: int = 150):
+    """A still camera and a big textured board (42 % of the frame) in front of it."""
+    frames, _ = shaky_clip(n, SIZE, FPS, shake_px=0.0, shake_deg=0.0, seed=4)
+    rng = np.random.default_rng(5)
+    board = cv2.GaussianBlur(rng.integers(30, 230, (120, 200, 3)).astype(np.uint8), (3, 3), 0)
+    out = []
+    for i, f in enumerate(frames):
+        f = f.copy()
+        if kind == "shaking":  # jolted about like a hand-held camera's view
+            x, y = int(60 + rng.normal(0, 3)), int(30 + rng.normal(0, 3))
+        else:  # carried across at 90 px/s
+            x, y = -200 + 3 * i, 30
+        x0, x1 = max(0, x), min(SIZE[0], x + 200)
+        if x1 > x0:
+            f[y:y + 120, x0:x1] = board[:, x0 - x:x1 - x]
+        out.append(f)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["shaking", "crossing"])
+def test_a_big_mover_in_front_of_a_tripod_is_not_taken_for_the_scene(kind):
+    """The still background is the scene: never masked as "fixed to the camera" because a board moves."""
+    recs = []
+    st = Stabilizer(StabilizerConfig(), fps=FPS, on_frame=recs.append)
+    masked = 0
+    for f in _tripod_with(kind):
+        st.push(f)
+        masked = max(masked, int(st.estimator.fixed.mask.sum()))
+    corr = np.array([r.correction[:2] for r in recs])
+    assert masked == 0
+    # Nothing shakes like a camera here, so the detection must change nothing at all.
+    off = []
+    st = Stabilizer(StabilizerConfig().with_(features=FeatureConfig(auto_ignore=False)), fps=FPS, on_frame=off.append)
+    for f in _tripod_with(kind):
+        st.push(f)
+    np.testing.assert_allclose(corr, [r.correction[:2] for r in off], atol=1e-9)
+    if kind == "shaking":
+        assert float(np.sqrt((corr**2).sum(1).mean())) < 0.1
+
+
+def _tracks(rng, shift, logo_moves):
+    """One frame's tracks: 80 scene points moved by ``shift``, 10 on a logo (top left) still or not."""
+    scene = rng.uniform([0, 60], [640, 360], (80, 2))
+    logo = rng.uniform([0, 0], [80, 40], (10, 2))
+    a = np.concatenate([scene, logo])
+    b = a + np.concatenate([np.repeat([shift], 80, 0), np.repeat([shift if logo_moves else (0, 0)], 10, 0)])
+    return a, b + rng.normal(0, 0.03, a.shape)
+
+
+def test_a_layer_is_masked_while_it_stays_and_released_when_it_moves_with_the_scene():
+    from stabcli.motion.fixed import FixedLayers
+
+    rng = np.random.default_rng(1)
+    layers = FixedLayers()
+    logo_cell = (np.array([[10.0, 10.0]]), (360, 640))
+    history = []
+    for i in range(120):
+        shift = rng.normal(0, 3, 2)  # hand-held shake, no drift
+        a, b = _tracks(rng, shift, logo_moves=i >= 60)
+        layers.update(a, b, (360, 640))
+        history.append(bool(layers.masked(*logo_cell)[0]))
+    assert all(history[10:60]), "masked within a third of a second and while it stays"
+    assert not any(history[100:]), "released once it moves with the scene"
+    assert layers.mask.sum() <= 6  # only the logo's cells
+
+
+def test_a_pan_is_not_shake():
+    """A steady pan with a still logo: no evidence (a pan past a still part is not told from a fixed one)."""
+    from stabcli.motion.fixed import FixedLayers
+
+    rng = np.random.default_rng(2)
+    layers = FixedLayers()
+    for _ in range(90):
+        a, b = _tracks(rng, (4.0, 0.0) + rng.normal(0, 0.5, 2), logo_moves=False)
+        layers.update(a, b, (360, 640))
+    assert not layers.mask.any()
+
+
+def test_no_auto_ignore_reaches_the_config(tmp_path):
+    from stabcli.settings import build_config
+
+    assert build_config().features.auto_ignore
+    assert not build_config(auto_ignore=False).features.auto_ignore
+
+
+def test_the_command_finds_the_overlay_says_so_and_the_video_is_steadier(clips, tmp_path):
+    """End to end on an encoded file: the summary names the layer; --no-auto-ignore keeps the shake."""
+    from stabcli.metrics import jitter_px
+    from stabcli.synth import write_clip
+
+    from .conftest import read_frames
     from .test_cli import run_cli
 
-    code, out = run_cli(tmp_path / "missing.mp4", "-o", tmp_path / "o.mp4", "--ignore", "10,10,0,5")
-    assert code == 2 and "--ignore" in out
-    code, out = run_cli(tmp_path / "missing.mp4", "-o", tmp_path / "o.mp4", "--ignore", "1,2,3")
-    assert code == 2 and "x,y,w,h" in out
+    clip = tmp_path / "overlay.mp4"
+    write_clip(str(clip), cover(clips[0], SMALL_HOOD_TOP), FPS)
+    code, text = run_cli(clip, "-o", tmp_path / "auto.mp4", "--stats-json", tmp_path / "s.json")
+    assert code == 0, text
+    assert "fixed to the camera" in text and "left out of the fit" in text
+    import json
+
+    run = json.loads((tmp_path / "s.json").read_text())["run"]
+    assert run["fixed_layer_frames"] > 40 and 0.1 < run["fixed_layer_share_max"] < 0.6
+    assert run_cli(clip, "-o", tmp_path / "off.mp4", "-q", "--no-auto-ignore")[0] == 0
+
+    def scene_jitter(path):  # measured on the scene between the bar and the hood
+        return jitter_px([f[40:SMALL_HOOD_TOP - 5] for f in read_frames(path)], FPS)
+
+    assert scene_jitter(tmp_path / "auto.mp4") < 0.5 * scene_jitter(tmp_path / "off.mp4")

@@ -61,6 +61,20 @@ def test_detect_then_motion_file_renders_what_one_command_renders(clip, motion, 
     assert len(a) == len(b) == 90 and all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
+def test_detect_takes_the_fixed_layer_options_of_stabilize(clip, motion, tmp_path):
+    path = tmp_path / "fixed.json"
+    opts = ["--ignore", "0,0,80,20", "--no-auto-ignore"]
+    assert detect(clip, "-o", path, "-q", *opts)[0] == 0
+    one, two = tmp_path / "one.mkv", tmp_path / "two.mkv"
+    assert run_cli(clip, "-o", one, "-q", "--codec", "ffv1", "--crop", "auto", *opts)[0] == 0
+    code, text = run_cli(clip, "-o", two, "-q", "--codec", "ffv1", "--crop", "auto", "--motion-file", path, *opts)
+    assert code == 0, text
+    assert all(np.array_equal(x, y) for x, y in zip(read_frames(one), read_frames(two)))
+    # The default file was measured with the detection on: refused for a run that turns it off.
+    code, text = run_cli(clip, "-o", tmp_path / "x.mp4", "-q", "--motion-file", motion, "--no-auto-ignore")
+    assert code == 1 and "other motion settings (auto_ignore)" in one_line_error(text)
+
+
 def test_a_motion_file_lets_a_pipe_take_an_offline_smoother(clip, motion, tmp_path):
     out = tmp_path / "piped.mp4"
     with open(clip, "rb") as f:

@@ -112,6 +112,9 @@ def summary_line(result, auto_crop: bool = False) -> str:
     if st.limited:
         parts.append(f"{st.limited} frames held by the crop budget (over {100 * HELD_CUT:.0f} % of their "
                      f"correction cut)")
+    if st.fixed_frames:
+        parts.append(f"a part fixed to the camera (up to {100 * st.fixed_share_max:.0f} % of the frame) left out of "
+                     f"the fit on {st.fixed_frames} frames (--no-auto-ignore keeps it)")
     if result.decode_errors:
         parts.append(f"{result.decode_errors} damaged packets skipped")
     if result.dropped:

@@ -90,7 +90,8 @@ def write_stats_json(target, result, config) -> None:
     doc["run"] = {"frames_in": result.frames_in, "frames_out": result.frames_out, "zoom": result.zoom,
                   "fallback_frames": st.fallback_frames, "fallbacks": dict(st.fallbacks), "limited": st.limited,
                   "scene_cuts": st.scene_cuts, "correction_mean_px": st.corr_mean_px,
-                  "correction_max_px": st.corr_max_px, "live": result.live, "planar": result.planar,
+                  "correction_max_px": st.corr_max_px, "fixed_layer_frames": st.fixed_frames,
+                  "fixed_layer_share_max": st.fixed_share_max, "live": result.live, "planar": result.planar,
                   "interrupted": result.interrupted, "decode_errors": result.decode_errors,
                   "warnings": list(result.warnings)}
     target.write_bytes((json.dumps(doc, indent=2) + "\n").encode())

@@ -90,6 +90,9 @@ def smoother_help() -> str:
 @click.option("--ignore", multiple=True, callback=parse_ignore, metavar="X,Y,W,H",
               help="Leave this rectangle (pixels of the input) out of the motion fit: an overlay, logo or "
                    "hood fixed to the camera. Repeatable.")
+@click.option("--auto-ignore/--no-auto-ignore", default=True, show_default=True,
+              help="Find such parts by themselves (points that stay put while the rest of the picture shakes) "
+                   "and leave them out of the fit.")
 @click.option("--motion", type=click.Choice([m.value for m in MotionModel]), default="similarity", show_default=True,
               help="Motion model fitted between frames.")
 @click.option("--crop", callback=parse_crop, default=None, metavar="PERCENT|auto",
@@ -175,7 +178,7 @@ def _config(o):
         raise click.UsageError("--input-format rawvideo needs --size WxH, --pix-fmt and --fps")
     try:
         config = build_config(o.smoother, o.smoothing_s, o.lag, o.motion, o.crop, o.border, o.analysis_width,
-                              o.max_zoom, o.delay, o.ignore)
+                              o.max_zoom, o.delay, o.ignore, o.auto_ignore)
     except OptionError as e:
         raise click.BadParameter(str(e), param_hint=e.option) from None
     except ValueError as e:  # the config's own checks (every stage validates itself)

@@ -28,7 +28,7 @@ import click
 
 from .. import __version__
 from ..errors import StabError, failure_line, is_internal
-from .common import fail, parse_size
+from .common import fail, parse_ignore, parse_size
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -180,10 +180,14 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite):
               default="similarity", show_default=True, help="Motion model fitted between frames (as stabilize's).")
 @click.option("--analysis-width", type=click.IntRange(min=64, max=4096), default=640, show_default=True,
               metavar="PX", help="Width of the grayscale copy the motion is measured on (as stabilize's).")
+@click.option("--ignore", multiple=True, callback=parse_ignore, metavar="X,Y,W,H",
+              help="A rectangle fixed to the camera, left out of the fit (as stabilize's). Repeatable.")
+@click.option("--auto-ignore/--no-auto-ignore", default=True, show_default=True,
+              help="Find parts fixed to the camera by themselves (as stabilize's).")
 @click.option("--max-frames", type=click.IntRange(min=1), default=None, metavar="N", help="Only the first N frames.")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing motion file.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
+def detect(input, output, model, analysis_width, ignore, auto_ignore, max_frames, overwrite, quiet):
     """Measure the motion of INPUT once and save it (the first pass of the offline modes).
 
     Then `stabilize INPUT -o OUT --motion-file FILE --smoother l1` (or any
@@ -197,7 +201,8 @@ def detect(input, output, model, analysis_width, max_frames, overwrite, quiet):
 
     if not motion_file_name(output):
         raise click.BadParameter(f"{output}: a motion file ends in .json or .json.gz", param_hint="-o")
-    config = StabilizerConfig(features=FeatureConfig(analysis_width=analysis_width),
+    config = StabilizerConfig(features=FeatureConfig(analysis_width=analysis_width, ignore_px=ignore,
+                                                     auto_ignore=auto_ignore),
                               motion=MotionConfig(model=MotionModel(model)))
     target = _guarded(plan_targets, input, [("-o", output)], overwrite)[0]
     bar = None

@@ -18,6 +18,7 @@ import numpy as np
 from ..config import FeatureConfig, MotionConfig, MotionModel
 from ..geometry import matrix_to_params, shear
 from .features import detect_bucketed, in_rects
+from .fixed import FixedLayers
 
 ZERO = np.zeros(4)
 
@@ -42,6 +43,8 @@ class MotionEstimate:
     #: With ``estimate(..., keep_tracks=True)``: the points the fit used, in full-resolution
     #: pixels: (previous (N, 2), current (N, 2), inlier mask (N,)); None otherwise.
     tracks: tuple | None = field(default=None, repr=False, compare=False)
+    #: Share of the frame found fixed to the camera (stabcli.motion.fixed) and left out of the fit.
+    fixed_share: float = 0.0
 
     @property
     def ok(self) -> bool:
@@ -87,6 +90,11 @@ def analysis_gray(frame: np.ndarray, width: int) -> tuple[np.ndarray, float]:
     return small, w / small.shape[1]
 
 
+def _carried(*groups: np.ndarray) -> np.ndarray:
+    """Points (N, 2) as OpenCV tracks them, (N, 1, 2) float32."""
+    return np.concatenate([g.reshape(-1, 2) for g in groups]).astype(np.float32).reshape(-1, 1, 2)
+
+
 def _hist(gray: np.ndarray) -> np.ndarray:
     hist = cv2.calcHist([gray], [0], None, [32], [0, 256])
     return cv2.normalize(hist, hist).flatten()
@@ -114,6 +122,8 @@ class MotionEstimator:
         self._prev: np.ndarray | None = None
         self._prev_hist: np.ndarray | None = None
         self._pts = np.empty((0, 1, 2), np.float32)
+        # Points tracked but left out of the fit (a camera-fixed layer, or maybe one).
+        self._watch = np.empty((0, 1, 2), np.float32)
         self._lk = dict(
             winSize=(self.mcfg.lk_window_px, self.mcfg.lk_window_px),
             maxLevel=self.mcfg.lk_levels,
@@ -126,6 +136,7 @@ class MotionEstimator:
         # --ignore rectangles, input pixels; converted to analysis pixels per frame.
         self._ignore_px = np.array(self.fcfg.ignore_px, np.float64).reshape(-1, 4)
         self._ignore = self._ignore_px
+        self.fixed = FixedLayers() if self.fcfg.auto_ignore else None
 
     @property
     def points(self) -> np.ndarray:
@@ -140,6 +151,8 @@ class MotionEstimator:
         """
         self._tracks = None
         est = self._estimate(gray, scale)
+        if self.fixed is not None and self.fixed.mask.any():
+            est = replace(est, fixed_share=float(self.fixed.mask.mean()))
         if keep_tracks and self._tracks is not None:
             a, b, inl = self._tracks
             est = replace(est, tracks=(a * scale, b * scale, inl.copy()))
@@ -158,10 +171,11 @@ class MotionEstimator:
             self._reseed(gray, keep=False)
             return MotionEstimate(ZERO, "first", features=len(self._pts))
         if gray.shape != prev.shape:
+            self._forget()
             self._reseed(gray, keep=False)
             return MotionEstimate(ZERO, "hold", failure="frame size changed", scene_cut=True)
         if std < self.BLANK_STD:
-            self._pts = np.empty((0, 1, 2), np.float32)
+            self._forget()
             return MotionEstimate(ZERO, "hold", failure="blank or featureless frame")
         if prev_std < self.BLANK_STD:
             self._reseed(gray, keep=False)
@@ -186,8 +200,60 @@ class MotionEstimator:
 
     def _reseed(self, gray: np.ndarray, keep: bool) -> None:
         existing = self._pts if keep else None
-        new = detect_bucketed(gray, self.fcfg, existing, self._ignore)
+        # Watched points do not fill their cell's quota: were the fit locked on a big mover in
+        # front of a still scene, the scene's corners must still come back into the fit. No new
+        # corners on a found layer: the fit would leave them out anyway.
+        ignore = self._ignore
+        if self.fixed is not None and self.fixed.mask.any():
+            ignore = np.concatenate([ignore, self.fixed.rects(gray.shape)])
+        new = detect_bucketed(gray, self.fcfg, existing, ignore)
         self._pts = np.concatenate([existing, new]) if keep and len(existing) else new
+
+    def _forget(self) -> None:
+        self._pts = np.empty((0, 1, 2), np.float32)
+        self._watch = np.empty((0, 1, 2), np.float32)
+
+    def _carry(self, fit: tuple, out: tuple, watched: tuple, mat, w: int, h: int) -> None:
+        """Set the points to track into the next frame: the fit's and the watched ones.
+
+        ``fit``, ``out`` and ``watched`` are (previous, current) point pairs (N x 2 each): the
+        points the fit kept, its outliers, and the points watched so far. Points are watched
+        (tracked, left out of the fit) only while layer detection is on: those on a masked cell
+        and, while the scene shakes, those that stayed put where this frame's fit ``mat``
+        (centred coordinates) moved the scene by a pixel or more (a logo, maybe: the RANSAC
+        threshold lets such points in when the shake is small, and they bias the fit). At most
+        half the corner count, so the cost per frame stays bounded. A watched point that moved
+        with the fit, off a masked cell, goes back into it. Without detection, or when nothing
+        shakes (a tripod), outliers are dropped as they always were.
+        """
+        (fa, fb), (oa, ob), (wa, wb) = fit, out, watched
+        if self.fixed is None:
+            self._pts, self._watch = _carried(fb), np.empty((0, 1, 2), np.float32)
+            return
+        shape, centre = (h, w), np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+
+        def stayed(p, q):
+            return np.linalg.norm(q - p, axis=1) < FixedLayers.STILL_PX
+
+        def moved_by_fit(p):
+            return np.linalg.norm((p - centre) @ mat[:, :2].T + mat[:, 2] - (p - centre), axis=1)
+
+        looking = self.fixed.looking
+        if not looking and not len(wb) and not self.fixed.mask.any():
+            self._pts, self._watch = _carried(fb), np.empty((0, 1, 2), np.float32)
+            return  # the usual frame: outliers dropped as without detection
+        pinned = np.zeros(len(fb), bool)
+        if looking and mat is not None and len(fb):
+            pinned = stayed(fa, fb) & (moved_by_fit(fa) >= FixedLayers.MOVE_PX)
+        keep_out = self.fixed.masked(ob, shape) | (stayed(oa, ob) & looking)
+        on_layer, still = self.fixed.masked(wb, shape), stayed(wa, wb)
+        back = np.zeros(len(wb), bool)
+        if mat is not None and len(wb):
+            err = np.linalg.norm((wa - centre) @ mat[:, :2].T + mat[:, 2] - (wb - centre), axis=1)
+            back = ~on_layer & ~still & (err < self.mcfg.ransac_threshold_px)
+        watch = np.concatenate([wb[(on_layer | still) & ~back], ob[keep_out], fb[pinned]])
+        self._pts = _carried(fb[~pinned], wb[back])
+        self._watch = _carried(watch[: self.fcfg.max_corners // 2])
 
     def _track_and_fit(self, prev: np.ndarray, curr: np.ndarray, scale: float, n_feat: int) -> MotionEstimate:
         m = self.mcfg
@@ -195,6 +261,9 @@ class MotionEstimator:
         if len(p0) < m.min_inliers:
             self._pts = np.empty((0, 1, 2), np.float32)
             return MotionEstimate(ZERO, "hold", n_feat, failure=f"only {len(p0)} features")
+        n_fit = len(p0)
+        # The watched points (see _watch_next) ride along in the same LK call.
+        p0 = np.concatenate([p0, self._watch]) if len(self._watch) else p0
         p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, curr, p0, None, **self._lk)
         good = st.ravel() == 1
         if m.backward_check:
@@ -206,30 +275,37 @@ class MotionEstimator:
         good &= inside
         # A point that wandered into a camera-fixed region stops counting.
         good &= ~in_rects(p1.reshape(-1, 2), self._ignore)
-        a, b = p0[good].reshape(-1, 2), p1[good].reshape(-1, 2)
+        p0, p1 = p0.reshape(-1, 2), p1.reshape(-1, 2)
+        in_fit = np.arange(len(p0)) < n_fit
+        if self.fixed is not None:
+            self.fixed.update(p0[good], p1[good], curr.shape)
+            in_fit &= ~self.fixed.masked(p1, curr.shape)
+        watched = good & ~in_fit
+        a, b = p0[good & in_fit], p1[good & in_fit]
         n_tr = len(a)
         if n_tr < m.min_inliers:
-            self._pts = b.reshape(-1, 1, 2)
+            self._carry((a, b), (a[:0], b[:0]), (p0[watched], p1[watched]), None, w, h)
             return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure=f"only {n_tr} points tracked")
         centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0], np.float32)
         ac, bc = a - centre, b - centre
         if m.model is MotionModel.HOMOGRAPHY:
             mat, inl, why = _homography_fit(ac, bc, m, (w, h))
             if why:
-                self._pts = b.reshape(-1, 1, 2)
+                self._carry((a, b), (a[:0], b[:0]), (p0[watched], p1[watched]), None, w, h)
                 return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure=why)
         else:
             fit = cv2.estimateAffine2D if m.model is MotionModel.AFFINE else cv2.estimateAffinePartial2D
             mat, inl = fit(ac, bc, method=cv2.RANSAC, ransacReprojThreshold=m.ransac_threshold_px,
                            maxIters=2000, confidence=0.995, refineIters=10)
         if mat is None or inl is None:
-            self._pts = b.reshape(-1, 1, 2)
+            self._carry((a, b), (a[:0], b[:0]), (p0[watched], p1[watched]), None, w, h)
             return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure="robust fit found no consensus")
         inl = inl.ravel().astype(bool)
         n_in = int(inl.sum())
         self._tracks = (a, b, inl)
-        # Keep only inliers: outliers sit on movers and would drag the next fit.
-        self._pts = b[inl].reshape(-1, 1, 2)
+        # Keep only inliers: outliers sit on movers and would drag the next fit. The outliers
+        # that stayed put are watched instead: they may be a layer fixed to the camera (a logo).
+        self._carry((a[inl], b[inl]), (a[~inl], b[~inl]), (p0[watched], p1[watched]), mat, w, h)
         if n_in < m.min_inliers:
             return MotionEstimate(ZERO, "hold", n_feat, n_tr, n_in, failure=f"only {n_in} inliers")
         p = matrix_to_params(mat)
