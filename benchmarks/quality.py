@@ -1,6 +1,6 @@
 """Stabilization quality on real clips: stabcli smoothers against ffmpeg vid.stab and deshake.
 
-    python benchmarks/quality.py [--clips DIR] [--modes kalman,planner,planner@2,lag,l1,kalman/6.5,kalman:fixed] [--quick]
+    python benchmarks/quality.py [--clips DIR] [--modes kalman,planner,planner@2,lag,l1,kalman/6.5,kalman:noauto] [--quick]
 
 Clips: every video in ``../shared/videos`` (beside the repo; skipped with a
 message when absent) and every ``.mp4`` in ``sample_videos/``; ``--clips DIR``
@@ -117,10 +117,10 @@ def cli_defaults() -> dict:
 
 def split_mode(mode: str) -> tuple[str, int, float | None, bool]:
     """``planner@2`` -> ("planner", 2, None, True): a smoother with ``--delay 2``; ``kalman/6.5`` -> ("kalman",
-    0, 6.5, True): with ``--crop 6.5`` (to compare at another tool's crop); ``kalman:fixed`` -> (..., False):
+    0, 6.5, True): with ``--crop 6.5`` (to compare at another tool's crop); ``kalman:noauto`` -> (..., False):
     with ``--no-auto-ignore``; a plain name has delay 0, the default crop, layer detection on."""
     mode, _, flag = mode.partition(":")
-    if flag not in ("", "fixed"):
+    if flag not in ("", "noauto"):
         raise ValueError(f"mode {mode}:{flag}: the only flag is ':fixed' (--no-auto-ignore)")
     head, _, crop = mode.partition("/")
     name, _, delay = head.partition("@")
@@ -129,7 +129,7 @@ def split_mode(mode: str) -> tuple[str, int, float | None, bool]:
 
 def build_stab_config(mode: str):
     """Config for ``mode`` exactly as ``stabilize --smoother MODE`` builds it (gaussian, lag: --lag 15;
-    ``planner@N``: --smoother planner --delay N; ``NAME/PCT``: --crop PCT; ``NAME:fixed``: --no-auto-ignore)."""
+    ``planner@N``: --smoother planner --delay N; ``NAME/PCT``: --crop PCT; ``NAME:noauto``: --no-auto-ignore)."""
     from stabcli.settings import build_config
 
     d = cli_defaults()

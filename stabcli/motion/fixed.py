@@ -49,8 +49,9 @@ class FixedLayers:
     MOVE_PX = 1.0
     #: Share of a cell's evidence that must say "fixed" for the cell to be masked.
     FIXED_SHARE = 0.75
-    #: Evidence (in frames' worth of points, decayed) a cell needs before it can be masked.
-    MIN_EVIDENCE = 4.0
+    #: Evidence (points, decayed) a cell needs before it can be masked: a logo gives that in a
+    #: few frames; a patch of sky whose odd corner sticks does not (car_speedbumps).
+    MIN_EVIDENCE = 8.0
     #: The scene's fit: at least this many inliers, their bounding box this share of the
     #: frame (the sky and road above a dashboard: half of it; a person waving: a fifth)
     #: and across it from edge to edge one way or the other. A shaking camera's view goes on
