@@ -20,14 +20,15 @@ ZOOM = 1 / 0.9  # the default crop scales every remaining motion by this much
 #: Clips where the causal default is known to come out shakier than its input, and why.
 #: strict: the day one passes, the marker must go (and the README's limits with it).
 KNOWN = {
-    "foreman_face_pan_352x288.mp4": "a face filling the frame moves on its own; its motion is taken for the camera's",
+    "foreman_face_pan_352x288.mp4": "the metric follows the face filling the frame, which the camera follows; the "
+                                    "building behind it gets steadier (test_the_scene_behind_a_face_gets_steadier)",
 }
 #: Clips whose measured result swings either way with any analysis setting: not strict.
-#: car_speedbumps: the independent metric follows the dashboard filling the lower half (fixed to
-#: the camera), not the road; ratio@1x over its first 90 frames went 0.64 / 0.83 / 1.06 / 1.14 for
+#: car_speedbumps: the independent metric follows the dashboard filling the lower half (which rocks
+#: in its own way: it is not fixed to the camera, and --auto-ignore rightly finds nothing there), not the road; ratio@1x over its first 90 frames went 0.64 / 0.83 / 1.06 / 1.14 for
 #: 200/15, 120/11, 200/11 and 120/15 corners/LK window (measured with stabilize_file at each setting, session 4).
 UNSTABLE = {
-    "car_speedbumps_1000x750.mp4": "the metric follows the dashboard fixed to the camera; swings with any setting",
+    "car_speedbumps_1000x750.mp4": "the metric follows the dashboard, a second layer of motion; swings with any setting",
 }
 
 
@@ -61,3 +62,20 @@ def test_real_clip_end_to_end(tmp_path, clip):
     # Never shakier than the input, whatever the clip (movers, blur, violent shake beyond
     # the crop budget), once the zoom's own scaling is taken out; 2 % for measurement noise.
     assert after / ZOOM < before * 1.02, f"{clip.name}: jitter {before:.2f} -> {after:.2f} px"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not any(c.name.startswith("foreman") for c in CLIPS), reason="foreman clip not present")
+def test_the_scene_behind_a_face_gets_steadier(tmp_path):
+    """foreman: the whole-frame metric follows the face (the camera operator follows it, so the face
+    is steadier in the frame than the world is); the building at the left and right edges is the
+    camera's shake, and that is what the stabilizer takes out."""
+    clip = next(c for c in CLIPS if c.name.startswith("foreman"))
+    out = tmp_path / "out.mkv"
+    assert run_cli(clip, "-o", out, "-q", "--max-frames", 100)[0] == 0
+    src, fps = head(clip, 100)
+    dst = read_frames(out)
+    k = int(0.22 * src[0].shape[1])
+    for side in (slice(0, k), slice(-k, None)):
+        before, after = jitter_px([f[:, side] for f in src], fps), jitter_px([f[:, side] for f in dst], fps) / ZOOM
+        assert after < before / 2, (side, before, after)
