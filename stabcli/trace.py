@@ -41,6 +41,8 @@ class FrameRecord:
     zoom: float = float("nan")
     #: share of the frame found fixed to the camera and left out of the motion fit (--auto-ignore)
     fixed_share: float = 0.0
+    #: Only with ``Stabilizer(record_tracks=True)``: those cells, (K, 4) x, y, w, h in pixels.
+    fixed_rects: np.ndarray | None = None
 
 
 #: A frame counts as held by the crop budget when more than this share of its correction was cut:

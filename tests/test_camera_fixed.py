@@ -81,6 +81,26 @@ def test_an_overlay_is_found_without_being_told(clips):
     assert jitter_reduction(covered, truth, auto=False, skip=skip) < 0.5 * without
 
 
+def test_the_layer_comes_with_the_tracks_and_changes_nothing(clips):
+    """Asking for the tracks (overlays) brings the found cells along; the stabilization is the same."""
+    covered = cover(clips[0], SMALL_HOOD_TOP)
+    runs = []
+    for record_tracks in (False, True):
+        recs = []
+        st = Stabilizer(StabilizerConfig(), fps=FPS, on_frame=recs.append, record_tracks=record_tracks)
+        for f in covered:
+            st.push(f)
+        runs.append(recs)
+    plain, traced = runs
+    np.testing.assert_array_equal([r.correction for r in plain], [r.correction for r in traced])
+    assert all(r.fixed_rects is None for r in plain)
+    last = traced[-1]
+    assert last.fixed_share > 0.1 and len(last.fixed_rects)
+    # In input pixels, on the overlay: the bar (y < 35) or the hood (y >= 110).
+    ys = last.fixed_rects[:, 1] + last.fixed_rects[:, 3] / 2
+    assert ((ys < 40) | (ys > SMALL_HOOD_TOP - 8)).all(), ys
+
+
 def _tripod_with(kind: str, n: int = 150):
     """A still camera and a big textured board (42 % of the frame) in front of it."""
     frames, _ = shaky_clip(n, SIZE, FPS, shake_px=0.0, shake_deg=0.0, seed=4)

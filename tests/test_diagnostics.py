@@ -363,6 +363,21 @@ def test_trails_follow_points_and_mark_outliers(tmp_path):
     assert tap.trails == []
 
 
+def test_the_overlay_outlines_what_was_found_fixed_to_the_camera(tmp_path):
+    from stabcli.diagnostics.overlay import FIXED_BGR
+
+    tap = TrackOverlayTap(tmp_path / "t.mp4")
+    img = np.full((180, 320, 3), 128, np.uint8)
+    rec = replace(_tracked(0, [(150, 90)], [(151, 90)], [True]), fixed_share=0.05,
+                  fixed_rects=np.array([[260.0, 60.0, 40.0, 20.0]]))
+    out = tap.render(rec, img)
+    assert tuple(int(v) for v in out[60, 280]) == FIXED_BGR  # the outline
+    inside = out[70, 280].astype(int)
+    assert inside[0] > 128 + 20 and not np.array_equal(inside, FIXED_BGR)  # tinted, still see-through
+    assert tuple(int(v) for v in tap.render(_tracked(1, [(150, 90)], [(151, 90)], [True]), img)[60, 280]) \
+        == (128, 128, 128)  # nothing found, nothing drawn
+
+
 def _gain_trace(gains: dict) -> dict:
     """A trace whose per-axis gains are ``gains`` (axis -> value per frame)."""
     rec = TraceRecorder()

@@ -25,10 +25,12 @@ KNOWN = {
 }
 #: Clips whose measured result swings either way with any analysis setting: not strict.
 #: car_speedbumps: the independent metric follows the dashboard filling the lower half (which rocks
-#: in its own way: it is not fixed to the camera, and --auto-ignore rightly finds nothing there), not the road; ratio@1x over its first 90 frames went 0.64 / 0.83 / 1.06 / 1.14 for
+#: in its own way: it is not fixed to the camera, and --auto-ignore rightly finds nothing there),
+#: not the road; ratio@1x over its first 90 frames went 0.64 / 0.83 / 1.06 / 1.14 for
 #: 200/15, 120/11, 200/11 and 120/15 corners/LK window (measured with stabilize_file at each setting, session 4).
 UNSTABLE = {
-    "car_speedbumps_1000x750.mp4": "the metric follows the dashboard, a second layer of motion; swings with any setting",
+    "car_speedbumps_1000x750.mp4": "the metric follows the dashboard, a second layer of motion; swings with any "
+                                   "setting",
 }
 
 

@@ -20,6 +20,8 @@ from ..io.sinks import FileSink, SinkOptions
 from ..io.target import Target
 
 OUTLIER_BGR = (0, 0, 255)
+#: Cells found fixed to the camera (--auto-ignore), left out of the fit.
+FIXED_BGR = (255, 160, 0)
 TEXT_BGR = (255, 255, 255)
 
 
@@ -182,6 +184,7 @@ class TrackOverlayTap(_VideoTap):
             inliers = np.asarray(inliers, bool).ravel()
         # Marks scale with the picture, so they read the same at 360p and 4K.
         h, w = img.shape[:2]
+        _draw_fixed(img, record.fixed_rects, thick=max(1, round(h / 360)))
         self._draw(img, inliers, radius=max(2, round(h / 180)), thick=max(1, round(h / 360)))
         self._draw_status(img, record, font=max(0.3, min(h / 720 * 0.7, w / 1100)))
         return img
@@ -208,7 +211,20 @@ class TrackOverlayTap(_VideoTap):
             put_label(img, f"fallback: {record.failure}", (8, 2 * line_px), s, OUTLIER_BGR)
         if record.scene_cut:
             put_label(img, "scene cut", (8, 3 * line_px), s, (0, 255, 255))
-        put_label(img, "o inlier   x outlier", (8, img.shape[0] - 10), s * 0.8)
+        legend = "o inlier   x outlier" + ("   [] fixed to the camera" if record.fixed_share > 0 else "")
+        put_label(img, legend, (8, img.shape[0] - 10), s * 0.8)
+
+
+def _draw_fixed(img: np.ndarray, rects, thick: int) -> None:
+    """Outline the cells found fixed to the camera, and tint them (the picture stays readable)."""
+    if rects is None or not len(rects):
+        return
+    tint = img.copy()
+    for x, y, w, h in np.round(rects).astype(int):
+        cv2.rectangle(tint, (x, y), (x + w - 1, y + h - 1), FIXED_BGR, -1)
+    cv2.addWeighted(tint, 0.25, img, 0.75, 0, dst=img)
+    for x, y, w, h in np.round(rects).astype(int):
+        cv2.rectangle(img, (x, y), (x + w - 1, y + h - 1), FIXED_BGR, thick)
 
 
 def stack_vertically(width: int, height: int) -> bool:

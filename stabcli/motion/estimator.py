@@ -45,6 +45,8 @@ class MotionEstimate:
     tracks: tuple | None = field(default=None, repr=False, compare=False)
     #: Share of the frame found fixed to the camera (stabcli.motion.fixed) and left out of the fit.
     fixed_share: float = 0.0
+    #: With ``keep_tracks``: those cells, (K, 4) x, y, w, h in full-resolution pixels (overlays).
+    fixed_rects: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def ok(self) -> bool:
@@ -152,7 +154,8 @@ class MotionEstimator:
         self._tracks = None
         est = self._estimate(gray, scale)
         if self.fixed is not None and self.fixed.mask.any():
-            est = replace(est, fixed_share=float(self.fixed.mask.mean()))
+            rects = self.fixed.rects(gray.shape, grown=False) * scale if keep_tracks else None
+            est = replace(est, fixed_share=float(self.fixed.mask.mean()), fixed_rects=rects)
         if keep_tracks and self._tracks is not None:
             a, b, inl = self._tracks
             est = replace(est, tracks=(a * scale, b * scale, inl.copy()))

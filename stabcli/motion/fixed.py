@@ -90,12 +90,13 @@ class FixedLayers:
         r, c = self._cells(pts, shape)
         return self._out[r, c]
 
-    def rects(self, shape: tuple[int, int]) -> np.ndarray:
-        """The cells left out (see :meth:`masked`) as (K, 4) rectangles x, y, w, h in analysis px."""
+    def rects(self, shape: tuple[int, int], grown: bool = True) -> np.ndarray:
+        """Cells as (K, 4) rectangles x, y, w, h in analysis px: those left out (see :meth:`masked`),
+        or with ``grown=False`` only the masked ones (the layer itself, for overlays)."""
         if not self.mask.any():
             return np.empty((0, 4))
         h, w = shape
-        r, c = np.nonzero(self._out)
+        r, c = np.nonzero(self._out if grown else self.mask)
         cw, ch = w / self.cols, h / self.rows
         return np.stack([c * cw, r * ch, np.full(len(r), cw), np.full(len(r), ch)], axis=1)
 
