@@ -166,3 +166,31 @@ def test_sigint_mid_run_leaves_a_playable_file(tmp_path):
     assert 0 < n < 600
     # Every frame that was written decodes.
     assert len(read_frames(out)) == n
+
+
+def test_an_error_never_ends_up_glued_to_a_bar_a_signal_cut_short(capsys):
+    """A stop arriving while tqdm draws a pass's first bar leaves half a line; the error starts a new one."""
+    from stabcli.cli.common import QuietStderr
+    from stabcli.cli.display import RunProgress
+
+    class CutShort(KeyboardInterrupt):
+        pass
+
+    out = QuietStderr()
+    bars = RunProgress("in.mp4", quiet=False, two_pass=True, file=out)
+    bars.total = 100
+
+    def draw_half(text):  # the bar's line is cut mid-write
+        QuietStderr.write(out, text[:15])
+        raise CutShort
+
+    out.write = draw_half
+    try:
+        bars.analysed(1)
+    except CutShort:
+        pass
+    del out.write
+    assert bars.bar is None and out.open_line
+    bars.end_line()
+    out.write("stabilize: error: stopped by SIGTERM; nothing written\n")
+    assert capsys.readouterr().err.splitlines()[-1] == "stabilize: error: stopped by SIGTERM; nothing written"

@@ -147,10 +147,13 @@ class QuietStderr:
 
     def __init__(self):
         self.broken = False
+        #: the last text written did not end its line (a bar is on it, or was cut short by a signal)
+        self.open_line = False
 
     def write(self, text: str) -> None:
-        if self.broken or sys.stderr is None:
+        if self.broken or sys.stderr is None or not text:
             return
+        self.open_line = not text.endswith("\n")
         try:
             sys.stderr.write(text)
         except (OSError, ValueError):

@@ -91,6 +91,12 @@ class RunProgress:
         if self.bar is not None:
             self.bar.close()
 
+    def end_line(self) -> None:
+        """Before an error line: a bar a signal cut short while tqdm drew it first (so ``bar`` was
+        never set, and nothing can clear it) must not have the error glued to its end."""
+        if self.bar is None and getattr(self.file, "open_line", False):
+            self.file.write("\n")
+
 
 def summary_line(result, auto_crop: bool = False) -> str:
     st = result.stats

@@ -258,6 +258,7 @@ def _run_one(o, config, given) -> None:
                                 stall_timeout_s=o.stall_timeout or None, motion_file=o.motion_file)
     except BaseException as e:
         discard_all(stats_target, *taps)
+        bars.end_line()
         _fail_run(e, output, target, bars.bar)
     bars.close()
     _report(o, result, config, stats_target)
