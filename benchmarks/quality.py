@@ -118,10 +118,11 @@ def cli_defaults() -> dict:
 def split_mode(mode: str) -> tuple[str, int, float | None, bool]:
     """``planner@2`` -> ("planner", 2, None, True): a smoother with ``--delay 2``; ``kalman/6.5`` -> ("kalman",
     0, 6.5, True): with ``--crop 6.5`` (to compare at another tool's crop); ``kalman:noauto`` -> (..., False):
-    with ``--no-auto-ignore``; a plain name has delay 0, the default crop, layer detection on."""
+    with ``--no-auto-ignore``; a plain name has delay 0, the default crop, layer detection on. In that
+    order: ``kalman@2/6.5:noauto``."""
     mode, _, flag = mode.partition(":")
     if flag not in ("", "noauto"):
-        raise ValueError(f"mode {mode}:{flag}: the only flag is ':fixed' (--no-auto-ignore)")
+        raise ValueError(f"mode {mode}:{flag}: the only flag is ':noauto' (--no-auto-ignore)")
     head, _, crop = mode.partition("/")
     name, _, delay = head.partition("@")
     return name, int(delay or 0), float(crop) if crop else None, not flag

@@ -120,8 +120,8 @@ def frame_record(index: int, time_s: float, estimate, raw: np.ndarray, path: np.
     filter_view = {} if smoothed is None else {"gain": smoothed.gain, "innovation": smoothed.innovation}
     return FrameRecord(index, time_s, estimate.params, raw, path, correction, factor, estimate.features,
                        estimate.tracked, estimate.inliers, estimate.method, estimate.failure, estimate.scene_cut,
-                       tracks=tracks, zoom=zoom, fixed_share=getattr(estimate, "fixed_share", 0.0),
-                       fixed_rects=getattr(estimate, "fixed_rects", None), **filter_view)
+                       tracks=tracks, zoom=zoom, fixed_share=estimate.fixed_share,
+                       fixed_rects=estimate.fixed_rects, **filter_view)
 
 
 class StabilizerBase:

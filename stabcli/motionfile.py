@@ -13,14 +13,16 @@ Format (version 1): one JSON object (``.json``, or gzip-compressed ``.json.gz``)
      "stabcli": "0.1.0", "input": "in.mp4", "width": 1280, "height": 720, "fps": 29.97,
      "frames": 3, "analysis": {"model": "similarity", "analysis_width": 640, ...},
      "columns": ["dx_px", "dy_px", "da_rad", "ds_log", "dt_s", "time_s", "method", "features",
-                 "tracked", "inliers", "failure", "scene_cut"],
-     "rows": [[0.0, 0.0, 0.0, 0.0, 0.0333, 0.0, "first", 200, 0, 0, null, false], ...]}
+                 "tracked", "inliers", "failure", "scene_cut", "fixed_share"],
+     "rows": [[0.0, 0.0, 0.0, 0.0, 0.0333, 0.0, "first", 200, 0, 0, null, false, 0.0], ...]}
 
 ``dx_px dy_px da_rad ds_log`` is the motion *from the previous frame to this
 one*, in full-resolution centred coordinates (:mod:`stabcli.geometry`);
 ``dt_s`` the time step the smoother used; ``time_s`` the frame's timestamp
 (``null`` when it had none), which the render pass checks frame by frame;
-``failure`` why the tracker fell back (``null`` when it did not). Numbers are
+``failure`` why the tracker fell back (``null`` when it did not);
+``fixed_share`` the share of the frame found fixed to the camera and left out
+of the fit (``--auto-ignore``; a file from before that column reads as 0). Numbers are
 written with Python's shortest round-trip repr, so reading gives back exactly
 what was measured. A reader refuses a file of another format or a newer version.
 """
@@ -62,7 +64,9 @@ class MotionPass:
 FORMAT = "stabcli-motion"
 VERSION = 1
 COLUMNS = ("dx_px", "dy_px", "da_rad", "ds_log", "dt_s", "time_s", "method", "features", "tracked", "inliers",
-           "failure", "scene_cut")
+           "failure", "scene_cut", "fixed_share")
+#: Columns a file of this version may lack (written by an older stabcli): their value then.
+OPTIONAL = {"fixed_share": 0.0}
 
 
 def _analysis(config) -> dict:
@@ -81,7 +85,7 @@ def dumps(motion, config, input_name: str) -> bytes:
         dx, dy, da, ds = (float(v) for v in est.params)
         time_s = None if t is None or t != t else float(t)
         rows.append([dx, dy, da, ds, float(dt), time_s, est.method, int(est.features), int(est.tracked),
-                     int(est.inliers), est.failure, bool(est.scene_cut)])
+                     int(est.inliers), est.failure, bool(est.scene_cut), float(est.fixed_share)])
     doc = {"format": FORMAT, "version": VERSION, "stabcli": __version__, "input": input_name,
            "width": int(motion.size[0]), "height": int(motion.size[1]), "fps": float(motion.fps),
            "frames": len(rows), "analysis": _analysis(config), "columns": list(COLUMNS), "rows": rows}
@@ -106,8 +110,10 @@ def loads(data: bytes, name: str = "motion file"):
         estimates, dts, times = [], [], []
         for r in doc["rows"]:
             params = np.array([r[cols[c]] for c in COLUMNS[:4]], float)
+            extra = {k: float(r[cols[k]]) if k in cols else v for k, v in OPTIONAL.items()}
             estimates.append(MotionEstimate(params, r[cols["method"]], r[cols["features"]], r[cols["tracked"]],
-                                            r[cols["inliers"]], r[cols["failure"]], bool(r[cols["scene_cut"]])))
+                                            r[cols["inliers"]], r[cols["failure"]], bool(r[cols["scene_cut"]]),
+                                            **extra))
             dts.append(float(r[cols["dt_s"]]))
             t = r[cols["time_s"]]
             times.append(None if t is None else float(t))

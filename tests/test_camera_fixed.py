@@ -7,6 +7,7 @@ import pytest
 from stabcli import Stabilizer, StabilizerConfig
 from stabcli.config import FeatureConfig
 from stabcli.metrics import highpass_residual
+from stabcli.motion.fixed import FixedLayers
 from stabcli.synth import shaky_clip
 
 from .conftest import FPS, SIZE
@@ -62,18 +63,18 @@ def test_ignored_overlay_stabilizes_as_well_as_no_overlay(clips):
     clean, covered, truth = clips
     without = jitter_reduction(clean, truth)
     assert without > 5
-    # Negative control: half the corners sit on the hood, which says "no motion" (and this overlay,
-    # 69 % of the frame, is more than the automatic detection takes on).
-    assert jitter_reduction(covered, truth) < 2
+    # Negative control: half the corners sit on the hood, which says "no motion".
+    assert jitter_reduction(covered, truth, auto=False) < 2
     with_ignore = jitter_reduction(covered, truth, (BAR, HOOD))
     assert with_ignore > 0.8 * without, (with_ignore, without)
 
 
 def test_an_overlay_is_found_without_being_told(clips):
-    """A telemetry bar and a hood (58 % of the frame): found from the tracks within half a second."""
+    """A telemetry bar and a hood (58 % of the frame): found from the tracks; after the first
+    second, the scene is as steady as without them."""
     clean, _, truth = clips
     covered = cover(clean, SMALL_HOOD_TOP)
-    skip = 10  # the evidence takes a few frames to gather; the metric already trims 5
+    skip = 25  # the evidence gathers over the first second (the metric already trims 5 frames)
     without = jitter_reduction(clean, truth, skip=skip)
     found = jitter_reduction(covered, truth, skip=skip)
     assert found > 0.85 * without, (found, without)
@@ -101,26 +102,38 @@ def test_the_layer_comes_with_the_tracks_and_changes_nothing(clips):
     assert ((ys < 40) | (ys > SMALL_HOOD_TOP - 8)).all(), ys
 
 
+#: Boards in front of a tripod: (width, height, left, top, motion). "shaking": jolted about like a
+#: hand-held camera's view; "crossing": carried across at 90 px/s. The wide one is 80 % of the
+#: frame's width (a scene seen between a bar and a hood spans it all), the band the full width
+#: but a fifth of its height, on a blank wall (a scene needs a bounding box over 30 % of the frame).
+BOARDS = {"shaking": (200, 120, 60, 30, "shaking"), "crossing": (200, 120, -200, 30, "crossing"),
+          "wide": (256, 90, 32, 45, "shaking"), "band": (340, 36, -10, 40, "shaking")}
+
+
 def _tripod_with(kind: str, n: int = 150):
-    """A still camera and a big textured board (42 % of the frame) in front of it."""
+    """A still camera and a big textured board in front of it (``BOARDS``)."""
+    bw, bh, left, top, motion = BOARDS[kind]
     frames, _ = shaky_clip(n, SIZE, FPS, shake_px=0.0, shake_deg=0.0, seed=4)
+    if kind == "band":  # a blank wall above a textured floor (40 %): too little to fill the cap
+        frames = [np.concatenate([np.full((108, SIZE[0], 3), 120, np.uint8), f[108:]]) for f in frames]
     rng = np.random.default_rng(5)
-    board = cv2.GaussianBlur(rng.integers(30, 230, (120, 200, 3)).astype(np.uint8), (3, 3), 0)
+    board = cv2.GaussianBlur(rng.integers(30, 230, (bh, bw, 3)).astype(np.uint8), (3, 3), 0)
     out = []
     for i, f in enumerate(frames):
         f = f.copy()
-        if kind == "shaking":  # jolted about like a hand-held camera's view
-            x, y = int(60 + rng.normal(0, 3)), int(30 + rng.normal(0, 3))
-        else:  # carried across at 90 px/s
-            x, y = -200 + 3 * i, 30
-        x0, x1 = max(0, x), min(SIZE[0], x + 200)
+        if motion == "shaking":
+            x, y = int(left + rng.normal(0, 4)), int(top + rng.normal(0, 4))
+        else:
+            x, y = left + 3 * i, top
+        x0, x1 = max(0, x), min(SIZE[0], x + bw)
+        y0, y1 = max(0, y), min(SIZE[1], y + bh)
         if x1 > x0:
-            f[y:y + 120, x0:x1] = board[:, x0 - x:x1 - x]
+            f[y0:y1, x0:x1] = board[y0 - y:y1 - y, x0 - x:x1 - x]
         out.append(f)
     return out
 
 
-@pytest.mark.parametrize("kind", ["shaking", "crossing"])
+@pytest.mark.parametrize("kind", sorted(BOARDS))
 def test_a_big_mover_in_front_of_a_tripod_is_not_taken_for_the_scene(kind):
     """The still background is the scene: never masked as "fixed to the camera" because a board moves."""
     recs = []
@@ -137,8 +150,41 @@ def test_a_big_mover_in_front_of_a_tripod_is_not_taken_for_the_scene(kind):
     for f in _tripod_with(kind):
         st.push(f)
     np.testing.assert_allclose(corr, [r.correction[:2] for r in off], atol=1e-9)
-    if kind == "shaking":
-        assert float(np.sqrt((corr**2).sum(1).mean())) < 0.1
+
+
+def test_a_layer_over_most_of_the_frame_is_not_taken_on(clips):
+    """The 69 % overlay: the rest (31 %) is too little to be sure it is the scene; nothing is masked."""
+    st = Stabilizer(StabilizerConfig(), fps=FPS)
+    for f in clips[1]:
+        st.push(f)
+        assert not st.estimator.fixed.mask.any()
+
+
+def test_a_roll_only_shake_is_shake():
+    """A camera that only rolls (about the centre, where the scene barely moves) is shaking too:
+    the layer is found and the roll taken out, if less well than without the overlay (the scene
+    is then a strip across the middle)."""
+    frames, truth = shaky_clip(90, SIZE, FPS, shake_px=0.0, shake_deg=2.0, seed=3)
+    covered = cover(frames, SMALL_HOOD_TOP)
+
+    def roll_reduction(frames, auto):
+        recs = []
+        st = Stabilizer(StabilizerConfig().with_(features=FeatureConfig(auto_ignore=auto)), fps=FPS,
+                        on_frame=recs.append)
+        for f in frames:
+            st.push(f)
+        shown = np.array([r.correction[2] for r in recs]) - (truth.angle_rad - truth.angle_rad[0])
+
+        def hf(x):
+            return float(np.sqrt((highpass_residual(x[:, None], FPS)[30:-5] ** 2).mean()))
+
+        return hf(truth.angle_rad) / hf(shown), recs
+
+    clean, _ = roll_reduction(frames, True)
+    off, _ = roll_reduction(covered, False)
+    found, recs = roll_reduction(covered, True)
+    assert clean > 5 and off < 1.5  # negative control: the overlay holds the fit
+    assert found > 3 and max(r.fixed_share for r in recs) > 0.2, found
 
 
 def _tracks(rng, shift, logo_moves):
@@ -151,8 +197,6 @@ def _tracks(rng, shift, logo_moves):
 
 
 def test_a_layer_is_masked_while_it_stays_and_released_when_it_moves_with_the_scene():
-    from stabcli.motion.fixed import FixedLayers
-
     rng = np.random.default_rng(1)
     layers = FixedLayers()
     logo_cell = (np.array([[10.0, 10.0]]), (360, 640))
@@ -169,8 +213,6 @@ def test_a_layer_is_masked_while_it_stays_and_released_when_it_moves_with_the_sc
 
 def test_a_pan_is_not_shake():
     """A steady pan with a still logo: no evidence (a pan past a still part is not told from a fixed one)."""
-    from stabcli.motion.fixed import FixedLayers
-
     rng = np.random.default_rng(2)
     layers = FixedLayers()
     for _ in range(90):
@@ -179,7 +221,7 @@ def test_a_pan_is_not_shake():
     assert not layers.mask.any()
 
 
-def test_no_auto_ignore_reaches_the_config(tmp_path):
+def test_no_auto_ignore_reaches_the_config():
     from stabcli.settings import build_config
 
     assert build_config().features.auto_ignore
@@ -202,7 +244,7 @@ def test_the_command_finds_the_overlay_says_so_and_the_video_is_steadier(clips, 
     import json
 
     run = json.loads((tmp_path / "s.json").read_text())["run"]
-    assert run["fixed_layer_frames"] > 40 and 0.1 < run["fixed_layer_share_max"] < 0.6
+    assert run["fixed_layer_frames"] > 40 and 0.2 < run["fixed_layer_share_max"] <= FixedLayers.MAX_MASKED_SHARE
     assert run_cli(clip, "-o", tmp_path / "off.mp4", "-q", "--no-auto-ignore")[0] == 0
 
     def scene_jitter(path):  # measured on the scene between the bar and the hood

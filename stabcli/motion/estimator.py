@@ -97,6 +97,25 @@ def _carried(*groups: np.ndarray) -> np.ndarray:
     return np.concatenate([g.reshape(-1, 2) for g in groups]).astype(np.float32).reshape(-1, 1, 2)
 
 
+def _stayed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(b - a, axis=1) < FixedLayers.STILL_PX
+
+
+def _fit_motion(pts: np.ndarray, mat: np.ndarray, w: int, h: int, vector: bool = False) -> np.ndarray:
+    """Where the fit ``mat`` (centred coordinates) moves ``pts`` (N, 2): the shift, or its length."""
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    shift = (pts - centre) @ mat[:, :2].T + mat[:, 2] - (pts - centre)
+    return shift if vector else np.linalg.norm(shift, axis=1)
+
+
+def _merge(kept: np.ndarray, offered: np.ndarray, min_px: float = 1.0) -> np.ndarray:
+    """``kept`` then the ``offered`` points not within ``min_px`` of one already there (no twins)."""
+    if not len(offered) or not len(kept):
+        return np.concatenate([kept, offered])
+    d = np.linalg.norm(offered[:, None] - kept[None], axis=2).min(axis=1)
+    return np.concatenate([kept, offered[d >= min_px]])
+
+
 def _hist(gray: np.ndarray) -> np.ndarray:
     hist = cv2.calcHist([gray], [0], None, [32], [0, 256])
     return cv2.normalize(hist, hist).flatten()
@@ -138,7 +157,13 @@ class MotionEstimator:
         # --ignore rectangles, input pixels; converted to analysis pixels per frame.
         self._ignore_px = np.array(self.fcfg.ignore_px, np.float64).reshape(-1, 4)
         self._ignore = self._ignore_px
-        self.fixed = FixedLayers() if self.fcfg.auto_ignore else None
+        self.fixed = self._new_layers()
+
+    def _new_layers(self) -> FixedLayers | None:
+        # The margin (FixedLayers.margin_px): the LK window and a little more. Half the window
+        # would do at the finest pyramid level, but the coarser levels see further: on a
+        # hood's edge 8 px left 16x less jitter than 15 px (tests/test_camera_fixed.py's clip).
+        return FixedLayers(margin_px=self.mcfg.lk_window_px + 4) if self.fcfg.auto_ignore else None
 
     @property
     def points(self) -> np.ndarray:
@@ -154,8 +179,8 @@ class MotionEstimator:
         self._tracks = None
         est = self._estimate(gray, scale)
         if self.fixed is not None and self.fixed.mask.any():
-            rects = self.fixed.rects(gray.shape, grown=False) * scale if keep_tracks else None
-            est = replace(est, fixed_share=float(self.fixed.mask.mean()), fixed_rects=rects)
+            rects = self.fixed.rects(gray.shape, margin=False) * scale if keep_tracks else None
+            est = replace(est, fixed_share=self.fixed.share, fixed_rects=rects)
         if keep_tracks and self._tracks is not None:
             a, b, inl = self._tracks
             est = replace(est, tracks=(a * scale, b * scale, inl.copy()))
@@ -175,6 +200,7 @@ class MotionEstimator:
             return MotionEstimate(ZERO, "first", features=len(self._pts))
         if gray.shape != prev.shape:
             self._forget()
+            self.fixed = self._new_layers()
             self._reseed(gray, keep=False)
             return MotionEstimate(ZERO, "hold", failure="frame size changed", scene_cut=True)
         if std < self.BLANK_STD:
@@ -203,13 +229,13 @@ class MotionEstimator:
 
     def _reseed(self, gray: np.ndarray, keep: bool) -> None:
         existing = self._pts if keep else None
-        # Watched points do not fill their cell's quota: were the fit locked on a big mover in
-        # front of a still scene, the scene's corners must still come back into the fit. No new
-        # corners on a found layer: the fit would leave them out anyway.
-        ignore = self._ignore
+        ignore, avoid = self._ignore, None
         if self.fixed is not None and self.fixed.mask.any():
+            # No new corners on a found layer (the fit would leave them out) nor on a watched
+            # point; watched points do not fill a cell's quota, so the scene's corners come back.
             ignore = np.concatenate([ignore, self.fixed.rects(gray.shape)])
-        new = detect_bucketed(gray, self.fcfg, existing, ignore)
+            avoid = self._watch
+        new = detect_bucketed(gray, self.fcfg, existing, ignore, avoid)
         self._pts = np.concatenate([existing, new]) if keep and len(existing) else new
 
     def _forget(self) -> None:
@@ -220,52 +246,47 @@ class MotionEstimator:
         """Set the points to track into the next frame: the fit's and the watched ones.
 
         ``fit``, ``out`` and ``watched`` are (previous, current) point pairs (N x 2 each): the
-        points the fit kept, its outliers, and the points watched so far. Points are watched
-        (tracked, left out of the fit) only while layer detection is on: those on a masked cell
-        and, while the scene shakes, those that stayed put where this frame's fit ``mat``
-        (centred coordinates) moved the scene by a pixel or more (a logo, maybe: the RANSAC
-        threshold lets such points in when the shake is small, and they bias the fit). At most
-        half the corner count, so the cost per frame stays bounded. A watched point that moved
-        with the fit, off a masked cell, goes back into it. Without detection, or when nothing
-        shakes (a tripod), outliers are dropped as they always were.
+        points the fit kept, its outliers, and the points watched so far; ``mat`` is the fit
+        (centred coordinates) or None. Watched points are tracked but never fitted. While no
+        layer is found, watching is pure observation: the points that stayed put (a logo's
+        corners, which the fit drops as outliers) are watched so their evidence can gather,
+        and the fit's points are what they would be without the detection. On a cell about to
+        be found (``FixedLayers.suspected``) or found, the fit's points that stayed put where
+        the fit moved the scene by a pixel or more are watched too (the RANSAC threshold lets a
+        layer's points in when the shake is small, and they bias the fit; leaving them out
+        early also lets the scene's points, which the layer's consensus would drop, come back
+        at the next re-seed). Once a layer is found, a watched point that moved with the fit,
+        off the layer, goes back into it. At most half the corner count is watched, so the
+        cost per frame stays bounded.
         """
         (fa, fb), (oa, ob), (wa, wb) = fit, out, watched
         if self.fixed is None:
-            self._pts, self._watch = _carried(fb), np.empty((0, 1, 2), np.float32)
+            self._pts = _carried(fb)
             return
-        shape, centre = (h, w), np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-
-        def stayed(p, q):
-            return np.linalg.norm(q - p, axis=1) < FixedLayers.STILL_PX
-
-        def moved_by_fit(p):
-            return np.linalg.norm((p - centre) @ mat[:, :2].T + mat[:, 2] - (p - centre), axis=1)
-
-        looking = self.fixed.looking
-        if not looking and not len(wb) and not self.fixed.mask.any():
-            self._pts, self._watch = _carried(fb), np.empty((0, 1, 2), np.float32)
-            return  # the usual frame: outliers dropped as without detection
-        pinned = np.zeros(len(fb), bool)
-        if looking and mat is not None and len(fb):
-            pinned = stayed(fa, fb) & (moved_by_fit(fa) >= FixedLayers.MOVE_PX)
-        keep_out = self.fixed.masked(ob, shape) | (stayed(oa, ob) & looking)
-        on_layer, still = self.fixed.masked(wb, shape), stayed(wa, wb)
-        back = np.zeros(len(wb), bool)
-        if mat is not None and len(wb):
-            err = np.linalg.norm((wa - centre) @ mat[:, :2].T + mat[:, 2] - (wb - centre), axis=1)
-            back = ~on_layer & ~still & (err < self.mcfg.ransac_threshold_px)
-        watch = np.concatenate([wb[(on_layer | still) & ~back], ob[keep_out], fb[pinned]])
-        self._pts = _carried(fb[~pinned], wb[back])
-        self._watch = _carried(watch[: self.fcfg.max_corners // 2])
+        shape, found = (h, w), self.fixed.mask.any()
+        on_layer, stayed = self.fixed.masked(wb, shape), _stayed(wa, wb)
+        keep_fit, back = np.ones(len(fb), bool), np.zeros(len(wb), bool)
+        if mat is not None:
+            suspect = self.fixed.suspected(fb, shape)
+            if suspect.any():
+                keep_fit = ~(suspect & _stayed(fa, fb) & (_fit_motion(fa, mat, w, h) >= FixedLayers.MOVE_PX))
+        if found and mat is not None and len(wb):
+            err = np.linalg.norm(wa + _fit_motion(wa, mat, w, h, vector=True) - wb, axis=1)
+            back = ~on_layer & ~stayed & (err < self.mcfg.ransac_threshold_px)
+        kept = wb[(on_layer | stayed) & ~back]
+        offered = np.concatenate([ob[self.fixed.masked(ob, shape) | _stayed(oa, ob)], fb[~keep_fit]])
+        self._pts = _carried(fb[keep_fit], wb[back])
+        self._watch = _carried(_merge(kept, offered)[: self.fcfg.max_corners // 2])
 
     def _track_and_fit(self, prev: np.ndarray, curr: np.ndarray, scale: float, n_feat: int) -> MotionEstimate:
         m = self.mcfg
         p0 = self._pts
         if len(p0) < m.min_inliers:
-            self._pts = np.empty((0, 1, 2), np.float32)
+            self._forget()
             return MotionEstimate(ZERO, "hold", n_feat, failure=f"only {len(p0)} features")
         n_fit = len(p0)
-        # The watched points (see _watch_next) ride along in the same LK call.
+        # The watched points (see _carry) ride along in the same LK call: LK tracks each point
+        # on its own, so they change nothing for the others.
         p0 = np.concatenate([p0, self._watch]) if len(self._watch) else p0
         p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, curr, p0, None, **self._lk)
         good = st.ravel() == 1
@@ -282,32 +303,35 @@ class MotionEstimator:
         in_fit = np.arange(len(p0)) < n_fit
         if self.fixed is not None:
             self.fixed.update(p0[good], p1[good], curr.shape)
-            in_fit &= ~self.fixed.masked(p1, curr.shape)
+            in_fit[good] &= ~self.fixed.masked(p1[good], curr.shape)
         watched = good & ~in_fit
         a, b = p0[good & in_fit], p1[good & in_fit]
         n_tr = len(a)
-        if n_tr < m.min_inliers:
+
+        def held(failure: str) -> MotionEstimate:
+            # No fit: every tracked point goes on (as without the detection), the watched ones too.
             self._carry((a, b), (a[:0], b[:0]), (p0[watched], p1[watched]), None, w, h)
-            return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure=f"only {n_tr} points tracked")
+            return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure=failure)
+
+        if n_tr < m.min_inliers:
+            return held(f"only {n_tr} points tracked")
         centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0], np.float32)
         ac, bc = a - centre, b - centre
         if m.model is MotionModel.HOMOGRAPHY:
             mat, inl, why = _homography_fit(ac, bc, m, (w, h))
             if why:
-                self._carry((a, b), (a[:0], b[:0]), (p0[watched], p1[watched]), None, w, h)
-                return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure=why)
+                return held(why)
         else:
             fit = cv2.estimateAffine2D if m.model is MotionModel.AFFINE else cv2.estimateAffinePartial2D
             mat, inl = fit(ac, bc, method=cv2.RANSAC, ransacReprojThreshold=m.ransac_threshold_px,
                            maxIters=2000, confidence=0.995, refineIters=10)
         if mat is None or inl is None:
-            self._carry((a, b), (a[:0], b[:0]), (p0[watched], p1[watched]), None, w, h)
-            return MotionEstimate(ZERO, "hold", n_feat, n_tr, failure="robust fit found no consensus")
+            return held("robust fit found no consensus")
         inl = inl.ravel().astype(bool)
         n_in = int(inl.sum())
         self._tracks = (a, b, inl)
         # Keep only inliers: outliers sit on movers and would drag the next fit. The outliers
-        # that stayed put are watched instead: they may be a layer fixed to the camera (a logo).
+        # that stayed put are watched: they may be a layer fixed to the camera (a logo).
         self._carry((a[inl], b[inl]), (a[~inl], b[~inl]), (p0[watched], p1[watched]), mat, w, h)
         if n_in < m.min_inliers:
             return MotionEstimate(ZERO, "hold", n_feat, n_tr, n_in, failure=f"only {n_in} inliers")

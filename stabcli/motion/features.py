@@ -18,7 +18,7 @@ def in_rects(pts: np.ndarray, rects: np.ndarray) -> np.ndarray:
 
 
 def detect_bucketed(gray: np.ndarray, cfg: FeatureConfig, existing: np.ndarray | None = None,
-                    ignore: np.ndarray | None = None) -> np.ndarray:
+                    ignore: np.ndarray | None = None, avoid: np.ndarray | None = None) -> np.ndarray:
     """Detect up to ``cfg.max_corners`` corners, at most an equal share per grid cell.
 
     Shi & Tomasi (1994) "Good features to track". A single call over the whole
@@ -33,6 +33,8 @@ def detect_bucketed(gray: np.ndarray, cfg: FeatureConfig, existing: np.ndarray |
     existing : (N, 1, 2) float32 points already tracked; new corners avoid them
         and the quota counts them.
     ignore : (K, 4) rectangles (x, y, w, h, analysis pixels) where no corner is taken.
+    avoid : (M, 1, 2) float32 points new corners keep away from, without counting in the
+        quota (points tracked for another purpose: ``stabcli.motion.fixed``).
 
     Returns
     -------
@@ -44,9 +46,11 @@ def detect_bucketed(gray: np.ndarray, cfg: FeatureConfig, existing: np.ndarray |
         mask[max(0, int(y)):max(0, int(np.ceil(y + rh))), max(0, int(x)):max(0, int(np.ceil(x + rw)))] = 0
     per_cell = max(1, cfg.max_corners // (cfg.grid_cols * cfg.grid_rows))
     counts = np.zeros((cfg.grid_rows, cfg.grid_cols), np.int32)
+    r = max(1, int(cfg.min_distance_px))
+    for x, y in (avoid.reshape(-1, 2) if avoid is not None else ()):
+        cv2.circle(mask, (int(x), int(y)), r, 0, -1)
     if existing is not None and len(existing):
         pts = existing.reshape(-1, 2)
-        r = max(1, int(cfg.min_distance_px))
         for x, y in pts:
             cv2.circle(mask, (int(x), int(y)), r, 0, -1)
         cols = np.clip((pts[:, 0] * cfg.grid_cols / w).astype(int), 0, cfg.grid_cols - 1)

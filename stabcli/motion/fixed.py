@@ -1,29 +1,31 @@
 """Camera-fixed layers: parts of the picture that move with the camera, found from the tracks.
 
-On-screen telemetry, a logo, a timestamp, a car's dashboard or a robot's own
-arm stay still in the frame while the scene behind them shakes. Their corners
-track as "no motion", and when they are many (a dashboard over half the frame)
-the robust fit takes them for the scene and the stabilizer does nothing. The
-user can name such a region (``--ignore``); this finds them without being told.
+On-screen telemetry, a logo, a timestamp, a car's hood or a robot's own arm
+stay still in the frame while the scene behind them shakes. Their corners
+track as "no motion", and when they are many (a hood over half the frame) the
+robust fit takes them for the scene and the stabilizer does nothing. The user
+can name such a region (``--ignore``); this finds them without being told.
 
 The evidence is per cell of a coarse grid over the analysis frame, over about
 a second of frames. A frame counts only when the rest of the picture moves
 like a shaking camera:
 
 - the points that moved are fitted by one similarity, and its inliers spread
-  over much of the frame and across it from edge to edge (one walker, a
-  passing car or a big sign swinging in front of a tripod is not the scene);
-- that motion shakes: over the window its mean is small against its spread
-  (a constant pan, or a car crossing a tripod's view, is not taken as shake,
-  so a tripod's still background is never called camera-fixed because
-  something moves in front of it).
+  over much of the frame and nearly across it (a shaking camera's view goes on
+  past the frame; one walker, a passing car or a board swinging in front of a
+  tripod does not reach that far);
+- that motion shakes: over the window, its mean at the frame's corners is
+  small against its spread (a steady pan, or a car crossing a tripod's view,
+  is not shake; a roll about the centre is).
 
-On such a frame a point is camera-fixed evidence when it stayed put where the
-scene's fit says it should have moved, and scene evidence when it moved with
+On such a frame a point is "fixed" evidence when it stayed put where the
+scene's fit says it should have moved, and "scene" evidence when it moved with
 the fit. A cell is masked when most of its recent evidence says fixed; a cell
 whose points start moving with the scene again is released the same way.
-Masked cells are left out of the motion fit, but their points are still
-tracked so the evidence goes on.
+
+What it cannot tell apart: a band across the whole frame that shakes in front
+of a still camera looks exactly like a shaking scene seen between a telemetry
+bar and a hood. ``--no-auto-ignore`` is for that camera.
 """
 
 from __future__ import annotations
@@ -37,8 +39,22 @@ class FixedLayers:
 
     Parameters
     ----------
-    cols, rows : grid over the analysis frame.
-    memory : frames of memory of the evidence (about a second of video).
+    cols, rows : int
+        Grid over the analysis frame.
+    memory : float
+        Frames of memory of the evidence (about a second of video).
+
+    Attributes
+    ----------
+    margin_px : float
+        Analysis px around the masked cells also left out of the fit: a scene point just beside
+        a layer has the layer's still edge in its LK window, which pulls its flow towards zero
+        across the edge (0.2 px beside a hood's edge). About the LK window.
+
+    Attributes
+    ----------
+    mask : (rows, cols) bool
+        Cells found fixed to the camera; they and ``margin_px`` around them are left out.
     """
 
     #: Analysis px: a point that moved less than this stayed put (compression noise on a
@@ -49,33 +65,42 @@ class FixedLayers:
     MOVE_PX = 1.0
     #: Share of a cell's evidence that must say "fixed" for the cell to be masked.
     FIXED_SHARE = 0.75
-    #: Evidence (points, decayed) a cell needs before it can be masked: a logo gives that in a
-    #: few frames; a patch of sky whose odd corner sticks does not (car_speedbumps).
+    #: Evidence a cell needs before it can be masked, in point-frames, decayed (one point stuck
+    #: for 8 frames, or 8 points for one): a logo's few corners give it in a few frames, a
+    #: patch of sky whose odd corner sticks now and then does not (car_speedbumps).
     MIN_EVIDENCE = 8.0
-    #: The scene's fit: at least this many inliers, their bounding box this share of the
-    #: frame (the sky and road above a dashboard: half of it; a person waving: a fifth)
-    #: and across it from edge to edge one way or the other. A shaking camera's view goes on
-    #: past the frame's edges; a big rigid thing swinging in front of a tripod does not.
+    #: The scene's fit: at least this many inliers, their bounding box this share of the frame
+    #: (the sky and road above a dashboard: half of it; a person waving: a fifth), and across
+    #: this share of its width or height: corners are seldom found right at the frame's edges
+    #: (a hovering drone's scene: 0.91 of the width, median; between a bar and a hood: 0.96),
+    #: while a board 80 % of the width wide in front of a tripod spans 0.78.
     MIN_SCENE_POINTS = 12
     MIN_SCENE_AREA = 0.3
-    MIN_SCENE_SPAN = 0.8
+    MIN_SCENE_SPAN = 0.88
     #: Shake, not a pan: |mean motion| under this share of its RMS over the window.
     MAX_DRIFT_SHARE = 0.7
-    #: At most this share of the grid is masked: the rest must be the scene.
+    #: At most this share of the frame is masked: the rest must be the scene.
     MAX_MASKED_SHARE = 0.6
 
-    def __init__(self, cols: int = 16, rows: int = 12, memory: float = 30.0):
+    def __init__(self, cols: int = 16, rows: int = 12, memory: float = 30.0, margin_px: float = 8.0):
         self.cols, self.rows = cols, rows
+        self.margin_px = margin_px
+        m = margin_px
+        self._offsets = np.array([[0.0, 0.0], [-m, -m], [m, -m], [-m, m], [m, m]])
         self._decay = 1.0 - 1.0 / memory
         self._fixed = np.zeros((rows, cols))
         self._scene = np.zeros((rows, cols))
-        # Decayed sums of the scene's motion (vector) and of its squared length.
-        self._m = np.zeros(2)
+        # Decayed sums of the scene's motion at the frame's four corners (an 8-vector, so a
+        # roll counts as well as a shift) and of its squared length.
+        self._m = np.zeros(8)
         self._m2 = 0.0
         self._w = 0.0
         self.mask = np.zeros((rows, cols), bool)
-        # The mask grown by one cell: what the fit leaves out (see update).
-        self._out = self.mask
+
+    @property
+    def share(self) -> float:
+        """Share of the frame found fixed to the camera."""
+        return float(self.mask.mean())
 
     def _cells(self, pts: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         h, w = shape
@@ -84,27 +109,48 @@ class FixedLayers:
         return r, c
 
     def masked(self, pts: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-        """(N,) True where a point of ``pts`` (N, 2, analysis px) is left out: on a masked cell or beside one."""
+        """(N,) True where a point of ``pts`` (N, 2, finite analysis px) is left out of the fit:
+        on a masked cell, or within ``margin_px`` of one."""
         if not self.mask.any() or not len(pts):
             return np.zeros(len(pts), bool)
-        r, c = self._cells(pts, shape)
-        return self._out[r, c]
+        out = np.zeros(len(pts), bool)
+        for d in self._offsets:
+            r, c = self._cells(pts + d, shape)
+            out |= self.mask[r, c]
+        return out
 
-    def rects(self, shape: tuple[int, int], grown: bool = True) -> np.ndarray:
-        """Cells as (K, 4) rectangles x, y, w, h in analysis px: those left out (see :meth:`masked`),
-        or with ``grown=False`` only the masked ones (the layer itself, for overlays)."""
-        if not self.mask.any():
-            return np.empty((0, 4))
+    def suspected(self, pts: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """(N,) True where a point of ``pts`` (N, 2) lies on a cell with half the evidence a mask
+        needs, nearly all of it "fixed" (or on a masked cell): about to be found."""
+        total = self._fixed + self._scene
+        cells = (self._fixed >= self.MIN_EVIDENCE / 2) & (self._fixed >= self.FIXED_SHARE * total)
+        if not cells.any() or not len(pts):
+            return np.zeros(len(pts), bool)
+        r, c = self._cells(pts, shape)
+        return cells[r, c]
+
+    def rects(self, shape: tuple[int, int], margin: bool = True) -> np.ndarray:
+        """The masked cells as (K, 4) rectangles x, y, w, h in analysis px, grown by ``margin_px``
+        (what the fit leaves out) unless ``margin`` is False (the layer itself)."""
         h, w = shape
-        r, c = np.nonzero(self._out if grown else self.mask)
+        r, c = np.nonzero(self.mask)
         cw, ch = w / self.cols, h / self.rows
-        return np.stack([c * cw, r * ch, np.full(len(r), cw), np.full(len(r), ch)], axis=1)
+        m = self.margin_px if margin else 0.0
+        return np.stack([c * cw - m, r * ch - m, np.full(len(r), cw + 2 * m), np.full(len(r), ch + 2 * m)], axis=1)
+
+    @property
+    def looking(self) -> bool:
+        """The scene shakes like a camera: points that stay put are worth watching."""
+        if self._w < 3.0:
+            return False
+        mean = self._m / self._w
+        rms2 = self._m2 / self._w
+        return rms2 > self.MOVE_PX**2 and float(mean @ mean) < self.MAX_DRIFT_SHARE**2 * rms2
 
     def update(self, a: np.ndarray, b: np.ndarray, shape: tuple[int, int]) -> None:
         """Learn from one frame's tracks: ``a`` (N, 2) in the previous frame, ``b`` in this one."""
-        self._fixed *= self._decay
-        self._scene *= self._decay
-        self._m *= self._decay
+        for s in (self._fixed, self._scene, self._m):
+            s *= self._decay
         self._m2 *= self._decay
         self._w *= self._decay
         moved = np.linalg.norm(b - a, axis=1)
@@ -112,44 +158,32 @@ class FixedLayers:
             return  # nothing stayed put and nothing is masked: nothing to learn (the usual frame)
         scene = self._scene_fit(a, b, moved, shape)
         if scene is not None:
-            mat, inl = scene
-            pred = a @ mat[:, :2].T + mat[:, 2]
-            expected = np.linalg.norm(pred - a, axis=1)
-            tells = expected >= self.MOVE_PX
-            # The scene's motion at the frame centre, for the shake test.
-            centre = np.array([shape[1] / 2.0, shape[0] / 2.0])
-            v = centre @ mat[:, :2].T + mat[:, 2] - centre
-            self._m += v
-            self._m2 += float(v @ v)
-            self._w += 1.0
-            if self._shaking():
+            mat, along = scene
+            self._learn_shake(mat, shape)
+            if self.looking:
+                expected = np.linalg.norm(a @ mat[:, :2].T + mat[:, 2] - a, axis=1)
+                tells = expected >= self.MOVE_PX
                 r, c = self._cells(a, shape)
-                still = tells & (moved < self.STILL_PX)
-                along = tells & inl
+                still, along = tells & (moved < self.STILL_PX), tells & along
                 np.add.at(self._fixed, (r[still], c[still]), 1.0)
                 np.add.at(self._scene, (r[along], c[along]), 1.0)
+        self._update_mask()
+
+    def _learn_shake(self, mat: np.ndarray, shape: tuple[int, int]) -> None:
+        h, w = shape
+        corners = np.array([[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]])
+        v = (corners @ mat[:, :2].T + mat[:, 2] - corners).ravel()
+        self._m += v
+        self._m2 += float(v @ v) / 4.0  # per corner, so MOVE_PX reads as one point's motion
+        self._w += 1.0
+
+    def _update_mask(self) -> None:
         total = self._fixed + self._scene
         mask = (total >= self.MIN_EVIDENCE) & (self._fixed >= self.FIXED_SHARE * total)
         self.mask = mask if mask.mean() <= self.MAX_MASKED_SHARE else np.zeros_like(mask)
-        # Scene points just beside a layer are left out too: their LK window sees the layer's
-        # still edges, which pull their flow towards zero across the edge (0.2 px on a hood's).
-        self._out = cv2.dilate(self.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) \
-            if self.mask.any() else self.mask
-
-    @property
-    def looking(self) -> bool:
-        """The scene shakes like a camera: points that stay put are worth watching."""
-        return self._shaking()
-
-    def _shaking(self) -> bool:
-        if self._w < 3.0:
-            return False
-        mean = self._m / self._w
-        rms2 = self._m2 / self._w
-        return rms2 > self.MOVE_PX**2 and float(mean @ mean) < self.MAX_DRIFT_SHARE**2 * rms2
 
     def _scene_fit(self, a: np.ndarray, b: np.ndarray, moved: np.ndarray, shape: tuple[int, int]):
-        """The similarity of the points that moved, if they are the scene: (2x3, inlier mask) or None."""
+        """The similarity of the points that moved, if they are the scene: (2x3, "moved with it" mask) or None."""
         moving = moved >= self.STILL_PX
         if moving.sum() < self.MIN_SCENE_POINTS:
             return None
@@ -162,9 +196,9 @@ class FixedLayers:
         if inl.sum() < self.MIN_SCENE_POINTS:
             return None
         h, w = shape
-        span = am[inl].max(axis=0) - am[inl].min(axis=0)
-        if span[0] * span[1] < self.MIN_SCENE_AREA * w * h or max(span[0] / w, span[1] / h) < self.MIN_SCENE_SPAN:
+        span = (am[inl].max(axis=0) - am[inl].min(axis=0)) / np.array([w, h])
+        if span[0] * span[1] < self.MIN_SCENE_AREA or span.max() < self.MIN_SCENE_SPAN:
             return None
-        # Inliers among all points (the still ones too), at the fit's threshold.
+        # Moved with the fit, among all points (the still ones too), at the fit's threshold.
         err = np.linalg.norm(a @ mat[:, :2].T + mat[:, 2] - b, axis=1)
         return mat, err < 1.0
