@@ -582,3 +582,24 @@ def test_pcm_into_mpeg_ts_is_encoded_not_hidden_as_private_data(tmp_path):
     (line,) = lines(p)
     assert "pcm_s16le encoded to AAC (MPEG-TS players" in line
     assert [s[1] for s in streams(tmp_path / "out.ts") if s[0] == "audio"] == ["aac"]
+
+
+def test_pyav_log_level_never_goes_back_to_none(tmp_path):
+    """PyAV compares each line's level with its threshold; set back to None (its default) while a
+    reader thread logs, that raised inside PyAV and printed a traceback on stderr (seen once in a
+    full run, on an HTTP input that hung up; too rare to provoke in a test). So every place that
+    raises the level for a call puts it back to PANIC, never to None."""
+    import av.logging
+
+    from stabcli.io.fflog import QUIET, listening
+
+    av.logging.set_level(None)  # as PyAV starts
+    with listening():
+        pass
+    assert av.logging.get_level() == QUIET
+    av.logging.set_level(None)
+    from stabcli.io.encoding import check_output
+    from stabcli.io.sinks import SinkOptions
+
+    check_output(str(tmp_path / "o.mp4"), SinkOptions())  # the output's settings tried before the first frame
+    assert av.logging.get_level() == QUIET

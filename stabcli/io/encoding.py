@@ -29,6 +29,7 @@ from functools import lru_cache
 import av
 
 from ..errors import SettingError
+from .fflog import restore_level
 
 #: Schemes whose container is implied: what FFmpeg users pass with -f for them.
 SCHEME_FORMATS = {"udp": "mpegts", "srt": "mpegts", "tcp": "mpegts", "rtmp": "flv", "rtmps": "flv",
@@ -325,7 +326,7 @@ def check_output(target: str, opts, given=(), label: str | None = None, size: tu
             error = None
             unused = set(ctx.options or {})
         finally:
-            av.logging.set_level(level)
+            restore_level(level)
             ctx = None  # freed while stderr is held: encoders print as they close
     if error is not None:
         raise SettingError(_refusal(label, plan, options, error, logs, said.text)) from None
