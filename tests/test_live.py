@@ -348,3 +348,34 @@ def test_read_to_written_counts_the_frames_an_encoder_holds_back():
     assert len(got) == 5  # the flush gave out the last two
     # Frame 0 came out with the third write: two more frame periods than its own encode.
     assert got[0] >= 0.06, got
+
+
+def test_realtime_decodes_each_frame_when_a_live_feed_would_send_it(clip_with_audio):
+    # A live feed sends frame n at its time, so it is decoded then: a rehearsal that decoded
+    # it as soon as frame n - 1 was handed over (and held it) put the decode on top of the
+    # work on frame n - 1, which made the live work figures worse than a feed's.
+    import time
+
+    from stabcli.io import open_source
+    from stabcli.io.reader import ThreadedReader
+    from stabcli.io.sources import SourceOptions
+
+    src = open_source(str(clip_with_audio), SourceOptions(copy_audio=False))
+    decoded_at = []
+    to_frame = src._to_frame
+
+    def timed(*a):
+        fr = to_frame(*a)
+        decoded_at.append(time.perf_counter())
+        return fr
+
+    src._to_frame = timed
+    read_at = [it.read_at for it in ThreadedReader(src, realtime=True, max_frames=30).start() if it.frame]
+    src.close()
+    period = 1 / FPS
+    assert len(read_at) == 30
+    # Frame k + 1 (decoded_at starts there: the first frame was decoded when the file was opened)
+    # is decoded most of a frame period after frame k was handed over, not straight after it.
+    waits = np.array(decoded_at[:29]) - np.array(read_at[:29])
+    assert np.median(waits) > 0.6 * period, waits
+    assert np.all(np.diff(read_at) > 0.3 * period)  # one frame a period, not bunched (B-frames)

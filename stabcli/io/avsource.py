@@ -8,7 +8,7 @@ here, so that :class:`AVSource` yields plain :class:`~stabcli.io.sources.Frame` 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from fractions import Fraction
 
 import av
@@ -234,6 +234,10 @@ class AVSource:
         self._copy = tuple(s for s in self._c.streams.audio if _copyable(s)) if self._copy_audio else ()
         self._frames: Iterator[Frame] | None = None
         self.on_packet = None
+        #: called with a video packet's decode time (s from the stream's start) just before it is decoded:
+        #: a reader pacing a file at its own rate waits there, so a frame is decoded when a live
+        #: feed would have sent it, not early (on top of the work on the frame before it)
+        self.before_decode: Callable[[float], None] | None = None
         self.decode_errors = 0
         self.resized_frames = 0  # frames whose size changed mid-stream, scaled to the first's
         self.packets_read = 0
@@ -309,6 +313,10 @@ class AVSource:
                     self.on_packet(packet)
                 continue
             self.packets_read += 1
+            if self.before_decode is not None and packet.dts is not None:
+                # Decode time, not presentation time: one packet a frame period, as a feed
+                # sends them, whatever order B-frames are stored in (pts would bunch them).
+                self.before_decode(float((packet.dts - start) * tb))
             try:
                 frames = packet.decode()
             except av.error.FFmpegError:

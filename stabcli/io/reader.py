@@ -39,7 +39,9 @@ class ThreadedReader:
     source : a Source (``__iter__`` of Frames, ``on_packet`` hook).
     live : drop the oldest frame instead of waiting when the queue is full.
     realtime : pace the frames at their own timestamps (rehearse a live feed
-        from a file).
+        from a file): each packet is decoded at its time, as a live feed's
+        would be (with a source that has a ``before_decode`` hook), and each
+        frame handed over no earlier than its time.
     max_frames_queued : frames held at most; 2 keeps live latency to about
         one frame period and is enough to overlap decode with the work.
     warmup_frames : a live source's backlog allowed at the start, until the
@@ -68,10 +70,17 @@ class ThreadedReader:
         self._cv = threading.Condition()
         self._done = False
         self._stop = False
+        self._t0: float | None = None  # --realtime: perf_counter() at the stream's time 0
         self._thread = threading.Thread(target=self._run, name="stabcli-reader", daemon=True)
 
     def start(self) -> ThreadedReader:
         self.source.on_packet = self._on_packet
+        if self.realtime and hasattr(self.source, "before_decode"):
+            # A live feed sends frame n at its time and it is decoded then: decoding it as soon as
+            # frame n - 1 is handed over (then holding it) would put the decode on top of the work
+            # on frame n - 1, which no live feed does. Frames are still paced themselves as well,
+            # for those that come out of the decoder before their time (B-frames).
+            self.source.before_decode = self._pace
         self._thread.start()
         return self
 
@@ -80,8 +89,15 @@ class ThreadedReader:
             self._q.append(Item(packet=packet))
             self._cv.notify_all()
 
+    def _pace(self, time_s: float) -> None:
+        """``--realtime``: wait until ``time_s`` (s into the stream) on the clock the first frame started."""
+        if self._t0 is None:
+            self._t0 = time.perf_counter() - time_s
+        delay = self._t0 + time_s - time.perf_counter()
+        if delay > 0 and not self._stop:
+            time.sleep(delay)
+
     def _run(self) -> None:
-        t0 = None
         n = 0
         try:
             for fr in self.source:
@@ -89,11 +105,7 @@ class ThreadedReader:
                     break
                 n += 1
                 if self.realtime and fr.time_s is not None:
-                    if t0 is None:
-                        t0 = time.perf_counter() - fr.time_s
-                    delay = t0 + fr.time_s - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
+                    self._pace(fr.time_s)  # the frame's packet was paced already, unless it came out early
                 item = Item(frame=fr, read_at=time.perf_counter())
                 with self._cv:
                     while not self.live and self._frames_queued >= self.max_queued and not self._stop:
