@@ -71,7 +71,10 @@ frame (analysis copy, blank/cut checks, LK, corner detection, the fit, phase
 correlation, the warp, the rest), p50/p99 and the mean in the slowest 1 %
 of frames, beside the push's own thread CPU time: a spike with little CPU is
 a wait for a core, not work. ``--before-checkout DIR`` runs each feed's file
-outputs with the stabcli of DIR first, in the same run.
+outputs with the stabcli of DIR first, in the same run; ``--repeat N`` (without
+``--stages``) runs every row N times in turn (before, now, before, now...) and
+adds a table of the medians: on a shared machine one run's p99 moves with the
+load by more than most changes are worth.
 
 ``--profile`` adds a cProfile of ``Stabilizer.push`` over 200 frames of the
 largest clip (top entries by own time). The machine may be shared and has
@@ -596,6 +599,32 @@ def table_row(run: Run) -> list[str]:
             f"{run.mbps:.2f}" if run.mbps else "-", f"{run.load1:.2f}"]
 
 
+MEDIAN_HEADER = ["run", "runs", "dropped (all)", "work p50", "work p99", "read->written p50", "read->written p99",
+                 "cpu ms/frame", "load1"]
+
+
+def median_rows(runs: list[Run]) -> list[list[str]]:
+    """One row per label (feed, output, checkout): the medians of its ``--repeat`` runs."""
+    import statistics
+
+    by: dict[str, list[Run]] = {}
+    for r in runs:
+        if r.stats is not None:
+            by.setdefault(r.label, []).append(r)
+    rows = []
+    for label, rs in by.items():
+        def med(f, rs=rs):
+            return f"{statistics.median(f(r) for r in rs):.1f}"
+        loads = [r.load1 for r in rs]
+        rows.append([label, str(len(rs)), str(sum(r.stats["dropped"] for r in rs)),
+                     med(lambda r: r.stats["work_ms"]["p50_ms"]), med(lambda r: r.stats["work_ms"]["p99_ms"]),
+                     med(lambda r: r.stats["read_to_written_ms"]["p50_ms"]),
+                     med(lambda r: r.stats["read_to_written_ms"]["p99_ms"]),
+                     med(lambda r: 1000 * r.measured.cpu_s / max(1, r.stats["frames"])),
+                     f"{min(loads):.1f}-{max(loads):.1f}"])
+    return rows
+
+
 def target_lines(runs: list[Run]) -> list[str]:
     """PASS/MISS per target and output, for the default (stabilizing) runs."""
     lines = []
@@ -680,7 +709,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="with --stages: OpenCV threads (cv2.setNumThreads) and x264 threads of each run, "
                         "'default' for the library's own [default:default]")
     p.add_argument("--repeat", type=int, default=1, metavar="N",
-                   help="with --stages: run each setting N times, in turn, and print the medians [1]")
+                   help="run each row N times, in turn (with --before-checkout: before, now, before, now...), "
+                        "and print the medians; with --stages, each setting [1]")
     p.add_argument("--child", nargs="+", metavar="ARG", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.seconds <= 0:
@@ -795,20 +825,21 @@ def main(argv: list[str] | None = None) -> int:
                 view_lines = view_cost(clip, tmp, max(1, args.view_pairs))
             if args.view_only:
                 continue
-            for baseline in (False,) if args.no_baseline else (False, True):
-                for output in args.outputs:
-                    if args.before_checkout and not baseline and output != "pipe":
-                        # The code before a change, first, on the same clip and in the same run.
-                        run = live_run(clip, tmp, (w, h), fps, output, baseline, checkout=args.before_checkout)
+            for _ in range(args.repeat):  # in turn: before, now, before, now... (the load moves)
+                for baseline in (False,) if args.no_baseline else (False, True):
+                    for output in args.outputs:
+                        if args.before_checkout and not baseline and output != "pipe":
+                            # The code before a change, first, on the same clip and in the same run.
+                            run = live_run(clip, tmp, (w, h), fps, output, baseline, checkout=args.before_checkout)
+                            runs.append(run)
+                            rows.append(table_row(run))
+                        run = live_run(clip, tmp, (w, h), fps, output, baseline)
                         runs.append(run)
                         rows.append(table_row(run))
-                    run = live_run(clip, tmp, (w, h), fps, output, baseline)
-                    runs.append(run)
-                    rows.append(table_row(run))
-                    if args.before_preset and not baseline and output == "file":
-                        run = live_run(clip, tmp, (w, h), fps, output, baseline, args.before_preset)
-                        runs.append(run)
-                        rows.append(table_row(run))
+                        if args.before_preset and not baseline and output == "file":
+                            run = live_run(clip, tmp, (w, h), fps, output, baseline, args.before_preset)
+                            runs.append(run)
+                            rows.append(table_row(run))
             if largest_clip is None or w * h > largest_clip[1][0] * largest_clip[1][1]:
                 largest_clip = (clip, (w, h))
         if view_lines:
@@ -817,6 +848,10 @@ def main(argv: list[str] | None = None) -> int:
             print("\n".join(view_lines))
         if not args.view_only:
             print_latency_table(rows, runs)
+            if args.repeat > 1:
+                print()
+                print(format_table(MEDIAN_HEADER, median_rows(runs)))
+                print("  medians over the runs of each row (taken in turn); ms; load1 = the lowest and highest")
         if args.profile and largest_clip is not None:
             clip, (w, h) = largest_clip
             m = run_child("profile", clip, "200", "15")

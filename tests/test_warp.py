@@ -53,3 +53,47 @@ def test_planar_warp_is_one_warp_per_plane_and_matches_the_long_way():
     diff = np.abs(out.y.astype(int) - crop_and_zoom(full_y, r.zoom).astype(int))
     assert (out.width, out.height) == (W, H) and diff.mean() <= 1.0 and diff.max() <= 3
     assert out.u.shape == (H // 2, W // 2) and out.u.min() >= 40 and out.v.min() >= 40
+
+
+def test_outputs_kept_are_never_written_over_and_let_go_ones_are_reused():
+    # The renderer reuses an output picture once nobody holds it (a fresh one costs its page
+    # faults every frame); one the caller keeps, or only a plane of, stays as it was given.
+    r = Renderer(RenderConfig(), (W, H))
+    y = smooth_picture(6)
+    frames = [YUV420(np.roll(y, 3 * i, axis=1), y[::2, ::2].copy(), y[1::2, 1::2].copy()) for i in range(8)]
+    corr = np.array([2.0, -1.0, 0.004, 0.0])
+    kept = [r.warp(f, corr) for f in frames]  # all held: eight distinct pictures
+    assert len({o.y.__array_interface__["data"][0] for o in kept}) == 8
+    copies = [o.y.copy() for o in kept]
+    u_planes = [o.u for o in kept]  # only a plane kept still holds its picture
+    u_copies = [u.copy() for u in u_planes]
+    del kept
+    again = [r.warp(f, np.array([-3.0, 2.0, -0.006, 0.0])) for f in frames]
+    assert all(np.array_equal(u, c) for u, c in zip(u_planes, u_copies))
+    assert not any(np.shares_memory(a.y, u) or np.shares_memory(a.u, u) for a in again for u in u_planes)
+    del again, u_planes
+    # Let go by then, their memory is used again, for the same pictures as fresh memory gives.
+    assert all(np.array_equal(r.warp(f, corr).y, c) for f, c in zip(frames, copies))
+    # Let go a frame later, as the frame loop does: memory already mapped comes back, so the warp
+    # does not fault in a fresh picture each frame (a 1280x720 one is 338 pages; fresh ones
+    # faulted in 130 or more a frame).
+    import resource
+
+    hd = Renderer(RenderConfig(), (1280, 720))
+    big = YUV420.from_packed(cv2.resize(y, (1280, 1080)))
+    last = [hd.warp(big, corr)]
+    for _ in range(5):  # the pool fills
+        last = [last[-1], hd.warp(big, corr)]
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):
+        last = [last[-1], hd.warp(big, corr)]
+    assert (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / 20 < 20
+    # BGR frames (the library's Stabilizer.process) alike, and a kept one stays untouched.
+    bgr = cv2.cvtColor(y, cv2.COLOR_GRAY2BGR)
+    first = r.warp(bgr, corr)
+    snapshot = first.copy()
+    second = r.warp(np.ascontiguousarray(bgr[:, ::-1]), corr)
+    assert not np.shares_memory(first, second) and np.array_equal(first, snapshot)
+    del first, second
+    a = r.warp(bgr, corr).__array_interface__["data"][0]
+    assert r.warp(bgr, corr).__array_interface__["data"][0] == a
