@@ -20,8 +20,9 @@ fresh process, the CLI rehearses a live feed from it::
   difference to the default run is the smoother, the crop-budget limiter and
   the full-resolution warp (plus the encoder seeing different pictures).
 
-``--realtime`` paces the reader at the clip's own timestamps and turns on
-the live policy (x264 zerolatency, packets flushed as muxed, the oldest
+``--realtime`` paces the reader at the clip's own timestamps (each packet
+is decoded at its decode time, as a live feed's is when it arrives, not ahead
+of it on top of the work on the frame before) and turns on the live policy (x264 zerolatency, packets flushed as muxed, the oldest
 queued frame dropped when stabcli falls behind). The figures are the ones
 ``--stats-json`` writes (``stabcli/latency.py``): *work* is
 ``Stabilizer.push`` alone; *read->encoder* and *read->written* run from the
