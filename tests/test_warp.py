@@ -97,3 +97,20 @@ def test_outputs_kept_are_never_written_over_and_let_go_ones_are_reused():
     del first, second
     a = r.warp(bgr, corr).__array_interface__["data"][0]
     assert r.warp(bgr, corr).__array_interface__["data"][0] == a
+
+
+def test_reused_pictures_give_the_same_video_as_fresh_ones(tmp_path, clip_with_audio, monkeypatch):
+    # The encoder (x264 with its look-ahead and frame threads in a file run) must be done with a
+    # picture by the time it lets it go: a reused one written over too soon would show in the video.
+    from stabcli.job import stabilize_file
+    from stabcli.render import warp
+
+    from .conftest import read_frames
+
+    videos = []
+    for size in (warp.POOL_SIZE, 0):
+        monkeypatch.setattr(warp, "POOL_SIZE", size)
+        out = tmp_path / f"pool{size}.mp4"
+        stabilize_file(str(clip_with_audio), str(out), max_frames=40)
+        videos.append(read_frames(out))
+    assert len(videos[0]) == 40 and all(np.array_equal(a, b) for a, b in zip(*videos))
