@@ -379,3 +379,30 @@ def test_realtime_decodes_each_frame_when_a_live_feed_would_send_it(clip_with_au
     waits = np.array(decoded_at[:29]) - np.array(read_at[:29])
     assert np.median(waits) > 0.6 * period, waits
     assert np.all(np.diff(read_at) > 0.3 * period)  # one frame a period, not bunched (B-frames)
+
+
+def test_realtime_a_consumer_slower_than_the_feed_gets_fresh_frames_not_a_growing_delay():
+    # The start-up allowance (a network input's probe burst, worked off rather than dropped) must
+    # not hold back the live policy for a paced file when the work is slower than the feed: the
+    # waiting frames then grew to 24 at 1080p on a loaded machine (0.9 s behind, none dropped).
+    import time
+
+    from stabcli.io.reader import ThreadedReader
+    from stabcli.io.sources import Frame
+
+    fps, n = 100.0, 120
+
+    class Paced:  # a source of n frames at fps, already decoded
+        def __iter__(self):
+            for i in range(n):
+                yield Frame(np.zeros((2, 2), np.uint8), i, i / fps, 0, None)
+
+    reader = ThreadedReader(Paced(), realtime=True).start()
+    waits = []
+    for it in reader:
+        if it.frame is not None:
+            waits.append(time.perf_counter() - it.read_at)
+            time.sleep(1.5 / fps)  # the work: 1.5 frame periods a frame
+    assert reader.dropped > 0 and len(waits) + reader.dropped == n
+    # After the first frames, a frame waits about as long as the queue is (2 frames), not more and more.
+    assert max(waits[len(waits) // 2:]) < 6 / fps, max(waits)

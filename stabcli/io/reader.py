@@ -137,11 +137,20 @@ class ThreadedReader:
 
     def __iter__(self):
         n_taken = 0
+        low = None  # --realtime: fewest frames found waiting at a take, from the second take on
         while True:
             with self._cv:
                 if self._warming and self._frames_queued == 0 and (self._peak > self.max_queued
                                                                     or n_taken >= self.warmup_frames):
                     self._warming = False  # caught up with the source's start-up burst, or it had none
+                if self._warming and self.realtime and n_taken >= 1:
+                    # A paced file has no start-up burst: every frame comes at its time. The frames
+                    # that wait are those that came during the consumer's slow first frames; if
+                    # they grow instead of being worked off, the consumer is slower than the feed,
+                    # and waiting for the queue to empty would keep up to warmup_frames of delay.
+                    low = self._frames_queued if low is None else min(low, self._frames_queued)
+                    if self._frames_queued > low + self.max_queued:
+                        self._warming = False
                 while not self._q and not self._done:
                     self._cv.wait(0.5)
                 if not self._q:
