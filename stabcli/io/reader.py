@@ -51,7 +51,11 @@ class ThreadedReader:
         worked off (a fraction of a second when the work is faster than the
         feed) instead of dropped. A backlog beyond this is trimmed back to
         ``max_frames_queued`` at once, so a consumer that is never fast enough
-        gets the usual low latency, not a lasting delay.
+        gets the usual low latency, not a lasting delay. A paced file
+        (``realtime``) has no burst: there the allowance also ends as soon as
+        the waiting frames grow by more than ``max_frames_queued`` (the
+        consumer is slower than the feed), instead of keeping up to
+        ``warmup_frames`` of delay.
     """
 
     def __init__(self, source, live: bool = False, realtime: bool = False, max_frames_queued: int = 2,
