@@ -39,7 +39,9 @@ class ThreadedReader:
     source : a Source (``__iter__`` of Frames, ``on_packet`` hook).
     live : drop the oldest frame instead of waiting when the queue is full.
     realtime : pace the frames at their own timestamps (rehearse a live feed
-        from a file).
+        from a file): each packet is decoded at its time, as a live feed's
+        would be (with a source that has a ``before_decode`` hook), and each
+        frame handed over no earlier than its time.
     max_frames_queued : frames held at most; 2 keeps live latency to about
         one frame period and is enough to overlap decode with the work.
     warmup_frames : a live source's backlog allowed at the start, until the
@@ -49,7 +51,11 @@ class ThreadedReader:
         worked off (a fraction of a second when the work is faster than the
         feed) instead of dropped. A backlog beyond this is trimmed back to
         ``max_frames_queued`` at once, so a consumer that is never fast enough
-        gets the usual low latency, not a lasting delay.
+        gets the usual low latency, not a lasting delay. A paced file
+        (``realtime``) has no burst: there the allowance also ends as soon as
+        the waiting frames grow by more than ``max_frames_queued`` (the
+        consumer is slower than the feed), instead of keeping up to
+        ``warmup_frames`` of delay.
     """
 
     def __init__(self, source, live: bool = False, realtime: bool = False, max_frames_queued: int = 2,
@@ -68,10 +74,17 @@ class ThreadedReader:
         self._cv = threading.Condition()
         self._done = False
         self._stop = False
+        self._t0: float | None = None  # --realtime: perf_counter() at the stream's time 0
         self._thread = threading.Thread(target=self._run, name="stabcli-reader", daemon=True)
 
     def start(self) -> ThreadedReader:
         self.source.on_packet = self._on_packet
+        if self.realtime and hasattr(self.source, "before_decode"):
+            # A live feed sends frame n at its time and it is decoded then: decoding it as soon as
+            # frame n - 1 is handed over (then holding it) would put the decode on top of the work
+            # on frame n - 1, which no live feed does. Frames are still paced themselves as well,
+            # for those that come out of the decoder before their time (B-frames).
+            self.source.before_decode = self._pace
         self._thread.start()
         return self
 
@@ -80,8 +93,15 @@ class ThreadedReader:
             self._q.append(Item(packet=packet))
             self._cv.notify_all()
 
+    def _pace(self, time_s: float) -> None:
+        """``--realtime``: wait until ``time_s`` (s into the stream) on the clock the first frame started."""
+        if self._t0 is None:
+            self._t0 = time.perf_counter() - time_s
+        delay = self._t0 + time_s - time.perf_counter()
+        if delay > 0 and not self._stop:
+            time.sleep(delay)
+
     def _run(self) -> None:
-        t0 = None
         n = 0
         try:
             for fr in self.source:
@@ -89,11 +109,7 @@ class ThreadedReader:
                     break
                 n += 1
                 if self.realtime and fr.time_s is not None:
-                    if t0 is None:
-                        t0 = time.perf_counter() - fr.time_s
-                    delay = t0 + fr.time_s - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
+                    self._pace(fr.time_s)  # the frame's packet was paced already, unless it came out early
                 item = Item(frame=fr, read_at=time.perf_counter())
                 with self._cv:
                     while not self.live and self._frames_queued >= self.max_queued and not self._stop:
@@ -125,11 +141,20 @@ class ThreadedReader:
 
     def __iter__(self):
         n_taken = 0
+        low = None  # --realtime: fewest frames found waiting at a take, from the second take on
         while True:
             with self._cv:
                 if self._warming and self._frames_queued == 0 and (self._peak > self.max_queued
                                                                     or n_taken >= self.warmup_frames):
                     self._warming = False  # caught up with the source's start-up burst, or it had none
+                if self._warming and self.realtime and n_taken >= 1:
+                    # A paced file has no start-up burst: every frame comes at its time. The frames
+                    # that wait are those that came during the consumer's slow first frames; if
+                    # they grow instead of being worked off, the consumer is slower than the feed,
+                    # and waiting for the queue to empty would keep up to warmup_frames of delay.
+                    low = self._frames_queued if low is None else min(low, self._frames_queued)
+                    if self._frames_queued > low + self.max_queued:
+                        self._warming = False
                 while not self._q and not self._done:
                     self._cv.wait(0.5)
                 if not self._q:
