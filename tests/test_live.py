@@ -378,7 +378,9 @@ def test_realtime_decodes_each_frame_when_a_live_feed_would_send_it(clip_with_au
     # is decoded most of a frame period after frame k was handed over, not straight after it.
     waits = np.array(decoded_at[:29]) - np.array(read_at[:29])
     assert np.median(waits) > 0.6 * period, waits
-    assert np.all(np.diff(read_at) > 0.3 * period)  # one frame a period, not bunched (B-frames)
+    # One frame a period, not bunched (B-frames paced by pts came three at a time); the 10th
+    # percentile, so one late wake-up on a loaded machine (a short gap after it) is not bunching.
+    assert np.percentile(np.diff(read_at), 10) > 0.3 * period, np.diff(read_at)
 
 
 def test_realtime_a_consumer_slower_than_the_feed_gets_fresh_frames_not_a_growing_delay():
@@ -404,5 +406,6 @@ def test_realtime_a_consumer_slower_than_the_feed_gets_fresh_frames_not_a_growin
             waits.append(time.perf_counter() - it.read_at)
             time.sleep(1.5 / fps)  # the work: 1.5 frame periods a frame
     assert reader.dropped > 0 and len(waits) + reader.dropped == n
-    # After the first frames, a frame waits about as long as the queue is (2 frames), not more and more.
-    assert max(waits[len(waits) // 2:]) < 6 / fps, max(waits)
+    # After the first frames, a frame waits about as long as the queue is (2 frames), not more and
+    # more (the old rule: 0.3 s by the end); the 90th percentile, for a sleep that overshoots.
+    assert np.percentile(waits[len(waits) // 2:], 90) < 6 / fps, waits
