@@ -161,8 +161,9 @@ class MotionEstimator:
 
     def _new_layers(self) -> FixedLayers | None:
         # The margin (FixedLayers.margin_px): the LK window and a little more. Half the window
-        # would do at the finest pyramid level, but the coarser levels see further: on a
-        # hood's edge 8 px left 16x less jitter than 15 px (tests/test_camera_fixed.py's clip).
+        # would do at the finest pyramid level, but the coarser levels see further: on
+        # tests/test_camera_fixed.py's hood clip a margin of 8 px reduced the jitter 16x, 15 px
+        # 23x (the clean clip 30x), from the 20th frame on.
         return FixedLayers(margin_px=self.mcfg.lk_window_px + 4) if self.fcfg.auto_ignore else None
 
     @property

@@ -140,7 +140,7 @@ class FixedLayers:
 
     @property
     def looking(self) -> bool:
-        """The scene shakes like a camera: points that stay put are worth watching."""
+        """The scene shakes like a camera (over the window): this frame's points are evidence."""
         if self._w < 3.0:
             return False
         mean = self._m / self._w
