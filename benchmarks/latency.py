@@ -209,7 +209,9 @@ def child_smoothers(width: str, height: str, seconds: str) -> dict:
     out = {}
     for label, cfg in (("kalman", SmoothingConfig()), ("kalman-cv", SmoothingConfig(method="kalman-cv")),
                        ("imm", SmoothingConfig(method="imm")), ("planner", SmoothingConfig(method="planner")),
-                       ("planner --delay 2", SmoothingConfig(method="planner", delay_frames=2))):
+                       ("planner --delay 2", SmoothingConfig(method="planner", delay_frames=2)),
+                       ("planner-hp", SmoothingConfig(method="planner-hp")),
+                       ("planner-hp --delay 2", SmoothingConfig(method="planner-hp", delay_frames=2))):
         passes = []
         for _ in range(3):
             sm = make_smoother(cfg, FPS, (w, h), RenderConfig().zoom)
@@ -330,8 +332,9 @@ def smoother_lines(report: dict, size: tuple[int, int]) -> list[str]:
     for label, r in sm.items():
         lines.append(f"  {label:<18} p50 {r['p50_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms  max {r['max_ms']:.3f} ms"
                      f"  (p99 {r['p99_ms'] / base:.1f}x kalman's)")
-    p99 = sm["planner"]["p99_ms"]
-    lines.append(f"  target planner p99 <= 1 ms: {'met' if p99 <= 1.0 else 'MISSED'} ({p99:.3f} ms)")
+    for name in ("planner", "planner-hp"):
+        p99 = sm[name]["p99_ms"]
+        lines.append(f"  target {name} p99 <= 1 ms: {'met' if p99 <= 1.0 else 'MISSED'} ({p99:.3f} ms)")
     return lines
 
 

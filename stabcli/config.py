@@ -141,7 +141,9 @@ class SmoothingConfig:
     same at 10 fps and at 60 fps.
     """
 
-    method: str = "kalman"
+    # The live default: the high-pass planner (smoothing/planner.py), steadier than the
+    # kalman filter on the real clips at zero delay (benchmarks/quality.py; issue 16's note).
+    method: str = "planner-hp"
     # 0.4 s: corner frequency 1/(2 pi 0.4) = 0.4 Hz, below hand shake
     # (1.5-12 Hz) and vehicle vibration, while a deliberate pan that eases in
     # over ~1 s is followed within ~0.45 s (pinned in tests/test_quality.py).
@@ -153,7 +155,7 @@ class SmoothingConfig:
     lag_frames: int = 15  # used by look-ahead smoothers only
     # Time constant of the lag smoother; None: half its look-ahead (see smoothing/lag.py).
     lag_time_constant_s: float | None = None
-    # Frames the kalman or planner smoother waits for before showing one (--delay): 0 is
+    # Frames the kalman or a planner smoother waits for before showing one (--delay): 0 is
     # live; each frame of look-ahead is measured, not predicted (33 ms at 30 fps).
     delay_frames: int = 0
 
@@ -169,7 +171,8 @@ class SmoothingConfig:
         from .smoothing import DELAY_SMOOTHERS
 
         _check(self.delay_frames == 0 or self.method in DELAY_SMOOTHERS,
-               f"--delay: only the {' and '.join(DELAY_SMOOTHERS)} smoothers take a delay, not {self.method}")
+               f"--delay: only the {', '.join(DELAY_SMOOTHERS[:-1])} and {DELAY_SMOOTHERS[-1]} smoothers take a delay, "
+               f"not {self.method}")
         _check(self.lag_time_constant_s is None or self.lag_time_constant_s > 0, "lag time constant must be > 0 s")
 
 

@@ -120,7 +120,10 @@ def smooth_path(smoother: Smoother, motion: MotionPass) -> np.ndarray:
 def plan_path(motion: MotionPass, config: StabilizerConfig) -> Plan:
     """Smooth the whole raw path, choose the zoom, and ease off what still does not fit."""
     raw = motion.raw
-    smoother = make_smoother(config.smoothing, motion.fps, motion.size, config.render.zoom)
+    # The automatic crop is chosen from the correction the smoother wants: a planner, which plans
+    # inside the crop it is given, is given none, so that it says what it would need.
+    zoom = 1.0 if config.render.auto_crop and not is_offline(config.smoothing.method) else config.render.zoom
+    smoother = make_smoother(config.smoothing, motion.fps, motion.size, zoom)
     wanted = smooth_path(smoother, motion) - raw
     zp = plan_zoom(wanted, motion.size, config.render, motion.fps)
     path = raw + zp.factor[:, None] * wanted

@@ -134,8 +134,12 @@ class Stabilizer(StabilizerBase):
         held = self._held.popleft()
         assert held.index == sm.index, "smoother broke its ordering contract"
         corr, factor, usage = self._limiter.apply(sm.path - held.raw)
+        factor *= sm.kept
         self._smoother.applied(held.index, held.raw + corr, usage)
         zoom = self._limiter.zoom
+        follow_zoom = getattr(self._smoother, "follow_zoom", None)
+        if follow_zoom is not None:
+            follow_zoom(zoom)
         out = self._renderer.warp(held.frame, corr, zoom=zoom)
         rec = frame_record(held.index, held.time_s, held.estimate, held.raw, sm.path, corr, factor, zoom,
                            smoothed=sm, tracks=held.tracks)

@@ -23,7 +23,7 @@ class OptionError(SettingError):
 AUTO_CROP_DEFAULT = ("l1",)
 
 
-def build_config(smoother: str = "kalman", smoothing: float = SmoothingConfig.time_constant_s,
+def build_config(smoother: str = SmoothingConfig.method, smoothing: float = SmoothingConfig.time_constant_s,
                  lag: int = SmoothingConfig.lag_frames, motion: str = "similarity", crop: float | str | None = None,
                  border: str = "replicate", analysis_width: int = FeatureConfig.analysis_width,
                  max_zoom: float | None = None, delay: int = 0, ignore: tuple = (),

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from stabcli import Stabilizer, StabilizerConfig
-from stabcli.config import FeatureConfig
+from stabcli.config import FeatureConfig, SmoothingConfig
 from stabcli.metrics import highpass_residual
 from stabcli.motion.fixed import FixedLayers
 from stabcli.synth import shaky_clip
@@ -41,11 +41,19 @@ def clips():
     return frames, cover(frames), truth
 
 
-def jitter_reduction(frames, truth, ignore=(), auto=True, skip=0):
+#: The overlay tests compare a covered clip with the clean one through the kalman smoother: they pin
+#: the motion side. With the default planner-hp the clean clip's reduction (51x) is so large that the
+#: covered clip's thinner scene (its estimate's noise), not the detection, sets the ratio; the
+#: default's own figures are checked in absolute terms beside them.
+MOTION_SMOOTHER = "kalman"
+
+
+def jitter_reduction(frames, truth, ignore=(), auto=True, skip=0, method=MOTION_SMOOTHER):
     """Camera jitter over the jitter left in the output, from the known camera path (from frame ``skip``)."""
     recs = []
     features = FeatureConfig(ignore_px=ignore, auto_ignore=auto)
-    st = Stabilizer(StabilizerConfig().with_(features=features), fps=FPS, on_frame=recs.append)
+    cfg = StabilizerConfig().with_(features=features, smoothing=SmoothingConfig(method=method))
+    st = Stabilizer(cfg, fps=FPS, on_frame=recs.append)
     for f in frames:
         st.push(f)
     corr = np.array([r.correction[:2] for r in recs])
@@ -67,6 +75,8 @@ def test_ignored_overlay_stabilizes_as_well_as_no_overlay(clips):
     assert jitter_reduction(covered, truth, auto=False) < 2
     with_ignore = jitter_reduction(covered, truth, (BAR, HOOD))
     assert with_ignore > 0.8 * without, (with_ignore, without)
+    # The default smoother with the overlay ignored: steadier still than kalman without one.
+    assert jitter_reduction(covered, truth, (BAR, HOOD), method=SmoothingConfig().method) > without
 
 
 def test_an_overlay_is_found_without_being_told(clips):
@@ -78,6 +88,7 @@ def test_an_overlay_is_found_without_being_told(clips):
     without = jitter_reduction(clean, truth, skip=skip)
     found = jitter_reduction(covered, truth, skip=skip)
     assert found > 0.85 * without, (found, without)
+    assert jitter_reduction(covered, truth, skip=skip, method=SmoothingConfig().method) > without
     # Negative control: the same overlay with the detection off drags the fit to "no motion".
     assert jitter_reduction(covered, truth, auto=False, skip=skip) < 0.5 * without
 

@@ -419,7 +419,7 @@ def test_legends_sit_beside_the_data_not_on_it(run):
             assert 0 <= box.x0 and box.x1 <= fig.bbox.x1 + 1  # and inside the page
 
 
-@pytest.mark.parametrize("smoother,gain", [("kalman", True), ("lag", True), ("l1", False), ("none", False)])
+@pytest.mark.parametrize("smoother,gain", [("planner-hp", True), ("kalman", True), ("lag", True), ("l1", False), ("none", False)])
 def test_gain_figure_only_where_there_is_a_gain(tmp_path, handheld, smoother, gain):
     from stabcli.diagnostics.report import figure_paths
 
@@ -450,7 +450,7 @@ def test_traces_say_what_made_them_and_the_zoom_of_every_frame(tmp_path, handhel
         assert code == 0, text
         meta = read_trace_meta(tmp_path / name)
         assert (meta["width"], meta["height"], meta["fps"], meta["frames"]) == (320, 180, FPS, 45)
-        assert meta["smoother"] == "kalman" and meta["auto_crop"] and meta["input"].endswith("in.mp4")
+        assert meta["smoother"] == SmoothingConfig().method and meta["auto_crop"] and meta["input"].endswith("in.mp4")
         t = read_trace(tmp_path / name)
         zoom = t["zoom"]
         # --crop auto chose one zoom for the clip, recorded on every frame; the budget lines follow it.

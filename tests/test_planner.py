@@ -7,7 +7,7 @@ from stabcli.config import SmoothingConfig
 from stabcli.geometry import frame_warp, window_inside
 from stabcli.smoothing import make_smoother
 from stabcli.smoothing.base import Stream
-from stabcli.smoothing.planner import PlannerSmoother, PlannerTuning, plan_matrices
+from stabcli.smoothing.planner import HIGHPASS, PlannerSmoother, PlannerTuning, highpass_matrices, plan_matrices
 from stabcli.smoothing.qp import box_qp
 
 FPS = 30.0
@@ -15,8 +15,12 @@ SIZE = (640, 360)
 ZOOM = 1 / 0.9
 
 
-def run(path, delay=0, zoom=ZOOM, **cfg):
-    sm = PlannerSmoother(SmoothingConfig(**cfg), Stream(FPS, SIZE, zoom), delay)
+#: Both planners keep the same contract: the smooth-path objective and the high-pass one (planner-hp).
+TUNES = {"planner": PlannerTuning(), "planner-hp": HIGHPASS}
+
+
+def run(path, delay=0, zoom=ZOOM, tune="planner", **cfg):
+    sm = PlannerSmoother(SmoothingConfig(**cfg), Stream(FPS, SIZE, zoom), delay, TUNES[tune])
     out, first = [], None
     for i, p in enumerate(path):
         got = sm.push(p, 1 / FPS)
@@ -29,23 +33,26 @@ def run(path, delay=0, zoom=ZOOM, **cfg):
     return np.array([s.path for s in out]), [s.index for s in out], first
 
 
+@pytest.mark.parametrize("tune", TUNES)
 @pytest.mark.parametrize("delay", range(6))
-def test_declared_delay_is_honoured(delay):
+def test_declared_delay_is_honoured(delay, tune):
     path = np.cumsum(np.random.default_rng(delay).normal(0, 2, (60, 4)) * [1, 1, 1e-3, 1e-4], axis=0)
-    _, idx, first = run(path, delay)
+    _, idx, first = run(path, delay, tune=tune)
     assert first == delay
     assert idx == list(range(60))
 
 
+@pytest.mark.parametrize("tune", TUNES)
 @pytest.mark.parametrize("delay", (0, 2))
-def test_constant_path_stays_constant(delay):
+def test_constant_path_stays_constant(delay, tune):
     path = np.tile([12.0, -3.0, 0.01, 0.02], (90, 1))
-    out, _, _ = run(path, delay)
+    out, _, _ = run(path, delay, tune=tune)
     np.testing.assert_allclose(out, path, atol=1e-9)
 
 
+@pytest.mark.parametrize("tune", TUNES)
 @pytest.mark.parametrize("delay", (0, 2, 5))
-def test_crop_bound_never_crossed_on_violent_shake(delay):
+def test_crop_bound_never_crossed_on_violent_shake(delay, tune):
     """Shake three times the budget, with rotation and zoom: every planned frame keeps
     its crop window inside the picture by itself (no limiter behind it)."""
     rng = np.random.default_rng(5)
@@ -56,28 +63,30 @@ def test_crop_bound_never_crossed_on_violent_shake(delay):
     path[:, 1] = 40 * np.sin(2 * np.pi * 4.1 * t + 1) + rng.normal(0, 10, n)
     path[:, 2] = 0.03 * np.sin(2 * np.pi * 3.3 * t)
     path[:, 3] = 0.02 * np.sin(2 * np.pi * 1.7 * t)
-    out, _, _ = run(path, delay, steady_jitter_px=0)
+    out, _, _ = run(path, delay, tune=tune, steady_jitter_px=0)
     for raw, smooth in zip(path, out):
         assert window_inside(frame_warp(smooth - raw, ZOOM, SIZE), SIZE)
 
 
-def response(f_hz, delay, amp=3.0):
+def response(f_hz, delay, amp=3.0, tune="planner"):
     n = int(max(8 / f_hz, 6) * FPS) + 60
     t = np.arange(n) / FPS
     path = np.zeros((n, 4))
     path[:, 0] = amp * np.sin(2 * np.pi * f_hz * t + 0.3)
-    out, _, _ = run(path, delay, steady_jitter_px=0)
+    out, _, _ = run(path, delay, tune=tune, steady_jitter_px=0)
     k = n // 3
     basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
     co = np.linalg.lstsq(basis, out[k:, 0], rcond=None)[0]
     return float(np.hypot(co[0], co[1]) / amp)
 
 
+@pytest.mark.parametrize("tune", TUNES)
 @pytest.mark.parametrize("delay", (0, 2))
-def test_frequency_response_never_above_one(delay):
-    """The output never moves more than the camera at any frequency (the causal Kalman
-    default peaks at 1.4 near 0.3 Hz), and hand shake is cut at least 10x from 2 Hz."""
-    gains = {f: response(f, delay) for f in (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0, 8.0, 12.0, 14.9)}
+def test_frequency_response_never_above_one(delay, tune):
+    """The output never moves more than the camera at any frequency (the plain constant-velocity
+    Kalman peaks at 1.4 near 0.3 Hz; planner-hp without its speed cost at 1.14 near 0.2 Hz), and
+    hand shake is cut at least 10x from 2 Hz."""
+    gains = {f: response(f, delay, tune=tune) for f in (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0, 8.0, 12.0, 14.9)}
     assert max(gains.values()) <= 1.0, gains
     assert all(g < 0.1 for f, g in gains.items() if f >= 2.0), gains
 
@@ -126,7 +135,7 @@ def test_cli_delay_needs_the_kalman_or_planner_smoother(tmp_path):
     from .test_cli import run_cli
 
     code, out = run_cli(tmp_path / "missing.mp4", "-o", tmp_path / "o.mp4", "--smoother", "lag", "--delay", "2")
-    assert code == 2 and "only the kalman and planner smoothers take a delay" in out
+    assert code == 2 and "only the kalman, planner and planner-hp smoothers take a delay" in out
 
 
 @pytest.mark.parametrize("smoother", ["planner", "kalman"])
@@ -167,6 +176,30 @@ def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_the_default(hover
     """Issue 16's bar for the live default (kalman with a damped velocity: 8.4x; the plain
     constant-velocity model, kalman-cv, sat at the bar with 4.96x)."""
     assert hover_reduction(hover) >= 5
+
+
+def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_planner_hp(hover):
+    """The high-pass planner meets the bar the smooth-path planner misses (9.6x against 3.6x):
+    its cost does not hold a position, so it does not drift into the 9 px budget."""
+    assert hover_reduction(hover, method="planner-hp") >= 5
+
+
+def test_highpass_plan_of_a_line_is_the_line():
+    """A steady pan costs nothing: with the shown past on a line and the raw path going on
+    along it, the unconstrained plan is that line exactly (the pull alone would be the raw path
+    too, so the speed cost is off here: it is what trades a little lag for a response <= 1)."""
+    from dataclasses import replace
+
+    tune = replace(HIGHPASS, highpass_speed=0.0)
+    n_vars, n_hist = 37, 36
+    M, G = highpass_matrices(n_vars, n_hist, 6.0, tune)
+    line = 4.0 * np.arange(n_hist + n_vars) - 30.0
+    z = np.linalg.solve(M, G @ line[:n_hist] + line[n_hist:])
+    np.testing.assert_allclose(z, line[n_hist:], atol=1e-9)
+    # The smooth-path objective pays for the same pan's speed and trails it.
+    M, G = plan_matrices(n_vars, 6.0, PlannerTuning())
+    z = np.linalg.solve(M, G @ line[n_hist - 3:n_hist] + line[n_hist:])
+    assert np.abs(z - line[n_hist:]).max() > 1.0
 
 
 @pytest.mark.xfail(reason="issue 16's bar, not met by the planner at zero delay: 3.6x "

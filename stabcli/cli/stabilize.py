@@ -79,14 +79,14 @@ def smoother_help() -> str:
 @click.option("--stall-timeout", type=click.FloatRange(min=0, max=86400), default=STALL_TIMEOUT_S, show_default=True,
               metavar="SECONDS", help="Give up on a pipe, device or network output whose reader takes no data for this long (0: wait for ever).")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
-@click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default="kalman", show_default=True,
+@click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default=SmoothingConfig.method, show_default=True,
               help=smoother_help())
 @click.option("--smoothing", "smoothing_s", type=FiniteFloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
               metavar="SECONDS", help="Smoothing time constant of the kalman smoother (lag uses half its look-ahead).")
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
               help="Look-ahead of the lag and gaussian smoothers; lag smooths with a time constant of half of it.")
 @click.option("--delay", type=click.IntRange(min=0, max=5), default=SmoothingConfig.delay_frames, show_default=True,
-              metavar="FRAMES", help="Frames the kalman or planner smoother waits for before showing one (0-5; 0 is live).")
+              metavar="FRAMES", help="Frames the kalman, planner or planner-hp smoother waits for before showing one (0-5; 0 is live).")
 @click.option("--ignore", multiple=True, callback=parse_ignore, metavar="X,Y,W,H",
               help="Leave this rectangle (pixels of the input) out of the motion fit: an overlay, logo or "
                    "hood fixed to the camera. Repeatable.")

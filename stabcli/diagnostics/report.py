@@ -12,7 +12,7 @@ from ..errors import StabError
 from .plots import FIGURES, has_gain, plot_features, plot_gain, plot_motion, plot_path, plot_summary, require_frames
 
 #: Smoothers that record a Kalman gain: the others get no gain figure (it would be empty).
-GAIN_SMOOTHERS = ("kalman", "kalman-cv", "imm", "planner", "lag")
+GAIN_SMOOTHERS = ("kalman", "kalman-cv", "imm", "planner", "planner-hp", "lag")
 
 
 def figure_names(smoother: str | None = None, trace: dict | None = None) -> tuple[str, ...]:

@@ -17,7 +17,7 @@ from .base import REGISTRY, WHOLE_STREAM, Smoothed, Smoother, Stream, is_offline
 
 #: Smoothers that take ``--delay`` (SmoothingConfig.delay_frames): a few measured frames of
 #: look-ahead, still a live mode.
-DELAY_SMOOTHERS = ("kalman", "planner")
+DELAY_SMOOTHERS = ("kalman", "planner", "planner-hp")
 
 __all__ = ["DELAY_SMOOTHERS", "REGISTRY", "WHOLE_STREAM", "Smoothed", "Smoother", "Stream", "is_offline",
            "make_smoother", "register"]

@@ -19,6 +19,9 @@ class Smoothed:
     path: np.ndarray  # [x_px, y_px, angle_rad, log_scale], the smooth camera
     gain: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))  # position gain per axis
     innovation: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))  # measurement - prediction
+    # Share of its own wanted correction (x, y) the smoother kept inside the crop: < 1 when a
+    # planner's crop bound held the frame (the limiter behind it reports its own cut the same way).
+    kept: float = 1.0
 
 
 class Smoother(Protocol):
@@ -30,7 +33,10 @@ class Smoother(Protocol):
     ``flush`` returns the rest at end of stream. ``reset`` starts a new shot
     (scene cut) at the given raw pose. ``applied`` tells a causal smoother
     which pose was really shown after the crop budget limited the
-    correction, so its state does not run away from the picture.
+    correction, so its state does not run away from the picture. A smoother
+    that plans inside the crop itself (the planners) may also have
+    ``follow_zoom(zoom)``: the pipeline calls it with the limiter's zoom after
+    every frame, so ``--max-zoom`` widens the planner's bound as it grows.
     """
 
     lag_frames: int

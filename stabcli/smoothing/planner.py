@@ -109,6 +109,20 @@ class PlannerTuning:
     adapt: bool = True
     adapt_lo: float = 0.2
     adapt_release_s: float = 0.5
+    # The objective: "smooth" (jerk, acceleration and speed, above) or "highpass" (below).
+    cost: str = "smooth"
+    highpass_weight: float = 100.0  # W of the high-pass cost, relative to the pull w0 = 1
+    highpass_speed: float = 0.0  # w1 = highpass_speed * T^2: a speed cost beside the high-pass
+    highpass_terminal: float = 0.0  # extra pull at the horizon's end (see highpass_pull)
+    hold_raw: bool = False
+    rotation_adapt: bool = False  # the angle's share of the margin follows the roll's share of the shake
+    rotation_share_max: float = 0.95  # predict from the newest raw pose, not the filter's position
+
+
+#: The high-pass planner (``planner-hp``): the same machinery with the jitter itself as the cost,
+#: planned over three Gaussian widths of the past and future (see highpass_matrices).
+HIGHPASS = PlannerTuning(cost="highpass", adapt=False, jitter_k=0.0, velocity_gain=0.0, budget_share=0.9,
+                         rotation_share=0.2, scale_share=0.05, highpass_speed=7.0, rotation_adapt=True)
 
 
 def _diff(n: int, order: int) -> np.ndarray:
@@ -137,6 +151,45 @@ def plan_matrices(n_vars: int, t_frames: float, tune: PlannerTuning) -> tuple[np
     return Mzz, G
 
 
+def gaussian_taps(t_frames: float) -> np.ndarray:
+    """Normalised Gaussian of sigma ``t_frames``, radius 3 sigma."""
+    radius = max(int(3 * t_frames), 1)
+    k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / t_frames) ** 2)
+    return k / k.sum()
+
+
+def highpass_matrices(n_vars: int, n_hist: int, t_frames: float, tune: PlannerTuning) -> tuple[np.ndarray, np.ndarray]:
+    """``M`` and ``G`` of the high-pass plan over ``n_hist`` shown and ``n_vars`` planned poses.
+
+    The cost is ``W sum_j (p_j - (g * p)_j)^2 + sum_k (p_k - c_k)^2``: the path
+    minus its Gaussian low-pass (sigma ``t_frames``), the jitter as the quality
+    metric (:func:`stabcli.metrics.highpass_residual`) measures it, over every
+    frame whose kernel lies inside the window. A steady pan costs nothing (a
+    Gaussian passes a line unchanged), so the plan follows deliberate motion
+    at its own speed and spends the budget only on turns; the pull ``w0`` is
+    only there to centre the plan in its tube.
+    """
+    k = gaussian_taps(t_frames)
+    radius = len(k) // 2
+    n = n_hist + n_vars
+    rows = np.zeros((max(n - 2 * radius, 0), n))
+    for i in range(len(rows)):
+        rows[i, i:i + len(k)] -= k
+        rows[i, i + radius] += 1.0
+    rows *= np.sqrt(tune.highpass_weight)
+    if tune.highpass_speed > 0:
+        rows = np.vstack([rows, np.sqrt(tune.highpass_speed) * t_frames * _diff(n, 1)])
+    A_hist, A_plan = rows[:, :n_hist], rows[:, n_hist:]
+    M = A_plan.T @ A_plan + np.diag(highpass_pull(n_vars, tune))
+    G = -A_plan.T @ A_hist
+    return M, G
+
+
+def highpass_pull(n_vars: int, tune: PlannerTuning) -> np.ndarray:
+    """Pull to the raw path per planned frame: 1, growing to ``1 + highpass_terminal`` at the horizon."""
+    return 1.0 + tune.highpass_terminal * (np.arange(n_vars) / max(n_vars - 1, 1)) ** 2
+
+
 class PlannerSmoother:
     """Receding-horizon planner; ``lag_frames`` = ``delay`` (0 = live)."""
 
@@ -149,36 +202,42 @@ class PlannerSmoother:
         self.fps = stream.fps
         self.scale = stream.axis_px  # raw units -> px of apparent motion, per axis
         t_frames = max(tune.time_scale * cfg.time_constant_s * stream.fps, 1.0)
-        self.horizon = max(4, round(tune.horizon_s * stream.fps))
-        self.n_vars = delay + 1 + self.horizon
-        # One plan per strength: full, then less smoothing as the budget fills (see _strength).
         self._bank = []
-        for f in (ADAPT_LEVELS if tune.adapt else (1.0,)):
-            M, G = plan_matrices(self.n_vars, max(f * t_frames, 1.0), tune)
+        if tune.cost == "highpass":
+            # Plan far enough ahead that the newest frame's own kernel is inside the window,
+            # and remember as much of the shown path as the oldest cost row reaches back.
+            radius = len(gaussian_taps(t_frames)) // 2
+            self.horizon = max(2 * radius, delay + 1)
+            self.n_vars = delay + 1 + self.horizon
+            self.n_hist = 2 * radius
+            M, G = highpass_matrices(self.n_vars, self.n_hist, t_frames, tune)
             self._bank.append((M, G, np.linalg.inv(M)))
+            self._pull = highpass_pull(self.n_vars, tune)
+        else:
+            self.horizon = max(4, round(tune.horizon_s * stream.fps))
+            self.n_vars = delay + 1 + self.horizon
+            self.n_hist = 3
+            self._pull = np.ones(self.n_vars)
+            # One plan per strength: full, then less smoothing as the budget fills (see _strength).
+            for f in (ADAPT_LEVELS if tune.adapt else (1.0,)):
+                M, G = plan_matrices(self.n_vars, max(f * t_frames, 1.0), tune)
+                self._bank.append((M, G, np.linalg.inv(M)))
         self.M, self.G, self.M_inv = self._bank[0]
         self._usage = 0.0
         self.wa = tune.anchor * t_frames**2
         self.ws = tune.soft
         # Damped-velocity prediction: offsets sum_{j<=k} rho^j for k = 1..horizon (+ delay, at a flush).
         self._ramp = np.cumsum(tune.rho ** np.arange(1, self.n_vars + 1))
-        # Crop geometry (centred): half-size of the window and the margins, px.
-        w, h = stream.size
-        z = max(stream.zoom, 1.0)
-        self.half = np.array([w, h]) / (2 * z)
-        margin = np.array([w, h]) / 2 * (1 - 1 / z) * tune.budget_share
-        self.margin = margin
-        # Angle and scale boxes (raw units): their share of the tighter axis' margin.
-        self.box_a = tune.rotation_share * min(margin[0] / self.half[1], margin[1] / self.half[0])
-        self.box_s = tune.scale_share * min(margin[0] / self.half[0], margin[1] / self.half[1])
-        self.cropped = z > 1.0
+        self.size = stream.size
+        self._zoom = None
+        self.follow_zoom(stream.zoom)
         self._kf = KalmanSmoother(replace(cfg, time_constant_s=tune.velocity_tau_s), stream.fps, self.scale,
                                   velocity_memory=None)
         self._dt = 1.0 / stream.fps
         self._n = 0  # frames pushed
         self._next_out = 0
         self._raw: deque = deque()  # raw poses (px units) not shown yet, oldest first, with KF info
-        self._shown: deque = deque(maxlen=3)  # last 3 shown poses, px units
+        self._shown: deque = deque(maxlen=self.n_hist)  # last shown poses, px units, oldest first
         self._plan: np.ndarray | None = None  # previous plan (n_vars x 4), px units
         self._active = np.zeros((4, self.n_vars), dtype=np.int8)
         self._cut = True
@@ -199,7 +258,7 @@ class PlannerSmoother:
             out += self._drain()
             self._kf.reset(raw)
             self._shown.clear()
-            self._shown.extend([raw * self.scale] * 3)
+            self._shown.extend([raw * self.scale] * self.n_hist)
             self._plan = None
             self._active[:] = 0
             self._cut = False
@@ -212,7 +271,7 @@ class PlannerSmoother:
         self._var += b * ((raw_px - centre) ** 2 - self._var)
         self._var_w += b * (1.0 - self._var_w)
         self._weight = self._kf.steady_weight()
-        self._raw.append((raw_px, centre, sm.gain, sm.innovation))
+        self._raw.append((raw_px, centre, sm.gain, sm.innovation, raw))
         self._n += 1
         if len(self._raw) > self.lag_frames:
             out.append(self._emit())
@@ -224,6 +283,23 @@ class PlannerSmoother:
     def applied(self, index: int, shown: np.ndarray, usage: float) -> None:
         if index == self._next_out - 1 and self._shown:
             self._shown[-1] = np.asarray(shown, float) * self.scale
+
+    def follow_zoom(self, zoom: float) -> None:
+        """Plan inside the crop of ``zoom`` from the next frame on (the limiter's, under ``--max-zoom``)."""
+        z = max(float(zoom), 1.0)
+        if z == self._zoom:
+            return
+        self._zoom = z
+        # Crop geometry (centred): half-size of the window and the margins, px.
+        w, h = self.size
+        self.half = np.array([w, h]) / (2 * z)
+        margin = np.array([w, h]) / 2 * (1 - 1 / z) * self.tune.budget_share
+        self.margin = margin
+        # Angle and scale boxes (raw units): their share of the tighter axis' margin.
+        self.box_a_all = min(margin[0] / self.half[1], margin[1] / self.half[0])  # the whole margin, as an angle
+        self.box_a = self.tune.rotation_share * self.box_a_all
+        self.box_s = self.tune.scale_share * min(margin[0] / self.half[0], margin[1] / self.half[1])
+        self.cropped = z > 1.0
 
     # ------------------------------------------------------------------ planning
 
@@ -242,7 +318,7 @@ class PlannerSmoother:
         c[:m] = [r[0] for r in self._raw]
         centre[:m] = [r[1] for r in self._raw]
         v = self.tune.velocity_gain * self._kf.velocity * self.scale * self._dt  # px per frame
-        c[m:] = centre[m:] = centre[m - 1] + self._ramp[: n - m, None] * v
+        c[m:] = centre[m:] = (c[m - 1] if self.tune.hold_raw else centre[m - 1]) + self._ramp[: n - m, None] * v
         hard = np.zeros(n, dtype=bool)
         hard[:m] = True
         return c, centre, hard
@@ -252,13 +328,23 @@ class PlannerSmoother:
         # Last frame's active bounds, one frame on: the warm start of this frame's.
         self._active[:, :-1] = self._active[:, 1:].copy()
         self._active[:, -1] = 0
-        raw_px, _, gain, innov = self._raw.popleft()
+        raw_px, _, gain, innov, raw = self._raw.popleft()
         idx, self._next_out = self._next_out, self._next_out + 1
         z = self._solve(c, centre, hard)
         self._plan = z
         path_px = raw_px + self._weight * (z[0] - raw_px)
         self._shown.append(path_px)
-        return Smoothed(idx, path_px / self.scale, gain, innov)
+        # From the raw pose itself, not raw_px / scale: a steady axis (weight 0) is passed through exactly.
+        path = raw + self._weight * (z[0] - raw_px) / self.scale
+        return Smoothed(idx, path, gain, innov, kept=self._kept(z[0], raw_px))
+
+    def _kept(self, planned: np.ndarray, raw_px: np.ndarray) -> float:
+        """Share of the unbounded plan's correction (x, y) of the frame shown that the crop bound let through."""
+        if not self._active[:2, 0].any():
+            return 1.0
+        wanted = float(np.hypot(*(self._free[:2] - raw_px[:2])))
+        got = float(np.hypot(*(planned[:2] - raw_px[:2])))
+        return min(1.0, got / wanted) if wanted > 1e-9 else 1.0
 
     def _strength(self, c0: np.ndarray) -> None:
         """Pick the plan's strength from how much of the budget the correction uses."""
@@ -273,20 +359,33 @@ class PlannerSmoother:
         self.M, self.G, self.M_inv = self._bank[level]
         self._level = level
 
+    def _angle_box(self) -> float:
+        """The angle's share of the margin (raw units): fixed, or, with ``rotation_adapt``, as large as
+        the roll's share of the shake at the frame's corners (between ``rotation_share`` and
+        ``rotation_share_max``), so a camera that mostly rolls gets its roll taken out while one that
+        mostly sways keeps its margin for the sway (the quality metric, like a viewer, sees the sway)."""
+        if not self.tune.rotation_adapt:
+            return self.box_a
+        roll = np.sqrt(self._var[2] / max(self._var_w, 1e-9))  # px at the corners
+        sway = np.sqrt(self._var[:2].max() / max(self._var_w, 1e-9))
+        share = roll / max(roll + sway, 1e-9)
+        return float(np.clip(share, self.tune.rotation_share, self.tune.rotation_share_max)) * self.box_a_all
+
     def _solve(self, c: np.ndarray, centre: np.ndarray, hard: np.ndarray) -> np.ndarray:
         self._strength(c[0])
         self._last_c0 = c[0].copy()
-        hist = np.array(self._shown)  # 3 x 4
+        hist = np.array(self._shown)  # n_hist x 4
         anchor = self._plan[1] if self._plan is not None else c[0]
-        b = self.G @ hist + c
+        b = self.G @ hist + self._pull[:, None] * c
         b[0] += self.wa * anchor
         z = self.M_inv @ b
+        self._free = z[0].copy()  # the plan's first frame with no crop bound, for _kept
         if not self.cropped:
             return z
         jitter = self.tune.jitter_k * np.sqrt(self._var / max(self._var_w, 1e-9))
         n = self.n_vars
         box = np.empty((n, 4))
-        box[:, 2] = self.box_a * self.scale[2]
+        box[:, 2] = self._angle_box() * self.scale[2]
         box[:, 3] = self.box_s * self.scale[3]
         # Angle and scale first, each in its own box; x and y in what they leave.
         for axis in (2, 3, 0, 1):
@@ -315,3 +414,9 @@ class PlannerSmoother:
 @register("planner", "crop-aware receding-horizon path planner; zero look-ahead, or --delay N frames (0-5)")
 def _make(cfg: SmoothingConfig, stream: Stream) -> PlannerSmoother:
     return PlannerSmoother(cfg, stream, cfg.delay_frames)
+
+
+@register("planner-hp", "crop-aware receding-horizon planner minimising the path's high-pass (jitter); "
+                        "zero look-ahead, or --delay N frames (0-5)")
+def _make_hp(cfg: SmoothingConfig, stream: Stream) -> PlannerSmoother:
+    return PlannerSmoother(cfg, stream, cfg.delay_frames, HIGHPASS)
