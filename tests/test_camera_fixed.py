@@ -42,9 +42,9 @@ def clips():
 
 
 #: The overlay tests compare a covered clip with the clean one through the kalman smoother: they pin
-#: the motion side. With the default planner-hp the clean clip's reduction (51x) is so large that the
+#: the motion side. With the default planner-hp the clean clip's reduction (72x) is so large that the
 #: covered clip's thinner scene (its estimate's noise), not the detection, sets the ratio; the
-#: default's own figures are checked in absolute terms beside them.
+#: default's own figures are checked against kalman's on the same covered clip beside them.
 MOTION_SMOOTHER = "kalman"
 
 
@@ -75,8 +75,8 @@ def test_ignored_overlay_stabilizes_as_well_as_no_overlay(clips):
     assert jitter_reduction(covered, truth, auto=False) < 2
     with_ignore = jitter_reduction(covered, truth, (BAR, HOOD))
     assert with_ignore > 0.8 * without, (with_ignore, without)
-    # The default smoother with the overlay ignored: steadier still than kalman without one.
-    assert jitter_reduction(covered, truth, (BAR, HOOD), method=SmoothingConfig().method) > without
+    # The default smoother with the overlay ignored is at least as steady as kalman with it ignored.
+    assert jitter_reduction(covered, truth, (BAR, HOOD), method=SmoothingConfig().method) >= with_ignore
 
 
 def test_an_overlay_is_found_without_being_told(clips):
@@ -88,7 +88,7 @@ def test_an_overlay_is_found_without_being_told(clips):
     without = jitter_reduction(clean, truth, skip=skip)
     found = jitter_reduction(covered, truth, skip=skip)
     assert found > 0.85 * without, (found, without)
-    assert jitter_reduction(covered, truth, skip=skip, method=SmoothingConfig().method) > without
+    assert jitter_reduction(covered, truth, skip=skip, method=SmoothingConfig().method) >= found
     # Negative control: the same overlay with the detection off drags the fit to "no motion".
     assert jitter_reduction(covered, truth, auto=False, skip=skip) < 0.5 * without
 

@@ -91,6 +91,80 @@ def test_frequency_response_never_above_one(delay, tune):
     assert all(g < 0.1 for f, g in gains.items() if f >= 2.0), gains
 
 
+@pytest.mark.parametrize("tc,fps", [(0.1, 30.0), (0.2, 30.0), (1.0, 30.0), (0.3, 60.0), (0.4, 15.0)])
+def test_planner_hp_never_moves_more_than_the_camera_at_any_setting(tc, fps):
+    """planner-hp keeps its response <= 1 for short and long --smoothing and at 15-60 fps
+    (predicting from the inner Kalman filter's position moved 1.17x the camera at 0.1 s)."""
+    for f_hz in (0.1, 0.15, 0.2, 0.3, 0.5, 0.7, 1.0, 2.0, 4.0):
+        n = int(max(8 / f_hz, 6) * fps) + 60
+        t = np.arange(n) / fps
+        path = np.zeros((n, 4))
+        path[:, 0] = 3.0 * np.sin(2 * np.pi * f_hz * t + 0.3)
+        sm = PlannerSmoother(SmoothingConfig(steady_jitter_px=0, time_constant_s=tc), Stream(fps, SIZE, ZOOM), 0,
+                             HIGHPASS)
+        out = []
+        for p in path:
+            for s in sm.push(p, 1 / fps):
+                sm.applied(s.index, s.path, 0.0)
+                out.append(s.path[0])
+        k = n // 3
+        basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
+        co = np.linalg.lstsq(basis, np.array(out)[k:], rcond=None)[0]
+        assert np.hypot(co[0], co[1]) / 3.0 <= 1.0, (f_hz, np.hypot(co[0], co[1]) / 3.0)
+
+
+@pytest.mark.parametrize("tune", TUNES)
+@pytest.mark.parametrize("delay", (0, 2))
+def test_a_new_shot_starts_from_its_own_pose(tune, delay):
+    """After a scene cut the new shot's plan starts from its own pose: what was shown of the old
+    shot (a pan, here, held back by the crop) is no history of it. A still shot after the cut is
+    shown as it is (with --delay 2 it slid 46 px back over two seconds when the old shot's last
+    shown pose leaked into the new shot's history)."""
+    n = 60
+    pan = np.zeros((n, 4))
+    pan[:, 0] = 8.0 * np.arange(n)  # 240 px/s: the plan rides the crop's edge
+    still = np.tile(pan[-1], (90, 1))
+    sm = PlannerSmoother(SmoothingConfig(steady_jitter_px=0), Stream(FPS, SIZE, ZOOM), delay, TUNES[tune])
+    out = {}
+    for i, p in enumerate(np.vstack([pan, still])):
+        if i == n:
+            sm.reset(p)
+        for s in sm.push(p, 1 / FPS):
+            sm.applied(s.index, s.path, 0.0)
+            out[s.index] = s.path
+    for s in sm.flush():
+        out[s.index] = s.path
+    corr = np.array([out[i][0] for i in range(n, n + 90)]) - still[:, 0]
+    assert np.abs(corr).max() < 1e-6, np.abs(corr).max()
+
+
+def test_planner_hp_gives_the_roll_the_margin_only_when_the_camera_rolls():
+    """The angle's share of the crop margin follows the roll's share of the shake: most of it for
+    a camera that only rolls, the least for one that only sways."""
+    rng = np.random.default_rng(3)
+    t = np.arange(150) / FPS
+    shares = {}
+    for kind in ("roll", "sway"):
+        path = np.zeros((150, 4))
+        if kind == "roll":
+            path[:, 2] = 0.02 * np.sin(2 * np.pi * 2.0 * t) + rng.normal(0, 0.004, 150)
+        else:
+            path[:, 0] = 6.0 * np.sin(2 * np.pi * 2.0 * t) + rng.normal(0, 1.0, 150)
+        sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, SIZE, ZOOM), 0, HIGHPASS)
+        for p in path:
+            for s in sm.push(p, 1 / FPS):
+                sm.applied(s.index, s.path, 0.0)
+        shares[kind] = sm._angle_box() / sm.box_a_all
+    assert shares["roll"] > 0.8 and shares["sway"] == pytest.approx(HIGHPASS.rotation_share), shares
+
+
+def test_planner_hp_plans_a_bounded_window_whatever_the_smoothing():
+    """The plan's size is capped (its matrices grow with its square): --smoothing 30 at 60 fps plans
+    145 frames, not 5400."""
+    sm = make_smoother(SmoothingConfig(method="planner-hp", time_constant_s=30.0), 60.0, SIZE, ZOOM)
+    assert sm.n_vars <= 2 * 3 * 24 + 1 and sm.n_hist <= 2 * 3 * 24
+
+
 def test_delay_outside_0_to_5_is_refused_when_configured():
     with pytest.raises(ValueError, match="delay must be 0 to 5 frames"):
         SmoothingConfig(method="planner", delay_frames=6)

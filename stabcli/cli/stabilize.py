@@ -82,7 +82,8 @@ def smoother_help() -> str:
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default=SmoothingConfig.method, show_default=True,
               help=smoother_help())
 @click.option("--smoothing", "smoothing_s", type=FiniteFloatRange(min=0.01, max=30), default=SmoothingConfig.time_constant_s, show_default=True,
-              metavar="SECONDS", help="Smoothing time constant of the kalman smoother (lag uses half its look-ahead).")
+              metavar="SECONDS", help="Smoothing time constant of the live smoothers (planner-hp plans with a Gaussian of half of it, "
+                   "at most 24 frames: 1.6 s at 30 fps; lag uses half its look-ahead).")
 @click.option("--lag", type=click.IntRange(min=1, max=300), default=SmoothingConfig.lag_frames, show_default=True, metavar="FRAMES",
               help="Look-ahead of the lag and gaussian smoothers; lag smooths with a time constant of half of it.")
 @click.option("--delay", type=click.IntRange(min=0, max=5), default=SmoothingConfig.delay_frames, show_default=True,

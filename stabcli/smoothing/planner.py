@@ -67,6 +67,14 @@ TUBE_MIN = 0.3
 #: Strengths of the adaptive plan, as shares of its time constant.
 ADAPT_LEVELS = (1.0, 0.75, 0.55, 0.4, 0.3, 0.22, 0.16, 0.12)
 
+#: Shake (px RMS) below which the roll's share of the margin is not worth moving from its least.
+ROLL_FLOOR_PX = 1.0
+
+#: Widest Gaussian (frames) the high-pass planner plans with: its matrices grow with the square of
+#: it (a 10 s --smoothing at 60 fps would be 1800 planned frames, 16 ms a frame); 24 frames is
+#: --smoothing 1.6 s at 30 fps, 0.8 s at 60, and 145 planned frames.
+MAX_HIGHPASS_SIGMA = 24.0
+
 #: Most look-ahead ``--delay`` accepts (frames).
 MAX_DELAY = 5
 
@@ -113,16 +121,39 @@ class PlannerTuning:
     cost: str = "smooth"
     highpass_weight: float = 100.0  # W of the high-pass cost, relative to the pull w0 = 1
     highpass_speed: float = 0.0  # w1 = highpass_speed * T^2: a speed cost beside the high-pass
-    highpass_terminal: float = 0.0  # extra pull at the horizon's end (see highpass_pull)
-    hold_raw: bool = False
+    hold_raw: bool = False  # predict from the newest raw pose, not the Kalman filter's position
+    centre_velocity_memory: float | None = None  # the inner Kalman filter's velocity memory (None: plain CV)
+    pull_centre: bool = False  # pull the measured frames to the filter's position, not the raw pose
     rotation_adapt: bool = False  # the angle's share of the margin follows the roll's share of the shake
-    rotation_share_max: float = 0.95  # predict from the newest raw pose, not the filter's position
+    rotation_share_max: float = 0.95  # ... up to this share (rotation_share is then the least)
 
 
-#: The high-pass planner (``planner-hp``): the same machinery with the jitter itself as the cost,
-#: planned over three Gaussian widths of the past and future (see highpass_matrices).
+#: The high-pass planner (``planner-hp``, the live default): the same machinery with the jitter
+#: itself as the cost (see highpass_matrices). Chosen on the replayed real clips
+#: (benchmarks/replay.py, median ratio at 100 / 300 frames) and the response on sines:
+#: * the predicted frames hold the position of a fast (0.1 s) Kalman filter with a damped
+#:   velocity, so the prediction itself never moves more than the camera: the plain
+#:   constant-velocity filter of the smooth planner (0.4 s) carried its overshoot into the plan
+#:   (response 1.10-1.18 at --smoothing 0.05-0.2 s). Holding the newest raw pose was steadier on
+#:   the real clips (1.86 / 1.63 against 1.76 / 1.61) but let the shake of the newest frame into
+#:   every plan: 13x less jitter on a 3 px synthetic shake, against 23x (kalman: 17x). A damped or
+#:   full velocity in the prediction followed pans closer but moved 1.05-1.29x the camera near
+#:   0.2 Hz; local line fits and means of the last frames were less steady (1.55-1.71 against
+#:   1.75, tried on the x/y planner of benchmarks/ceiling.py);
+#:   (These figures with the high-pass weight at 100.)
+#: * the high-pass weight 1000 against the pull's 1, with a speed cost of 12: the pull to the
+#:   newest raw pose leaks its shake into the plan (at 100: 23x less jitter on the synthetic
+#:   shake, 9.2x on the hovering drone; at 1000: 72x and 17x; replay 1.76 / 1.61 against
+#:   1.69 / 1.61), and the speed cost, which must grow with the weight, keeps the response
+#:   <= 0.999 for --smoothing 0.05-1 s at 30 and 60 fps (10 reached 1.001);
+#: * the angle gets 20-95 % of the margin, as the roll's share of the shake: a fixed half of it
+#:   took the translation's budget (1.58 against 1.67 at 300 frames for a fifth), a fixed fifth
+#:   left a rolling camera's roll in (1.2x less roll instead of 12x);
+#: * the tube of the predicted frames is the wall (a tube narrowed by the jitter, the smooth
+#:   planner's, did nothing here) and no budget-driven strength bank: the cost itself follows pans.
 HIGHPASS = PlannerTuning(cost="highpass", adapt=False, jitter_k=0.0, velocity_gain=0.0, budget_share=0.9,
-                         rotation_share=0.2, scale_share=0.05, highpass_speed=7.0, rotation_adapt=True)
+                         rotation_share=0.2, scale_share=0.05, highpass_weight=1000.0, highpass_speed=12.0,
+                         velocity_tau_s=0.1, centre_velocity_memory=1.0, rotation_adapt=True)
 
 
 def _diff(n: int, order: int) -> np.ndarray:
@@ -180,14 +211,9 @@ def highpass_matrices(n_vars: int, n_hist: int, t_frames: float, tune: PlannerTu
     if tune.highpass_speed > 0:
         rows = np.vstack([rows, np.sqrt(tune.highpass_speed) * t_frames * _diff(n, 1)])
     A_hist, A_plan = rows[:, :n_hist], rows[:, n_hist:]
-    M = A_plan.T @ A_plan + np.diag(highpass_pull(n_vars, tune))
+    M = A_plan.T @ A_plan + np.eye(n_vars)
     G = -A_plan.T @ A_hist
     return M, G
-
-
-def highpass_pull(n_vars: int, tune: PlannerTuning) -> np.ndarray:
-    """Pull to the raw path per planned frame: 1, growing to ``1 + highpass_terminal`` at the horizon."""
-    return 1.0 + tune.highpass_terminal * (np.arange(n_vars) / max(n_vars - 1, 1)) ** 2
 
 
 class PlannerSmoother:
@@ -206,18 +232,17 @@ class PlannerSmoother:
         if tune.cost == "highpass":
             # Plan far enough ahead that the newest frame's own kernel is inside the window,
             # and remember as much of the shown path as the oldest cost row reaches back.
+            t_frames = min(t_frames, MAX_HIGHPASS_SIGMA)
             radius = len(gaussian_taps(t_frames)) // 2
             self.horizon = max(2 * radius, delay + 1)
             self.n_vars = delay + 1 + self.horizon
             self.n_hist = 2 * radius
             M, G = highpass_matrices(self.n_vars, self.n_hist, t_frames, tune)
             self._bank.append((M, G, np.linalg.inv(M)))
-            self._pull = highpass_pull(self.n_vars, tune)
         else:
             self.horizon = max(4, round(tune.horizon_s * stream.fps))
             self.n_vars = delay + 1 + self.horizon
             self.n_hist = 3
-            self._pull = np.ones(self.n_vars)
             # One plan per strength: full, then less smoothing as the budget fills (see _strength).
             for f in (ADAPT_LEVELS if tune.adapt else (1.0,)):
                 M, G = plan_matrices(self.n_vars, max(f * t_frames, 1.0), tune)
@@ -232,10 +257,11 @@ class PlannerSmoother:
         self._zoom = None
         self.follow_zoom(stream.zoom)
         self._kf = KalmanSmoother(replace(cfg, time_constant_s=tune.velocity_tau_s), stream.fps, self.scale,
-                                  velocity_memory=None)
+                                  velocity_memory=tune.centre_velocity_memory)
         self._dt = 1.0 / stream.fps
         self._n = 0  # frames pushed
         self._next_out = 0
+        self._shot_start = 0  # index of the current shot's first frame
         self._raw: deque = deque()  # raw poses (px units) not shown yet, oldest first, with KF info
         self._shown: deque = deque(maxlen=self.n_hist)  # last shown poses, px units, oldest first
         self._plan: np.ndarray | None = None  # previous plan (n_vars x 4), px units
@@ -256,6 +282,7 @@ class PlannerSmoother:
         if self._cut:
             # A new shot: the old one's frames are final now, planned with what they have.
             out += self._drain()
+            self._shot_start = self._n  # what is shown of the old shot is no history of this one
             self._kf.reset(raw)
             self._shown.clear()
             self._shown.extend([raw * self.scale] * self.n_hist)
@@ -281,7 +308,7 @@ class PlannerSmoother:
         return self._drain()
 
     def applied(self, index: int, shown: np.ndarray, usage: float) -> None:
-        if index == self._next_out - 1 and self._shown:
+        if index == self._next_out - 1 and index >= self._shot_start and self._shown:
             self._shown[-1] = np.asarray(shown, float) * self.scale
 
     def follow_zoom(self, zoom: float) -> None:
@@ -339,9 +366,8 @@ class PlannerSmoother:
         return Smoothed(idx, path, gain, innov, kept=self._kept(z[0], raw_px))
 
     def _kept(self, planned: np.ndarray, raw_px: np.ndarray) -> float:
-        """Share of the unbounded plan's correction (x, y) of the frame shown that the crop bound let through."""
-        if not self._active[:2, 0].any():
-            return 1.0
+        """Share of the unbounded plan's correction (x, y) of the frame shown that the crop bounds let through
+        (the frame's own, or those of the frames after it, which the plan bends towards in advance)."""
         wanted = float(np.hypot(*(self._free[:2] - raw_px[:2])))
         got = float(np.hypot(*(planned[:2] - raw_px[:2])))
         return min(1.0, got / wanted) if wanted > 1e-9 else 1.0
@@ -368,7 +394,8 @@ class PlannerSmoother:
             return self.box_a
         roll = np.sqrt(self._var[2] / max(self._var_w, 1e-9))  # px at the corners
         sway = np.sqrt(self._var[:2].max() / max(self._var_w, 1e-9))
-        share = roll / max(roll + sway, 1e-9)
+        # The floor: estimation noise on a steady camera (a few tenths of a px) sets no share.
+        share = roll / (roll + sway + ROLL_FLOOR_PX)
         return float(np.clip(share, self.tune.rotation_share, self.tune.rotation_share_max)) * self.box_a_all
 
     def _solve(self, c: np.ndarray, centre: np.ndarray, hard: np.ndarray) -> np.ndarray:
@@ -376,7 +403,9 @@ class PlannerSmoother:
         self._last_c0 = c[0].copy()
         hist = np.array(self._shown)  # n_hist x 4
         anchor = self._plan[1] if self._plan is not None else c[0]
-        b = self.G @ hist + self._pull[:, None] * c
+        # The pull: to the raw path, or (pull_centre) to the filter's position on every frame, so
+        # the newest frame's shake is not pulled into the plan; the crop bounds stay on the raw path.
+        b = self.G @ hist + (centre if self.tune.pull_centre else c)
         b[0] += self.wa * anchor
         z = self.M_inv @ b
         self._free = z[0].copy()  # the plan's first frame with no crop bound, for _kept

@@ -4,7 +4,7 @@
     subject to lo_k <= z_k <= hi_k          for k in ``hard``
     plus       ws/2 * (distance of z_k outside [lo_k, hi_k])^2   for the other k
 
-``M`` is symmetric positive definite, small (the planner's horizon, 10-40
+``M`` is symmetric positive definite, small (the planner's horizon, 10-150
 variables) and the same at every frame, so its inverse ``K`` is computed
 once. The active set (Nocedal & Wright, Numerical Optimization, 2nd ed.,
 Sec. 16.5) fixes a violated hard bound, frees a fixed one whose multiplier
