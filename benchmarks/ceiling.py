@@ -1,6 +1,6 @@
 """How steady could a path be? Ceilings for the live modes, on cached raw motion.
 
-    python benchmarks/ceiling.py [--motion DIR] [--frames 300] [--delays 0,1,2,5] [--taps 20]
+    python benchmarks/ceiling.py [--motion DIR] [--frames 300] [--delays 0,2] [--taps 20]
 
 Exploration, like ``benchmarks/replay.py`` (whose motion files it reads:
 ``python benchmarks/replay.py --detect`` makes them): x and y only, the crop
@@ -12,20 +12,24 @@ quality.py's ratio@1x). Per clip and median:
 * ``offline``: the best path any method could show: the high-pass of the
   whole shown path minimised inside the box, every frame known (a bounded
   least-squares problem).
-* ``mpc@D oracle``: a receding-horizon planner whose cost is that same
-  high-pass over a window of three Gaussian widths each side, shown frame
+* ``oracle@D``: a receding-horizon planner whose cost is that same
+  high-pass over a window of three Gaussian widths each side (plus a pull
+  to the raw path, 1 to 100; every planned frame hard-bounded), shown frame
   by frame, with the *true* future raw path: what a perfect forecast of the
-  next 1.2 s would buy.
-* ``mpc@D hold``: the same planner with D frames measured after the one
-  shown and the rest predicted as the newest raw pose held: what the
-  default ``planner-hp`` does, without its rotation, speed cost and pull.
+  next 1.2 s buys such a planner (not a bound: shown one frame at a time it
+  can, on a short clip, do worse than a worse forecast).
+* ``hold@D``: the same planner with D frames measured after the one shown
+  and the rest predicted as the newest raw pose held: the design
+  ``planner-hp`` started from (it now predicts from a fast Kalman filter,
+  weighs the high-pass 1000 to 1, bounds the predicted frames softly and
+  plans rotation too).
 * ``lti@D``: the best causal linear filter (``--taps`` past frames, D
   measured after), chosen *per clip with hindsight* to minimise that clip's
   own high-pass inside the box (in-sample: it overfits, so it is an upper
   bound for any fixed filter, not a filter one could ship).
 
-The gap between ``oracle`` and ``hold`` is what the future holds; the
-filters of the live modes close part of the rest.
+The gap between ``oracle`` and ``hold`` is what the future holds. Scene cuts
+are ignored (the raw path is summed across them).
 """
 
 from __future__ import annotations

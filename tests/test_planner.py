@@ -114,6 +114,24 @@ def test_planner_hp_never_moves_more_than_the_camera_at_any_setting(tc, fps):
 
 
 @pytest.mark.parametrize("tune", TUNES)
+@pytest.mark.parametrize("f_hz,amp", [(0.3, 8.0), (0.5, 1.5), (0.5, 6.0), (0.7, 3.0), (1.0, 1.0)])
+def test_sway_near_the_steady_threshold_is_never_amplified(tune, f_hz, amp):
+    """With the steady gate on (the default 0.25 px), slow sway of a few px is still shake, and
+    the output never moves more than the camera: a gate judged by a fast filter passed such sway
+    through whole, and the blend it made, fed back as the plan's history, moved 1.3x the camera
+    (0.5 Hz, 6 px)."""
+    n = int(max(8 / f_hz, 6) * FPS) + 60
+    t = np.arange(n) / FPS
+    path = np.zeros((n, 4))
+    path[:, 0] = amp * np.sin(2 * np.pi * f_hz * t + 0.3)
+    out, _, _ = run(path, 0, tune=tune)
+    k = n // 3
+    basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
+    co = np.linalg.lstsq(basis, out[k:, 0], rcond=None)[0]
+    assert np.hypot(co[0], co[1]) / amp < 1.0
+
+
+@pytest.mark.parametrize("tune", TUNES)
 @pytest.mark.parametrize("delay", (0, 2))
 def test_a_new_shot_starts_from_its_own_pose(tune, delay):
     """After a scene cut the new shot's plan starts from its own pose: what was shown of the old
@@ -276,9 +294,9 @@ def test_highpass_plan_of_a_line_is_the_line():
     assert np.abs(z - line[n_hist:]).max() > 1.0
 
 
-@pytest.mark.xfail(reason="issue 16's bar, not met by the planner at zero delay: 3.6x "
-                          "(the crop budget, 9 px high here, binds while the position hold drifts)")
 def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_the_planner(hover):
+    """The smooth planner meets the bar too since its history is its own plan (5.1x; it was 3.6x
+    while the steady gate's blend was fed back into the plan)."""
     assert hover_reduction(hover, method="planner") >= 5
 
 

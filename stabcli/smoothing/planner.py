@@ -122,8 +122,7 @@ class PlannerTuning:
     highpass_weight: float = 100.0  # W of the high-pass cost, relative to the pull w0 = 1
     highpass_speed: float = 0.0  # w1 = highpass_speed * T^2: a speed cost beside the high-pass
     hold_raw: bool = False  # predict from the newest raw pose, not the Kalman filter's position
-    centre_velocity_memory: float | None = None  # the inner Kalman filter's velocity memory (None: plain CV)
-    pull_centre: bool = False  # pull the measured frames to the filter's position, not the raw pose
+    centre_tau_s: float | None = None  # the prediction's own damped Kalman filter (None: the one above)
     rotation_adapt: bool = False  # the angle's share of the margin follows the roll's share of the shake
     rotation_share_max: float = 0.95  # ... up to this share (rotation_share is then the least)
 
@@ -145,7 +144,7 @@ class PlannerTuning:
 #:   newest raw pose leaks its shake into the plan (at 100: 23x less jitter on the synthetic
 #:   shake, 9.2x on the hovering drone; at 1000: 72x and 17x; replay 1.76 / 1.61 against
 #:   1.69 / 1.61), and the speed cost, which must grow with the weight, keeps the response
-#:   <= 0.999 for --smoothing 0.05-1 s at 30 and 60 fps (10 reached 1.001);
+#:   <= 0.999 for --smoothing 0.05-1 s at 30 and 60 fps (a speed cost of 10 reached 1.001);
 #: * the angle gets 20-95 % of the margin, as the roll's share of the shake: a fixed half of it
 #:   took the translation's budget (1.58 against 1.67 at 300 frames for a fifth), a fixed fifth
 #:   left a rolling camera's roll in (1.2x less roll instead of 12x);
@@ -153,7 +152,7 @@ class PlannerTuning:
 #:   planner's, did nothing here) and no budget-driven strength bank: the cost itself follows pans.
 HIGHPASS = PlannerTuning(cost="highpass", adapt=False, jitter_k=0.0, velocity_gain=0.0, budget_share=0.9,
                          rotation_share=0.2, scale_share=0.05, highpass_weight=1000.0, highpass_speed=12.0,
-                         velocity_tau_s=0.1, centre_velocity_memory=1.0, rotation_adapt=True)
+                         centre_tau_s=0.1, rotation_adapt=True)
 
 
 def _diff(n: int, order: int) -> np.ndarray:
@@ -257,11 +256,17 @@ class PlannerSmoother:
         self._zoom = None
         self.follow_zoom(stream.zoom)
         self._kf = KalmanSmoother(replace(cfg, time_constant_s=tune.velocity_tau_s), stream.fps, self.scale,
-                                  velocity_memory=tune.centre_velocity_memory)
+                                  velocity_memory=None)
+        # The prediction's own filter (planner-hp): fast and damped. The slow one above stays the
+        # judge of what is jitter (the steady gate, the jitter envelope, the roll's share): a 0.1 s
+        # filter follows slow sway and would take it for intended motion.
+        self._centre_kf = None if tune.centre_tau_s is None else KalmanSmoother(
+            replace(cfg, time_constant_s=tune.centre_tau_s), stream.fps, self.scale, velocity_memory=1.0)
         self._dt = 1.0 / stream.fps
         self._n = 0  # frames pushed
         self._next_out = 0
         self._shot_start = 0  # index of the current shot's first frame
+        self._emitted = np.zeros(4)  # the newest frame's path as sent out
         self._raw: deque = deque()  # raw poses (px units) not shown yet, oldest first, with KF info
         self._shown: deque = deque(maxlen=self.n_hist)  # last shown poses, px units, oldest first
         self._plan: np.ndarray | None = None  # previous plan (n_vars x 4), px units
@@ -284,6 +289,8 @@ class PlannerSmoother:
             out += self._drain()
             self._shot_start = self._n  # what is shown of the old shot is no history of this one
             self._kf.reset(raw)
+            if self._centre_kf is not None:
+                self._centre_kf.reset(raw)
             self._shown.clear()
             self._shown.extend([raw * self.scale] * self.n_hist)
             self._plan = None
@@ -292,13 +299,16 @@ class PlannerSmoother:
             sm = Smoothed(self._n, raw.copy(), np.ones(4), np.zeros(4))
         else:
             sm = self._kf.push(raw, dt_s)[0]
+            if self._centre_kf is not None:
+                self._centre_kf.push(raw, dt_s)
         raw_px, centre = raw * self.scale, self._kf.position * self.scale
         # Jitter envelope: RMS distance of the raw path from the filter's, per axis (px).
         b = min(1.0, self._dt / JITTER_WINDOW_S)
         self._var += b * ((raw_px - centre) ** 2 - self._var)
         self._var_w += b * (1.0 - self._var_w)
         self._weight = self._kf.steady_weight()
-        self._raw.append((raw_px, centre, sm.gain, sm.innovation, raw))
+        ahead = centre if self._centre_kf is None else self._centre_kf.position * self.scale
+        self._raw.append((raw_px, ahead, sm.gain, sm.innovation, raw))
         self._n += 1
         if len(self._raw) > self.lag_frames:
             out.append(self._emit())
@@ -309,7 +319,9 @@ class PlannerSmoother:
 
     def applied(self, index: int, shown: np.ndarray, usage: float) -> None:
         if index == self._next_out - 1 and index >= self._shot_start and self._shown:
-            self._shown[-1] = np.asarray(shown, float) * self.scale
+            shown = np.asarray(shown, float)
+            if not np.allclose(shown, self._emitted, rtol=0.0, atol=1e-9):  # the limiter cut it
+                self._shown[-1] = shown * self.scale
 
     def follow_zoom(self, zoom: float) -> None:
         """Plan inside the crop of ``zoom`` from the next frame on (the limiter's, under ``--max-zoom``)."""
@@ -359,10 +371,13 @@ class PlannerSmoother:
         idx, self._next_out = self._next_out, self._next_out + 1
         z = self._solve(c, centre, hard)
         self._plan = z
-        path_px = raw_px + self._weight * (z[0] - raw_px)
-        self._shown.append(path_px)
+        # The history is the plan itself, not the output the steady gate blended towards the raw
+        # pose: fed back, a partial blend on slow sway moved up to 1.3x the camera. Where the limiter
+        # changes the frame, applied() puts what was really shown in its place.
+        self._shown.append(z[0].copy())
         # From the raw pose itself, not raw_px / scale: a steady axis (weight 0) is passed through exactly.
         path = raw + self._weight * (z[0] - raw_px) / self.scale
+        self._emitted = path
         return Smoothed(idx, path, gain, innov, kept=self._kept(z[0], raw_px))
 
     def _kept(self, planned: np.ndarray, raw_px: np.ndarray) -> float:
@@ -403,9 +418,7 @@ class PlannerSmoother:
         self._last_c0 = c[0].copy()
         hist = np.array(self._shown)  # n_hist x 4
         anchor = self._plan[1] if self._plan is not None else c[0]
-        # The pull: to the raw path, or (pull_centre) to the filter's position on every frame, so
-        # the newest frame's shake is not pulled into the plan; the crop bounds stay on the raw path.
-        b = self.G @ hist + (centre if self.tune.pull_centre else c)
+        b = self.G @ hist + c
         b[0] += self.wa * anchor
         z = self.M_inv @ b
         self._free = z[0].copy()  # the plan's first frame with no crop bound, for _kept
