@@ -376,9 +376,11 @@ def test_a_tcp_peer_that_stops_reading(long_clip):
 # --- 7. every catchable signal, and a batch's workers ----------------------------------------------
 
 @pytest.mark.parametrize("sig", ["SIGHUP", "SIGQUIT", "SIGUSR1", "SIGALRM", "SIGTERM"])
-def test_every_stop_signal_keeps_a_playable_file(tmp_path, long_clip, sig):
+def test_every_stop_signal_keeps_a_playable_file(tmp_path, batch_clip, sig):
+    # The 40 s clip: the muxer writes its first 256 KB at once, 85 % into the 20 s one (under 2 s
+    # of work now), so a signal sent when the partial file has grown could land after the end.
     out = tmp_path / "out.mp4"
-    proc = start(long_clip, "-o", out, "-q")
+    proc = start(batch_clip, "-o", out, "-q")
     wait_for_partial(tmp_path, "out")
     proc.send_signal(getattr(signal, sig))
     _, err = proc.communicate(timeout=30)
@@ -386,7 +388,7 @@ def test_every_stop_signal_keeps_a_playable_file(tmp_path, long_clip, sig):
     line = [ln for ln in err.splitlines() if ln.strip()]
     assert len(line) == 1 and f"stopped by {sig}" in line[0] and "Traceback" not in err
     n = int(line[0].split("holds the ")[1].split()[0])
-    assert 0 < n < 600 and probe(out)["frames"] == n
+    assert 0 < n < 1200 and probe(out)["frames"] == n
     assert leftovers(tmp_path) == []
 
 

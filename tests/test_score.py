@@ -21,7 +21,11 @@ def clips(tmp_path_factory, handheld, tripod):
     write_clip(str(shaky), handheld[0], FPS)
     write_clip(str(still), tripod[0], FPS)
     steady = d / "steady.mp4"
-    stabilize_file(str(shaky), str(steady))  # defaults: kalman, 10 % crop
+    # kalman, not the default planner-hp: these tests pin the score, and the stability share (energy
+    # of the output's motion in its lowest frequencies) is ill-defined for an output that holds
+    # still: planner-hp leaves 0.10 px of jitter here (kalman 0.25) and what motion is left is the
+    # estimate's white noise, a low share (0.04 against kalman's 0.39).
+    stabilize_file(str(shaky), str(steady), StabilizerConfig().with_(smoothing=SmoothingConfig(method="kalman")))
     untouched = d / "none.mp4"  # the negative control: zoomed by the crop, never corrected
     stabilize_file(str(shaky), str(untouched), StabilizerConfig().with_(smoothing=SmoothingConfig(method="none")))
     return {"shaky": shaky, "tripod": still, "steady": steady, "none": untouched, "dir": d}

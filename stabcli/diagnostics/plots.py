@@ -134,7 +134,7 @@ def _draw_limit(ax, t: dict) -> None:
 
 
 def has_gain(t: dict) -> bool:
-    """Does the trace hold a Kalman gain (the kalman and lag smoothers record one)?"""
+    """Does the trace hold a Kalman gain (kalman, kalman-cv, imm, lag and the planners record one)?"""
     return any(np.isfinite(t[f"gain_{key}"]).any() for key in ("x", "y", "angle", "scale"))
 
 
@@ -159,7 +159,7 @@ def _draw_gain(ax, t: dict) -> None:
         label = f"gain {', '.join(keys)}" + (" (equal)" if len(keys) > 1 else "")
         ax.plot(t["frame"], g, color=AXIS_COLORS[keys[0]], linewidth=1.2, label=label)
     if not curves:
-        ax.text(0.5, 0.5, "no Kalman gain in this trace (smoother is not kalman)", transform=ax.transAxes,
+        ax.text(0.5, 0.5, "no Kalman gain in this trace (this smoother has no Kalman filter)", transform=ax.transAxes,
                 ha="center", va="center", color="0.4")
     _mark_cuts(ax, t)
     ax.set_ylabel("Kalman gain (0..1)")
