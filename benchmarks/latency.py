@@ -207,7 +207,7 @@ def child_smoothers(width: str, height: str, seconds: str) -> dict:
     truth = synth.shaky_path(n, FPS, shake_px=0.01 * w, shake_deg=0.4, pan_px_per_s=0.05 * w, seed=1)
     path = np.stack([-truth.x_px, -truth.y_px, -truth.angle_rad, np.zeros(n)], 1)
     out = {}
-    for label, cfg in (("kalman", SmoothingConfig()), ("kalman-cv", SmoothingConfig(method="kalman-cv")),
+    for label, cfg in (("kalman", SmoothingConfig(method="kalman")), ("kalman-cv", SmoothingConfig(method="kalman-cv")),
                        ("imm", SmoothingConfig(method="imm")), ("planner", SmoothingConfig(method="planner")),
                        ("planner --delay 2", SmoothingConfig(method="planner", delay_frames=2)),
                        ("planner-hp", SmoothingConfig(method="planner-hp")),
