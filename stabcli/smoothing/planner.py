@@ -42,6 +42,17 @@ With ``delay`` N (``--delay``) the last N frames are measured before a frame
 is shown: the same problem, with N more hard-bounded, measured frames
 after the one shown (a constrained fixed-lag smoother).
 
+``planner-hp`` (the live default) keeps this machinery and changes the cost:
+the planned path minus its own Gaussian low-pass, the jitter itself
+(:func:`highpass_matrices`), over three Gaussian widths of shown history and
+of plan, with a fast damped Kalman filter's position as the prediction and
+the angle's share of the margin following the roll's share of the shake
+(:data:`HIGHPASS`). The smooth cost above pays for a pan's speed and, given
+the true future for its whole horizon, still did no better than with its own
+prediction (replayed real clips, 300 frames: 1.53 against 1.52; the
+high-pass planner: 3.96 with the true future, benchmarks/ceiling.py); the
+high-pass cost is what a viewer and the quality metric see.
+
 The problem is a small banded QP with a constant matrix (one per stream),
 solved exactly by an active set (:mod:`.qp`): with no bound active a
 frame costs one matrix product per axis.
@@ -121,7 +132,6 @@ class PlannerTuning:
     cost: str = "smooth"
     highpass_weight: float = 100.0  # W of the high-pass cost, relative to the pull w0 = 1
     highpass_speed: float = 0.0  # w1 = highpass_speed * T^2: a speed cost beside the high-pass
-    hold_raw: bool = False  # predict from the newest raw pose, not the Kalman filter's position
     centre_tau_s: float | None = None  # the prediction's own damped Kalman filter (None: the one above)
     rotation_adapt: bool = False  # the angle's share of the margin follows the roll's share of the shake
     rotation_share_max: float = 0.95  # ... up to this share (rotation_share is then the least)
@@ -138,13 +148,13 @@ class PlannerTuning:
 #:   every plan: 13x less jitter on a 3 px synthetic shake, against 23x (kalman: 17x). A damped or
 #:   full velocity in the prediction followed pans closer but moved 1.05-1.29x the camera near
 #:   0.2 Hz; local line fits and means of the last frames were less steady (1.55-1.71 against
-#:   1.75, tried on the x/y planner of benchmarks/ceiling.py);
-#:   (These figures with the high-pass weight at 100.)
+#:   1.75, tried on the x/y planner of benchmarks/ceiling.py). (These figures with the
+#:   high-pass weight at 100.)
 #: * the high-pass weight 1000 against the pull's 1, with a speed cost of 12: the pull to the
-#:   newest raw pose leaks its shake into the plan (at 100: 23x less jitter on the synthetic
-#:   shake, 9.2x on the hovering drone; at 1000: 72x and 17x; replay 1.76 / 1.61 against
-#:   1.69 / 1.61), and the speed cost, which must grow with the weight, keeps the response
-#:   <= 0.999 for --smoothing 0.05-1 s at 30 and 60 fps (a speed cost of 10 reached 1.001);
+#:   newest raw pose leaks that frame's shake into the plan. Weight 100 (speed 3): 23x less
+#:   jitter on the synthetic shake, 9.2x on the hovering drone, replay 1.76 / 1.61; weight 1000
+#:   (speed 12): 72x, 17x, replay 1.69 / 1.61. The speed cost must grow with the weight: it keeps
+#:   the response <= 0.999 for --smoothing 0.05-1 s at 30 and 60 fps (10 reached 1.001);
 #: * the angle gets 20-95 % of the margin, as the roll's share of the shake: a fixed half of it
 #:   took the translation's budget (1.58 against 1.67 at 300 frames for a fifth), a fixed fifth
 #:   left a rolling camera's roll in (1.2x less roll instead of 12x);
@@ -194,10 +204,12 @@ def highpass_matrices(n_vars: int, n_hist: int, t_frames: float, tune: PlannerTu
     The cost is ``W sum_j (p_j - (g * p)_j)^2 + sum_k (p_k - c_k)^2``: the path
     minus its Gaussian low-pass (sigma ``t_frames``), the jitter as the quality
     metric (:func:`stabcli.metrics.highpass_residual`) measures it, over every
-    frame whose kernel lies inside the window. A steady pan costs nothing (a
-    Gaussian passes a line unchanged), so the plan follows deliberate motion
-    at its own speed and spends the budget only on turns; the pull ``w0`` is
-    only there to centre the plan in its tube.
+    frame whose kernel lies inside the window, plus ``highpass_speed`` times
+    the squared speed. The high-pass of a steady pan is zero (a Gaussian
+    passes a line unchanged), so the plan spends the budget on the shake, not
+    on keeping up with deliberate motion; the small speed cost is what keeps
+    the plan from carrying slow sway further than the camera (response <= 1),
+    and the pull ``w0`` centres the plan in its tube.
     """
     k = gaussian_taps(t_frames)
     radius = len(k) // 2
@@ -357,7 +369,7 @@ class PlannerSmoother:
         c[:m] = [r[0] for r in self._raw]
         centre[:m] = [r[1] for r in self._raw]
         v = self.tune.velocity_gain * self._kf.velocity * self.scale * self._dt  # px per frame
-        c[m:] = centre[m:] = (c[m - 1] if self.tune.hold_raw else centre[m - 1]) + self._ramp[: n - m, None] * v
+        c[m:] = centre[m:] = centre[m - 1] + self._ramp[: n - m, None] * v
         hard = np.zeros(n, dtype=bool)
         hard[:m] = True
         return c, centre, hard
