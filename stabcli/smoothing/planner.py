@@ -332,7 +332,7 @@ class PlannerSmoother:
     def applied(self, index: int, shown: np.ndarray, usage: float) -> None:
         if index == self._next_out - 1 and index >= self._shot_start and self._shown:
             shown = np.asarray(shown, float)
-            if not np.allclose(shown, self._emitted, rtol=0.0, atol=1e-9):  # the limiter cut it
+            if not np.allclose(shown, self._emitted, rtol=1e-12, atol=1e-9):  # the limiter cut it
                 self._shown[-1] = shown * self.scale
 
     def follow_zoom(self, zoom: float) -> None:
