@@ -19,11 +19,11 @@ ZOOM = 1 / 0.9
 TUNES = {"planner": PlannerTuning(), "planner-hp": HIGHPASS}
 
 
-def run(path, delay=0, zoom=ZOOM, tune="planner", **cfg):
-    sm = PlannerSmoother(SmoothingConfig(**cfg), Stream(FPS, SIZE, zoom), delay, TUNES[tune])
+def run(path, delay=0, zoom=ZOOM, tune="planner", fps=FPS, **cfg):
+    sm = PlannerSmoother(SmoothingConfig(**cfg), Stream(fps, SIZE, zoom), delay, TUNES[tune])
     out, first = [], None
     for i, p in enumerate(path):
-        got = sm.push(p, 1 / FPS)
+        got = sm.push(p, 1 / fps)
         if got and first is None:
             first = i
         for s in got:
@@ -68,12 +68,13 @@ def test_crop_bound_never_crossed_on_violent_shake(delay, tune):
         assert window_inside(frame_warp(smooth - raw, ZOOM, SIZE), SIZE)
 
 
-def response(f_hz, delay, amp=3.0, tune="planner"):
-    n = int(max(8 / f_hz, 6) * FPS) + 60
-    t = np.arange(n) / FPS
+def response(f_hz, delay, amp=3.0, tune="planner", fps=FPS, **cfg):
+    """Output amplitude over input amplitude on a sine of ``f_hz`` (steady gate off unless ``cfg`` sets it)."""
+    n = int(max(8 / f_hz, 6) * fps) + 60
+    t = np.arange(n) / fps
     path = np.zeros((n, 4))
     path[:, 0] = amp * np.sin(2 * np.pi * f_hz * t + 0.3)
-    out, _, _ = run(path, delay, tune=tune, steady_jitter_px=0)
+    out, _, _ = run(path, delay, tune=tune, fps=fps, **{"steady_jitter_px": 0, **cfg})
     k = n // 3
     basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
     co = np.linalg.lstsq(basis, out[k:, 0], rcond=None)[0]
@@ -95,22 +96,9 @@ def test_frequency_response_never_above_one(delay, tune):
 def test_planner_hp_never_moves_more_than_the_camera_at_any_setting(tc, fps):
     """planner-hp keeps its response <= 1 for short and long --smoothing and at 15-60 fps
     (predicting from the inner Kalman filter's position moved 1.17x the camera at 0.1 s)."""
-    for f_hz in (0.1, 0.15, 0.2, 0.3, 0.5, 0.7, 1.0, 2.0, 4.0):
-        n = int(max(8 / f_hz, 6) * fps) + 60
-        t = np.arange(n) / fps
-        path = np.zeros((n, 4))
-        path[:, 0] = 3.0 * np.sin(2 * np.pi * f_hz * t + 0.3)
-        sm = PlannerSmoother(SmoothingConfig(steady_jitter_px=0, time_constant_s=tc), Stream(fps, SIZE, ZOOM), 0,
-                             HIGHPASS)
-        out = []
-        for p in path:
-            for s in sm.push(p, 1 / fps):
-                sm.applied(s.index, s.path, 0.0)
-                out.append(s.path[0])
-        k = n // 3
-        basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
-        co = np.linalg.lstsq(basis, np.array(out)[k:], rcond=None)[0]
-        assert np.hypot(co[0], co[1]) / 3.0 <= 1.0, (f_hz, np.hypot(co[0], co[1]) / 3.0)
+    gains = {f: response(f, 0, tune="planner-hp", fps=fps, time_constant_s=tc)
+             for f in (0.1, 0.15, 0.2, 0.3, 0.5, 0.7, 1.0, 2.0, 4.0)}
+    assert max(gains.values()) <= 1.0, gains
 
 
 @pytest.mark.parametrize("tune", TUNES)
@@ -120,15 +108,7 @@ def test_sway_near_the_steady_threshold_is_never_amplified(tune, f_hz, amp):
     the output never moves more than the camera: a gate judged by a fast filter passed such sway
     through whole, and the blend it made, fed back as the plan's history, moved 1.3x the camera
     (0.5 Hz, 6 px)."""
-    n = int(max(8 / f_hz, 6) * FPS) + 60
-    t = np.arange(n) / FPS
-    path = np.zeros((n, 4))
-    path[:, 0] = amp * np.sin(2 * np.pi * f_hz * t + 0.3)
-    out, _, _ = run(path, 0, tune=tune)
-    k = n // 3
-    basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
-    co = np.linalg.lstsq(basis, out[k:, 0], rcond=None)[0]
-    assert np.hypot(co[0], co[1]) / amp < 1.0
+    assert response(f_hz, 0, amp, tune, steady_jitter_px=SmoothingConfig.steady_jitter_px) < 1.0
 
 
 @pytest.mark.parametrize("tune", TUNES)
