@@ -124,11 +124,12 @@ def test_adaptive_zoom_grows_under_violent_shake_and_relaxes_after():
 @pytest.mark.parametrize("method", ["lag", "l1"])
 def test_look_ahead_modes_are_visibly_steadier_than_the_live_filter(handheld, handheld_out, method):
     """Half a second of look-ahead (or the whole clip) is visibly steadier than the causal kalman,
-    and steadier than the live default (planner-hp, whose high-pass plan comes within 1.3x of lag
-    on this gentle synthetic shake; on the real clips lag is 1.8x steadier, see the README)."""
+    and no shakier than the live default: on this gentle synthetic shake planner-hp, with its
+    motion model predicting the shake, meets lag at the metric's floor (0.09 px each); on the real
+    clips lag is still about 1.6x steadier, see the README."""
     out, _ = stabilize(handheld[0], method=method)
     kalman = jitter_px(stabilize(handheld[0], method="kalman")[0], FPS)
     default = jitter_px(handheld_out[0], FPS)
     got = jitter_px(out, FPS)
     assert got < 0.6 * kalman, f"{method} {got:.2f} px vs kalman {kalman:.2f} px"
-    assert got < 0.9 * default, f"{method} {got:.2f} px vs the default {default:.2f} px"
+    assert got < 1.05 * default, f"{method} {got:.3f} px vs the default {default:.3f} px"

@@ -68,6 +68,7 @@ import numpy as np
 from ..config import SmoothingConfig
 from .base import Smoothed, Stream, register
 from .kalman import KalmanSmoother
+from .predict import MotionPredictor
 from .qp import box_qp
 
 #: Time constant (s) of the jitter envelope estimate.
@@ -135,6 +136,13 @@ class PlannerTuning:
     centre_tau_s: float | None = None  # the prediction's own damped Kalman filter (None: the one above)
     rotation_adapt: bool = False  # the angle's share of the margin follows the roll's share of the shake
     rotation_share_max: float = 0.95  # ... up to this share (rotation_share is then the least)
+    # The predicted frames' raw path: "hold" (the prediction filter's position, and velocity_gain of
+    # its velocity) or "ar" (x and y from an autoregressive model of the motion, .predict).
+    predictor: str = "hold"
+    ar_history_s: float = 1.33  # past motion each AR prediction is made from
+    ar_memory_s: float = 6.7  # the model's forgetting time
+    ar_damping_s: float = 1.65  # predicted motion fades with this time constant
+    ar_warmup_s: float = 2.0  # no AR prediction in the first seconds of a shot
 
 
 #: The high-pass planner (``planner-hp``, the live default): the same machinery with the jitter
@@ -162,7 +170,7 @@ class PlannerTuning:
 #:   planner's, did nothing here) and no budget-driven strength bank: the cost itself follows pans.
 HIGHPASS = PlannerTuning(cost="highpass", adapt=False, jitter_k=0.0, velocity_gain=0.0, budget_share=0.9,
                          rotation_share=0.2, scale_share=0.05, highpass_weight=1000.0, highpass_speed=12.0,
-                         centre_tau_s=0.1, rotation_adapt=True)
+                         centre_tau_s=0.1, rotation_adapt=True, predictor="ar")
 
 
 def _diff(n: int, order: int) -> np.ndarray:
@@ -275,6 +283,14 @@ class PlannerSmoother:
         self._centre_kf = None if tune.centre_tau_s is None else KalmanSmoother(
             replace(cfg, time_constant_s=tune.centre_tau_s), stream.fps, self.scale, velocity_memory=1.0)
         self._dt = 1.0 / stream.fps
+        self._predictor = None
+        if tune.predictor == "ar":
+            self._predictor = MotionPredictor(
+                order=max(4, round(tune.ar_history_s * stream.fps)), axes=2,
+                forget=float(np.exp(-self._dt / tune.ar_memory_s)), damping=float(np.exp(-self._dt / tune.ar_damping_s)),
+                warmup=round(tune.ar_warmup_s * stream.fps))
+        elif tune.predictor != "hold":
+            raise ValueError(f"unknown planner predictor {tune.predictor!r}")
         self._n = 0  # frames pushed
         self._next_out = 0
         self._shot_start = 0  # index of the current shot's first frame
@@ -308,12 +324,16 @@ class PlannerSmoother:
             self._plan = None
             self._active[:] = 0
             self._cut = False
+            if self._predictor is not None:
+                self._predictor.reset()
             sm = Smoothed(self._n, raw.copy(), np.ones(4), np.zeros(4))
         else:
             sm = self._kf.push(raw, dt_s)[0]
             if self._centre_kf is not None:
                 self._centre_kf.push(raw, dt_s)
         raw_px, centre = raw * self.scale, self._kf.position * self.scale
+        if self._predictor is not None:
+            self._predictor.observe(raw_px)
         # Jitter envelope: RMS distance of the raw path from the filter's, per axis (px).
         b = min(1.0, self._dt / JITTER_WINDOW_S)
         self._var += b * ((raw_px - centre) ** 2 - self._var)
@@ -370,6 +390,9 @@ class PlannerSmoother:
         centre[:m] = [r[1] for r in self._raw]
         v = self.tune.velocity_gain * self._kf.velocity * self.scale * self._dt  # px per frame
         c[m:] = centre[m:] = centre[m - 1] + self._ramp[: n - m, None] * v
+        ahead = None if self._predictor is None else self._predictor.predict(n - m, self.margin)
+        if ahead is not None:  # x and y go where the motion model says, from the newest measured pose
+            c[m:, :2] = centre[m:, :2] = c[m - 1, :2] + ahead
         hard = np.zeros(n, dtype=bool)
         hard[:m] = True
         return c, centre, hard
