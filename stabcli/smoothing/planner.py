@@ -45,8 +45,11 @@ after the one shown (a constrained fixed-lag smoother).
 ``planner-hp`` (the live default) keeps this machinery and changes the cost:
 the planned path minus its own Gaussian low-pass, the jitter itself
 (:func:`highpass_matrices`), over three Gaussian widths of shown history and
-of plan, with a fast damped Kalman filter's position as the prediction and
-the angle's share of the margin following the roll's share of the shake
+of plan, with the x and y of the predicted frames from an autoregressive model
+of the motion fitted as the stream goes (:mod:`.predict`; a fast damped Kalman
+filter's position for the angle, the scale, a shot's first seconds and
+wherever the model has lately predicted worse than a held pose) and the
+angle's share of the margin following the roll's share of the shake
 (:data:`HIGHPASS`). The smooth cost above pays for a pan's speed and, given
 the true future for its whole horizon, still did no better than with its own
 prediction (replayed real clips, 300 frames: 1.53 against 1.52; the
@@ -143,15 +146,22 @@ class PlannerTuning:
     ar_memory_s: float = 6.7  # the model's forgetting time
     ar_damping_s: float = 1.65  # predicted motion fades with this time constant
     ar_warmup_s: float = 2.0  # no AR prediction in the first seconds of a shot
+    ar_check_s: float = 0.1  # the model's prediction this far ahead is checked against the held pose ...
+    ar_check_window_s: float = 0.33  # ... over about this long; where it lately did no better, the hold
 
 
 #: The high-pass planner (``planner-hp``, the live default): the same machinery with the jitter
 #: itself as the cost (see highpass_matrices). Chosen on the replayed real clips
 #: (benchmarks/replay.py, median ratio at 100 / 300 frames) and the response on sines:
-#: * the predicted frames hold the position of a fast (0.1 s) Kalman filter with a damped
-#:   velocity, so the prediction itself never moves more than the camera: the plain
-#:   constant-velocity filter of the smooth planner (0.4 s) carried its overshoot into the plan
-#:   (response 1.10-1.18 at --smoothing 0.05-0.2 s). Holding the newest raw pose was steadier on
+#: * x and y of the predicted frames come from an online autoregressive model of the motion
+#:   (:class:`.predict.MotionPredictor`): a walk's bob and a hover's oscillation repeat and
+#:   shake comes back, so it beats holding a pose on 11 of the 12 replayed clips (median
+#:   1.61 -> 1.70 at 300 frames; --delay 2: 1.77 -> 1.95; see .predict for its settings);
+#: * otherwise (angle, scale, the model's first 2 s, and as much as the model lately did no
+#:   better than a held pose) the predicted frames hold the position of a fast (0.1 s) Kalman
+#:   filter with a damped velocity, so the prediction itself never moves more than the camera:
+#:   the plain constant-velocity filter of the smooth planner (0.4 s) carried its overshoot into
+#:   the plan (response 1.10-1.18 at --smoothing 0.05-0.2 s). Holding the newest raw pose was steadier on
 #:   the real clips (1.86 / 1.63 against 1.76 / 1.61) but let the shake of the newest frame into
 #:   every plan: 13x less jitter on a 3 px synthetic shake, against 23x (kalman: 17x). A damped or
 #:   full velocity in the prediction followed pans closer but moved 1.05-1.29x the camera near
@@ -288,7 +298,8 @@ class PlannerSmoother:
             self._predictor = MotionPredictor(
                 order=max(4, round(tune.ar_history_s * stream.fps)), axes=2,
                 forget=float(np.exp(-self._dt / tune.ar_memory_s)), damping=float(np.exp(-self._dt / tune.ar_damping_s)),
-                warmup=round(tune.ar_warmup_s * stream.fps))
+                warmup=round(tune.ar_warmup_s * stream.fps), check=max(1, round(tune.ar_check_s * stream.fps)),
+                check_forget=float(np.exp(-self._dt / tune.ar_check_window_s)))
         elif tune.predictor != "hold":
             raise ValueError(f"unknown planner predictor {tune.predictor!r}")
         self._n = 0  # frames pushed
@@ -391,8 +402,13 @@ class PlannerSmoother:
         v = self.tune.velocity_gain * self._kf.velocity * self.scale * self._dt  # px per frame
         c[m:] = centre[m:] = centre[m - 1] + self._ramp[: n - m, None] * v
         ahead = None if self._predictor is None else self._predictor.predict(n - m, self.margin)
-        if ahead is not None:  # x and y go where the motion model says, from the newest measured pose
-            c[m:, :2] = centre[m:, :2] = c[m - 1, :2] + ahead
+        if ahead is not None:
+            # x and y where the motion model says, from the newest measured pose, as far as its
+            # recent predictions earned it: a pan's start, which a model fitted to shake takes for
+            # shake coming back, is planned from the held pose (without the check, the first second
+            # of a slow pan was shakier than the camera: 1.7 px against 1.3).
+            trust = self._predictor.trust
+            c[m:, :2] = centre[m:, :2] = centre[m:, :2] + trust * (c[m - 1, :2] + ahead - centre[m:, :2])
         hard = np.zeros(n, dtype=bool)
         hard[:m] = True
         return c, centre, hard

@@ -10,20 +10,36 @@ from the last seconds of the stream: each new motion is regressed on the
 (Haykin, *Adaptive Filter Theory*, ch. 10), one model per axis, and the model
 is run forward over the plan's horizon.
 
-On the replayed real clips (benchmarks/replay.py, 300 frames) the high-pass
-planner with this prediction keeps less shake on every one of the 12 clips
-than with the held pose (median ratio 1.61 -> 1.74); ``--delay 2`` gains as
-much (1.77 -> 1.97). Kept from the tries: 1.3 s of history (0.7 s: 1.71,
-2 s: 1.69), the predicted motion damped with a 1.65 s time constant and
-clipped to the crop margin (twice the margin: 1.57, the margin is all a plan
-can use), a memory of about 7 s (2 or 13 s made no difference), and no
-prediction for the first 2 s of a shot (an AR model fitted on a few frames
-predicts noise).
+On the replayed real clips (benchmarks/replay.py, first 300 frames, median
+ratio / geometric mean) the high-pass planner keeps less shake with this
+prediction than with the held pose on 11 of the 12 clips (foreman level):
+1.61 / 2.23 -> 1.70 / 2.47; with ``--delay 2`` 1.77 / 2.51 -> 1.95 / 2.84.
+Kept from the tries: 1.33 s of history (1 s: 1.72 / 2.42, 2 s: 1.74 / 2.49 and
+four times the cost at 60 fps), the predicted motion fading with a 1.65 s time
+constant (1 s: 1.70, 3 s: 1.71) and held within the crop margin (twice the
+margin: 1.57; the plan cannot use more), a memory of 6.7 s (3 s: 1.71), no
+prediction in the first 2 s of a shot. (Those figures without the check below:
+1.71 / 2.53.)
+
+The check: a model fitted to shake takes the start of a pan for shake that
+will come back, and a plan built on that jerks (a slow pan's first two
+seconds came out shakier than the camera). So every prediction is scored
+when it comes due, 0.1 s on, against holding the pose it started from, and
+the planner follows the model only as far as it lately beat the hold
+(:attr:`MotionPredictor.trust`: 0 where it did no better, 1 where the hold's
+error was 1.3 times its own, over about 0.33 s). That costs little where the
+model is right (1.70 against 1.71) and puts the pan's start back to 0.47 px
+of jitter (held pose 0.43, input 1.3). Scaling by the error ratio itself
+(trust = 1 - model / hold) lost more (1.64-1.66). The mean motion taken out
+before the fit (so a pan is no motion to the model) lost too (1.64).
 """
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
+from scipy.signal import lfilter
 
 #: Largest trace of a model's inverse correlation matrix: with forgetting and no motion (a tripod
 #: feed) it would grow by 1 / forget every frame until it overflows ("covariance wind-up").
@@ -48,11 +64,20 @@ class MotionPredictor:
         trusted less the further it runs on its own predictions.
     warmup : int
         Frames of a shot seen before the model predicts at all.
+    check : int
+        Frames ahead at which the model's predictions are checked against what came (0: never).
+    check_forget : float
+        Forgetting factor per frame of the running check.
+    trust_ratio : float
+        :attr:`trust` is 1 once the held pose's check error is this many times the model's, 0
+        where the model does no better than the held pose, and a ramp between.
     """
 
-    def __init__(self, order: int, axes: int, forget: float, damping: float, warmup: int):
+    def __init__(self, order: int, axes: int, forget: float, damping: float, warmup: int,
+                 check: int = 0, check_forget: float = 0.9, trust_ratio: float = 1.3):
         self.order, self.axes = int(order), int(axes)
         self.forget, self.damping, self.warmup = float(forget), float(damping), int(warmup)
+        self.check, self.check_forget, self.trust_ratio = int(check), float(check_forget), float(trust_ratio)
         self.reset()
 
     def reset(self) -> None:
@@ -63,6 +88,12 @@ class MotionPredictor:
         self._hist = np.zeros((a, p))  # past motions, newest first
         self._last: np.ndarray | None = None
         self._seen = 0  # motions observed in this shot
+        # The check: (pose, the model's offset `check` frames on from it) for the last frames,
+        # and the running squared error of holding that pose and of the model's offset.
+        self._checks: deque = deque()
+        self._err = np.zeros((2, self.axes))
+        self.trust = np.zeros(self.axes)
+        """Per axis, 0-1: how far the model's prediction is to be followed rather than a held pose."""
 
     def observe(self, pose: np.ndarray) -> None:
         """Take the newest measured pose (px units; only the first ``axes`` are used)."""
@@ -74,18 +105,37 @@ class MotionPredictor:
             self._hist = np.concatenate([d[:, None], self._hist[:, :-1]], axis=1)
             self._seen += 1
         self._last = pose.copy()
+        if self.check:
+            self._judge(pose)
+
+    def _judge(self, pose: np.ndarray) -> None:
+        """Score the prediction made ``check`` frames ago against where the camera went."""
+        self._checks.append([pose.copy(), None])
+        if len(self._checks) <= self.check:
+            return
+        then, guess = self._checks.popleft()
+        if guess is None:
+            return
+        moved = pose - then
+        e = np.stack([moved**2, (moved - guess) ** 2])
+        self._err = self.check_forget * self._err + (1.0 - self.check_forget) * e
+        ratio = self._err[0] / np.maximum(self._err[1], 1e-12)
+        self.trust = np.clip((ratio - 1.0) / (self.trust_ratio - 1.0), 0.0, 1.0)
 
     def _update(self, x: np.ndarray, y: np.ndarray) -> None:
         """One RLS step per axis: regress motion ``y`` on the past motions ``x``."""
-        Px = np.einsum("aij,aj->ai", self._P, x)
-        k = Px / (self.forget + np.einsum("ai,ai->a", x, Px))[:, None]
-        self._w += k * (y - np.einsum("ai,ai->a", self._w, x))[:, None]
-        P = self._P - k[:, :, None] * Px[:, None, :]
-        P = 0.5 * (P + P.transpose(0, 2, 1))  # keep it symmetric against rounding
-        # Forget only while the matrix is bounded: with no motion to learn from it would only grow.
-        grow = np.trace(P, axis1=1, axis2=2) < MAX_TRACE
-        P[grow] /= self.forget
-        self._P = P
+        for a in range(self.axes):  # per axis with np.dot: a third of the time of batched einsums here
+            P, xa = self._P[a], x[a]
+            Px = P @ xa
+            k = Px / (self.forget + xa @ Px)
+            self._w[a] += k * (y[a] - self._w[a] @ xa)
+            P -= np.outer(k, Px)
+            P += P.T  # keep it symmetric against rounding
+            P *= 0.5
+            # Forget only while the matrix is bounded: with no motion to learn from (a tripod) it
+            # would grow by 1 / forget every frame until it overflowed.
+            if np.trace(P) < MAX_TRACE:
+                P /= self.forget
 
     @property
     def ready(self) -> bool:
@@ -96,18 +146,18 @@ class MotionPredictor:
         each within ``+-limit`` (per axis); None while the model is still warming up."""
         if not self.ready or steps <= 0:
             return None
-        limit = np.asarray(limit, float)
-        h = self._hist.copy()
+        fade = np.cumprod(np.full(steps, self.damping))
         out = np.empty((steps, self.axes))
-        acc = np.zeros(self.axes)
-        gain = 1.0
-        for j in range(steps):
-            # Each step at most the limit: an unstable fit must not run off to overflow.
-            nxt = np.clip(np.einsum("ai,ai->a", self._w, h), -limit, limit)
-            h = np.concatenate([nxt[:, None], h[:, :-1]], axis=1)
-            gain *= self.damping
-            acc = acc + gain * nxt
-            out[j] = acc
+        for a in range(self.axes):
+            # The model run forward on its own output: an all-pole filter with no input, started
+            # from the past motions. Its state (transposed direct form, as scipy's lfiltic would
+            # build it, in one product) is zi[m] = sum_j w[m + j] h[j], h newest first.
+            w = self._w[a]
+            zi = np.correlate(w, self._hist[a], "full")[len(w) - 1:]
+            out[:, a] = np.cumsum(fade * lfilter([1.0], np.r_[1.0, -w], np.zeros(steps), zi=zi)[0])
         if not np.isfinite(out).all():
-            return None
-        return np.clip(out, -limit, limit)
+            return None  # a model gone unstable: hold, and let the next frames refit it
+        out = np.clip(out, -np.asarray(limit, float), np.asarray(limit, float))
+        if self.check and steps >= self.check and self._checks and self._checks[-1][1] is None:
+            self._checks[-1][1] = out[self.check - 1].copy()  # the newest pose's prediction, to be judged
+        return out

@@ -1,0 +1,144 @@
+"""The planner's motion model: it predicts what repeats, pulls shake back, and never runs away."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from stabcli.config import SmoothingConfig
+from stabcli.metrics import highpass_residual
+from stabcli.smoothing.base import Stream
+from stabcli.smoothing.planner import HIGHPASS, PlannerSmoother
+from stabcli.smoothing.predict import MAX_TRACE, MotionPredictor
+
+FPS = 30.0
+WIDE = np.array([1e6, 1e6])  # a limit that never binds
+
+
+def model(warmup=60):
+    """The model as planner-hp builds it at 30 fps."""
+    return MotionPredictor(order=round(HIGHPASS.ar_history_s * FPS), axes=2,
+                           forget=float(np.exp(-1 / FPS / HIGHPASS.ar_memory_s)),
+                           damping=float(np.exp(-1 / FPS / HIGHPASS.ar_damping_s)), warmup=warmup)
+
+
+def prediction_error(path, ahead, start):
+    """RMS error of the model's ``ahead``-frame prediction against holding the newest pose, from ``start`` on."""
+    m, e_model, e_hold = model(), 0.0, 0.0
+    for i in range(len(path) - ahead):
+        m.observe(path[i])
+        guess = m.predict(ahead, WIDE)
+        if i >= start:
+            moved = path[i + ahead] - path[i]
+            e_hold += (moved**2).sum()
+            e_model += ((moved - guess[-1]) ** 2).sum()
+    return np.sqrt(e_model / e_hold)
+
+
+def test_a_walking_bob_is_predicted_half_a_second_ahead():
+    """Gait repeats: after a few seconds the model knows where the bob goes (0.16 of the hold's error)."""
+    t = np.arange(300) / FPS
+    rng = np.random.default_rng(0)
+    path = np.stack([10 * np.sin(2 * np.pi * 1.5 * t) + 40 * t, 6 * np.sin(2 * np.pi * 3 * t + 1)], 1)
+    path += rng.normal(0, 0.3, path.shape)
+    assert prediction_error(path, 15, start=150) < 0.3
+
+
+def test_shake_around_a_fixed_point_is_predicted_to_come_back():
+    """White shake: the newest pose is the worst guess of the next ones; the model pulls towards
+    the mean (0.36 of the hold's distance to it)."""
+    path = np.random.default_rng(2).normal(0, 3, (600, 2))
+    m, e_model, e_hold = model(), 0.0, 0.0
+    for i in range(590):
+        m.observe(path[i])
+        guess = m.predict(10, WIDE)
+        if i >= 200:
+            e_hold += (path[i] ** 2).sum()
+            e_model += ((path[i] + guess[-1]) ** 2).sum()
+    assert np.sqrt(e_model / e_hold) < 0.6
+
+
+def test_no_prediction_until_warm_and_none_after_a_reset():
+    """60 motions (61 poses) before the first prediction; none again after a reset (a new shot)."""
+    m = model(warmup=60)
+    for i in range(61):
+        assert m.predict(10, WIDE) is None
+        m.observe(np.array([i, 0.0]))
+    assert m.predict(10, WIDE) is not None
+    m.reset()
+    assert m.predict(10, WIDE) is None
+
+
+def test_a_still_camera_for_hours_does_not_wind_up():
+    """With forgetting and no motion, the inverse correlation grows by 1/forget a frame (e^30 in
+    3 minutes at 30 fps): it is held at its cap, and the first motion after it predicts finitely."""
+    m = model()
+    for _ in range(6000):
+        m.observe(np.zeros(2))
+    assert np.all(np.trace(m._P, axis1=1, axis2=2) <= MAX_TRACE / m.forget + 1e-6)
+    for i in range(80):
+        m.observe(np.array([3.0 * np.sin(i), 1.0]))
+    guess = m.predict(40, np.array([30.0, 20.0]))
+    assert np.isfinite(guess).all()
+
+
+def test_a_runaway_path_is_held_to_the_limit():
+    """A path growing 5 % a frame fits an unstable model: what it predicts stays within the limit."""
+    m = model()
+    for i in range(200):
+        m.observe(np.array([1.05**i, -(1.05**i)]))
+    limit = np.array([28.8, 16.2])
+    guess = m.predict(73, limit)
+    assert np.isfinite(guess).all() and np.all(np.abs(guess) <= limit)
+
+
+def shown_jitter(path, tune):
+    sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, (640, 360), 1 / 0.9), 0, tune)
+    out = []
+    for p in path:
+        for s in sm.push(p, 1 / FPS):
+            out.append(s.path)
+            sm.applied(s.index, s.path, 0.0)
+    res = highpass_residual(np.array(out)[:, :2], FPS)[5:-5]
+    return float(np.sqrt((res**2).sum(1).mean()))
+
+
+@pytest.mark.parametrize("seed", (0, 1))
+def test_planner_hp_takes_out_more_of_a_walk_with_the_motion_model(seed):
+    """A walk's bob larger than the 10 % crop's margin (12 px at 1.8 Hz, 8 px at 3.6 Hz, a slow
+    30 px sway): with the motion model 20-29x less jitter, holding the newest pose 11-12x."""
+    n = 600
+    t = np.arange(n) / FPS
+    rng = np.random.default_rng(seed)
+    walk = np.zeros((n, 4))
+    walk[:, 0] = 12 * np.sin(2 * np.pi * 1.8 * t) + 30 * np.sin(2 * np.pi * 0.15 * t) + rng.normal(0, 1, n)
+    walk[:, 1] = 8 * np.sin(2 * np.pi * 3.6 * t + 0.5) + rng.normal(0, 1, n)
+    res = highpass_residual(walk[:, :2], FPS)[5:-5]
+    raw = float(np.sqrt((res**2).sum(1).mean()))
+    model_on = shown_jitter(walk, HIGHPASS)
+    held = shown_jitter(walk, replace(HIGHPASS, predictor="hold"))
+    assert raw / model_on > 15
+    assert model_on < 0.7 * held
+
+
+def test_a_slow_pan_starts_smoothly_after_shake():
+    """A model fitted to shake takes a pan's start for shake that will come back; planned from it,
+    the first two seconds of a slow pan (50 px/s, 1 px shake, 1080p) jittered more than the camera
+    (1.7 px against 1.3). Its predictions are checked against a held pose as they come due, and
+    followed only as far as they earned: 0.47 px."""
+    n = 300
+    t = np.arange(n) / FPS
+    path = np.zeros((n, 4))
+    path[60:, 0] = 50.0 * (t[60:] - t[60])
+    path[:, :2] += np.random.default_rng(1).normal(0, 1.0, (n, 2))
+    sm = PlannerSmoother(SmoothingConfig(steady_jitter_px=0), Stream(FPS, (1920, 1080), 1 / 0.9), 0, HIGHPASS)
+    out = []
+    for p in path:
+        for s in sm.push(p, 1 / FPS):
+            out.append(s.path[:2])
+            sm.applied(s.index, s.path, 0.0)
+
+    def jitter(x):
+        return float(np.sqrt((highpass_residual(x, FPS)[65:120] ** 2).sum(1).mean()))
+
+    assert jitter(np.array(out)) < 0.5 * jitter(path[:, :2])
