@@ -134,11 +134,11 @@ def main(argv=None) -> int:
         params, _, _, fps, size = rp.load(path)
         raw = np.cumsum(params[: args.frames], axis=0)
         boxes = np.array(size, float) * BOX_SHARE
-        runs = {"offline": lambda r, b: offline(r, b, fps)}
+        runs = {"offline": lambda r, b, fps=fps: offline(r, b, fps)}
         for d in delays:
-            runs[f"oracle@{d}"] = lambda r, b, d=d: mpc(r, b, fps, d, oracle=True)
-            runs[f"hold@{d}"] = lambda r, b, d=d: mpc(r, b, fps, d, oracle=False)
-            runs[f"lti@{d}"] = lambda r, b, d=d: best_lti(r, b, fps, d, args.taps)
+            runs[f"oracle@{d}"] = lambda r, b, d=d, fps=fps: mpc(r, b, fps, d, oracle=True)
+            runs[f"hold@{d}"] = lambda r, b, d=d, fps=fps: mpc(r, b, fps, d, oracle=False)
+            runs[f"lti@{d}"] = lambda r, b, d=d, fps=fps: best_lti(r, b, fps, d, args.taps)
         cells = []
         for c in cols:
             shown = raw.copy()

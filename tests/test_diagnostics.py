@@ -419,7 +419,8 @@ def test_legends_sit_beside_the_data_not_on_it(run):
             assert 0 <= box.x0 and box.x1 <= fig.bbox.x1 + 1  # and inside the page
 
 
-@pytest.mark.parametrize("smoother,gain", [("planner-hp", True), ("kalman", True), ("lag", True), ("l1", False), ("none", False)])
+@pytest.mark.parametrize("smoother,gain",
+                         [("planner-hp", True), ("kalman", True), ("lag", True), ("l1", False), ("none", False)])
 def test_gain_figure_only_where_there_is_a_gain(tmp_path, handheld, smoother, gain):
     from stabcli.diagnostics.report import figure_paths
 

@@ -126,7 +126,8 @@ def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
     # Self-describing: what made it, as a trace's header says, and the summary's numbers.
     assert (doc["format"], doc["version"]) == ("stabcli-stats", 1)
     meta = doc["meta"]
-    assert (meta["input"], meta["frames"], meta["smoother"], meta["crop_percent"]) == (str(clip), N, SmoothingConfig().method, 10.0)
+    assert (meta["input"], meta["frames"], meta["smoother"], meta["crop_percent"]) == (
+        str(clip), N, SmoothingConfig().method, 10.0)
     assert meta["width"] > 0 and meta["fps"] == FPS and "stabcli" in meta
     run = doc["run"]
     assert run["frames_out"] == N and run["zoom"] == pytest.approx(1 / 0.9) and run["interrupted"] is False

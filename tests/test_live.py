@@ -241,7 +241,7 @@ def test_asking_the_lag_first_does_not_size_the_smoother_for_another_frame():
     stab = Stabilizer(StabilizerConfig(), fps=FPS)
     assert stab.lag_frames == 0  # asked before any frame, as the CLI does for live input
     stab.process(np.zeros((1080, 1920, 3), np.uint8))
-    assert stab._smoother.scale[2] == pytest.approx(0.5 * np.hypot(1920, 1080))  # the default planner-hp's px per radian
+    assert stab._smoother.scale[2] == pytest.approx(0.5 * np.hypot(1920, 1080))  # planner-hp's px per radian
 
 
 def test_aborting_the_writer_mid_frame_leaves_no_thread_traceback():

@@ -87,7 +87,8 @@ def test_frequency_response_never_above_one(delay, tune):
     """The output never moves more than the camera at any frequency (the plain constant-velocity
     Kalman peaks at 1.4 near 0.3 Hz; planner-hp without its speed cost at 1.14 near 0.2 Hz), and
     hand shake is cut at least 10x from 2 Hz."""
-    gains = {f: response(f, delay, tune=tune) for f in (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0, 8.0, 12.0, 14.9)}
+    freqs = (0.1, 0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0, 8.0, 12.0, 14.9)
+    gains = {f: response(f, delay, tune=tune) for f in freqs}
     assert max(gains.values()) <= 1.0, gains
     assert all(g < 0.1 for f, g in gains.items() if f >= 2.0), gains
 

@@ -186,8 +186,8 @@ class KalmanSmoother:
         return []
 
 
-@register("kalman", "causal two-stage Kalman filter, damped velocity (response <= 1); zero look-ahead (the live default before "
-                    "planner-hp), "
+@register("kalman", "causal two-stage Kalman filter, damped velocity (response <= 1); zero look-ahead "
+                    "(the live default before planner-hp), "
                     "or --delay N frames (0-5)")
 def _make(cfg: SmoothingConfig, stream: Stream):
     if cfg.delay_frames:

@@ -161,11 +161,11 @@ class PlannerTuning:
 #:   better than a held pose) the predicted frames hold the position of a fast (0.1 s) Kalman
 #:   filter with a damped velocity, so the prediction itself never moves more than the camera:
 #:   the plain constant-velocity filter of the smooth planner (0.4 s) carried its overshoot into
-#:   the plan (response 1.10-1.18 at --smoothing 0.05-0.2 s). Holding the newest raw pose was steadier on
-#:   the real clips (1.86 / 1.63 against 1.76 / 1.61) but let the shake of the newest frame into
-#:   every plan: 13x less jitter on a 3 px synthetic shake, against 23x (kalman: 17x). A damped or
-#:   full velocity in the prediction followed pans closer but moved 1.05-1.29x the camera near
-#:   0.2 Hz; local line fits and means of the last frames were less steady (1.55-1.71 against
+#:   the plan (response 1.10-1.18 at --smoothing 0.05-0.2 s). Holding the newest raw pose was
+#:   steadier on the real clips (1.86 / 1.63 against 1.76 / 1.61) but let the shake of the newest
+#:   frame into every plan: 13x less jitter on a 3 px synthetic shake, against 23x (kalman: 17x).
+#:   A damped or full velocity in the prediction followed pans closer but moved 1.05-1.29x the
+#:   camera near 0.2 Hz; local line fits and means of the last frames were less steady (1.55-1.71 against
 #:   1.75, tried on the x/y planner of benchmarks/ceiling.py). (These figures with the
 #:   high-pass weight at 100.)
 #: * the high-pass weight 1000 against the pull's 1, with a speed cost of 12: the pull to the
@@ -297,8 +297,9 @@ class PlannerSmoother:
         if tune.predictor == "ar":
             self._predictor = MotionPredictor(
                 order=max(4, round(tune.ar_history_s * stream.fps)), axes=2,
-                forget=float(np.exp(-self._dt / tune.ar_memory_s)), damping=float(np.exp(-self._dt / tune.ar_damping_s)),
-                warmup=round(tune.ar_warmup_s * stream.fps), check=max(1, round(tune.ar_check_s * stream.fps)),
+                forget=float(np.exp(-self._dt / tune.ar_memory_s)),
+                damping=float(np.exp(-self._dt / tune.ar_damping_s)), warmup=round(tune.ar_warmup_s * stream.fps),
+                check=max(1, round(tune.ar_check_s * stream.fps)),
                 check_forget=float(np.exp(-self._dt / tune.ar_check_window_s)))
         elif tune.predictor != "hold":
             raise ValueError(f"unknown planner predictor {tune.predictor!r}")
