@@ -344,14 +344,14 @@ class PlannerSmoother:
             if self._centre_kf is not None:
                 self._centre_kf.push(raw, dt_s)
         raw_px, centre = raw * self.scale, self._kf.position * self.scale
-        if self._predictor is not None:
-            self._predictor.observe(raw_px)
         # Jitter envelope: RMS distance of the raw path from the filter's, per axis (px).
         b = min(1.0, self._dt / JITTER_WINDOW_S)
         self._var += b * ((raw_px - centre) ** 2 - self._var)
         self._var_w += b * (1.0 - self._var_w)
         self._weight = self._kf.steady_weight()
         ahead = centre if self._centre_kf is None else self._centre_kf.position * self.scale
+        if self._predictor is not None:
+            self._predictor.observe(raw_px, fallback=ahead)  # judged against the pose the plan holds without it
         self._raw.append((raw_px, ahead, sm.gain, sm.innovation, raw))
         self._n += 1
         if len(self._raw) > self.lag_frames:

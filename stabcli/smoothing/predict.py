@@ -95,8 +95,13 @@ class MotionPredictor:
         self.trust = np.zeros(self.axes)
         """Per axis, 0-1: how far the model's prediction is to be followed rather than a held pose."""
 
-    def observe(self, pose: np.ndarray) -> None:
-        """Take the newest measured pose (px units; only the first ``axes`` are used)."""
+    def observe(self, pose: np.ndarray, fallback: np.ndarray | None = None) -> None:
+        """Take the newest measured pose (px units; only the first ``axes`` are used).
+
+        ``fallback`` is where the caller would put the camera's coming frames without the
+        model (default: the pose itself held); :attr:`trust` says how much better the model
+        has lately done than that.
+        """
         pose = np.asarray(pose, float)[: self.axes]
         if self._last is not None:
             d = pose - self._last
@@ -106,18 +111,17 @@ class MotionPredictor:
             self._seen += 1
         self._last = pose.copy()
         if self.check:
-            self._judge(pose)
+            self._judge(pose, pose if fallback is None else np.asarray(fallback, float)[: self.axes])
 
-    def _judge(self, pose: np.ndarray) -> None:
+    def _judge(self, pose: np.ndarray, fallback: np.ndarray) -> None:
         """Score the prediction made ``check`` frames ago against where the camera went."""
-        self._checks.append([pose.copy(), None])
+        self._checks.append([pose.copy(), fallback.copy(), None])
         if len(self._checks) <= self.check:
             return
-        then, guess = self._checks.popleft()
+        then, held, guess = self._checks.popleft()
         if guess is None:
             return
-        moved = pose - then
-        e = np.stack([moved**2, (moved - guess) ** 2])
+        e = np.stack([(pose - held) ** 2, (pose - then - guess) ** 2])
         self._err = self.check_forget * self._err + (1.0 - self.check_forget) * e
         ratio = self._err[0] / np.maximum(self._err[1], 1e-12)
         self.trust = np.clip((ratio - 1.0) / (self.trust_ratio - 1.0), 0.0, 1.0)
@@ -158,6 +162,6 @@ class MotionPredictor:
         if not np.isfinite(out).all():
             return None  # a model gone unstable: hold, and let the next frames refit it
         out = np.clip(out, -np.asarray(limit, float), np.asarray(limit, float))
-        if self.check and steps >= self.check and self._checks and self._checks[-1][1] is None:
-            self._checks[-1][1] = out[self.check - 1].copy()  # the newest pose's prediction, to be judged
+        if self.check and steps >= self.check and self._checks and self._checks[-1][2] is None:
+            self._checks[-1][2] = out[self.check - 1].copy()  # the newest pose's prediction, to be judged
         return out
