@@ -125,7 +125,7 @@ def test_a_slow_pan_starts_smoothly_after_shake():
     """A model fitted to shake takes a pan's start for shake that will come back; planned from it,
     the first two seconds of a slow pan (50 px/s, 1 px shake, 1080p) jittered more than the camera
     (1.7 px against 1.3). Its predictions are checked against a held pose as they come due, and
-    followed only as far as they earned: 0.47 px."""
+    followed only as far as they earned: 0.54 px (the held pose alone: 0.43)."""
     n = 300
     t = np.arange(n) / FPS
     path = np.zeros((n, 4))

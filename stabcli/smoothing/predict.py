@@ -24,12 +24,13 @@ prediction in the first 2 s of a shot. (Those figures without the check below:
 The check: a model fitted to shake takes the start of a pan for shake that
 will come back, and a plan built on that jerks (a slow pan's first two
 seconds came out shakier than the camera). So every prediction is scored
-when it comes due, 0.1 s on, against holding the pose it started from, and
-the planner follows the model only as far as it lately beat the hold
-(:attr:`MotionPredictor.trust`: 0 where it did no better, 1 where the hold's
-error was 1.3 times its own, over about 0.33 s). That costs little where the
-model is right (1.70 against 1.71) and puts the pan's start back to 0.47 px
-of jitter (held pose 0.43, input 1.3). Scaling by the error ratio itself
+when it comes due, 0.1 s on, against what the planner would have held
+without it (a fast Kalman filter's position), and the planner follows the
+model only as far as it lately beat that (:attr:`MotionPredictor.trust`: 0
+where it did no better, 1 where the hold's error was 1.3 times its own, over
+about 0.33 s). That costs little where the model is right (1.70 against 1.71)
+and puts the pan's start back to 0.54 px of jitter (held pose 0.43, the
+camera 1.3). Scaling by the error ratio itself
 (trust = 1 - model / hold) lost more (1.64-1.66). The mean motion taken out
 before the fit (so a pan is no motion to the model) lost too (1.64).
 """
