@@ -69,9 +69,10 @@ def test_no_prediction_until_warm_and_none_after_a_reset():
     assert m.predict(10, WIDE) is None
 
 
-def test_a_still_camera_for_hours_does_not_wind_up():
+def test_a_still_camera_does_not_wind_up():
     """With forgetting and no motion, the inverse correlation grows by 1/forget a frame (e^30 in
-    3 minutes at 30 fps): it is held at its cap, and the first motion after it predicts finitely."""
+    the 3 minutes at 30 fps this runs; it would overflow after about 80): it is held at its cap,
+    and the first motion after it predicts finitely."""
     m = model()
     for _ in range(6000):
         m.observe(np.zeros(2))
@@ -80,6 +81,45 @@ def test_a_still_camera_for_hours_does_not_wind_up():
         m.observe(np.array([3.0 * np.sin(i), 1.0]))
     guess = m.predict(40, np.array([30.0, 20.0]))
     assert np.isfinite(guess).all()
+
+
+def test_a_steady_pan_is_predicted_to_go_on_fading():
+    """A constant motion is learnt exactly, and each predicted frame's motion fades by the damping."""
+    m = model()
+    for i in range(100):
+        m.observe(np.array([4.0 * i, -1.5 * i]))
+    got = m.predict(30, WIDE)
+    fade = np.cumsum(m.damping ** np.arange(1, 31))
+    np.testing.assert_allclose(got, fade[:, None] * [4.0, -1.5], rtol=1e-3)
+
+
+def test_a_pose_that_is_not_a_number_is_skipped():
+    m = model()
+    for i in range(100):
+        m.observe(np.array([4.0 * i, np.nan if i == 70 else 0.0]))
+    assert np.isfinite(m.predict(30, WIDE)).all()
+
+
+def checked(fallback_at_mean):
+    """Trust after 20 s of white shake about 0, judged against holding the mean or the newest pose."""
+    m = MotionPredictor(order=40, axes=2, forget=0.995, damping=0.98, warmup=60, check=3)
+    rng = np.random.default_rng(4)
+    for _ in range(600):
+        m.observe(rng.normal(0, 3, 2), fallback=np.zeros(2) if fallback_at_mean else None)
+        m.predict(30, WIDE)
+    return m.trust
+
+
+def test_the_model_is_trusted_only_where_it_beats_the_fallback():
+    """Against the newest pose held, a model of white shake wins (it predicts the way back); against
+    the mean itself, the best any guess can do, it cannot, and is not followed."""
+    assert checked(fallback_at_mean=False).min() > 0.9
+    assert checked(fallback_at_mean=True).max() == 0.0
+
+
+def test_with_no_check_the_model_is_followed_whole():
+    m = MotionPredictor(order=40, axes=2, forget=0.995, damping=0.98, warmup=60, check=0)
+    assert (m.trust == 1.0).all()
 
 
 def test_a_runaway_path_is_held_to_the_limit():
@@ -106,7 +146,7 @@ def shown_jitter(path, tune):
 @pytest.mark.parametrize("seed", (0, 1))
 def test_planner_hp_takes_out_more_of_a_walk_with_the_motion_model(seed):
     """A walk's bob larger than the 10 % crop's margin (12 px at 1.8 Hz, 8 px at 3.6 Hz, a slow
-    30 px sway): with the motion model 20-29x less jitter, holding the newest pose 11-12x."""
+    30 px sway): with the motion model 19-29x less jitter, holding the newest pose 11-12x."""
     n = 600
     t = np.arange(n) / FPS
     rng = np.random.default_rng(seed)
@@ -117,7 +157,7 @@ def test_planner_hp_takes_out_more_of_a_walk_with_the_motion_model(seed):
     raw = float(np.sqrt((res**2).sum(1).mean()))
     model_on = shown_jitter(walk, HIGHPASS)
     held = shown_jitter(walk, replace(HIGHPASS, predictor="hold"))
-    assert raw / model_on > 15
+    assert raw / model_on > 17
     assert model_on < 0.7 * held
 
 
@@ -142,3 +182,44 @@ def test_a_slow_pan_starts_smoothly_after_shake():
         return float(np.sqrt((highpass_residual(x, FPS)[65:120] ** 2).sum(1).mean()))
 
     assert jitter(np.array(out)) < 0.5 * jitter(path[:, :2])
+
+
+def test_a_new_shot_starts_without_the_old_shots_model():
+    """After a cut the model starts again: for its warm-up the plan is the one it would be with no
+    model at all (a model kept across the cut would also have learnt the jump as motion)."""
+    n = 240
+    t = np.arange(n) / FPS
+    rng = np.random.default_rng(5)
+    path = np.zeros((n, 4))
+    path[:, 0] = 8 * np.sin(2 * np.pi * 1.7 * t) + rng.normal(0, 1, n)
+    path[:, 1] = 5 * np.sin(2 * np.pi * 2.9 * t) + rng.normal(0, 1, n)
+    path[150:, :2] += [300.0, -200.0]
+    outs = []
+    for tune in (HIGHPASS, replace(HIGHPASS, predictor="hold")):
+        sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, (640, 360), 1 / 0.9), 0, tune)
+        out = []
+        for i, p in enumerate(path):
+            if i == 150:
+                sm.reset(p)
+            for s in sm.push(p, 1 / FPS):
+                out.append(s.path)
+                sm.applied(s.index, s.path, 0.0)
+        outs.append(np.array(out))
+    with_model, without = outs
+    assert np.abs(with_model[90:150] - without[90:150]).max() > 0.1  # the model was at work before the cut
+    np.testing.assert_allclose(with_model[150:200], without[150:200], atol=1e-9)
+
+
+def test_the_check_fits_inside_a_short_plan():
+    """At 120 fps with a 0.03 s --smoothing the plan looks 10 frames ahead, less than the 0.1 s
+    check: the check shrinks to fit, so the model is still judged and used."""
+    fps = 120.0
+    sm = PlannerSmoother(SmoothingConfig(time_constant_s=0.03), Stream(fps, (640, 360), 1 / 0.9), 0, HIGHPASS)
+    assert sm._predictor.check <= sm.horizon
+    t = np.arange(1200) / fps
+    path = np.zeros((1200, 4))
+    path[:, 0] = 10 * np.sin(2 * np.pi * 1.5 * t)
+    for p in path:
+        for s in sm.push(p, 1 / fps):
+            sm.applied(s.index, s.path, 0.0)
+    assert sm._predictor.trust[0] > 0.5

@@ -124,12 +124,13 @@ def test_adaptive_zoom_grows_under_violent_shake_and_relaxes_after():
 @pytest.mark.parametrize("method", ["lag", "l1"])
 def test_look_ahead_modes_are_visibly_steadier_than_the_live_filter(handheld, handheld_out, method):
     """Half a second of look-ahead (or the whole clip) is visibly steadier than the causal kalman,
-    and no shakier than the live default: on this gentle synthetic shake planner-hp, with its
-    motion model predicting the shake, meets lag at the metric's floor (0.09 px each); on the real
-    clips lag is still about 1.6x steadier, see the README."""
+    and steadier than the live default (lag 0.087 px, l1 0.040, planner-hp 0.124, kalman 0.257 on
+    this gentle synthetic shake; planner-hp's motion model only starts in the clip's last second,
+    and holding the pose instead gives 0.102; on the real clips lag is about 1.5x steadier, see
+    the README)."""
     out, _ = stabilize(handheld[0], method=method)
     kalman = jitter_px(stabilize(handheld[0], method="kalman")[0], FPS)
     default = jitter_px(handheld_out[0], FPS)
     got = jitter_px(out, FPS)
     assert got < 0.6 * kalman, f"{method} {got:.2f} px vs kalman {kalman:.2f} px"
-    assert got < 1.05 * default, f"{method} {got:.3f} px vs the default {default:.3f} px"
+    assert got < 0.9 * default, f"{method} {got:.3f} px vs the default {default:.3f} px"

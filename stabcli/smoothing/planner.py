@@ -146,7 +146,7 @@ class PlannerTuning:
     ar_memory_s: float = 6.7  # the model's forgetting time
     ar_damping_s: float = 1.65  # predicted motion fades with this time constant
     ar_warmup_s: float = 2.0  # no AR prediction in the first seconds of a shot
-    ar_check_s: float = 0.1  # the model's prediction this far ahead is checked against the held pose ...
+    ar_check_s: float = 0.1  # the model's prediction this far ahead is checked against the held pose (0: no check)...
     ar_check_window_s: float = 0.33  # ... over about this long; where it lately did no better, the hold
 
 
@@ -299,7 +299,9 @@ class PlannerSmoother:
                 order=max(4, round(tune.ar_history_s * stream.fps)), axes=2,
                 forget=float(np.exp(-self._dt / tune.ar_memory_s)),
                 damping=float(np.exp(-self._dt / tune.ar_damping_s)), warmup=round(tune.ar_warmup_s * stream.fps),
-                check=max(1, round(tune.ar_check_s * stream.fps)),
+                # Checked no further ahead than the plan looks (120 fps with a 0.03 s --smoothing plans
+                # 10 frames): a check the plan never fills would leave the model unused.
+                check=min(max(1, round(tune.ar_check_s * stream.fps)), self.horizon) if tune.ar_check_s > 0 else 0,
                 check_forget=float(np.exp(-self._dt / tune.ar_check_window_s)))
         elif tune.predictor != "hold":
             raise ValueError(f"unknown planner predictor {tune.predictor!r}")

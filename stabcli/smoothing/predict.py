@@ -27,8 +27,8 @@ seconds came out shakier than the camera). So every prediction is scored
 when it comes due, 0.1 s on, against what the planner would have held
 without it (a fast Kalman filter's position), and the planner follows the
 model only as far as it lately beat that (:attr:`MotionPredictor.trust`: 0
-where it did no better, 1 where the hold's error was 1.3 times its own, over
-about 0.33 s). That costs little where the model is right (1.70 against 1.71)
+where it did no better, 1 where the hold's squared error was 1.3 times its
+own, about 1.14 times in RMS, over about 0.33 s). That costs little where the model is right (1.70 against 1.71)
 and puts the pan's start back to 0.54 px of jitter (held pose 0.43, the
 camera 1.3). Scaling by the error ratio itself
 (trust = 1 - model / hold) lost more (1.64-1.66). The mean motion taken out
@@ -70,8 +70,8 @@ class MotionPredictor:
     check_forget : float
         Forgetting factor per frame of the running check.
     trust_ratio : float
-        :attr:`trust` is 1 once the held pose's check error is this many times the model's, 0
-        where the model does no better than the held pose, and a ramp between.
+        :attr:`trust` is 1 once the fallback's mean squared check error is this many times the
+        model's, 0 where the model does no better than the fallback, and a ramp between.
     """
 
     def __init__(self, order: int, axes: int, forget: float, damping: float, warmup: int,
@@ -89,12 +89,15 @@ class MotionPredictor:
         self._hist = np.zeros((a, p))  # past motions, newest first
         self._last: np.ndarray | None = None
         self._seen = 0  # motions observed in this shot
-        # The check: (pose, the model's offset `check` frames on from it) for the last frames,
-        # and the running squared error of holding that pose and of the model's offset.
+        # The check: (pose, the caller's fallback, the model's offset `check` frames on) for the
+        # last frames, and the running squared errors of the fallback and of the model. (Waiting
+        # for a window of judged predictions before trusting any cost 0.5 % of the replay's mean
+        # and moved a clip near the median from 1.70 to 1.67; the first verdicts are left to count.)
         self._checks: deque = deque()
         self._err = np.zeros((2, self.axes))
-        self.trust = np.zeros(self.axes)
-        """Per axis, 0-1: how far the model's prediction is to be followed rather than a held pose."""
+        self.trust = np.zeros(self.axes) if self.check else np.ones(self.axes)
+        """Per axis, 0-1: how far the model's prediction is to be followed rather than the
+        caller's fallback (always 1 with no check)."""
 
     def observe(self, pose: np.ndarray, fallback: np.ndarray | None = None) -> None:
         """Take the newest measured pose (px units; only the first ``axes`` are used).
@@ -104,6 +107,8 @@ class MotionPredictor:
         has lately done than that.
         """
         pose = np.asarray(pose, float)[: self.axes]
+        if not np.isfinite(pose).all():
+            return  # nothing to learn from; one NaN in the weights would end every prediction of the shot
         if self._last is not None:
             d = pose - self._last
             if self._seen >= self.order:  # a full history to regress on
@@ -148,7 +153,11 @@ class MotionPredictor:
 
     def predict(self, steps: int, limit: np.ndarray) -> np.ndarray | None:
         """Predicted offsets from the newest pose for the next ``steps`` frames, ``(steps, axes)``,
-        each within ``+-limit`` (per axis); None while the model is still warming up."""
+        each within ``+-limit`` (per axis); None while the model is still warming up.
+
+        The first call after an :meth:`observe` also files the prediction ``check`` frames
+        ahead for the check (so ask for at least ``check`` steps).
+        """
         if not self.ready or steps <= 0:
             return None
         fade = np.cumprod(np.full(steps, self.damping))
@@ -161,7 +170,7 @@ class MotionPredictor:
             zi = np.correlate(w, self._hist[a], "full")[len(w) - 1:]
             out[:, a] = np.cumsum(fade * lfilter([1.0], np.r_[1.0, -w], np.zeros(steps), zi=zi)[0])
         if not np.isfinite(out).all():
-            return None  # a model gone unstable: hold, and let the next frames refit it
+            return None  # cannot happen with finite poses (an unstable fit is clipped below); hold
         out = np.clip(out, -np.asarray(limit, float), np.asarray(limit, float))
         if self.check and steps >= self.check and self._checks and self._checks[-1][2] is None:
             self._checks[-1][2] = out[self.check - 1].copy()  # the newest pose's prediction, to be judged
