@@ -23,16 +23,20 @@ prediction in the first 2 s of a shot. (Those figures without the check below:
 
 The check: a model fitted to shake takes the start of a pan for shake that
 will come back, and a plan built on that jerks (a slow pan's first two
-seconds came out shakier than the camera). So every prediction is scored
-when it comes due, 0.1 s on, against what the planner would have held
-without it (a fast Kalman filter's position), and the planner follows the
-model only as far as it lately beat that (:attr:`MotionPredictor.trust`: 0
-where it did no better, 1 where the hold's squared error was 1.3 times its
-own, about 1.14 times in RMS, over about 0.33 s). That costs little where the model is right (1.70 against 1.71)
-and puts the pan's start back to 0.54 px of jitter (held pose 0.43, the
-camera 1.3). Scaling by the error ratio itself
-(trust = 1 - model / hold) lost more (1.64-1.66). The mean motion taken out
-before the fit (so a pan is no motion to the model) lost too (1.64).
+seconds came out shakier than the camera: 1.7 px against 1.3). So every
+prediction is scored when it comes due, 0.1 s on, against what the planner
+would have held without it (a fast Kalman filter's position), and the planner
+follows the model only as far as it has lately done as well
+(:attr:`MotionPredictor.trust`: 1 where its mean squared error over about
+0.33 s was at most the hold's, 0 where it was twice the hold's or more, a ramp
+between). That costs little where the model is right (1.705 / 2.50 against
+1.708 / 2.53; with ``--delay 2`` 1.96 / 2.90 against 1.97 / 2.93) and brings
+the pan's start down to 0.70 px (the held pose alone: 0.43). Demanding that
+the model beat the hold by 1.3 times cost more (1.70 / 2.48; --delay 2
+1.94 / 2.86; on the real benchmark 0.1 on two clips) for 0.54 px there.
+Scaling by the error ratio itself (trust = 1 - model / hold) lost more
+(1.64-1.66); taking the mean motion out before the fit (so a pan is no motion
+to the model) lost too (1.64).
 """
 
 from __future__ import annotations
@@ -69,16 +73,18 @@ class MotionPredictor:
         Frames ahead at which the model's predictions are checked against what came (0: never).
     check_forget : float
         Forgetting factor per frame of the running check.
-    trust_ratio : float
-        :attr:`trust` is 1 once the fallback's mean squared check error is this many times the
-        model's, 0 where the model does no better than the fallback, and a ramp between.
+    trust_band : (float, float)
+        :attr:`trust` is 0 where the fallback's mean squared check error is under the first
+        share of the model's, 1 from the second on (the model doing as well as the fallback),
+        and a ramp between.
     """
 
     def __init__(self, order: int, axes: int, forget: float, damping: float, warmup: int,
-                 check: int = 0, check_forget: float = 0.9, trust_ratio: float = 1.3):
+                 check: int = 0, check_forget: float = 0.9, trust_band: tuple[float, float] = (0.5, 1.0)):
         self.order, self.axes = int(order), int(axes)
         self.forget, self.damping, self.warmup = float(forget), float(damping), int(warmup)
-        self.check, self.check_forget, self.trust_ratio = int(check), float(check_forget), float(trust_ratio)
+        self.check, self.check_forget = int(check), float(check_forget)
+        self.trust_band = (float(trust_band[0]), float(trust_band[1]))
         self.reset()
 
     def reset(self) -> None:
@@ -130,7 +136,8 @@ class MotionPredictor:
         e = np.stack([(pose - held) ** 2, (pose - then - guess) ** 2])
         self._err = self.check_forget * self._err + (1.0 - self.check_forget) * e
         ratio = self._err[0] / np.maximum(self._err[1], 1e-12)
-        self.trust = np.clip((ratio - 1.0) / (self.trust_ratio - 1.0), 0.0, 1.0)
+        lo, hi = self.trust_band
+        self.trust = np.clip((ratio - lo) / (hi - lo), 0.0, 1.0)
 
     def _update(self, x: np.ndarray, y: np.ndarray) -> None:
         """One RLS step per axis: regress motion ``y`` on the past motions ``x``."""
