@@ -177,7 +177,7 @@ class MotionPredictor:
             zi = np.correlate(w, self._hist[a], "full")[len(w) - 1:]
             out[:, a] = np.cumsum(fade * lfilter([1.0], np.r_[1.0, -w], np.zeros(steps), zi=zi)[0])
         if not np.isfinite(out).all():
-            return None  # cannot happen with finite poses (an unstable fit is clipped below); hold
+            return None  # a fit unstable enough to overflow over the horizon: hold until it refits
         out = np.clip(out, -np.asarray(limit, float), np.asarray(limit, float))
         if self.check and steps >= self.check and self._checks and self._checks[-1][2] is None:
             self._checks[-1][2] = out[self.check - 1].copy()  # the newest pose's prediction, to be judged
