@@ -224,3 +224,31 @@ def test_the_check_fits_inside_a_short_plan():
         for s in sm.push(p, 1 / fps):
             sm.applied(s.index, s.path, 0.0)
     assert sm._predictor.trust[0] > 0.5
+
+
+@pytest.mark.parametrize("seed", (0, 1))
+def test_planner_hp_takes_out_more_of_a_rolling_bob_with_the_motion_model(seed):
+    """The roll is modelled too: a 1.8 Hz roll of 0.04 rad over a slow 0.05 rad sway, near the
+    angle's share of the crop: 17-21x less roll jitter with the model, 11.5-11.7x holding a pose."""
+    n = 600
+    t = np.arange(n) / FPS
+    path = np.zeros((n, 4))
+    path[:, 2] = 0.04 * np.sin(2 * np.pi * 1.8 * t) + 0.05 * np.sin(2 * np.pi * 0.15 * t)
+    path[:, 2] += np.random.default_rng(seed).normal(0, 0.002, n)
+
+    def roll_jitter(x):
+        return float(np.sqrt((highpass_residual(x[:, 2:3], FPS)[5:-5] ** 2).mean()))
+
+    def shown(tune):
+        sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, (640, 360), 1 / 0.9), 0, tune)
+        out = []
+        for p in path:
+            for s in sm.push(p, 1 / FPS):
+                out.append(s.path)
+                sm.applied(s.index, s.path, 0.0)
+        return np.array(out)
+
+    model_on = roll_jitter(shown(HIGHPASS))
+    held = roll_jitter(shown(replace(HIGHPASS, predictor="hold")))
+    assert roll_jitter(path) / model_on > 15
+    assert model_on < 0.8 * held

@@ -45,10 +45,10 @@ after the one shown (a constrained fixed-lag smoother).
 ``planner-hp`` (the live default) keeps this machinery and changes the cost:
 the planned path minus its own Gaussian low-pass, the jitter itself
 (:func:`highpass_matrices`), over three Gaussian widths of shown history and
-of plan, with the x and y of the predicted frames from an autoregressive model
-of the motion fitted as the stream goes (:mod:`.predict`; a fast damped Kalman
-filter's position for the angle, the scale, a shot's first seconds and
-wherever the model has lately predicted worse than a held pose) and the
+of plan, with x, y and the roll of the predicted frames from an autoregressive
+model of the motion fitted as the stream goes (:mod:`.predict`; a fast damped
+Kalman filter's position for the scale, a shot's first seconds and wherever
+the model has lately predicted worse than that) and the
 angle's share of the margin following the roll's share of the shake
 (:data:`HIGHPASS`). The smooth cost above pays for a pan's speed and, given
 the true future for its whole horizon, still did no better than with its own
@@ -140,7 +140,7 @@ class PlannerTuning:
     rotation_adapt: bool = False  # the angle's share of the margin follows the roll's share of the shake
     rotation_share_max: float = 0.95  # ... up to this share (rotation_share is then the least)
     # The predicted frames' raw path: "hold" (the prediction filter's position, and velocity_gain of
-    # its velocity) or "ar" (x and y from an autoregressive model of the motion, .predict).
+    # its velocity) or "ar" (x, y and the roll from an autoregressive model of the motion, .predict).
     predictor: str = "hold"
     ar_history_s: float = 1.33  # past motion each AR prediction is made from
     ar_memory_s: float = 6.7  # the model's forgetting time
@@ -153,12 +153,14 @@ class PlannerTuning:
 #: The high-pass planner (``planner-hp``, the live default): the same machinery with the jitter
 #: itself as the cost (see highpass_matrices). Chosen on the replayed real clips
 #: (benchmarks/replay.py, median ratio at 100 / 300 frames) and the response on sines:
-#: * x and y of the predicted frames come from an online autoregressive model of the motion
-#:   (:class:`.predict.MotionPredictor`): a walk's bob and a hover's oscillation repeat and
-#:   shake comes back, so it beats holding a pose on 11 of the 12 replayed clips (median
-#:   1.61 -> 1.70 at 300 frames; --delay 2: 1.77 -> 1.95; see .predict for its settings);
-#: * otherwise (angle, scale, the model's first 2 s, and as much as the model lately did no
-#:   better than a held pose) the predicted frames hold the position of a fast (0.1 s) Kalman
+#: * x, y and the roll of the predicted frames come from an online autoregressive model of the
+#:   motion (:class:`.predict.MotionPredictor`): a walk's bob and a hover's oscillation repeat
+#:   and shake comes back, so it beats holding a pose on 11 of the 12 replayed clips (median
+#:   1.61 -> 1.70 at 300 frames; --delay 2: 1.77 -> 1.96; see .predict for its settings); with
+#:   the roll modelled too, the roll's own jitter ratio goes 1.57 -> 1.73 (--delay 2 1.74 ->
+#:   1.96) and x/y stay level (1.705 -> 1.716);
+#: * otherwise (scale, the model's first 2 s, and as much as the model lately did no better
+#:   than a held pose) the predicted frames hold the position of a fast (0.1 s) Kalman
 #:   filter with a damped velocity, so the prediction itself never moves more than the camera:
 #:   the plain constant-velocity filter of the smooth planner (0.4 s) carried its overshoot into
 #:   the plan (response 1.10-1.18 at --smoothing 0.05-0.2 s). Holding the newest raw pose was
@@ -296,7 +298,7 @@ class PlannerSmoother:
         self._predictor = None
         if tune.predictor == "ar":
             self._predictor = MotionPredictor(
-                order=max(4, round(tune.ar_history_s * stream.fps)), axes=2,
+                order=max(4, round(tune.ar_history_s * stream.fps)), axes=3,
                 forget=float(np.exp(-self._dt / tune.ar_memory_s)),
                 damping=float(np.exp(-self._dt / tune.ar_damping_s)), warmup=round(tune.ar_warmup_s * stream.fps),
                 # Checked no further ahead than the plan looks (120 fps with a 0.03 s --smoothing plans
@@ -404,14 +406,16 @@ class PlannerSmoother:
         centre[:m] = [r[1] for r in self._raw]
         v = self.tune.velocity_gain * self._kf.velocity * self.scale * self._dt  # px per frame
         c[m:] = centre[m:] = centre[m - 1] + self._ramp[: n - m, None] * v
-        ahead = None if self._predictor is None else self._predictor.predict(n - m, self.margin)
+        ahead = None
+        if self._predictor is not None:  # x, y and the roll, each within what its crop bound allows
+            ahead = self._predictor.predict(n - m, np.r_[self.margin, self._angle_box() * self.scale[2]])
         if ahead is not None:
-            # x and y where the motion model says, from the newest measured pose, as far as its
-            # recent predictions earned it: a pan's start, which a model fitted to shake takes for
-            # shake coming back, is planned from the held pose (without the check, the first second
-            # of a slow pan was shakier than the camera: 1.7 px against 1.3).
+            # Where the motion model says, from the newest measured pose, as far as its recent
+            # predictions earned it: a pan's start, which a model fitted to shake takes for shake
+            # coming back, is planned from the held pose (without the check, the first second of a
+            # slow pan was shakier than the camera: 1.7 px against 1.3).
             trust = self._predictor.trust
-            c[m:, :2] = centre[m:, :2] = centre[m:, :2] + trust * (c[m - 1, :2] + ahead - centre[m:, :2])
+            c[m:, :3] = centre[m:, :3] = centre[m:, :3] + trust * (c[m - 1, :3] + ahead - centre[m:, :3])
         hard = np.zeros(n, dtype=bool)
         hard[:m] = True
         return c, centre, hard

@@ -7,13 +7,16 @@ a hovering drone oscillates, and shake pulls back towards the intended path.
 A linear autoregressive (AR) model of the frame-to-frame motion learns both
 from the last seconds of the stream: each new motion is regressed on the
 ``order`` before it by recursive least squares with exponential forgetting
-(Haykin, *Adaptive Filter Theory*, ch. 10), one model per axis, and the model
-is run forward over the plan's horizon.
+(Haykin, *Adaptive Filter Theory*, ch. 10), one model per axis (the planner
+models x, y and the roll, in px at the frame's corners), and the model is run
+forward over the plan's horizon.
 
 On the replayed real clips (benchmarks/replay.py, first 300 frames, median
 ratio / geometric mean) the high-pass planner keeps less shake with this
 prediction than with the held pose on 11 of the 12 clips (foreman level):
-1.61 / 2.23 -> 1.70 / 2.47; with ``--delay 2`` 1.77 / 2.51 -> 1.95 / 2.84.
+1.61 / 2.23 -> 1.70 / 2.47; with ``--delay 2`` 1.77 / 2.51 -> 1.95 / 2.84
+(x and y modelled; with the roll modelled too, x/y stay level and the roll's
+own ratio goes 1.57 -> 1.73, with ``--delay 2`` 1.74 -> 1.96).
 Kept from the tries: 1.33 s of history (1 s: 1.72 / 2.42, 2 s: 1.74 / 2.49 and
 four times the cost at 60 fps), the predicted motion fading with a 1.65 s time
 constant (1 s: 1.70, 3 s: 1.71) and held within the crop margin (twice the
