@@ -42,8 +42,8 @@ def clips():
 
 
 #: The overlay tests compare a covered clip with the clean one through the kalman smoother: they pin
-#: the motion side. With the default planner-hp the clean clip's reduction (71x) is so large that the
-#: covered clip's thinner scene (its estimate's noise), not the detection, sets the ratio; the
+#: the motion side. With the default planner-hp the clean clip's reduction (43x; 71x holding a pose)
+#: is so large that the covered clip's thinner scene (its estimate's noise), not the detection, sets the ratio; the
 #: default's own figures are checked against kalman's on the same covered clip beside them.
 MOTION_SMOOTHER = "kalman"
 

@@ -252,7 +252,8 @@ def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_the_default(hover
 
 
 def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_planner_hp(hover):
-    """The high-pass planner meets the bar the smooth-path planner misses (9.6x against 3.6x):
+    """The high-pass planner meets the bar the smooth-path planner misses (15x with its motion
+    model, 16x holding a pose, against 3.6x):
     its cost does not hold a position, so it does not drift into the 9 px budget."""
     assert hover_reduction(hover, method="planner-hp") >= 5
 

@@ -252,3 +252,23 @@ def test_planner_hp_takes_out_more_of_a_rolling_bob_with_the_motion_model(seed):
     held = roll_jitter(shown(replace(HIGHPASS, predictor="hold")))
     assert roll_jitter(path) / model_on > 15
     assert model_on < 0.8 * held
+
+
+def test_an_uncropped_stream_plans_without_the_model():
+    """With no crop there is no bound to keep predictions inside, and clipped to a bound of 0 they
+    pulled the plan to the newest, shaky pose (30.5x less jitter against 35.5x holding): planner-hp
+    then plans exactly as with a held pose."""
+    n = 300
+    t = np.arange(n) / FPS
+    path = np.zeros((n, 4))
+    path[:, 0] = 12 * np.sin(2 * np.pi * 1.8 * t) + np.random.default_rng(3).normal(0, 1, n)
+    outs = []
+    for tune in (HIGHPASS, replace(HIGHPASS, predictor="hold")):
+        sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, (640, 360), 1.0), 0, tune)
+        out = []
+        for p in path:
+            for s in sm.push(p, 1 / FPS):
+                out.append(s.path)
+                sm.applied(s.index, s.path, 0.0)
+        outs.append(np.array(out))
+    np.testing.assert_array_equal(outs[0], outs[1])

@@ -407,7 +407,9 @@ class PlannerSmoother:
         v = self.tune.velocity_gain * self._kf.velocity * self.scale * self._dt  # px per frame
         c[m:] = centre[m:] = centre[m - 1] + self._ramp[: n - m, None] * v
         ahead = None
-        if self._predictor is not None:  # x, y and the roll, each within what its crop bound allows
+        # x, y and the roll, each within what its crop bound allows. Uncropped there is no bound to
+        # plan inside and a limit of 0 would pull the plan to the newest (shaky) pose: hold there.
+        if self._predictor is not None and self.cropped:
             ahead = self._predictor.predict(n - m, np.r_[self.margin, self._angle_box() * self.scale[2]])
         if ahead is not None:
             # Where the motion model says, from the newest measured pose, as far as its recent

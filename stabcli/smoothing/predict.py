@@ -19,8 +19,8 @@ prediction than with the held pose on 11 of the 12 clips (foreman level):
 own ratio goes 1.57 -> 1.73, with ``--delay 2`` 1.74 -> 1.96).
 Kept from the tries: 1.33 s of history (1 s: 1.72 / 2.42, 2 s: 1.74 / 2.49 and
 four times the cost at 60 fps), the predicted motion fading with a 1.65 s time
-constant (1 s: 1.70, 3 s: 1.71) and held within the crop margin (twice the
-margin: 1.57; the plan cannot use more), a memory of 6.7 s (3 s: 1.71), no
+constant (1 s: 1.70, 3 s: 1.71) and held within the crop margin (the roll:
+within the angle's share of it; twice the margin: 1.57), a memory of 6.7 s (3 s: 1.71), no
 prediction in the first 2 s of a shot. (Those figures without the check below:
 1.71 / 2.53.)
 
