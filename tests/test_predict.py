@@ -133,14 +133,21 @@ def test_a_runaway_path_is_held_to_the_limit():
     assert np.isfinite(guess).all() and np.all(np.abs(guess) <= limit)
 
 
-def shown_jitter(path, tune):
-    sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, (640, 360), 1 / 0.9), 0, tune)
+def plan(path, tune=HIGHPASS, size=(640, 360), zoom=1 / 0.9, cut=None, **cfg):
+    """The path planner-hp (or ``tune``) shows for ``path`` at 30 fps; a scene cut before frame ``cut``."""
+    sm = PlannerSmoother(SmoothingConfig(**cfg), Stream(FPS, size, zoom), 0, tune)
     out = []
-    for p in path:
+    for i, p in enumerate(path):
+        if i == cut:
+            sm.reset(p)
         for s in sm.push(p, 1 / FPS):
             out.append(s.path)
             sm.applied(s.index, s.path, 0.0)
-    res = highpass_residual(np.array(out)[:, :2], FPS)[5:-5]
+    return np.array(out)
+
+
+def shown_jitter(path, tune):
+    res = highpass_residual(plan(path, tune)[:, :2], FPS)[5:-5]
     return float(np.sqrt((res**2).sum(1).mean()))
 
 
@@ -172,17 +179,12 @@ def test_a_slow_pan_starts_smoothly_after_shake():
     path = np.zeros((n, 4))
     path[60:, 0] = 50.0 * (t[60:] - t[60])
     path[:, :2] += np.random.default_rng(1).normal(0, 1.0, (n, 2))
-    sm = PlannerSmoother(SmoothingConfig(steady_jitter_px=0), Stream(FPS, (1920, 1080), 1 / 0.9), 0, HIGHPASS)
-    out = []
-    for p in path:
-        for s in sm.push(p, 1 / FPS):
-            out.append(s.path[:2])
-            sm.applied(s.index, s.path, 0.0)
+    out = plan(path, size=(1920, 1080), steady_jitter_px=0)
 
     def jitter(x):
         return float(np.sqrt((highpass_residual(x, FPS)[65:120] ** 2).sum(1).mean()))
 
-    assert jitter(np.array(out)) < 0.6 * jitter(path[:, :2])
+    assert jitter(out[:, :2]) < 0.6 * jitter(path[:, :2])
 
 
 def test_a_new_shot_starts_without_the_old_shots_model():
@@ -195,18 +197,7 @@ def test_a_new_shot_starts_without_the_old_shots_model():
     path[:, 0] = 8 * np.sin(2 * np.pi * 1.7 * t) + rng.normal(0, 1, n)
     path[:, 1] = 5 * np.sin(2 * np.pi * 2.9 * t) + rng.normal(0, 1, n)
     path[150:, :2] += [300.0, -200.0]
-    outs = []
-    for tune in (HIGHPASS, replace(HIGHPASS, predictor="hold")):
-        sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, (640, 360), 1 / 0.9), 0, tune)
-        out = []
-        for i, p in enumerate(path):
-            if i == 150:
-                sm.reset(p)
-            for s in sm.push(p, 1 / FPS):
-                out.append(s.path)
-                sm.applied(s.index, s.path, 0.0)
-        outs.append(np.array(out))
-    with_model, without = outs
+    with_model, without = (plan(path, tune, cut=150) for tune in (HIGHPASS, replace(HIGHPASS, predictor="hold")))
     assert np.abs(with_model[90:150] - without[90:150]).max() > 0.1  # the model was at work before the cut
     np.testing.assert_allclose(with_model[150:200], without[150:200], atol=1e-9)
 
@@ -239,17 +230,8 @@ def test_planner_hp_takes_out_more_of_a_rolling_bob_with_the_motion_model(seed):
     def roll_jitter(x):
         return float(np.sqrt((highpass_residual(x[:, 2:3], FPS)[5:-5] ** 2).mean()))
 
-    def shown(tune):
-        sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, (640, 360), 1 / 0.9), 0, tune)
-        out = []
-        for p in path:
-            for s in sm.push(p, 1 / FPS):
-                out.append(s.path)
-                sm.applied(s.index, s.path, 0.0)
-        return np.array(out)
-
-    model_on = roll_jitter(shown(HIGHPASS))
-    held = roll_jitter(shown(replace(HIGHPASS, predictor="hold")))
+    model_on = roll_jitter(plan(path))
+    held = roll_jitter(plan(path, replace(HIGHPASS, predictor="hold")))
     assert roll_jitter(path) / model_on > 15
     assert model_on < 0.8 * held
 
@@ -262,13 +244,4 @@ def test_an_uncropped_stream_plans_without_the_model():
     t = np.arange(n) / FPS
     path = np.zeros((n, 4))
     path[:, 0] = 12 * np.sin(2 * np.pi * 1.8 * t) + np.random.default_rng(3).normal(0, 1, n)
-    outs = []
-    for tune in (HIGHPASS, replace(HIGHPASS, predictor="hold")):
-        sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, (640, 360), 1.0), 0, tune)
-        out = []
-        for p in path:
-            for s in sm.push(p, 1 / FPS):
-                out.append(s.path)
-                sm.applied(s.index, s.path, 0.0)
-        outs.append(np.array(out))
-    np.testing.assert_array_equal(outs[0], outs[1])
+    np.testing.assert_array_equal(plan(path, zoom=1.0), plan(path, replace(HIGHPASS, predictor="hold"), zoom=1.0))
