@@ -155,10 +155,9 @@ class PlannerTuning:
 #: (benchmarks/replay.py, median ratio at 100 / 300 frames) and the response on sines:
 #: * x, y and the roll of the predicted frames come from an online autoregressive model of the
 #:   motion (:class:`.predict.MotionPredictor`): a walk's bob and a hover's oscillation repeat
-#:   and shake comes back, so it beats holding a pose on 11 of the 12 replayed clips (median
-#:   1.61 -> 1.70 at 300 frames; --delay 2: 1.77 -> 1.96; see .predict for its settings); with
-#:   the roll modelled too, the roll's own jitter ratio goes 1.57 -> 1.73 (--delay 2 1.74 ->
-#:   1.96) and x/y stay level (1.705 -> 1.716);
+#:   and shake comes back, so it beats holding a pose on 10 of the 12 replayed clips, level on
+#:   the other two (median 1.61 -> 1.72 at 300 frames; --delay 2: 1.77 -> 1.96; the roll's own
+#:   ratio 1.57 -> 1.73; see .predict for its settings);
 #: * otherwise (scale, the model's first 2 s, and as much as the model lately did no better
 #:   than a held pose) the predicted frames hold the position of a fast (0.1 s) Kalman
 #:   filter with a damped velocity, so the prediction itself never moves more than the camera:
@@ -167,8 +166,8 @@ class PlannerTuning:
 #:   steadier on the real clips (1.86 / 1.63 against 1.76 / 1.61) but let the shake of the newest
 #:   frame into every plan: 13x less jitter on a 3 px synthetic shake, against 23x (kalman: 17x).
 #:   A damped or full velocity in the prediction followed pans closer but moved 1.05-1.29x the
-#:   camera near 0.2 Hz; local line fits and means of the last frames were less steady (1.55-1.71 against
-#:   1.75, tried on the x/y planner of benchmarks/ceiling.py). (These figures with the
+#:   camera near 0.2 Hz; local line fits and means of the last frames were less steady
+#:   (1.55-1.71 against 1.75, tried on the x/y planner of benchmarks/ceiling.py). (These figures with the
 #:   high-pass weight at 100.)
 #: * the high-pass weight 1000 against the pull's 1, with a speed cost of 12: the pull to the
 #:   newest raw pose leaks that frame's shake into the plan. Weight 100 (speed 3): 23x less

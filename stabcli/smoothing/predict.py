@@ -11,18 +11,18 @@ from the last seconds of the stream: each new motion is regressed on the
 models x, y and the roll, in px at the frame's corners), and the model is run
 forward over the plan's horizon.
 
-On the replayed real clips (benchmarks/replay.py, first 300 frames, median
-ratio / geometric mean) the high-pass planner keeps less shake with this
-prediction than with the held pose on 11 of the 12 clips (foreman level):
-1.61 / 2.23 -> 1.70 / 2.47; with ``--delay 2`` 1.77 / 2.51 -> 1.95 / 2.84
-(x and y modelled; with the roll modelled too, x/y stay level and the roll's
-own ratio goes 1.57 -> 1.73, with ``--delay 2`` 1.74 -> 1.96).
-Kept from the tries: 1.33 s of history (1 s: 1.72 / 2.42, 2 s: 1.74 / 2.49 and
-four times the cost at 60 fps), the predicted motion fading with a 1.65 s time
-constant (1 s: 1.70, 3 s: 1.71) and held within the crop margin (the roll:
-within the angle's share of it; twice the margin: 1.57), a memory of 6.7 s (3 s: 1.71), no
-prediction in the first 2 s of a shot. (Those figures without the check below:
-1.71 / 2.53.)
+On the replayed real clips (benchmarks/replay.py, first 300 frames, x/y ratio,
+median / geometric mean) the high-pass planner as shipped (x, y and the roll
+modelled, the check below) keeps less shake with this prediction than with the
+held pose on 10 of the 12 clips (foreman and handheld_violent_blur level):
+1.61 / 2.23 -> 1.72 / 2.51; with ``--delay 2`` 1.77 / 2.51 -> 1.96 / 2.91; the
+roll's own ratio 1.57 -> 1.73 (``--delay 2`` 1.74 -> 1.96). Kept from the
+tries (x and y modelled, no check): 1.33 s of history (1 s: 1.72 / 2.42, 2 s:
+1.74 / 2.49 and four times the cost at 60 fps), the predicted motion fading
+with a 1.65 s time constant (1 s: 1.70, 3 s: 1.71) and held within the crop
+margin (the roll: within the angle's share of it; twice the margin: 1.57), a
+memory of 6.7 s (3 s: 1.71), no prediction in the first 2 s of a shot (1.71 /
+2.53 so).
 
 The check: a model fitted to shake takes the start of a pan for shake that
 will come back, and a plan built on that jerks (a slow pan's first two
@@ -32,8 +32,8 @@ would have held without it (a fast Kalman filter's position), and the planner
 follows the model only as far as it has lately done as well
 (:attr:`MotionPredictor.trust`: 1 where its mean squared error over about
 0.33 s was at most the hold's, 0 where it was twice the hold's or more, a ramp
-between). That costs little where the model is right (1.705 / 2.50 against
-1.708 / 2.53; with ``--delay 2`` 1.96 / 2.90 against 1.97 / 2.93) and brings
+between). That costs little where the model is right (x/y modelled: 1.705 /
+2.50 against 1.708 / 2.53; --delay 2 1.96 / 2.90 against 1.97 / 2.93) and brings
 the pan's start down to 0.70 px (the held pose alone: 0.43). Demanding that
 the model beat the hold by 1.3 times cost more (1.70 / 2.48; --delay 2
 1.94 / 2.86; on the real benchmark 0.1 on two clips) for 0.54 px there.
