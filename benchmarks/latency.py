@@ -63,8 +63,9 @@ Usage::
     python benchmarks/latency.py --stages --sizes 1280x720 [--threads default:default,1:1] [--repeat 3]
 
 First, each live smoother's own time per frame (``push`` + ``applied``, the
-fastest of three passes per frame) on the largest size's camera path, with
-the planner's target (p99 <= 1 ms) checked; ``--smoothers-only`` stops there.
+fastest of three passes per frame) on the largest size's camera path, at each
+rate that size is asked for (``1920x1080,1920x1080@60``: both), with the
+planner's target (p99 <= 1 ms) checked; ``--smoothers-only`` stops there.
 
 ``--stages`` (with ``--threads CV:X264,...`` and ``--repeat N``) only runs
 each feed live in-process with every stage of ``Stabilizer.push`` timed per
@@ -188,7 +189,7 @@ def child_profile(clip: str, frames: str, top: str) -> dict:
     return {"frames": len(imgs), "seconds": seconds, "text": text[start:] if start >= 0 else text}
 
 
-def child_smoothers(width: str, height: str, seconds: str) -> dict:
+def child_smoothers(width: str, height: str, seconds: str, fps: str = str(FPS)) -> dict:
     """Each live smoother's own time per frame (``push`` + ``applied``) on the clip's camera path.
 
     The path is the one ``child_render`` draws (same shake and pan), in full-resolution
@@ -202,9 +203,9 @@ def child_smoothers(width: str, height: str, seconds: str) -> dict:
     from stabcli.config import RenderConfig, SmoothingConfig
     from stabcli.smoothing import make_smoother
 
-    w, h = int(width), int(height)
-    n = max(2, round(float(seconds) * FPS))
-    truth = synth.shaky_path(n, FPS, shake_px=0.01 * w, shake_deg=0.4, pan_px_per_s=0.05 * w, seed=1)
+    w, h, rate = int(width), int(height), float(fps)
+    n = max(2, round(float(seconds) * rate))
+    truth = synth.shaky_path(n, rate, shake_px=0.01 * w, shake_deg=0.4, pan_px_per_s=0.05 * w, seed=1)
     path = np.stack([-truth.x_px, -truth.y_px, -truth.angle_rad, np.zeros(n)], 1)
     out = {}
     for label, cfg in (("kalman", SmoothingConfig(method="kalman")), ("kalman-cv", SmoothingConfig(method="kalman-cv")),
@@ -214,18 +215,18 @@ def child_smoothers(width: str, height: str, seconds: str) -> dict:
                        ("planner-hp --delay 2", SmoothingConfig(method="planner-hp", delay_frames=2))):
         passes = []
         for _ in range(3):
-            sm = make_smoother(cfg, FPS, (w, h), RenderConfig().zoom)
+            sm = make_smoother(cfg, rate, (w, h), RenderConfig().zoom)
             ts = []
             for p in path:
                 t0 = time.perf_counter()
-                for s in sm.push(p, 1.0 / FPS):
+                for s in sm.push(p, 1.0 / rate):
                     sm.applied(s.index, s.path, 0.0)
                 ts.append(time.perf_counter() - t0)
             passes.append(ts)
         best = np.min(passes, axis=0) * 1e3
         out[label] = {"p50_ms": float(np.percentile(best, 50)), "p99_ms": float(np.percentile(best, 99)),
                       "max_ms": float(best.max())}
-    return {"frames": n, "smoothers": out}
+    return {"frames": n, "fps": rate, "smoothers": out}
 
 
 #: Stages timed inside Stabilizer.push by ``--stages``, in the order they run.
@@ -328,7 +329,8 @@ def stage_lines(report: dict, label: str) -> list[str]:
 def smoother_lines(report: dict, size: tuple[int, int]) -> list[str]:
     sm = report["smoothers"]
     base = sm["kalman"]["p99_ms"]
-    lines = [f"smoother time per frame at {size[0]}x{size[1]} ({report['frames']} frames, fastest of 3 passes):"]
+    feed = feed_name(size[0], size[1], report["fps"])
+    lines = [f"smoother time per frame at {feed} ({report['frames']} frames, fastest of 3 passes):"]
     for label, r in sm.items():
         lines.append(f"  {label:<18} p50 {r['p50_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms  max {r['max_ms']:.3f} ms"
                      f"  (p99 {r['p99_ms'] / base:.1f}x kalman's)")
@@ -804,9 +806,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"live rehearsal: stabilize CLIP -o OUT --realtime --stats-json J -q; {args.seconds:g} s"
           f" per run; file = .mp4, pipe = '-o - --format mpegts' drained at once; baseline adds"
           f" {' '.join(BASELINE_ARGS)}")
+    # The smoothers at the largest frame size, at each rate it is asked for (the plan's length is in frames).
     big = max(args.sizes, key=lambda s: s[0] * s[1])[:2]
-    m = run_child("smoothers", str(big[0]), str(big[1]), str(args.seconds))
-    print("\n".join(smoother_lines(m.report, big)) if m.ok else f"smoother timing: {failure(m)}", flush=True)
+    for rate in dict.fromkeys(f for w, h, f in args.sizes if (w, h) == big):
+        m = run_child("smoothers", str(big[0]), str(big[1]), str(args.seconds), str(rate))
+        print("\n".join(smoother_lines(m.report, big)) if m.ok else f"smoother timing: {failure(m)}", flush=True)
     if args.smoothers_only:
         print_end(str(ROOT / "stabcli"), fingerprint, t_start, f"git {git_revision(str(ROOT))}")
         return 0
