@@ -115,9 +115,10 @@ def frame_record(index: int, time_s: float, estimate, raw: np.ndarray, path: np.
     """The record of one output frame: what was measured (``estimate``), wanted (``path``) and done.
 
     ``smoothed`` is the smoother's :class:`~stabcli.smoothing.Smoothed` (its
-    gain and innovation), None where no smoother ran (a planned pass).
+    gain, innovation and model trust), None where no smoother ran (a planned pass).
     """
-    filter_view = {} if smoothed is None else {"gain": smoothed.gain, "innovation": smoothed.innovation}
+    filter_view = {} if smoothed is None else {"gain": smoothed.gain, "innovation": smoothed.innovation,
+                                               "trust": smoothed.trust}
     return FrameRecord(index, time_s, estimate.params, raw, path, correction, factor, estimate.features,
                        estimate.tracked, estimate.inliers, estimate.method, estimate.failure, estimate.scene_cut,
                        tracks=tracks, zoom=zoom, fixed_share=estimate.fixed_share,

@@ -33,6 +33,9 @@ class FrameRecord:
     #: prediction.
     gain: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
     innovation: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
+    #: How far the smoother's plan followed its motion model's forecast, per axis (0..1; NaN for a
+    #: smoother without one): planner-hp's check of its forecast against a held pose.
+    trust: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
     #: Only with ``Stabilizer(record_tracks=True)``: (previous (N, 2), current (N, 2),
     #: inlier mask (N,)) of the tracked points in full-resolution pixels.
     tracks: tuple | None = None

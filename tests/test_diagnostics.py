@@ -239,6 +239,40 @@ def test_gain_and_feature_plots(run):
     assert {*BLANK, BLANK[-1] + 1} <= set(failed)
 
 
+def test_the_trace_and_the_gain_figure_say_how_far_the_plan_followed_its_motion_model(tmp_path, handheld):
+    """planner-hp plans its predicted frames from a motion model as far as the model has lately
+    earned it: the trace's trust columns say how far, and the gain figure draws them."""
+    from stabcli.smoothing.planner import HIGHPASS
+
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), handheld[0], FPS)
+    traces = {}
+    for smoother in ("planner-hp", "kalman"):
+        cfg = StabilizerConfig().with_(smoothing=SmoothingConfig(method=smoother))
+        csv_path = tmp_path / f"{smoother}.csv"
+        stabilize_file(str(src), str(tmp_path / f"{smoother}.mp4"), cfg, taps=[TraceWriter(csv_path)])
+        traces[smoother] = read_trace(csv_path)
+    t = traces["planner-hp"]
+    trust = np.stack([t[f"trust_{k}"] for k in ("x", "y", "angle")], 1)
+    warm = round(HIGHPASS.ar_warmup_s * FPS)
+    assert (trust[:warm] == 0).all()  # a shot's first seconds: no model yet, the pose is held
+    assert ((trust >= 0) & (trust <= 1)).all()
+    assert trust[warm:].mean() > 0.5  # on steady shake the model soon predicts better than the hold
+    axes = plot_gain(t, "clip").get_axes()
+    assert len(axes) == 4 and axes[3].get_ylabel().startswith("forecast followed")
+    assert {"x", "y", "angle"} <= _lines(axes[3]).keys()
+    # kalman has no motion model: empty columns, and no panel for it.
+    assert all(np.isnan(traces["kalman"][f"trust_{k}"]).all() for k in ("x", "y", "angle"))
+    assert len(plot_gain(traces["kalman"], "clip").get_axes()) == 3
+    # A trace of a stabcli from before the columns reads back with them empty.
+    lines = (tmp_path / "planner-hp.csv").read_text().splitlines()
+    names = lines[1].split(",")
+    keep = [i for i, n in enumerate(names) if not n.startswith("trust_")]
+    old = tmp_path / "old.csv"
+    old.write_text("\n".join([lines[0]] + [",".join(row.split(",")[i] for i in keep) for row in lines[1:]]) + "\n")
+    assert np.isnan(read_trace(old)["trust_x"]).all() and len(plot_gain(read_trace(old), "clip").get_axes()) == 3
+
+
 def test_gain_plot_says_so_without_a_kalman_filter(tmp_path, handheld):
     src = tmp_path / "in.mp4"
     write_clip(str(src), handheld[0][:20], FPS)

@@ -83,7 +83,7 @@ def _halves(png: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize("kind", ["chromium", "firefox"])
 def test_page_shows_both_pictures_live_charts_and_the_end(tmp_path, clip, kind):
-    browser = open_browser(kind, tmp_path / "profile", 1280, 1040)
+    browser = open_browser(kind, tmp_path / "profile", 1280, 1260)
     out = tmp_path / "steady.mp4"
     proc = None
     try:
@@ -102,7 +102,7 @@ def test_page_shows_both_pictures_live_charts_and_the_end(tmp_path, clip, kind):
         assert np.abs(a_steady - b_steady).mean() > 0.5
         # Every chart has received points (latency included: a live run measures it).
         points = browser.wait_for("(() => { const p = stabview.points;"
-                                  " return ['dx','dy','da','corr','gain','lat'].every(k => p[k] > 10) && p; })()", 10)
+                                  " return ['dx','dy','da','corr','gain','model','lat'].every(k => p[k] > 10) && p; })()", 10)
         assert points, browser.eval("stabview.points")
         status = browser.eval("document.getElementById('status').textContent")
         assert "frames" in status and "fps" in status and "fallbacks" in status and "skipped" in status

@@ -15,6 +15,8 @@ budget). Columns, in file order:
 ``limit_factor``                                   1 = correction as wanted, < 1 = cut back by the crop budget
 ``gain_x gain_y gain_angle gain_scale``            Kalman position gain per axis (empty/NaN for other smoothers)
 ``innov_x_px ... innov_log_scale``                 Kalman innovation (measurement - prediction)
+``trust_x trust_y trust_angle``                    share of the motion model's forecast the plan followed, 0..1
+                                                   (planner-hp; empty/NaN for smoothers without one)
 ``features tracked inliers``                       corners tracked from, survived tracking, fitted the motion
 ``method``                                         ``lk``, ``phase``, ``hold`` or ``first``
 ``fallback``                                       why the LK estimate failed (empty when it did not)
@@ -54,13 +56,14 @@ COLUMNS: tuple[tuple[str, str], ...] = (
     ("limit_factor", "float"), ("zoom", "float"),
     ("gain_x", "float"), ("gain_y", "float"), ("gain_angle", "float"), ("gain_scale", "float"),
     *((f"innov_{a}", "float") for a in _AXES),
+    ("trust_x", "float"), ("trust_y", "float"), ("trust_angle", "float"),
     ("features", "int"), ("tracked", "int"), ("inliers", "int"),
     ("method", "str"), ("fallback", "str"), ("scene_cut", "bool"),
 )
 NAMES: tuple[str, ...] = tuple(n for n, _ in COLUMNS)
 _KIND = dict(COLUMNS)
 #: Columns an older trace may lack (read back as NaN).
-OPTIONAL = frozenset({"zoom"})
+OPTIONAL = frozenset({"zoom", "trust_x", "trust_y", "trust_angle"})
 #: First word of a trace's header (the CSV comment line, the JSON object's ``format``).
 TRACE_FORMAT = "stabcli-trace"
 TRACE_VERSION = 1
@@ -100,6 +103,7 @@ def record_row(rec: FrameRecord) -> dict:
     row["limit_factor"] = float(rec.limit_factor)
     row["zoom"] = float(rec.zoom)
     row.update(zip(("gain_x", "gain_y", "gain_angle", "gain_scale"), map(float, rec.gain[:4])))
+    row.update(zip(("trust_x", "trust_y", "trust_angle"), map(float, rec.trust[:3])))
     row.update(features=int(rec.features), tracked=int(rec.tracked), inliers=int(rec.inliers),
                method=str(rec.method), fallback=rec.failure or "", scene_cut=bool(rec.scene_cut))
     return {n: row[n] for n in NAMES}

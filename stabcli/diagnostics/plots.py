@@ -166,6 +166,22 @@ def _draw_gain(ax, t: dict) -> None:
     ax.set_title("Kalman position gain per axis", fontsize="medium")
 
 
+def has_trust(t: dict) -> bool:
+    """Does the trace say how far a motion model's forecast was followed (planner-hp records it)?"""
+    return any(np.isfinite(t.get(f"trust_{key}", ())).any() for key in ("x", "y", "angle"))
+
+
+def _draw_trust(ax, t: dict) -> None:
+    for key in ("x", "y", "angle"):
+        trust = t[f"trust_{key}"]
+        if np.isfinite(trust).any():
+            ax.plot(t["frame"], trust, color=AXIS_COLORS[key], linewidth=1.1, label=f"{key}")
+    _mark_cuts(ax, t)
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_ylabel("forecast followed (0..1)")
+    ax.set_title("motion model: share of its forecast the plan followed (0: the pose held)", fontsize="medium")
+
+
 def _draw_innovation(ax, t: dict) -> None:
     for key in ("x", "y"):
         ax.plot(t["frame"], t[f"innov_{key}_px"], color=AXIS_COLORS[key], linewidth=1.0, label=f"innovation {key}")
@@ -272,13 +288,19 @@ def _draw_budget_use(ax, t: dict, budget_px) -> None:
 def plot_gain(trace: dict, title: str = "", crop_percent: float | None = 10.0,
               size: tuple[int, int] | None = None):
     """Kalman position gain per axis (the IMM's: its models' gains weighted by their probabilities,
-    so it shows how hard the filter smoothed), the innovation in x and y (px), and the share of the
-    crop budget used, against frame (budget as in :func:`plot_path`)."""
+    so it shows how hard the filter smoothed), the innovation in x and y (px), the share of the
+    crop budget used (budget as in :func:`plot_path`) and, for a smoother with a motion model
+    (planner-hp), how far its plan followed the model's forecast, against frame."""
     require_frames(trace)
-    fig, axes = _figure(3, 1, (11, 8.5), title, "Kalman filter and crop budget")
+    trust = has_trust(trace)
+    fig, axes = _figure(4 if trust else 3, 1, (11, 11 if trust else 8.5), title, "Kalman filter and crop budget")
     _draw_gain(axes[0, 0], trace)
     _draw_innovation(axes[1, 0], trace)
     _draw_budget_use(axes[2, 0], trace, budget_from_trace(trace, crop_percent, size))
+    if trust:
+        # The planner plans its path; its Kalman filter only judges what is jitter.
+        axes[0, 0].set_title("Kalman position gain per axis (the planner's reference filter)", fontsize="medium")
+        _draw_trust(axes[3, 0], trace)
     _finish(axes)
     return fig
 

@@ -22,6 +22,9 @@ class Smoothed:
     # Share of its own wanted correction (x, y) the smoother kept inside the crop: < 1 when a
     # planner's crop bound held the frame (the limiter behind it reports its own cut the same way).
     kept: float = 1.0
+    # Per axis, how far the planned frames followed the smoother's motion model rather than a held
+    # pose (0..1; planner-hp's forecast, x, y and the roll): NaN for a smoother with no model.
+    trust: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
 
 
 class Smoother(Protocol):

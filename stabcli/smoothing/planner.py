@@ -406,6 +406,10 @@ class PlannerSmoother:
         v = self.tune.velocity_gain * self._kf.velocity * self.scale * self._dt  # px per frame
         c[m:] = centre[m:] = centre[m - 1] + self._ramp[: n - m, None] * v
         ahead = None
+        # What the trace shows of it: NaN with no model, 0 while it is not followed (warm-up, uncropped).
+        self._followed = np.full(4, np.nan)
+        if self._predictor is not None:
+            self._followed[:3] = 0.0
         # x, y and the roll, each within what its crop bound allows. Uncropped there is no bound to
         # plan inside and a limit of 0 would pull the plan to the newest (shaky) pose: hold there.
         if self._predictor is not None and self.cropped:
@@ -415,7 +419,7 @@ class PlannerSmoother:
             # predictions earned it: a pan's start, which a model fitted to shake takes for shake
             # coming back, is planned from the held pose (without the check, the first second of a
             # slow pan was shakier than the camera: 1.7 px against 1.3).
-            trust = self._predictor.trust
+            trust = self._followed[:3] = self._predictor.trust
             c[m:, :3] = centre[m:, :3] = centre[m:, :3] + trust * (c[m - 1, :3] + ahead - centre[m:, :3])
         hard = np.zeros(n, dtype=bool)
         hard[:m] = True
@@ -437,7 +441,7 @@ class PlannerSmoother:
         # From the raw pose itself, not raw_px / scale: a steady axis (weight 0) is passed through exactly.
         path = raw + self._weight * (z[0] - raw_px) / self.scale
         self._emitted = path
-        return Smoothed(idx, path, gain, innov, kept=self._kept(z[0], raw_px))
+        return Smoothed(idx, path, gain, innov, kept=self._kept(z[0], raw_px), trust=self._followed.copy())
 
     def _kept(self, planned: np.ndarray, raw_px: np.ndarray) -> float:
         """Share of the unbounded plan's correction (x, y) of the frame shown that the crop bounds let through

@@ -15,6 +15,9 @@ lim   limit factor (1 = as wanted, < 1 = held by the crop budget)
 gx    smoother gain x, y, angle (null when the smoother has none)
 gy
 ga
+tx    share of the motion model's forecast the plan followed, x, y, angle (planner-hp; null without a model)
+ty
+ta
 inl   inliers of the motion fit             fb    fallback reason ("" when none)
 cut   1 when the smoother restarted (scene cut)
 wk    stabilization work (ms), mean over the frames since the last row that has it
@@ -48,6 +51,7 @@ def view_row(tr: dict, prev_smooth: tuple[float, float, float] | None) -> dict:
         "sx": _num(ds[0], 3), "sy": _num(ds[1], 3), "sa": _num(ds[2] * DEG, 4),
         "cx": _num(tr["corr_x_px"], 2), "cy": _num(tr["corr_y_px"], 2), "lim": _num(tr["limit_factor"], 3),
         "gx": _num(tr["gain_x"], 4), "gy": _num(tr["gain_y"], 4), "ga": _num(tr["gain_angle"], 4),
+        "tx": _num(tr["trust_x"], 3), "ty": _num(tr["trust_y"], 3), "ta": _num(tr["trust_angle"], 3),
         "inl": tr["inliers"], "fb": tr["fallback"] or "", "cut": int(bool(tr["scene_cut"])),
     }
 
