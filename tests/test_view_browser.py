@@ -101,8 +101,9 @@ def test_page_shows_both_pictures_live_charts_and_the_end(tmp_path, clip, kind):
         assert np.abs(a_raw - b_raw).mean() > 1.0
         assert np.abs(a_steady - b_steady).mean() > 0.5
         # Every chart has received points (latency included: a live run measures it).
-        points = browser.wait_for("(() => { const p = stabview.points;"
-                                  " return ['dx','dy','da','corr','gain','model','lat'].every(k => p[k] > 10) && p; })()", 10)
+        points = browser.wait_for("(() => { const p = stabview.points; return"
+                                  " ['dx','dy','da','corr','gain','model','lat'].every(k => p[k] > 10) && p; })()",
+                                  10)
         assert points, browser.eval("stabview.points")
         status = browser.eval("document.getElementById('status').textContent")
         assert "frames" in status and "fps" in status and "fallbacks" in status and "skipped" in status
