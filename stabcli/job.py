@@ -30,6 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+from . import motionfile
 from .config import StabilizerConfig
 from .diagnostics.taps import TapSet
 from .errors import SettingError, StabError
@@ -185,7 +186,12 @@ def _stabilizer(run: _Run):
         if why:
             raise SettingError(f"{info.name or run.input_spec}: {why}")
     on_output = taps.frame if taps else None
-    if needs_two_passes(config) or run.motion_file is not None:
+    if run.motion_file is not None and not needs_two_passes(config):
+        # A one-pass smoother from the motion measured before: this run's own pipeline (limiter,
+        # feedback, trace), only the measuring skipped, so it gives what one pass would.
+        motion = motionfile.read_motion(run.motion_file, config, info)
+        stab = Stabilizer(config, fps=info.fps, on_frame=run.on_frame, on_output=on_output, motion=motion)
+    elif needs_two_passes(config) or run.motion_file is not None:
         plan = first_pass(run.input_spec, info, config, run.source_opts or SourceOptions(), run.live,
                           run.max_frames, run.analysis_progress, run.motion_file)
         stab = PlannedStabilizer(plan, config, info.fps, on_frame=run.on_frame, on_output=on_output)

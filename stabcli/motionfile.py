@@ -53,12 +53,26 @@ class MotionPass:
     def __len__(self) -> int:
         return len(self.estimates)
 
+    def matches(self, index: int, time_s: float | None) -> bool:
+        """Is frame ``index`` of a later pass (at ``time_s``) the frame this pass saw there?"""
+        return frame_matches(self.times, index, time_s)
+
     @property
     def raw(self) -> np.ndarray:
         """The raw camera path: the running sum of the motions (``n x 4``)."""
         if not self.estimates:
             return np.zeros((0, 4))
         return np.cumsum([e.params for e in self.estimates], axis=0)
+
+
+def frame_matches(times: list[float | None], index: int, time_s: float | None) -> bool:
+    """Is frame ``index`` at ``time_s`` the frame a first pass saw there (``times``: its timestamps)?"""
+    if index >= len(times):
+        return False
+    t = times[index]
+    seen = t is not None and t == t
+    now = time_s is not None and time_s == time_s
+    return (not seen and not now) or (seen and now and abs(t - time_s) < 1e-6)
 
 
 FORMAT = "stabcli-motion"

@@ -55,12 +55,7 @@ class Plan:
 
     def matches(self, index: int, time_s: float | None) -> bool:
         """Is frame ``index`` of pass 2 (at ``time_s``) the frame pass 1 saw there?"""
-        if index >= len(self.estimates):
-            return False
-        t = self.times[index]
-        seen = t is not None and t == t
-        now = time_s is not None and time_s == time_s
-        return (not seen and not now) or (seen and now and abs(t - time_s) < 1e-6)
+        return motionfile.frame_matches(self.times, index, time_s)
 
 
 def detect_motion(frames: Iterable[tuple[np.ndarray, float | None]], config: StabilizerConfig, fps: float,

@@ -17,9 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import StabilizerConfig
-from .frames import Output, StabilizerBase, frame_record
+from .frames import Output, PlanMismatch, StabilizerBase, frame_record
 from .modes import look_ahead
 from .motion import MotionEstimate, MotionEstimator, analysis_gray
+from .motionfile import MotionPass
 from .render import Renderer
 from .render.budget import BudgetLimiter
 from .smoothing import Smoothed, is_offline, make_smoother
@@ -76,9 +77,13 @@ class Stabilizer(StabilizerBase):
 
     def __init__(self, config: StabilizerConfig | None = None, fps: float = 30.0,
                  on_frame: Callable[[FrameRecord], None] | None = None, record_tracks: bool = False,
-                 on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None):
+                 on_output: Callable[[FrameRecord, np.ndarray, np.ndarray], None] | None = None,
+                 motion: MotionPass | None = None):
         super().__init__(config or StabilizerConfig(), fps, on_frame, on_output)
         self.record_tracks = record_tracks
+        #: The motion measured before (``--motion-file``): each frame's estimate is taken from it, not
+        #: measured again, and the rest of the run is this one's, so the result is the one-pass result.
+        self.motion = motion
         self.estimator = MotionEstimator(self.config.features, self.config.motion)
         self._smoother = None
         self._renderer: Renderer | None = None
@@ -108,11 +113,17 @@ class Stabilizer(StabilizerBase):
     def push_tagged(self, frame, time_s: float | None = None, luma: np.ndarray | None = None,
                     tag=None) -> list[Output]:
         """Feed one frame with the caller's ``tag``; every :class:`~stabcli.frames.Output` now final, in order."""
+        if self.motion is not None and not self.motion.matches(self.clock.count, time_s):
+            raise PlanMismatch(f"frame {self.clock.count} is not the frame the motion file has there (it covers "
+                               f"{len(self.motion)} frames)")
         frame, luma, idx, time_s, dt = self.clock.accept(frame, time_s, luma)
         if self._smoother is None:
             self._start(self.clock.size)
-        gray, scale = analysis_gray(luma, self.config.features.analysis_width)
-        est = self.estimator.estimate(gray, scale, keep_tracks=self.record_tracks)
+        if self.motion is not None:
+            est = self.motion.estimates[idx]
+        else:
+            gray, scale = analysis_gray(luma, self.config.features.analysis_width)
+            est = self.estimator.estimate(gray, scale, keep_tracks=self.record_tracks)
         tracks = est.tracks
         if est.scene_cut:
             self._smoother.reset(self._raw)

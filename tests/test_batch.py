@@ -148,6 +148,16 @@ def test_two_inputs_with_one_output_name_are_refused(tmp_path, clips, frames):
     assert not (tmp_path / "out").exists()
 
 
+def test_no_file_of_the_batch_writes_over_another_of_its_inputs(tmp_path, clips, frames):
+    """``a.mp4 a_stab.mp4 -o ./ -y``: a's output is the second input; each run alone would not see it."""
+    other = clips / "a_stab.mp4"
+    write_clip(str(other), frames[::-1], FPS)
+    before = other.read_bytes()
+    code, text = run_cli(clips / "a.mp4", other, "-o", f"{clips}/", "-y", "-q", "--jobs", "1")
+    assert code == 1 and "is an input of this batch and would be written as the output of" in text
+    assert other.read_bytes() == before and not (clips / "a_stab_stab.mp4").exists()
+
+
 def test_ctrl_c_stops_the_batch_and_keeps_what_was_written(tmp_path):
     src = tmp_path / "in"
     src.mkdir()

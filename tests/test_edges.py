@@ -111,6 +111,53 @@ def test_no_output_may_be_the_input_or_the_video(tmp_path, clip, option):
     assert sorted(os.listdir(tmp_path)) == sorted([link.name, "twin.csv"])
 
 
+def test_an_input_on_stdin_is_never_the_output(tmp_path):
+    """``stabilize - -o clip.mkv -y < clip.mkv`` would replace the very file it reads."""
+    mkv = tmp_path / "in.mkv"
+    write_clip(str(mkv), shaky_clip(20, (160, 90), FPS, seed=1)[0], FPS)
+    before = sha(mkv)
+    with open(mkv, "rb") as stdin:
+        res = cli("-", "-o", mkv, "-y", stdin=stdin)
+    assert res.returncode == 1 and "is the input file" in one_error(res.stderr)
+    assert sha(mkv) == before and leftovers(tmp_path) == []
+
+
+def test_two_outputs_on_stdout_are_refused_whatever_their_spelling(tmp_path, clip):
+    """``-o -`` with ``--stats-json /dev/stdout`` (or ``--transforms -`` with ``-o /dev/stdout``) would write
+    both into one stream: a file redirected there would keep only the last, a pipe would get a mix."""
+    for args in (["-o", "-", "--stats-json", "/dev/stdout"], ["-o", "/dev/stdout", "--format", "nut",
+                                                             "--transforms", "-"]):
+        with open(tmp_path / "f.bin", "wb") as stdout:
+            res = subprocess.run([sys.executable, "-m", "stabcli", str(clip), *args, "--max-frames", "5"],
+                                 stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=120)
+        assert res.returncode == 1 and "named for both" in one_error(res.stderr), args
+        assert (tmp_path / "f.bin").stat().st_size == 0
+    # ... while one output on stdout and one in a file is fine, and --stats-json - is stdout too.
+    out = tmp_path / "out.mp4"
+    res = cli(clip, "-o", out, "--stats-json", "-", "-q")
+    assert res.returncode == 0 and json.loads(res.stdout)["frames"] == N
+    assert not (tmp_path / "-").exists() and probe(out)["frames"] == N
+
+
+def test_the_motion_file_read_is_never_written(tmp_path, clip):
+    motion = tmp_path / "m.json"
+    res = subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()", "detect", str(clip),
+                          "-o", str(motion), "-q"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    before = sha(motion)
+    for option in ("--transforms", "--stats-json"):
+        res = cli(clip, "-o", tmp_path / "out.mp4", "--motion-file", motion, option, motion, "-y")
+        assert res.returncode == 1 and "is the file this run reads for --motion-file" in one_error(res.stderr)
+    assert sha(motion) == before and not (tmp_path / "out.mp4").exists()
+
+
+def test_an_audio_encoder_is_refused_as_the_video_codec(tmp_path, clip):
+    for codec in ("aac", "pcm_s16le"):
+        res = cli(clip, "-o", tmp_path / "out.mp4", "--codec", codec)
+        assert res.returncode == 2 and "not video" in one_error(res.stderr)
+    assert not (tmp_path / "out.mp4").exists()
+
+
 def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
     stats = tmp_path / "s.json"
     stats.write_text("earlier")
@@ -457,6 +504,38 @@ def _loading_ffmpeg(pid: int) -> bool:
         return "libavformat" in maps or "cv2" in maps
     except OSError:
         return False
+
+
+def test_a_stop_inside_a_c_extension_import_is_one_line(monkeypatch, capsys):
+    """A signal while a compiled module initialises comes out as that module's ImportError
+    (pybind11: "initialization failed"), the stop as its cause: still an interrupt, 130."""
+    import types
+
+    from stabcli import entry
+    from stabcli.signals import Stopped
+
+    def main(**_):
+        try:
+            raise Stopped(signal.SIGINT)
+        except Stopped as e:
+            raise ImportError("initialization failed") from e
+
+    monkeypatch.setattr(entry, "_prepare", lambda: None)  # no real handlers in the test process
+
+    def cli_module(fn):
+        command = types.SimpleNamespace(main=fn)
+        monkeypatch.setitem(sys.modules, "stabcli._fake_cli", types.SimpleNamespace(main=command))
+
+    cli_module(main)
+    assert entry._run("stabilize", "_fake_cli") == 130
+    assert capsys.readouterr().err == "stabilize: error: interrupted\n"
+
+    def broken(**_):
+        raise ImportError("a real import error")
+
+    cli_module(broken)
+    with pytest.raises(ImportError):  # not a stop: not passed off as one
+        entry._run("stabilize", "_fake_cli")
 
 
 def test_a_stop_before_the_first_frame_leaves_nothing_and_is_an_interrupt(tmp_path, clip):

@@ -49,10 +49,12 @@ def test_the_file_is_versioned_json_with_one_row_per_frame(motion):
 
 
 @pytest.mark.parametrize("extra", [["--smoother", "l1"], ["--crop", "auto"],
-                                   ["--smoother", "kalman", "--crop", "auto"]])
+                                   ["--smoother", "kalman", "--crop", "auto"],
+                                   [], ["--crop", "3"], ["--smoother", "kalman", "--crop", "3", "--max-zoom", "1.1"]])
 def test_detect_then_motion_file_renders_what_one_command_renders(clip, motion, tmp_path, extra):
     # FFV1 (lossless): the frames compared are the stabilizer's own (x264 now and then encodes the
-    # same pictures differently within one process).
+    # same pictures differently within one process). A live smoother given the motion runs its own
+    # one-pass pipeline, crop limiter and feedback included (a small crop makes the limiter act).
     one, two = tmp_path / "one.mkv", tmp_path / "two.mkv"
     assert run_cli(clip, "-o", one, "-q", "--codec", "ffv1", *extra)[0] == 0
     code, text = run_cli(clip, "-o", two, "-q", "--codec", "ffv1", "--motion-file", motion, *extra)

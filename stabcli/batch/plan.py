@@ -140,7 +140,21 @@ def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | 
         jobs.append(Job(len(jobs), os.path.abspath(path), out, path, trace, plots))
     if not jobs:
         raise StabError(f"{', '.join(specs)}: nothing to stabilize (every video found is an output of this batch)")
+    _refuse_writing_an_input(jobs)
     return jobs
+
+
+def _refuse_writing_an_input(jobs: list[Job]) -> None:
+    """No job may write a file another job reads (``a.mp4 a_stab.mp4 -o ./``: the second is a's output):
+    each run checks its outputs against its own input only, and the jobs run in any order."""
+    from ..io.target import same_file
+
+    for job in jobs:
+        for name in filter(None, (job.output, job.transforms)):
+            for other in jobs:
+                if other is not job and same_file(name, other.input):
+                    raise StabError(f"{other.label}: is an input of this batch and would be written as the output "
+                                    f"of {job.label}; give a --suffix or another -o folder, or leave it out")
 
 
 def check_output_folder(out_dir: str) -> None:

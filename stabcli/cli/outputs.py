@@ -34,7 +34,7 @@ def check_outputs(outputs, sink_opts: SinkOptions, given, quiet: bool) -> None:
 
 
 def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir, plot_format, show_tracks,
-                 compare):
+                 compare, motion_file=None):
     """Every file this run writes, checked together before any work; the video's target and the taps.
 
     One rule for all (:mod:`stabcli.io.target`): never the input, never each
@@ -56,7 +56,7 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
     try:
         if plot_dir:
             os.makedirs(plot_dir, exist_ok=True)
-        targets = plan_targets(input, wanted, overwrite)
+        targets = plan_targets(input, wanted, overwrite, reads=[("--motion-file", motion_file)])
     except StabError as e:
         fail(str(e))
     except OSError as e:

@@ -75,8 +75,8 @@ def smoother_help() -> str:
 @click.option("--realtime", is_flag=True, help="Read a file at its own frame rate, to rehearse a live feed (implies --live).")
 @click.option("--stats", "show_stats", is_flag=True, help="Print achieved fps and per-frame latency percentiles at the end.")
 @click.option("--stats-json", type=click.Path(dir_okay=False), default=None, metavar="FILE",
-              help="Write the --stats figures as JSON.")
-@click.option("--stall-timeout", type=click.FloatRange(min=0, max=86400), default=STALL_TIMEOUT_S, show_default=True,
+              help="Write the --stats figures as JSON (- for stdout).")
+@click.option("--stall-timeout", type=FiniteFloatRange(min=0, max=86400), default=STALL_TIMEOUT_S, show_default=True,
               metavar="SECONDS", help="Give up on a pipe, device or network output whose reader takes no data for this long (0: wait for ever).")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default=SmoothingConfig.method, show_default=True,
@@ -246,7 +246,7 @@ def _run_one(o, config, given) -> None:
     # The view first: a port in use is refused before any diagnostic file is made.
     view = open_view(o.view_at, input, config) if o.view_at is not None else None
     target, stats_target, taps = plan_outputs(input, output, o.overwrite, config, o.stats_json, o.transforms,
-                                              o.plot_dir, o.plot_format, o.show_tracks, o.compare)
+                                              o.plot_dir, o.plot_format, o.show_tracks, o.compare, o.motion_file)
     taps += [view] if view is not None else []
     source_opts = SourceOptions(input_format=demuxer, size=o.size, pix_fmt=o.pix_fmt, fps=o.fps,
                                 copy_audio=not o.no_audio, stream=o.stream_index)

@@ -102,9 +102,11 @@ class Sink(Protocol):
 def check_codec(name: str) -> None:
     """Raise StabError unless ``name`` is an encoder this FFmpeg build has."""
     try:
-        av.codec.Codec(name, "w")
+        codec = av.codec.Codec(name, "w")
     except Exception:
         raise StabError(f"unknown or unavailable video encoder {name!r} (try libx264, mpeg4, ffv1)") from None
+    if codec.type != "video":
+        raise StabError(f"{name!r} encodes {codec.type}, not video (try libx264, mpeg4, ffv1)")
 
 
 def even_size(width: int, height: int, pix_fmt: str) -> tuple[int, int]:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import errno
 import os
 import stat
+import sys
 from dataclasses import dataclass
 
 from ..errors import StabError
@@ -106,11 +107,39 @@ def _identity(path: str) -> tuple[int, int, int] | None:
     return st.st_dev, st.st_ino, st.st_ctime_ns
 
 
-def _same_file(a: str, b: str) -> bool:
+def same_file(a: str, b: str) -> bool:
+    """Do two paths name one file (any spelling, a symbolic or a hard link)?"""
     ia, ib = _identity(a), _identity(b)
     if ia is not None and ib is not None:
         return ia[:2] == ib[:2]
     return os.path.realpath(a) == os.path.realpath(b)
+
+
+def _std_identity(fd: int) -> tuple[int, int] | None:
+    """(device, inode) of what a standard stream is redirected to: a file, a pipe or a socket; None for a
+    terminal or another device (``> /dev/null`` twice loses nothing) and for a closed stream."""
+    try:
+        st = os.fstat(fd)
+    except OSError:
+        return None
+    if stat.S_ISREG(st.st_mode) or stat.S_ISFIFO(st.st_mode) or stat.S_ISSOCK(st.st_mode):
+        return st.st_dev, st.st_ino
+    return None
+
+
+def _same_place(a: str, fd_a: int, b: str, fd_b: int) -> bool:
+    """Do ``a`` and ``b`` name one file or stream? ``-`` is the standard stream ``fd_a`` / ``fd_b`` (stdin as an
+    input, stdout as an output): ``-o -`` and ``--transforms /dev/stdout`` share it, and ``stabilize - -o
+    clip.mkv < clip.mkv`` reads the very file it would replace."""
+    if is_url(a) or is_url(b):
+        return a == b
+    if a == "-" or b == "-":
+        if a == b and fd_a == fd_b:
+            return True
+        ia = _std_identity(fd_a) if a == "-" else _identity(a)
+        ib = _std_identity(fd_b) if b == "-" else _identity(b)
+        return ia is not None and ib is not None and ia[:2] == ib[:2]
+    return same_file(a, b)
 
 
 @dataclass
@@ -180,6 +209,10 @@ class Target:
     def write_bytes(self, data: bytes) -> str:
         """Write a small file whole (stats, a motion file) and put it in place; StabError naming it if that fails."""
         try:
+            if self.path == "-":  # stdout, as for every other output (not a file named "-")
+                sys.stdout.buffer.write(data)
+                sys.stdout.buffer.flush()
+                return self.commit()
             with open(self.write_path, "wb") as f:
                 f.write(data)
         except OSError as e:
@@ -203,7 +236,8 @@ class Target:
         return plan_targets(None, [(role, path)], overwrite)[0]
 
 
-def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwrite: bool) -> list[Target]:
+def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwrite: bool,
+                 reads: list[tuple[str, str]] = ()) -> list[Target]:
     """Check every file a run will write, together, before any work; one :class:`Target` each.
 
     Parameters
@@ -211,6 +245,7 @@ def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwri
     input_spec : the run's input (a path, ``-``, a camera, an URL), or None.
     outputs : ``(role, path)`` pairs, e.g. ``("-o", "out.mp4")``, ``("--stats-json", "s.json")``.
     overwrite : replace existing files (``-y``).
+    reads : ``(role, path)`` of the other files the run reads (``--motion-file``): no output may be one.
 
     Raises
     ------
@@ -222,17 +257,25 @@ def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwri
         where = f"{path} ({role})" if role != "-o" else path
         in_place = written_in_place(path)
         for other in targets:
-            if path == other.path or (not is_url(path) and path != "-" and _same_file(path, other.path)):
-                raise StabError(f"{path}: named for both {other.role} and {role}; give each its own file")
-        if input_spec is not None and path != "-" and not is_url(path) and input_spec != "-" and \
-                not is_url(input_spec) and os.path.exists(input_spec) and _same_file(input_spec, path):
+            if _same_place(path, 1, other.path, 1):
+                also = f" ({other.path})" if other.path != path else ""
+                raise StabError(f"{path}: named for both {other.role}{also} and {role}; give each its own file")
+        if input_spec is not None and _reads_from(input_spec) and _same_place(input_spec, 0, path, 1):
             raise StabError(f"{where}: output is the input file; choose another name")
+        for read_role, read in reads:
+            if read and _same_place(os.fspath(read), 0, path, 1):
+                raise StabError(f"{where}: is the file this run reads for {read_role}; choose another name")
         target = Target(path, role, in_place=in_place, overwrite=overwrite)
         if not in_place:
             _check_file(target, where)
             target.checked = _identity(path)
         targets.append(target)
     return targets
+
+
+def _reads_from(spec: str) -> bool:
+    """Is the input a file or stdin (not a camera index or an URL, which no output can be)?"""
+    return spec == "-" or os.path.exists(spec)
 
 
 def _check_file(target: Target, where: str) -> None:
