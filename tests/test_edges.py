@@ -158,6 +158,35 @@ def test_an_audio_encoder_is_refused_as_the_video_codec(tmp_path, clip):
     assert not (tmp_path / "out.mp4").exists()
 
 
+def test_settings_that_cannot_work_on_the_output_are_refused_before_any_frame(tmp_path, clip):
+    import pty
+
+    out = tmp_path / "out.mp4"
+    for args, says in ((["-o", out, "--format", "rawvideo"], "the name"),  # raw pictures in a .mp4
+                       (["-o", out, "--stall-timeout", "nan"], "--stall-timeout")):
+        res = cli(clip, *args)
+        assert res.returncode == 2 and says in one_error(res.stderr), args
+    # Video onto a terminal.
+    main_fd, tty = pty.openpty()
+    try:
+        res = subprocess.run([sys.executable, "-m", "stabcli", str(clip), "-o", "-"], stdout=tty,
+                             stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(tty)
+        os.close(main_fd)
+    assert res.returncode == 2 and "stdout is a terminal" in one_error(res.stderr)
+    assert not out.exists()
+
+
+def test_a_fifo_nobody_reads_times_out_at_the_stall_timeout(tmp_path, clip):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    t0 = time.monotonic()
+    res = cli(clip, "-o", fifo, "--stall-timeout", "1", timeout=60)
+    assert res.returncode == 1 and "no program opened this FIFO to read within 1 s" in one_error(res.stderr)
+    assert time.monotonic() - t0 < 30
+
+
 def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
     stats = tmp_path / "s.json"
     stats.write_text("earlier")

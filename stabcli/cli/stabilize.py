@@ -196,10 +196,26 @@ def _config(o):
             click.get_current_context().get_parameter_source("plot_format") != ParameterSource.DEFAULT:
         raise click.UsageError(f"--plot-format {o.plot_format}: figures are drawn only with --plot DIR; add it, "
                                f"or leave --plot-format out")
+    if o.out_format and len(o.inputs) == 1:
+        _check_format_against_the_name(o.out_format, o.output)
     if o.transforms == "-" and o.output == "-":
         raise click.UsageError("--transforms - and -o -: the video and the trace cannot share stdout; "
                                "give one of them a file")
     return config
+
+
+def _check_format_against_the_name(out_format: str, output: str) -> None:
+    """--format is for stdout, URLs, FIFOs and devices; on a file it must be what the name says (raw
+    pictures in ``out.mp4`` would be a file nothing can open)."""
+    from ..io.encoding import guess_muxer
+    from ..io.target import is_url, written_in_place
+
+    if output == "-" or is_url(output) or written_in_place(output):
+        return
+    named = guess_muxer(output)
+    if named is not None and named != FORMATS[out_format]:
+        raise click.UsageError(f"--format {out_format}: the name {output} says {named}; drop --format, or give "
+                               f"the file the format's extension")
 
 
 def _run_batch(o, config, given) -> int:
@@ -239,6 +255,9 @@ def _run_one(o, config, given) -> None:
         fail("stdin is closed; pipe a video into it (ffmpeg -i in.mp4 -f nut - | stabilize - -o out.mp4)", 2)
     if output == "-" and 1 in CLOSED_STD_FDS:
         fail("stdout is closed; redirect it to a file or a pipe", 2)
+    if output == "-" and sys.stdout.isatty():
+        fail("stdout is a terminal, not a place for video; redirect it (-o - > out.nut, or | ffplay -) "
+             "or give a file", 2)
     check_outputs([(f"-o {output}", output, None)]
                   + [(f"{flag} {path}", path, diag_opts) for flag, path in (("--show-tracks", o.show_tracks),
                                                                             ("--compare", o.compare)) if path],

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import errno
 import os
+import stat
 import time
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -326,7 +327,7 @@ class AVSink:
                     self._file.close()
 
 
-def _stream_file(where):
+def _stream_file(where, open_timeout_s: float | None = None):
     """A pipe, FIFO or device opened by Python, for FFmpeg to write through.
 
     FFmpeg's own file protocol writes the container header with the GIL held
@@ -334,19 +335,49 @@ def _stream_file(where):
     that has stopped reading froze the whole process: no signal handler, no
     stall timeout could run. Python's writes release the GIL in the system
     call, so a blocked write blocks only the writer thread. Opening a FIFO
-    waits for its reader in the same interruptible way.
+    waits for its reader in the same interruptible way, ``open_timeout_s`` at most.
     """
     if isinstance(where, int):
         return open(where, "wb", buffering=0, closefd=False)
+    if open_timeout_s and _is_fifo(where):
+        return open(_open_fifo_writer(where, open_timeout_s), "wb", buffering=0)
     return open(where, "wb", buffering=0)
+
+
+def _is_fifo(path: str) -> bool:
+    try:
+        return stat.S_ISFIFO(os.stat(path).st_mode)
+    except OSError:
+        return False
+
+
+def _open_fifo_writer(path: str, timeout_s: float) -> int:
+    """Open a FIFO for writing once a reader has it open, waiting at most ``timeout_s``: a plain open
+    waits for ever, and a reader that never comes is a stalled output like one that stops reading."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+        except OSError as e:
+            if e.errno != errno.ENXIO:  # ENXIO: no reader yet
+                raise
+            if time.monotonic() >= deadline:
+                raise StabError(f"{path}: no program opened this FIFO to read within {timeout_s:g} s "
+                                f"(--stall-timeout)") from None
+            time.sleep(0.05)
+            continue
+        os.set_blocking(fd, True)
+        return fd
 
 
 #: A file is one target among others; the name reads better where it is one.
 FileSink = AVSink
 
 
-def open_sink(target: str, info: StreamInfo, opts: SinkOptions) -> AVSink:
-    """``-`` writes to stdout (NUT by default), an URL streams, anything else is a file."""
+def open_sink(target: str, info: StreamInfo, opts: SinkOptions, open_timeout_s: float | None = None) -> AVSink:
+    """``-`` writes to stdout (NUT by default), an URL streams, anything else is a file.
+
+    ``open_timeout_s``: how long a FIFO may wait for its reader (None: for ever)."""
     from dataclasses import replace
 
     from .sources import is_url
@@ -358,5 +389,5 @@ def open_sink(target: str, info: StreamInfo, opts: SinkOptions) -> AVSink:
         fmt = opts.format or ("mpegts" if target.startswith(("udp:", "srt:", "tcp:")) else None)
         return AVSink(target, info, replace(opts, format=fmt))
     if written_in_place(target):  # /dev/null, /dev/stdout, a FIFO: no extension to go by, a stream like stdout
-        return AVSink(_stream_file(target), info, replace(opts, format=opts.format or STDOUT_FORMAT))
+        return AVSink(_stream_file(target, open_timeout_s), info, replace(opts, format=opts.format or STDOUT_FORMAT))
     return AVSink(target, info, opts)
