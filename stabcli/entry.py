@@ -71,21 +71,12 @@ def _run(prog_name: str, module: str) -> int:
         say(f"{prog_name}: error: interrupted")
         return 130
     except Exception as e:
-        # A stop signal raised inside a C extension's initialisation comes out as that extension's
-        # error (pybind11's ImportError "initialization failed"), the Stopped as its cause.
-        if not _caused_by_a_stop(e):
+        from .errors import stop_behind
+
+        if stop_behind(e) is None:
             raise
-        say(f"{prog_name}: error: interrupted")
+        say(f"{prog_name}: error: interrupted")  # a stop inside a C extension's import (errors.stop_behind)
         return 130
-
-
-def _caused_by_a_stop(e: BaseException) -> bool:
-    seen = 0
-    while e is not None and seen < 20:
-        if isinstance(e, KeyboardInterrupt):
-            return True
-        e, seen = e.__cause__ or e.__context__, seen + 1
-    return False
 
 
 def stabilize() -> None:

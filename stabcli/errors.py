@@ -13,9 +13,19 @@ class SettingError(StabError):
     exit_code = 2
 
 
+def stop_behind(e: BaseException) -> KeyboardInterrupt | None:
+    """The stop signal behind ``e``, if any: raised inside a C extension's initialisation it comes out
+    as that extension's error (pybind11's ImportError "initialization failed"), the stop its cause."""
+    for _ in range(20):
+        if e is None or isinstance(e, KeyboardInterrupt):
+            return e
+        e = e.__cause__ or e.__context__
+    return None
+
+
 def is_internal(e: BaseException) -> bool:
     """A failure no user can act on (a bug): shown as "internal error", with a traceback under STABCLI_DEBUG=1."""
-    return isinstance(e, Exception) and not isinstance(e, (StabError, MemoryError, OSError))
+    return isinstance(e, Exception) and not isinstance(e, (StabError, MemoryError, OSError)) and stop_behind(e) is None
 
 
 def failure_line(e: BaseException, where: str = "file", write_path: str | None = None) -> tuple[str, int]:
@@ -26,6 +36,7 @@ def failure_line(e: BaseException, where: str = "file", write_path: str | None =
     """
     if isinstance(e, StabError):
         return str(e), getattr(e, "exit_code", 1)
+    e = stop_behind(e) or e
     if isinstance(e, KeyboardInterrupt):
         name = getattr(e, "signame", "SIGINT")
         return ("interrupted" if name == "SIGINT" else f"stopped by {name}"), 130

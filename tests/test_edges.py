@@ -166,16 +166,32 @@ def test_settings_that_cannot_work_on_the_output_are_refused_before_any_frame(tm
                        (["-o", out, "--stall-timeout", "nan"], "--stall-timeout")):
         res = cli(clip, *args)
         assert res.returncode == 2 and says in one_error(res.stderr), args
-    # Video onto a terminal.
+    # Video onto a terminal, however it is spelled.
     main_fd, tty = pty.openpty()
     try:
-        res = subprocess.run([sys.executable, "-m", "stabcli", str(clip), "-o", "-"], stdout=tty,
-                             stderr=subprocess.PIPE, text=True, timeout=120)
+        for name in ("-", "/dev/stdout"):
+            res = subprocess.run([sys.executable, "-m", "stabcli", str(clip), "-o", name], stdout=tty,
+                                 stderr=subprocess.PIPE, text=True, timeout=120)
+            assert res.returncode == 2 and "is a terminal" in one_error(res.stderr), name
     finally:
         os.close(tty)
         os.close(main_fd)
-    assert res.returncode == 2 and "stdout is a terminal" in one_error(res.stderr)
     assert not out.exists()
+
+
+def test_streams_that_lose_nothing_by_sharing_are_not_refused(tmp_path, clip):
+    """Two outputs into /dev/null are two discards; stdin and stdout as the two ends of one socket
+    (socat EXEC:, inetd, systemd Accept=yes) are a conversation, not a file written over its input."""
+    res = cli(clip, "-o", "/dev/null", "--stats-json", "/dev/null", "--max-frames", "5", "-q")
+    assert res.returncode == 0, res.stderr
+    probe_script = (
+        "import os, socket; a, b = socket.socketpair(); os.dup2(b.fileno(), 0); os.dup2(b.fileno(), 1)\n"
+        "from stabcli.io.target import plan_targets\n"
+        "plan_targets('-', [('-o', '-')], False)\n"
+        "try:\n    plan_targets('-', [('-o', '-'), ('--transforms', '/dev/stdout')], False)\n"
+        "except Exception as e:\n    print(e, file=__import__('sys').stderr)\n")
+    res = subprocess.run([sys.executable, "-c", probe_script], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "named for both" in res.stderr, res.stderr
 
 
 def test_a_fifo_nobody_reads_times_out_at_the_stall_timeout(tmp_path, clip):
@@ -565,6 +581,13 @@ def test_a_stop_inside_a_c_extension_import_is_one_line(monkeypatch, capsys):
     cli_module(broken)
     with pytest.raises(ImportError):  # not a stop: not passed off as one
         entry._run("stabilize", "_fake_cli")
+    # A run's own failure line (a job of a batch, a run cut short) says the same.
+    from stabcli.errors import failure_line, is_internal
+
+    try:
+        main()
+    except ImportError as e:
+        assert failure_line(e) == ("interrupted", 130) and not is_internal(e)
 
 
 def test_a_stop_before_the_first_frame_leaves_nothing_and_is_an_interrupt(tmp_path, clip):

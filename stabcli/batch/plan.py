@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import glob
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from ..config import StabilizerConfig
 from ..errors import SettingError, StabError
@@ -108,7 +108,7 @@ def output_name(input_path: str, suffix: str = "_stab", ext: str | None = None) 
 
 
 def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | None = None,
-              transforms_dir: str | None = None, plot_dir: str | None = None) -> list[Job]:
+              transforms_dir: str | None = None, plot_dir: str | None = None, skip_existing: bool = False) -> list[Job]:
     """Expand ``specs`` and name every output; refuse two files that would write the same name.
 
     A file found by a folder scan or a pattern that is itself one of this
@@ -140,21 +140,38 @@ def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | 
         jobs.append(Job(len(jobs), os.path.abspath(path), out, path, trace, plots))
     if not jobs:
         raise StabError(f"{', '.join(specs)}: nothing to stabilize (every video found is an output of this batch)")
-    _refuse_writing_an_input(jobs)
-    return jobs
+    return _inputs_written(jobs, skip_existing)
 
 
-def _refuse_writing_an_input(jobs: list[Job]) -> None:
+def _inputs_written(jobs: list[Job], skip_existing: bool) -> list[Job]:
     """No job may write a file another job reads (``a.mp4 a_stab.mp4 -o ./``: the second is a's output):
-    each run checks its outputs against its own input only, and the jobs run in any order."""
-    from ..io.target import same_file
+    each run checks its outputs against its own input only, and the jobs run in any order. With
+    ``--skip-existing`` (a batch run again into its own folder, ``*.mp4`` expanded by the shell) such an
+    input is left out, as a folder scan leaves out its outputs; otherwise the batch is refused.
+    One stat per file: a batch of thousands is planned at once."""
+    def identity(path: str) -> tuple[int, int] | None:
+        try:
+            st = os.stat(path)
+        except OSError:
+            return None  # not there yet: no input is
+        return st.st_dev, st.st_ino
 
+    readers = {identity(j.input): j for j in jobs}
+    readers.pop(None, None)
+    dropped: set[int] = set()
     for job in jobs:
         for name in filter(None, (job.output, job.transforms)):
-            for other in jobs:
-                if other is not job and same_file(name, other.input):
-                    raise StabError(f"{other.label}: is an input of this batch and would be written as the output "
-                                    f"of {job.label}; give a --suffix or another -o folder, or leave it out")
+            other = readers.get(identity(name))
+            if other is None or other is job:
+                continue
+            if skip_existing and name == job.output:
+                dropped.add(other.index)
+                continue
+            raise StabError(f"{other.label}: is an input of this batch and would be written as the output of "
+                            f"{job.label}; give a --suffix or another -o folder, or leave it out "
+                            f"(--skip-existing: a batch run again into its own folder leaves its outputs out)")
+    kept = [j for j in jobs if j.index not in dropped]
+    return [replace(j, index=i) for i, j in enumerate(kept)]
 
 
 def check_output_folder(out_dir: str) -> None:

@@ -23,7 +23,7 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
     from ..errors import SettingError
 
     try:
-        jobs = batch.plan_jobs(inputs, output, suffix, out_ext, transforms, plot_dir)
+        jobs = batch.plan_jobs(inputs, output, suffix, out_ext, transforms, plot_dir, settings.skip_existing)
     except SettingError as e:
         fail(str(e), 2)
     except StabError as e:

@@ -18,6 +18,7 @@ from ..entry import CLOSED_STD_FDS, say
 from ..errors import StabError, failure_line, is_internal
 from ..io.sinks import FORMATS, SinkOptions, check_codec
 from ..io.sources import RAW_PIX_FMTS, SourceOptions
+from ..io.target import is_terminal_output
 from ..io.writer import STALL_TIMEOUT_S
 from ..settings import OptionError, build_config
 from ..smoothing import REGISTRY
@@ -204,6 +205,10 @@ def _config(o):
     return config
 
 
+#: Muxers FFmpeg names from an extension that write the container a --format asks for (or its subset).
+SAME_CONTAINER = {"mp4": {"mp4", "mov", "ipod", "3gp", "3g2", "psp", "ismv"}, "matroska": {"matroska", "webm"}}
+
+
 def _check_format_against_the_name(out_format: str, output: str) -> None:
     """--format is for stdout, URLs, FIFOs and devices; on a file it must be what the name says (raw
     pictures in ``out.mp4`` would be a file nothing can open)."""
@@ -213,7 +218,7 @@ def _check_format_against_the_name(out_format: str, output: str) -> None:
     if output == "-" or is_url(output) or written_in_place(output):
         return
     named = guess_muxer(output)
-    if named is not None and named != FORMATS[out_format]:
+    if named is not None and named not in SAME_CONTAINER.get(FORMATS[out_format], {FORMATS[out_format]}):
         raise click.UsageError(f"--format {out_format}: the name {output} says {named}; drop --format, or give "
                                f"the file the format's extension")
 
@@ -253,11 +258,13 @@ def _run_one(o, config, given) -> None:
     demuxer = {"y4m": "yuv4mpegpipe"}.get(o.input_format, o.input_format)
     if input == "-" and 0 in CLOSED_STD_FDS:
         fail("stdin is closed; pipe a video into it (ffmpeg -i in.mp4 -f nut - | stabilize - -o out.mp4)", 2)
-    if output == "-" and 1 in CLOSED_STD_FDS:
-        fail("stdout is closed; redirect it to a file or a pipe", 2)
-    if output == "-" and sys.stdout.isatty():
-        fail("stdout is a terminal, not a place for video; redirect it (-o - > out.nut, or | ffplay -) "
-             "or give a file", 2)
+    on_stdout = [flag for flag, path in (("-o", output), ("--stats-json", o.stats_json), ("--transforms", o.transforms))
+                 if path == "-"]
+    if on_stdout and 1 in CLOSED_STD_FDS:
+        fail(f"{on_stdout[0]} -: stdout is closed; redirect it to a file or a pipe", 2)
+    if is_terminal_output(output):
+        fail(f"{'stdout' if output == '-' else output} is a terminal, not a place for video; redirect it "
+             f"(-o - > out.nut, or | ffplay -) or give a file", 2)
     check_outputs([(f"-o {output}", output, None)]
                   + [(f"{flag} {path}", path, diag_opts) for flag, path in (("--show-tracks", o.show_tracks),
                                                                             ("--compare", o.compare)) if path],

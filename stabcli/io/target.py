@@ -26,7 +26,6 @@ from __future__ import annotations
 import errno
 import os
 import stat
-import sys
 from dataclasses import dataclass
 
 from ..errors import StabError
@@ -115,31 +114,64 @@ def same_file(a: str, b: str) -> bool:
     return os.path.realpath(a) == os.path.realpath(b)
 
 
-def _std_identity(fd: int) -> tuple[int, int] | None:
-    """(device, inode) of what a standard stream is redirected to: a file, a pipe or a socket; None for a
-    terminal or another device (``> /dev/null`` twice loses nothing) and for a closed stream."""
-    try:
-        st = os.fstat(fd)
-    except OSError:
+def _place(spec: str, fd: int, streams: bool) -> tuple[int, int] | None:
+    """(device, inode) of where ``spec`` reads or writes (``-``: the standard stream ``fd``), or None where
+    sharing loses nothing or cannot be told: an URL, a missing path, a device other than a terminal
+    (``/dev/null`` twice), a closed stream; and, unless ``streams``, anything but a regular file (stdin
+    and stdout may be the two ends of one socket, as under socat, inetd or systemd)."""
+    if is_url(spec):
         return None
-    if stat.S_ISREG(st.st_mode) or stat.S_ISFIFO(st.st_mode) or stat.S_ISSOCK(st.st_mode):
+    try:
+        st = os.fstat(fd) if spec == "-" else os.stat(spec)
+    except (OSError, ValueError):
+        return None
+    if stat.S_ISREG(st.st_mode):
         return st.st_dev, st.st_ino
+    if not streams:
+        return None
+    if stat.S_ISFIFO(st.st_mode) or stat.S_ISSOCK(st.st_mode):
+        return st.st_dev, st.st_ino
+    if stat.S_ISCHR(st.st_mode) and _is_terminal(spec, fd):
+        return st.st_rdev, 0
     return None
 
 
-def _same_place(a: str, fd_a: int, b: str, fd_b: int) -> bool:
+def _is_terminal(spec: str, fd: int) -> bool:
+    if spec == "-":
+        return os.isatty(fd)
+    try:
+        f = os.open(spec, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError:
+        return False
+    try:
+        return os.isatty(f)
+    finally:
+        os.close(f)
+
+
+def is_terminal_output(path: str) -> bool:
+    """Does ``path`` (``-``: stdout) write onto a terminal, whatever its spelling (``/dev/stdout``, ``/dev/tty``)?"""
+    try:
+        return stat.S_ISCHR((os.fstat(1) if path == "-" else os.stat(path)).st_mode) and _is_terminal(path, 1)
+    except OSError:
+        return False
+
+
+def _same_place(a: str, fd_a: int, b: str, fd_b: int, streams: bool = True) -> bool:
     """Do ``a`` and ``b`` name one file or stream? ``-`` is the standard stream ``fd_a`` / ``fd_b`` (stdin as an
     input, stdout as an output): ``-o -`` and ``--transforms /dev/stdout`` share it, and ``stabilize - -o
-    clip.mkv < clip.mkv`` reads the very file it would replace."""
+    clip.mkv < clip.mkv`` reads the very file it would replace. ``streams``: pipes, sockets and terminals
+    count (two outputs into one stream mix); without, only regular files do (an input and an output)."""
+    if a == b and fd_a == fd_b and not is_url(a):
+        return a == "-" or _place(a, fd_a, streams) is not None or not os.path.exists(a)
     if is_url(a) or is_url(b):
         return a == b
-    if a == "-" or b == "-":
-        if a == b and fd_a == fd_b:
-            return True
-        ia = _std_identity(fd_a) if a == "-" else _identity(a)
-        ib = _std_identity(fd_b) if b == "-" else _identity(b)
-        return ia is not None and ib is not None and ia[:2] == ib[:2]
-    return same_file(a, b)
+    ia, ib = _place(a, fd_a, streams), _place(b, fd_b, streams)
+    if ia is not None and ib is not None:
+        return ia == ib
+    if "-" in (a, b) or os.path.exists(a) or os.path.exists(b):
+        return False  # a stream or a device the other is not, or one that loses nothing
+    return os.path.realpath(a) == os.path.realpath(b)  # two spellings of a file not there yet
 
 
 @dataclass
@@ -210,8 +242,8 @@ class Target:
         """Write a small file whole (stats, a motion file) and put it in place; StabError naming it if that fails."""
         try:
             if self.path == "-":  # stdout, as for every other output (not a file named "-")
-                sys.stdout.buffer.write(data)
-                sys.stdout.buffer.flush()
+                with open(1, "wb", closefd=False) as f:
+                    f.write(data)
                 return self.commit()
             with open(self.write_path, "wb") as f:
                 f.write(data)
@@ -260,10 +292,10 @@ def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwri
             if _same_place(path, 1, other.path, 1):
                 also = f" ({other.path})" if other.path != path else ""
                 raise StabError(f"{path}: named for both {other.role}{also} and {role}; give each its own file")
-        if input_spec is not None and _reads_from(input_spec) and _same_place(input_spec, 0, path, 1):
+        if input_spec is not None and _reads_from(input_spec) and _same_place(input_spec, 0, path, 1, streams=False):
             raise StabError(f"{where}: output is the input file; choose another name")
         for read_role, read in reads:
-            if read and _same_place(os.fspath(read), 0, path, 1):
+            if read and _same_place(os.fspath(read), 0, path, 1, streams=False):
                 raise StabError(f"{where}: is the file this run reads for {read_role}; choose another name")
         target = Target(path, role, in_place=in_place, overwrite=overwrite)
         if not in_place:
