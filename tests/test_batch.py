@@ -2,6 +2,10 @@
 
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 from click.testing import CliRunner
@@ -9,7 +13,7 @@ from click.testing import CliRunner
 from stabcli.cli import main
 from stabcli.synth import shaky_clip, write_clip
 
-from .conftest import FPS, probe
+from .conftest import FPS, default_sigint, probe
 
 N = 30  # frames per clip: 1 s, enough for the smoother, quick to encode
 
@@ -186,3 +190,49 @@ def test_planning_a_batch_looks_at_each_file_a_few_times_not_once_per_pair(tmp_p
     monkeypatch.setattr(os, "stat", counted)
     jobs = plan_jobs([str(d)], f"{tmp_path}/out/", transforms_dir=str(tmp_path / "tr"))
     assert len(jobs) == n and calls < 20 * n, calls
+
+
+def test_ctrl_c_stops_the_batch_and_keeps_what_was_written(tmp_path):
+    src = tmp_path / "in"
+    src.mkdir()
+    long, _ = shaky_clip(900, (320, 180), FPS, shake_px=3.0, seed=9)
+    for name in ("x.mp4", "y.mp4", "z.mp4"):
+        write_clip(str(src / name), long, FPS)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--jobs", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=default_sigint)
+    def partial():  # x's hidden file, named with the pid of the worker writing it
+        return max(out.glob(".x_stab.partial.*.mp4"), key=lambda p: p.stat().st_size, default=None)
+
+    deadline = time.time() + 60
+    while time.time() < deadline and not ((p := partial()) and p.stat().st_size > 30_000):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    assert "interrupted" in row(err, str(src / "x.mp4"))
+    assert "not started" in row(err, str(src / "z.mp4"))
+    assert 0 < probe(out / "x_stab.mp4")["frames"] < 900
+    assert not (out / "z_stab.mp4").exists()
+
+
+def test_cluster_without_the_extra_says_what_to_install(tmp_path, clips, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import fails as if not installed
+    code, text = run_cli(clips, "-o", f"{tmp_path}/out/", "--cluster", "tcp://127.0.0.1:1", "-q")
+    assert code == 1 and "pip install stabcli[cluster]" in text
+
+
+def test_local_dask_cluster_writes_every_output(tmp_path, clips):
+    distributed = pytest.importorskip("distributed")
+    shutil.copy(clips / "notes.txt", clips / "broken.mp4")
+    out = tmp_path / "out"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        code, text = run_cli(clips, "-o", f"{out}/", "--cluster", cluster.scheduler_address)
+    assert code == 1, text
+    assert sorted(os.listdir(out)) == ["a_stab.mp4", "b_stab.mov", "c_stab.mkv"]
+    for name in os.listdir(out):
+        assert probe(out / name)["frames"] == N
+    assert "cannot open as video" in row(text, str(clips / "broken.mp4"))
