@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import pathlib
 
@@ -41,9 +42,10 @@ def clip_with_audio(tmp_path_factory, handheld):
     return path
 
 
-def read_frames(path) -> list[np.ndarray]:
+def read_frames(path, max_frames: int | None = None) -> list[np.ndarray]:
+    """The decoded frames of ``path`` (BGR), the first ``max_frames`` only when given (the rest is not decoded)."""
     with av.open(str(path)) as c:
-        return [f.to_ndarray(format="bgr24") for f in c.decode(video=0)]
+        return [f.to_ndarray(format="bgr24") for f in itertools.islice(c.decode(video=0), max_frames)]
 
 
 def probe(path) -> dict:

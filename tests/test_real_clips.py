@@ -43,7 +43,7 @@ def mark(clip):
 
 
 def head(path, n):
-    frames = read_frames(path)[:n]
+    frames = read_frames(path, n)  # the first n decoded, as --max-frames n reads them
     with av.open(str(path)) as c:
         fps = float(c.streams.video[0].average_rate)
     return frames, fps
