@@ -161,7 +161,7 @@ def test_existing_figures_are_not_replaced_without_y(tmp_path, clip):
 @pytest.mark.parametrize("stderr", ["full", "closed", "reader_gone"])
 def test_a_failing_stderr_does_not_cut_the_video(tmp_path, clip, stderr):
     out = tmp_path / "out.mp4"
-    write_clip(str(out), read_frames(clip)[:5], FPS)  # a complete earlier output, replaced with -y
+    write_clip(str(out), read_frames(clip, 5), FPS)  # a complete earlier output, replaced with -y
     args = [sys.executable, "-m", "stabcli", str(clip), "-o", str(out), "-y"]
     if stderr == "full":
         with open("/dev/full", "w") as full:
@@ -346,10 +346,29 @@ def test_a_stalled_output_times_out(stalled_fifo, long_clip):
     assert time.monotonic() - t0 < 30
 
 
+def _wait_until_blocked_in_a_pipe_write(pid: int, timeout: float = 30) -> None:
+    """Until a thread of ``pid`` sleeps in a pipe write (the FIFO is full: the run is blocked on its
+    output), however long the start-up takes on a loaded machine. Where /proc shows no wait channel
+    (none but "0" within 3 s), the fixed 3 s this test used to wait."""
+    t0 = time.monotonic()
+    any_channel = False
+    while time.monotonic() - t0 < timeout:
+        try:
+            chans = [open(f"/proc/{pid}/task/{tid}/wchan").read() for tid in os.listdir(f"/proc/{pid}/task")]
+        except OSError:  # the run has ended: the caller's check says so
+            return
+        if any("pipe_write" in c or c == "pipe_wait" for c in chans):  # pipe_wait: kernels before 5.6
+            return
+        any_channel = any_channel or any(c not in ("", "0") for c in chans)
+        if not any_channel and time.monotonic() - t0 >= 3:
+            return
+        time.sleep(0.05)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_an_interrupt_ends_a_run_blocked_on_its_output(stalled_fifo, long_clip, sig):
     proc = start(long_clip, "-o", stalled_fifo, "--format", "nut", "-q")  # default timeout: 10 s
-    time.sleep(3)
+    _wait_until_blocked_in_a_pipe_write(proc.pid)
     assert proc.poll() is None
     proc.send_signal(sig)
     t0 = time.monotonic()
