@@ -152,8 +152,9 @@ def test_ctrl_c_stops_the_batch_and_keeps_what_was_written(tmp_path):
     src = tmp_path / "in"
     src.mkdir()
     long, _ = shaky_clip(900, (320, 180), FPS, shake_px=3.0, seed=9)
-    for name in ("x.mp4", "y.mp4", "z.mp4"):
-        write_clip(str(src / name), long, FPS)
+    write_clip(str(src / "x.mp4"), long, FPS)
+    for name in ("y.mp4", "z.mp4"):  # the same clip, encoded once
+        shutil.copyfile(src / "x.mp4", src / name)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--jobs", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
