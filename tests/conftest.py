@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import itertools
 import os
 import pathlib
@@ -16,6 +18,46 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 SHARED_VIDEOS = REPO.parent / "shared" / "videos"
 FPS = 30.0
 SIZE = (320, 180)
+
+
+@contextlib.contextmanager
+def _turn(folder: pathlib.Path, alone: bool):
+    """A test's turn on the machine: shared with the other workers' tests, or ``alone``.
+
+    A readers-writer lock on two files (flock). A test that must run alone first
+    takes the gate, so no other test starts while it waits for the running ones
+    to end; every other test passes through the gate and shares the lock.
+    """
+    with open(folder / "realtime.gate", "a") as gate, open(folder / "realtime.lock", "a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        finally:
+            fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """Under pytest-xdist a test marked ``realtime`` runs while no other test does.
+
+    Such a test keeps pace with the clock (a --realtime run, a UDP stream) and
+    bounds what a busy machine may cost it (frames dropped as stale, late
+    wake-ups); those bounds were set with the whole machine to itself, as in a
+    serial run, and another worker's x264 or fuzz runs would eat into them.
+    The lock spans setup and teardown, so a module fixture being made on
+    another worker counts as a running test. A serial run (-n 0) takes no lock.
+    """
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        yield
+        return
+    # The run's own temporary root, shared by its workers (each has basetemp ROOT/popen-gwN).
+    folder = item.config._tmp_path_factory.getbasetemp().parent
+    with _turn(folder, alone=item.get_closest_marker("realtime") is not None):
+        yield
 
 
 @pytest.fixture(scope="session")

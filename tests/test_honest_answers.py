@@ -349,6 +349,7 @@ def test_mpeg4_encoder_takes_a_matroska_input(tmp_path, ext):
 
 # --------------------------------------------------------------------------- 17: --live on a file
 
+@pytest.mark.realtime
 def test_live_on_a_file_is_paced_not_decimated(tmp_path):
     import json
     import time
@@ -387,6 +388,7 @@ def _send_udp(port: int, n: int, fps: int = 30) -> None:
             c.mux(p)
 
 
+@pytest.mark.realtime
 def test_udp_input_keeps_its_first_frames_and_fps_leaves_out_the_waits(tmp_path):
     import socket
     import threading

@@ -128,6 +128,7 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.realtime
 def test_udp_stream_to_localhost_is_received(clip_with_audio):
     port = free_udp_port()
     got = {}
@@ -154,6 +155,7 @@ def test_udp_stream_to_localhost_is_received(clip_with_audio):
     assert got.get("frames", 0) >= 80
 
 
+@pytest.mark.realtime
 def test_realtime_paces_a_file_and_reports_latency(tmp_path, clip_with_audio):
     stats = tmp_path / "stats.json"
     import time
@@ -350,6 +352,7 @@ def test_read_to_written_counts_the_frames_an_encoder_holds_back():
     assert got[0] >= 0.06, got
 
 
+@pytest.mark.realtime
 def test_realtime_decodes_each_frame_when_a_live_feed_would_send_it(clip_with_audio):
     # A live feed sends frame n at its time, so it is decoded then: a rehearsal that decoded
     # it as soon as frame n - 1 was handed over (and held it) put the decode on top of the
@@ -383,6 +386,7 @@ def test_realtime_decodes_each_frame_when_a_live_feed_would_send_it(clip_with_au
     assert np.percentile(np.diff(read_at), 10) > 0.3 * period, np.diff(read_at)
 
 
+@pytest.mark.realtime
 def test_realtime_a_consumer_slower_than_the_feed_gets_fresh_frames_not_a_growing_delay():
     # The start-up allowance (a network input's probe burst, worked off rather than dropped) must
     # not hold back the live policy for a paced file when the work is slower than the feed: the

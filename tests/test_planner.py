@@ -282,6 +282,7 @@ def test_hovering_drone_loses_5x_its_jitter_at_zero_delay_with_the_planner(hover
     assert hover_reduction(hover, method="planner") >= 5
 
 
+@pytest.mark.realtime
 def test_live_feed_takes_the_planner_with_a_delay(tmp_path, clip_with_audio):
     """--delay is a live mode: a --realtime run keeps every frame, as many out as in."""
     import json

@@ -328,6 +328,7 @@ class _Timed:
         self.view.close()
 
 
+@pytest.mark.realtime
 def test_a_client_that_never_reads_does_not_stall_the_run(tmp_path, clip):
     view = ViewTap("127.0.0.1:0")
     port = view.server.port
