@@ -134,7 +134,9 @@ def test_udp_stream_to_localhost_is_received(clip_with_audio):
     got = {}
 
     def receive():
-        with av.open(f"udp://127.0.0.1:{port}?timeout=8000000", format="mpegts", timeout=15) as c:
+        # Opening waits up to 15 s for the sender's first datagrams (its start-up); once the stream
+        # flows, 2 s without a datagram is its end (it sends 30 a second), not the 8 s of the socket.
+        with av.open(f"udp://127.0.0.1:{port}?timeout=8000000", format="mpegts", timeout=(15, 2)) as c:
             n = 0
             try:
                 for _ in c.decode(video=0):
