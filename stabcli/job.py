@@ -191,7 +191,7 @@ def _stabilizer(run: _Run):
         # feedback, trace), only the measuring skipped, so it gives what one pass would.
         motion = motionfile.read_motion(run.motion_file, config, info)
         stab = Stabilizer(config, fps=info.fps, on_frame=run.on_frame, on_output=on_output, motion=motion)
-    elif needs_two_passes(config) or run.motion_file is not None:
+    elif needs_two_passes(config):
         plan = first_pass(run.input_spec, info, config, run.source_opts or SourceOptions(), run.live,
                           run.max_frames, run.analysis_progress, run.motion_file)
         stab = PlannedStabilizer(plan, config, info.fps, on_frame=run.on_frame, on_output=on_output)

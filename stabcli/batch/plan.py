@@ -149,19 +149,14 @@ def _inputs_written(jobs: list[Job], skip_existing: bool) -> list[Job]:
     ``--skip-existing`` (a batch run again into its own folder, ``*.mp4`` expanded by the shell) such an
     input is left out, as a folder scan leaves out its outputs; otherwise the batch is refused.
     One stat per file: a batch of thousands is planned at once."""
-    def identity(path: str) -> tuple[int, int] | None:
-        try:
-            st = os.stat(path)
-        except OSError:
-            return None  # not there yet: no input is
-        return st.st_dev, st.st_ino
+    from ..io.target import file_id
 
-    readers = {identity(j.input): j for j in jobs}
-    readers.pop(None, None)
+    readers = {file_id(j.input): j for j in jobs}
+    readers.pop(None, None)  # an output not there yet is no input
     dropped: set[int] = set()
     for job in jobs:
         for name in filter(None, (job.output, job.transforms)):
-            other = readers.get(identity(name))
+            other = readers.get(file_id(name))
             if other is None or other is job:
                 continue
             if skip_existing and name == job.output:

@@ -106,6 +106,12 @@ def _identity(path: str) -> tuple[int, int, int] | None:
     return st.st_dev, st.st_ino, st.st_ctime_ns
 
 
+def file_id(path: str) -> tuple[int, int] | None:
+    """(device, inode) of the file at ``path`` (links followed); None when there is none."""
+    ident = _identity(path)
+    return None if ident is None else ident[:2]
+
+
 def same_file(a: str, b: str) -> bool:
     """Do two paths name one file (any spelling, a symbolic or a hard link)?"""
     ia, ib = _identity(a), _identity(b)
