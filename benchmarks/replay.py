@@ -1,7 +1,7 @@
 """Replay cached raw motion through the live smoothers: a path-level quality estimate in seconds.
 
     python benchmarks/replay.py [--motion DIR] [--modes kalman,planner,planner@2,lag] [--frames 100]
-                                [--bands] [--zoom 1.111]
+                                [--bands] [--zoom 1.111] [--best-of] [--jobs 2]
 
 Exploration only: the figures that count come from ``benchmarks/quality.py``
 (encoded output, independent phase-correlation metric). This script skips
@@ -14,6 +14,12 @@ high-pass (``stabcli.metrics.highpass_residual``, x and y) of the raw path
 over that of the shown path (raw + limited correction), both in input pixels,
 so a larger crop does not flatter a mode.
 
+A mode is ``NAME[@DELAY][{KEY=VALUE:...}]``: the braces set fields of
+``SmoothingConfig`` (``time_constant_s``) or, for the planners, of their
+``PlannerTuning`` (``planner-hp{highpass_weight=300:ar_damping_s=0.8}``).
+``--best-of`` adds the best of the listed modes per clip, chosen in hindsight:
+how much a smoother that picked its tuning per clip could gain at most.
+
 ``--bands`` adds, per clip and mode, the RMS of the shown path's residual in
 frequency bands (0.2-1, 1-3, 3-8 and 8-15 Hz) over the raw path's, so one
 sees *where* a mode keeps the shake. ``cut`` is the number of frames the
@@ -25,8 +31,10 @@ from __future__ import annotations
 import argparse
 import glob
 import os
+import re
 import subprocess
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 
 import numpy as np
@@ -113,11 +121,89 @@ def band_rms(path: np.ndarray, fps: float, lo: float, hi: float, trim: int = 5) 
     return float(np.sqrt((y**2).sum(1).mean()))
 
 
-def smoothing_for(mode: str):
+MODE = re.compile(r"^(?P<name>[\w-]+)(?:@(?P<delay>\d+))?(?:\{(?P<sets>[^}]*)\})?$")
+
+
+def split_modes(text: str) -> list[str]:
+    """The comma-separated modes of ``--modes``; commas inside braces belong to their mode."""
+    return [m for m in re.split(r",(?![^{]*\})", text) if m]
+
+
+def parse_mode(mode: str):
+    """(SmoothingConfig, tuning overrides) of ``NAME[@DELAY][{KEY=VALUE:...}]``."""
+    from dataclasses import fields
+
     from stabcli.config import SmoothingConfig
 
-    name, _, delay = mode.partition("@")
-    return replace(SmoothingConfig(), method=name, delay_frames=int(delay or 0))
+    m = MODE.match(mode)
+    if not m:
+        raise SystemExit(f"replay: bad mode {mode!r} (NAME[@DELAY][{{KEY=VALUE:...}}])")
+    from stabcli.smoothing.planner import PlannerTuning
+
+    cfg_keys = {f.name for f in fields(SmoothingConfig)}
+    tune_keys = {f.name for f in fields(PlannerTuning)}
+    cfg, tune = {}, {}
+    for item in filter(None, (m["sets"] or "").split(":")):
+        key, _, value = item.partition("=")
+        if key not in cfg_keys | tune_keys:
+            raise SystemExit(f"replay: {mode!r}: {key!r} is neither a SmoothingConfig nor a PlannerTuning field")
+        (cfg if key in cfg_keys else tune)[key] = _number(value)
+    return replace(SmoothingConfig(), method=m["name"], delay_frames=int(m["delay"] or 0), **cfg), tune
+
+
+def _number(text: str):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def smoother_for(mode: str, fps: float, size, zoom: float):
+    """The smoother of ``mode`` for one clip, its planner tuning overridden as the braces say."""
+    from stabcli.smoothing import make_smoother
+
+    cfg, tune = parse_mode(mode)
+    sm = make_smoother(cfg, fps, size, zoom)
+    if tune:
+        from stabcli.smoothing.base import Stream
+        from stabcli.smoothing.planner import PlannerSmoother
+
+        if not isinstance(sm, PlannerSmoother):
+            raise SystemExit(f"replay: {mode!r}: only the planners take tuning fields")
+        sm = PlannerSmoother(cfg, Stream(float(fps), (int(size[0]), int(size[1])), float(zoom)),
+                             cfg.delay_frames, replace(sm.tune, **tune))
+    return cfg, sm
+
+
+def smoothing_for(mode: str):
+    return parse_mode(mode)[0]
+
+
+def score_clip(path: str, modes: list[str], frames: int, zoom: float, bands: bool):
+    """(clip name, [(ratio, cut frames) per mode], band lines) of one motion file."""
+    params, cuts, dts, fps, size = load(path)
+    if frames:
+        params, cuts, dts = params[:frames], cuts[:frames], dts[:frames]
+    cells, band_rows = [], []
+    for m in modes:
+        cfg, sm = smoother_for(m, fps, size, zoom)
+        shown, raw, factor = replay(params, cuts, dts, fps, size, cfg, zoom, smoother=sm)
+        cells.append((hf(raw, fps) / max(hf(shown, fps), 1e-9), int((factor < 1).sum())))
+        if bands:
+            band_rows.append([band_rms(shown, fps, lo, hi) / max(band_rms(raw, fps, lo, hi), 1e-9)
+                              for lo, hi in BANDS])
+    lines = []
+    if bands:
+        _, raw, _ = replay(params, cuts, dts, fps, size, smoothing_for("none"), zoom)
+        lines.append("  raw px per band " + " ".join(f"{band_rms(raw, fps, lo, hi):6.2f}" for lo, hi in BANDS))
+        lines += [f"  {m:14s} kept " + " ".join(f"{v:6.2f}" for v in b) for m, b in zip(modes, band_rows)]
+    return os.path.splitext(os.path.basename(path))[0][:26], cells, lines
+
+
+def gmean(values) -> float:
+    return float(np.exp(np.mean(np.log(np.maximum(values, 1e-9)))))
 
 
 def main(argv=None) -> int:
@@ -128,6 +214,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=100, help="first N frames of each clip (0: all)")
     ap.add_argument("--zoom", type=float, default=1 / 0.9, help="crop magnification (default: 10 %% crop)")
     ap.add_argument("--bands", action="store_true", help="per-band residual share")
+    ap.add_argument("--best-of", action="store_true", help="add the best mode per clip, in hindsight")
+    ap.add_argument("--jobs", type=int, default=1, help="clips replayed at once (processes)")
     args = ap.parse_args(argv)
     if args.detect:
         detect_missing(args.motion, max(args.frames, 300))
@@ -135,31 +223,36 @@ def main(argv=None) -> int:
     if not files:
         print(f"no motion files in {args.motion} (run with --detect)")
         return 1
-    modes = args.modes.split(",")
+    modes = split_modes(args.modes)
+    for m in modes:
+        parse_mode(m)  # a bad mode fails before the first clip
     table = {m: [] for m in modes}
-    print(f"{'clip':26s}" + "".join(f"{m:>14s}" for m in modes) + "   (ratio raw/shown HF; cut frames)")
-    for path in files:
-        params, cuts, dts, fps, size = load(path)
-        if args.frames:
-            params, cuts, dts = params[: args.frames], cuts[: args.frames], dts[: args.frames]
-        cells, bands = [], []
-        for m in modes:
-            shown, raw, factor = replay(params, cuts, dts, fps, size, smoothing_for(m), args.zoom)
-            r = hf(raw, fps) / max(hf(shown, fps), 1e-9)
-            table[m].append(r)
-            cells.append(f"{r:8.2f} ({int((factor < 1).sum()):3d})")
-            if args.bands:
-                bands.append([band_rms(shown, fps, lo, hi) / max(band_rms(raw, fps, lo, hi), 1e-9)
-                              for lo, hi in BANDS])
-        name = os.path.splitext(os.path.basename(path))[0][:26]
-        print(f"{name:26s}" + "".join(f"{c:>14s}" for c in cells))
-        if args.bands:
-            _, raw, _ = replay(params, cuts, dts, fps, size, smoothing_for("none"), args.zoom)
-            rawb = " ".join(f"{band_rms(raw, fps, lo, hi):6.2f}" for lo, hi in BANDS)
-            print(f"  raw px per band {rawb}")
-            for m, b in zip(modes, bands):
-                print(f"  {m:14s} kept " + " ".join(f"{v:6.2f}" for v in b))
-    print(f"{'median':26s}" + "".join(f"{np.median(table[m]):14.2f}" for m in modes))
+    best_col = []
+    width = 14
+    labels = [m if len(m) < width else f"#{i + 1}" for i, m in enumerate(modes)]
+    for i, (m, label) in enumerate(zip(modes, labels)):
+        if label != m:
+            print(f"#{i + 1}: {m}")
+    print(f"{'clip':26s}" + "".join(f"{label:>{width}s}" for label in labels)
+          + (f"{'best':>{width}s}" if args.best_of else "") + "   (ratio raw/shown HF; cut frames)")
+    with ProcessPoolExecutor(max(args.jobs, 1)) as pool:
+        runs = pool.map(score_clip, files, *zip(*[(modes, args.frames, args.zoom, args.bands)] * len(files)))
+        for name, cells, lines in runs:
+            for m, (r, _) in zip(modes, cells):
+                table[m].append(r)
+            row = "".join(f"{f'{r:8.2f} ({cut:3d})':>{width}s}" for r, cut in cells)
+            if args.best_of:
+                i = int(np.argmax([r for r, _ in cells]))
+                best_col.append(cells[i][0])
+                row += f"{f'{cells[i][0]:.2f} #{i + 1}':>{width}s}"
+            print(f"{name:26s}" + row, flush=True)
+            for line in lines:
+                print(line)
+    cols = [table[m] for m in modes] + ([best_col] if args.best_of else [])
+    print(f"{'median':26s}" + "".join(f"{np.median(c):{width}.3f}" for c in cols))
+    print(f"{'geometric mean':26s}" + "".join(f"{gmean(c):{width}.3f}" for c in cols))
+    if args.best_of:
+        print("best: the best of the modes per clip, in hindsight (#k: the k-th mode)")
     return 0
 
 

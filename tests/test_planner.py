@@ -1,5 +1,7 @@
 """The crop-aware planner: its own contract beyond the one every smoother keeps."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -135,6 +137,45 @@ def test_a_new_shot_starts_from_its_own_pose(tune, delay):
         out[s.index] = s.path
     corr = np.array([out[i][0] for i in range(n, n + 90)]) - still[:, 0]
     assert np.abs(corr).max() < 1e-6, np.abs(corr).max()
+
+
+def _pan_lag_and_overshoot(tune, size, speed):
+    """(lag s, px past the stop) of a pan easing in at 2 s and out at 8 s, 1 px shake, shown at 30 fps."""
+    n = int(12 * FPS)
+    t = np.arange(n) / FPS
+    x = np.cumsum(speed * np.clip(np.minimum(t - 2, 9 - t), 0, 1)) / FPS
+    path = np.zeros((n, 4))
+    rng = np.random.default_rng(3)
+    path[:, 0] = x + rng.normal(0, 1, n)
+    path[:, 1] = rng.normal(0, 1, n)
+    sm = PlannerSmoother(SmoothingConfig(), Stream(FPS, size, ZOOM), 0, tune)
+    out = []
+    for p in path:
+        for s in sm.push(p, 1 / FPS):
+            sm.applied(s.index, s.path, 0.0)
+            out.append(s.path[0])
+    out = np.array(out)
+    steady = (t > 3) & (t < 8)
+    err = [np.std((out[k:] - x[: n - k])[steady[k:]]) for k in range(40)]
+    return int(np.argmin(err)) / FPS, float(np.abs(out[t > 9] - x[-1]).max())
+
+
+@pytest.mark.parametrize("size,speed", [((1920, 1080), 150.0), ((640, 360), 60.0)])
+def test_planner_hp_keeps_up_with_a_deliberate_pan(size, speed):
+    """The speed cost is measured from a pan's own velocity, so the view keeps up with it instead
+    of trailing to the crop's edge and running past the stop (measured from zero: 0.67 s and 40 px
+    at 1080p, 0.43 s and 11 px at 640x360)."""
+    lag, over = _pan_lag_and_overshoot(HIGHPASS, size, speed)
+    old_lag, old_over = _pan_lag_and_overshoot(replace(HIGHPASS, speed_ref_gain=0.0), size, speed)
+    assert lag <= 0.8 * old_lag and lag <= 0.41, (lag, old_lag)
+    assert over <= 0.6 * old_over, (over, old_over)
+
+
+@pytest.mark.parametrize("amp", (20.0, 60.0))
+def test_planner_hp_sway_is_never_taken_for_a_pan(amp):
+    """Slow sway of tens of px stays inside the dead zone of the pan's velocity: the output moves
+    no more than the camera (a reference velocity with no dead zone reached 1.04x at 60 px)."""
+    assert max(response(f, 0, amp, tune="planner-hp") for f in (0.05, 0.1, 0.2, 0.3, 0.5)) <= 1.0
 
 
 def test_planner_hp_gives_the_roll_the_margin_only_when_the_camera_rolls():

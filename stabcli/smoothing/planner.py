@@ -136,6 +136,10 @@ class PlannerTuning:
     cost: str = "smooth"
     highpass_weight: float = 100.0  # W of the high-pass cost, relative to the pull w0 = 1
     highpass_speed: float = 0.0  # w1 = highpass_speed * T^2: a speed cost beside the high-pass
+    # The speed cost measured from this share of a deliberate move's velocity (the slow filter's,
+    # less a dead zone of speed_ref_deadzone frame widths / heights a second: sway stays shake).
+    speed_ref_gain: float = 0.0
+    speed_ref_deadzone: float = 0.03
     centre_tau_s: float | None = None  # the prediction's own damped Kalman filter (None: the one above)
     rotation_adapt: bool = False  # the angle's share of the margin follows the roll's share of the shake
     rotation_share_max: float = 0.95  # ... up to this share (rotation_share is then the least)
@@ -177,11 +181,20 @@ class PlannerTuning:
 #: * the angle gets 20-95 % of the margin, as the roll's share of the shake: a fixed half of it
 #:   took the translation's budget (1.58 against 1.67 at 300 frames for a fifth), a fixed fifth
 #:   left a rolling camera's roll in (1.2x less roll instead of 12x);
+#: * the speed cost is measured from a deliberate move's velocity (:meth:`PlannerSmoother._deliberate_velocity`):
+#:   a 150 px/s pan at 1080p (1 px shake) trails by 0.40 s instead of 0.67 and runs 17 px past its
+#:   stop instead of 40 (at 640x360, 60 px/s: 0.33 s against 0.43, 6 px against 11), the limiter cuts
+#:   1 frame of it instead of 18; replay level (1.716 -> 1.721 / 2.505 -> 2.507, pan_with_shake 6.38
+#:   -> 6.80); the response to sway of 3-60 px stays as it was (<= 0.999), a +-150 px sweep at 0.05 Hz
+#:   goes 0.987 -> 1.005 (0.8 px at its turns; 1.022 with a 30 % crop at 0.1 Hz, a sweep across half
+#:   the frame). With a 30 % crop a 1080p pan trails 0.40 s instead of 0.70. A share of 1 or a 2 s dead
+#:   zone trailed less (0.27 s) but moved up to 1.015x the camera on the 10 % crop's sweeps
+#:   (``python benchmarks/pan_follow.py --modes "planner-hp,planner-hp{speed_ref_gain=0}" --crops 10,30``);
 #: * the tube of the predicted frames is the wall (a tube narrowed by the jitter, the smooth
 #:   planner's, did nothing here) and no budget-driven strength bank: the cost itself follows pans.
 HIGHPASS = PlannerTuning(cost="highpass", adapt=False, jitter_k=0.0, velocity_gain=0.0, budget_share=0.9,
                          rotation_share=0.2, scale_share=0.05, highpass_weight=1000.0, highpass_speed=12.0,
-                         centre_tau_s=0.1, rotation_adapt=True, predictor="ar")
+                         centre_tau_s=0.1, rotation_adapt=True, predictor="ar", speed_ref_gain=0.85)
 
 
 def _diff(n: int, order: int) -> np.ndarray:
@@ -246,6 +259,12 @@ def highpass_matrices(n_vars: int, n_hist: int, t_frames: float, tune: PlannerTu
     return M, G
 
 
+def speed_reference(n_vars: int, n_hist: int, t_frames: float, tune: PlannerTuning) -> np.ndarray:
+    """The plan's linear term per px/frame of reference velocity (the speed cost measured from it)."""
+    n = n_hist + n_vars
+    return tune.highpass_speed * t_frames**2 * (_diff(n, 1)[:, n_hist:].T @ np.ones(n - 1))
+
+
 class PlannerSmoother:
     """Receding-horizon planner; ``lag_frames`` = ``delay`` (0 = live)."""
 
@@ -269,6 +288,7 @@ class PlannerSmoother:
             self.n_hist = 2 * radius
             M, G = highpass_matrices(self.n_vars, self.n_hist, t_frames, tune)
             self._bank.append((M, G, np.linalg.inv(M)))
+            self._speed_ref = speed_reference(self.n_vars, self.n_hist, t_frames, tune)
         else:
             self.horizon = max(4, round(tune.horizon_s * stream.fps))
             self.n_vars = delay + 1 + self.horizon
@@ -463,6 +483,21 @@ class PlannerSmoother:
         self.M, self.G, self.M_inv = self._bank[level]
         self._level = level
 
+    def _deliberate_velocity(self) -> np.ndarray:
+        """The x/y velocity (px per frame) the speed cost is measured from: a pan's, not the shake's.
+
+        Measured from zero, the speed cost that keeps the plan from carrying slow sway further than
+        the camera also held a pan back to the crop's edge (a 150 px/s pan at 1080p trailed by
+        0.67 s and ran 40 px past its stop). Only the part of the slow filter's velocity that would
+        cross ``speed_ref_deadzone`` of the frame in a second counts (3 %: the default crop's margin
+        in 1.5 s, whatever the crop): sway and shake are slower than that or too fast for the slow
+        filter, so the response to them stays <= 1. (A dead zone scaled with the margin left a
+        large crop's pans trailing by 0.7 s.)
+        """
+        v = self._kf.velocity[:2] * self.scale[:2]  # px/s
+        v0 = self.tune.speed_ref_deadzone * np.asarray(self.size, float)
+        return self.tune.speed_ref_gain * np.sign(v) * np.maximum(np.abs(v) - v0, 0.0) * self._dt
+
     def _angle_box(self) -> float:
         """The angle's share of the margin (raw units): fixed, or, with ``rotation_adapt``, as large as
         the roll's share of the shake at the frame's corners (between ``rotation_share`` and
@@ -483,6 +518,8 @@ class PlannerSmoother:
         anchor = self._plan[1] if self._plan is not None else c[0]
         b = self.G @ hist + c
         b[0] += self.wa * anchor
+        if self.tune.speed_ref_gain:
+            b[:, :2] += np.outer(self._speed_ref, self._deliberate_velocity())
         z = self.M_inv @ b
         self._free = z[0].copy()  # the plan's first frame with no crop bound, for _kept
         if not self.cropped:
