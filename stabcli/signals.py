@@ -6,6 +6,11 @@ or SIGUSR1. Left at their defaults they kill the process and leave a hidden,
 unplayable partial file; here each raises :class:`Stopped` (a
 ``KeyboardInterrupt``), so the run finalises what it wrote and exits 130.
 
+So do the less common ones whose default also kills: SIGSTKFLT, SIGTRAP (sent, not a
+debugger's) and the real-time signals SIGRTMIN..SIGRTMAX, which a robot's supervisor may use
+as its own stop. Left out: the faults a program cannot go on from (SIGSEGV, SIGBUS, SIGFPE,
+SIGILL, SIGSYS, SIGABRT) and SIGKILL / SIGSTOP, which no program can catch.
+
 A signal the parent process set to *ignored* stays ignored (``nohup``, a batch
 worker that leaves Ctrl-C to its parent): that was someone's decision.
 """
@@ -17,15 +22,24 @@ from contextlib import contextmanager
 
 #: Signals whose default action ends the process and that a program may catch.
 STOP_SIGNALS = ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGALRM", "SIGVTALRM",
-                "SIGPROF", "SIGXCPU", "SIGIO", "SIGPWR")
+                "SIGPROF", "SIGXCPU", "SIGIO", "SIGPWR", "SIGSTKFLT", "SIGTRAP", "SIGEMT", "SIGLOST")
+
+
+def signal_name(signum: int) -> str:
+    """``SIGTERM``; a real-time signal as ``SIGRTMIN+3`` (the enum names only its ends)."""
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        low = getattr(signal, "SIGRTMIN", None)
+        return f"SIGRTMIN+{signum - low}" if low is not None and signum > low else f"signal {signum}"
 
 
 class Stopped(KeyboardInterrupt):
     """A signal asked the run to end; ``signame`` says which (``SIGTERM``)."""
 
     def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signame = signal.Signals(signum).name
+        super().__init__(signal_name(signum))
+        self.signame = signal_name(signum)
 
 
 def _raise_stopped(signum, frame):
@@ -37,6 +51,8 @@ def _signals():
         sig = getattr(signal, name, None)
         if sig is not None:
             yield sig
+    if hasattr(signal, "SIGRTMIN"):
+        yield from range(signal.SIGRTMIN, signal.SIGRTMAX + 1)
 
 
 def _install(handler) -> list:

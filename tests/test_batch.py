@@ -65,6 +65,17 @@ def test_folder_input_takes_its_videos_only(tmp_path, clips):
     assert sorted(os.listdir(out)) == ["a-steady.mkv", "b-steady.mkv", "c-steady.mkv"]
 
 
+def test_a_folder_scan_passes_over_fifos_and_folders_named_like_videos(tmp_path, clips):
+    """A FIFO named d.mp4 in the folder blocked the whole batch on its open, for ever."""
+    os.mkfifo(clips / "d.mp4")
+    (clips / "e.mov").mkdir()
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "stabcli", str(clips), "-o", f"{out}/", "--jobs", "1", "-q"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert sorted(os.listdir(out)) == ["a_stab.mp4", "b_stab.mov", "c_stab.mkv"]
+
+
 def test_pattern_is_expanded_when_the_shell_did_not(tmp_path, clips):
     out = tmp_path / "out"
     code, text = run_cli(str(clips / "*.m[pk][4v]"), "-o", f"{out}/", "--jobs", "1", "-q")

@@ -487,14 +487,24 @@ def test_a_tcp_peer_that_stops_reading(long_clip):
 
 # --- 7. every catchable signal, and a batch's workers ----------------------------------------------
 
-@pytest.mark.parametrize("sig", ["SIGHUP", "SIGQUIT", "SIGUSR1", "SIGALRM", "SIGTERM"])
+def _signum(name: str) -> int:
+    """``SIGTERM`` or a real-time ``SIGRTMIN+N`` as a number."""
+    base, _, k = name.partition("+")
+    return getattr(signal, base) + int(k or 0)
+
+
+# SIGSTKFLT, SIGTRAP and the real-time signals killed the run and left an unplayable partial file.
+@pytest.mark.parametrize("sig", ["SIGHUP", "SIGQUIT", "SIGUSR1", "SIGALRM", "SIGTERM", "SIGSTKFLT", "SIGTRAP",
+                                 "SIGRTMIN+2"])
 def test_every_stop_signal_keeps_a_playable_file(tmp_path, batch_clip, sig):
+    if not hasattr(signal, sig.partition("+")[0]):
+        pytest.skip(f"{sig} is not on this platform")
     # The 40 s clip: the muxer writes its first 256 KB at once, 85 % into the 20 s one (under 2 s
     # of work now), so a signal sent when the partial file has grown could land after the end.
     out = tmp_path / "out.mp4"
     proc = start(batch_clip, "-o", out, "-q")
     wait_for_partial(tmp_path, "out")
-    proc.send_signal(getattr(signal, sig))
+    proc.send_signal(_signum(sig))
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
     line = [ln for ln in err.splitlines() if ln.strip()]

@@ -57,13 +57,16 @@ def expand_inputs(specs: list[str]) -> list[tuple[str, bool]]:
 
     A folder gives its video files (by extension, not recursive, sorted); a
     pattern that is not an existing file is expanded here as well, for shells
-    (Windows) and callers (subprocess lists) that do not expand it. A folder or
+    (Windows) and callers (subprocess lists) that do not expand it. Both take
+    regular files only (FIFOs and folders named like videos are left out). A folder or
     pattern that yields no video is an error: it is almost always a typo.
     """
     found: list[tuple[str, bool]] = []
     for spec in specs:
         if os.path.isdir(spec):
-            names = sorted(n for n in os.listdir(spec) if _is_video_name(n))
+            # Regular files only: a FIFO named like a video blocked the whole batch on its open,
+            # waiting for a writer that never came; a folder named like one is no video either.
+            names = sorted(n for n in os.listdir(spec) if _is_video_name(n) and os.path.isfile(os.path.join(spec, n)))
             if not names:
                 raise StabError(f"{spec}: no video files in this folder ({' '.join(VIDEO_EXTS)})")
             found += [(os.path.join(spec, n), False) for n in names]
