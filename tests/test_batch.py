@@ -130,6 +130,25 @@ def test_skip_existing_skips_complete_and_redoes_partial_outputs(tmp_path, clips
     assert "ok" in row(text, str(clips / "b.mov")) and "ok" in row(text, str(clips / "c.mkv"))
 
 
+def test_skip_existing_replaces_only_what_an_earlier_run_left(tmp_path, clips):
+    """Under an output's name a file that is no video (notes) was replaced without -y, and a link
+    to the input itself was "skipped (already complete)"."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a_stab.mp4").write_text("my notes, not a video\n")
+    os.symlink(clips / "b.mov", out / "b_stab.mov")
+    code, text = run_cli(clips / "a.mp4", clips / "b.mov", clips / "c.mkv", "-o", out, "--skip-existing",
+                         "--jobs", "1")
+    assert code == 1, text
+    assert "already exists" in row(text, str(clips / "a.mp4"))
+    assert (out / "a_stab.mp4").read_text() == "my notes, not a video\n"
+    assert "output is the input" in row(text, str(clips / "b.mov"))
+    assert probe(clips / "b.mov")["frames"] == N
+    assert "ok" in row(text, str(clips / "c.mkv"))
+    code, text = run_cli(clips / "a.mp4", "-o", out, "--skip-existing", "-y", "--jobs", "1", "-q")
+    assert code == 0 and probe(out / "a_stab.mp4")["frames"] == N
+
+
 def test_transforms_and_plots_per_file(tmp_path, clips):
     tr, pl = tmp_path / "traces", tmp_path / "plots"
     code, text = run_cli(clips / "a.mp4", clips / "b.mov", "-o", f"{tmp_path}/out/", "--transforms", tr,

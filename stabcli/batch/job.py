@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 from ..errors import failure_line
 from .plan import BatchSettings, Job
-from .resume import output_is_complete, playable_frames
+from .resume import is_video_file, output_is_complete, playable_frames
 
 #: Seconds between progress messages from a worker (and between stop-flag
 #: checks on a cluster, where each check is a round trip to the scheduler).
@@ -66,12 +66,19 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
         result.status = "cancelled"
         return result
     overwrite = settings.overwrite
-    if settings.skip_existing and os.path.exists(job.output):
+    if settings.skip_existing and os.path.lexists(job.output):
+        from ..io.target import same_file
+
+        if same_file(job.input, job.output):  # a link to the input is no finished output of it
+            return _failed(result, f"{job.output}: output is the input file; choose another name", job)
         if output_is_complete(job.input, job.output, settings.max_frames):
             result.status = "skipped"
             result.frames = playable_frames(job.output) or 0
             return result
-        overwrite = True  # an interrupted or damaged output of an earlier batch: redo it
+        # A shorter or cut-short video is what an interrupted or crashed run leaves under the
+        # output's name: redo it. Anything else there (notes, another kind of file) is nobody's
+        # output of ours, and is replaced with -y only, as without --skip-existing.
+        overwrite = overwrite or is_video_file(job.output)
     if settings.cv_threads is not None:
         import cv2
 

@@ -96,3 +96,27 @@ def output_is_complete(input_path: str, output_path: str, max_frames: int | None
     if max_frames:
         want = min(want, max_frames)
     return have >= want - max(COMPLETE_TOLERANCE_FRAMES, 0.02 * want)
+
+
+#: How the containers a run writes begin: ``(offset, bytes)``. A file cut short before its index
+#: (an MP4 without its moov) opens in no demuxer but still starts like its container.
+_CONTAINER_MAGIC = ((4, b"ftyp"), (0, b"\x1a\x45\xdf\xa3"), (0, b"RIFF"), (0, b"nut/multimedia container"),
+                    (0, b"YUV4MPEG2"), (0, b"FLV"), (0, b"OggS"))
+
+
+def is_video_file(path: str) -> bool:
+    """True when ``path`` is a video, whole or cut short: what an earlier run may have left.
+
+    ``--skip-existing`` redoes such a file; anything else under an output's
+    name (notes, a file of another kind) is replaced only with ``-y``.
+    """
+    if playable_frames(path) is not None:
+        return True
+    try:
+        with open(path, "rb") as f:
+            head = f.read(376)
+    except OSError:
+        return False
+    if len(head) >= 189 and head[0] == 0x47 and head[188] == 0x47:  # MPEG-TS: a sync byte every 188
+        return True
+    return any(head[at:at + len(magic)] == magic for at, magic in _CONTAINER_MAGIC)
