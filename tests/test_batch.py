@@ -76,6 +76,14 @@ def test_a_folder_scan_passes_over_fifos_and_folders_named_like_videos(tmp_path,
     assert sorted(os.listdir(out)) == ["a_stab.mp4", "b_stab.mov", "c_stab.mkv"]
 
 
+@pytest.mark.parametrize("option", [("--suffix", "/../../escaped"), ("--ext", "../x")])
+def test_a_suffix_or_ext_is_a_name_part_never_a_path(tmp_path, clips, option):
+    """--suffix "/../../escaped" wrote outside the -o folder, where -y could replace any file."""
+    code, text = run_cli(clips / "a.mp4", "-o", f"{tmp_path}/out/", *option)
+    assert code == 2 and "a name part, not a path" in text and len(text.strip().splitlines()) == 1, text
+    assert not (tmp_path / "out").exists() and not (tmp_path / "escaped.mp4").exists()
+
+
 def test_pattern_is_expanded_when_the_shell_did_not(tmp_path, clips):
     out = tmp_path / "out"
     code, text = run_cli(str(clips / "*.m[pk][4v]"), "-o", f"{out}/", "--jobs", "1", "-q")

@@ -328,6 +328,25 @@ def test_two_concurrent_runs_on_one_output_never_corrupt_it(tmp_path, long_clip)
     assert leftovers(tmp_path) == []
 
 
+def test_a_dangling_link_is_replaced_with_y_and_refused_without(tmp_path, clip):
+    """With -y the whole run was done, then its file kept aside: "appeared while this run was writing"."""
+    out = tmp_path / "dangling.mp4"
+    os.symlink(tmp_path / "nowhere.mp4", out)
+    assert "already exists" in one_error(cli(clip, "-o", out, "-q").stderr)
+    res = cli(clip, "-o", out, "-y", "-q")
+    assert res.returncode == 0, res.stderr
+    assert not out.is_symlink() and probe(out)["frames"] > 0
+    assert not (tmp_path / "nowhere.mp4").exists() and leftovers(tmp_path) == []
+
+
+def test_a_name_as_long_as_the_folder_takes_is_written(tmp_path, clip):
+    """The partial file's name is longer than the target's: a 250-byte name failed as "too long"."""
+    out = tmp_path / ("b" * (os.pathconf(tmp_path, "PC_NAME_MAX") - 4) + ".mp4")
+    res = cli(clip, "-o", out, "-q")
+    assert res.returncode == 0, res.stderr
+    assert probe(out)["frames"] > 0 and leftovers(tmp_path) == []
+
+
 # --- 4. devices and /dev links are written in place ----------------------------------------------
 
 def test_dev_stdout_redirected_to_a_file_is_written_in_place(tmp_path, clip):

@@ -118,6 +118,10 @@ def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | 
     batch's outputs (``stabilize in/ -o in/`` run a second time) is left out
     rather than stabilized again; a file named explicitly is never left out.
     """
+    for option, value in (("--suffix", suffix), ("--ext", ext or "")):
+        if any(sep and sep in value for sep in (os.sep, os.altsep, "\0")):
+            # "/../../x" wrote outside the -o folder, where -y could replace anything
+            raise SettingError(f"{option} {value!r}: a name part, not a path: no {os.sep} in it")
     check_output_folder(out_dir)
     inputs = expand_inputs(specs)
     planned = [(path, explicit, os.path.abspath(os.path.join(out_dir, output_name(path, suffix, ext))))

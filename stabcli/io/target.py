@@ -94,15 +94,37 @@ def partial_name(path: str) -> str:
     """
     d, name = os.path.split(path)
     stem, ext = os.path.splitext(name)
-    return os.path.join(os.path.realpath(d or "."), f".{stem}.partial.{os.getpid()}{ext}")
+    folder = os.path.realpath(d or ".")
+    tail = f".partial.{os.getpid()}{ext}"
+    # A name the folder takes must not fail for its partial file's longer one: the stem gives way.
+    room = _name_max(folder) - len(os.fsencode("." + tail))
+    while len(os.fsencode(stem)) > room and stem:
+        stem = stem[:-1]
+    return os.path.join(folder, f".{stem}{tail}")
+
+
+def _name_max(folder: str) -> int:
+    """Longest file name (bytes) the folder's file system takes."""
+    try:
+        return int(os.pathconf(folder, "PC_NAME_MAX"))
+    except (OSError, ValueError, AttributeError):
+        return 255
 
 
 def _identity(path: str) -> tuple[int, int, int] | None:
-    """Which file is at ``path``: device, inode and change time (a freed inode is soon reused)."""
+    """Which file is at ``path``: device, inode and change time (a freed inode is soon reused).
+
+    A symbolic link that points nowhere is the link itself: ``-o dangling.mp4 -y`` then replaces
+    the link, as it would one that points to a file (the whole run was done, then its file was
+    kept aside as though the link had "appeared while this run was writing").
+    """
     try:
         st = os.stat(path)
     except OSError:
-        return None
+        try:
+            st = os.lstat(path)
+        except OSError:
+            return None
     return st.st_dev, st.st_ino, st.st_ctime_ns
 
 
