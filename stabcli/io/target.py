@@ -24,6 +24,7 @@ overlay videos are all :class:`Target` objects, planned together by
 from __future__ import annotations
 
 import errno
+import hashlib
 import os
 import stat
 from dataclasses import dataclass
@@ -96,10 +97,14 @@ def partial_name(path: str) -> str:
     stem, ext = os.path.splitext(name)
     folder = os.path.realpath(d or ".")
     tail = f".partial.{os.getpid()}{ext}"
-    # A name the folder takes must not fail for its partial file's longer one: the stem gives way.
+    # A name the folder takes must not fail for its partial file's longer one: the stem gives way,
+    # and a digest of it keeps two long names that begin alike apart.
     room = _name_max(folder) - len(os.fsencode("." + tail))
-    while len(os.fsencode(stem)) > room and stem:
-        stem = stem[:-1]
+    if len(os.fsencode(stem)) > room:
+        digest = "~" + hashlib.sha1(os.fsencode(stem)).hexdigest()[:8]
+        while len(os.fsencode(stem + digest)) > room and stem:
+            stem = stem[:-1]
+        stem += digest
     return os.path.join(folder, f".{stem}{tail}")
 
 
