@@ -558,6 +558,67 @@ def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, batch_clip, sig):
     assert 0 < probe(out / "x_stab.mp4")["frames"] < 1200
 
 
+def _pool_workers(pid: int) -> list[int]:
+    """The batch's pool workers among its children (not multiprocessing's resource tracker)."""
+    def cmdline(p):
+        try:
+            with open(f"/proc/{p}/cmdline", "rb") as f:
+                return f.read()
+        except OSError:
+            return b""
+    return [p for p in _children(pid) if b"spawn_main" in cmdline(p)]
+
+
+def _appears(folder, prefix: str, seconds: float) -> bool:
+    """Does a file named ``prefix...`` show up in ``folder`` within ``seconds``?"""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if any(n.startswith(prefix) for n in os.listdir(folder)):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG are Linux")
+def test_a_batch_dying_thread_by_thread_starts_no_queued_file(tmp_path, batch_clip):
+    """SIGKILL ends a process thread by thread, and PR_SET_PDEATHSIG's SIGTERM reaches a worker when the
+    *thread* that spawned it ends: the batch process, its other threads still exiting, is then its parent
+    yet. A worker that finalised its file on that SIGTERM took the queued z, and the kill's end cut z
+    (the flaky SIGKILL case above). Here the two moments are pulled apart: SIGTERM to the workers, then,
+    once their files are in place, the SIGKILL."""
+    src = tmp_path / "in"
+    src.mkdir()
+    for name in ("x.mp4", "y.mp4", "z.mp4"):
+        os.link(batch_clip, src / name)
+    out = tmp_path / "out"
+    proc = start(src, "-o", f"{out}/", "--jobs", "2", "-q", start_new_session=True)
+    try:
+        deadline = time.time() + 60
+        while not (out.is_dir() and all(any(n.startswith(f".{s}_stab.partial.") for n in os.listdir(out))
+                                        for s in "xy")):
+            assert time.time() < deadline and proc.poll() is None
+            time.sleep(0.05)
+        wait_for_partial(out, "x_stab")
+        workers = _pool_workers(proc.pid)
+        assert len(workers) == 2
+        for pid in workers:  # what the kernel sends as the batch's main thread ends
+            os.kill(pid, signal.SIGTERM)
+        deadline = time.time() + 60
+        while not ((out / "x_stab.mp4").exists() and (out / "y_stab.mp4").exists()):
+            assert time.time() < deadline
+            time.sleep(0.05)
+        z_started = _appears(out, ".z_stab.partial.", 2.0)
+    finally:
+        proc.kill()  # the rest of the batch process's death
+        proc.communicate(timeout=60)
+    deadline = time.time() + 30
+    while _alive(workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not z_started and not (out / "z_stab.mp4").exists()
+    assert _alive(workers) == [] and leftovers(out) == []
+    assert [0 < probe(out / f"{s}_stab.mp4")["frames"] < 1200 for s in "xy"] == [True, True]
+
+
 # --- 8. stopped early: before the first frame, or during pass 1 ----------------------------------
 
 def _loading_ffmpeg(pid: int) -> bool:
