@@ -14,6 +14,7 @@ import json
 import os
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -201,6 +202,67 @@ def test_a_fifo_nobody_reads_times_out_at_the_stall_timeout(tmp_path, clip):
     res = cli(clip, "-o", fifo, "--stall-timeout", "1", timeout=60)
     assert res.returncode == 1 and "no program opened this FIFO to read within 1 s" in one_error(res.stderr)
     assert time.monotonic() - t0 < 30
+
+
+def _diagnostics_fifo(tmp_path, option: str) -> tuple[list, object]:
+    """The arguments that send ``option``'s output into a new FIFO, and that FIFO."""
+    if option == "--plot":  # one figure of the folder is a FIFO
+        plots = tmp_path / "plots"
+        plots.mkdir()
+        fifo = plots / "motion.png"
+        os.mkfifo(fifo)
+        return ["--plot", plots], fifo
+    fifo = tmp_path / ("trace.csv" if option == "--transforms" else "diag")  # a trace is named by its format
+    os.mkfifo(fifo)
+    return [option, fifo], fifo
+
+
+@pytest.mark.parametrize("option", ["--transforms", "--stats-json", "--compare", "--show-tracks", "--plot"])
+def test_a_diagnostics_fifo_nobody_reads_is_refused_before_any_work(tmp_path, clip, option):
+    """As ``-o FIFO``: one line after --stall-timeout, exit 1. Opened when planned, so even --stats-json
+    and the figures, written at the end, are refused before the first frame: nothing is written."""
+    args, fifo = _diagnostics_fifo(tmp_path, option)
+    out = tmp_path / "out.mp4"
+    t0 = time.monotonic()
+    res = cli(clip, "-o", out, *args, "--stall-timeout", "1", "-q", timeout=60)
+    assert res.returncode == 1
+    assert one_error(res.stderr) == (f"stabilize: error: {fifo}: no program opened this FIFO to read within 1 s "
+                                     f"(--stall-timeout)")
+    assert time.monotonic() - t0 < 30
+    assert not out.exists() and leftovers(tmp_path) == []
+
+
+def _read_all(fifo, into: list) -> threading.Thread:
+    """A reader for ``fifo``: everything written to it ends up in ``into[0]``."""
+    def read():
+        with open(fifo, "rb") as f:
+            into.append(f.read())
+    thread = threading.Thread(target=read, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.mark.parametrize("option", ["--transforms", "--stats-json", "--compare", "--show-tracks", "--plot"])
+def test_a_diagnostics_fifo_that_is_read_gets_its_output(tmp_path, clip, option):
+    args, fifo = _diagnostics_fifo(tmp_path, option)
+    got: list = []
+    reader = _read_all(fifo, got)
+    out = tmp_path / "out.mp4"
+    res = cli(clip, "-o", out, *args, "--stall-timeout", "5", "-q", timeout=120)
+    assert res.returncode == 0, res.stderr
+    reader.join(10)
+    data = got[0]
+    if option == "--stats-json":
+        assert json.loads(data)["frames"] == N
+    elif option == "--transforms":
+        lines = data.decode().splitlines()
+        assert lines[0].startswith("# stabcli-trace 1 ") and len(lines) == 2 + N
+    elif option == "--plot":
+        assert data[:4] == b"\x89PNG" and stat.S_ISFIFO(os.stat(fifo).st_mode)
+    else:  # a video stream, as -o FIFO writes one
+        (tmp_path / "got.nut").write_bytes(data)
+        assert probe(tmp_path / "got.nut")["frames"] == N
+    assert probe(out)["frames"] == N and leftovers(tmp_path) == []
 
 
 def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):

@@ -37,12 +37,14 @@ class JobResult:
 def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> tuple:
     """The job's video target and its taps, every file checked together (:func:`stabcli.io.target.plan_targets`)."""
     from ..diagnostics.files import diagnostics_wanted, make_taps, title_of
-    from ..io.target import plan_targets
+    from ..io.target import open_fifos, plan_targets
+    from ..io.writer import STALL_TIMEOUT_S
 
     wanted = diagnostics_wanted(settings.config, job.transforms, job.plot_dir, settings.plot_format)
     if job.plot_dir:
         os.makedirs(job.plot_dir, exist_ok=True)
     targets = plan_targets(job.input, [("-o", job.output)] + wanted, overwrite)
+    open_fifos(targets[1:], STALL_TIMEOUT_S)  # a FIFO among them: refused before the file starts, as in one run
     return targets[0], make_taps(targets[1:], settings.config, title_of(job.input), job.plot_dir,
                                  settings.plot_format)
 

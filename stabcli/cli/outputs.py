@@ -34,15 +34,19 @@ def check_outputs(outputs, sink_opts: SinkOptions, given, quiet: bool) -> None:
 
 
 def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_dir, plot_format, show_tracks,
-                 compare, motion_file=None):
+                 compare, motion_file=None, stall_timeout_s=None):
     """Every file this run writes, checked together before any work; the video's target and the taps.
 
     One rule for all (:mod:`stabcli.io.target`): never the input, never each
-    other, never an existing file without -y, partial then put in place.
+    other, never an existing file without -y, partial then put in place. A
+    diagnostics output that is a FIFO is opened now, once its reader is there
+    (``stall_timeout_s`` at most, None: for ever): one nobody reads is refused
+    before any work, not found out at its first frame or, for --stats-json and
+    the figures, after the whole run.
     Returns ``(video target, stats target or None, taps)``.
     """
     from ..diagnostics.files import diagnostics_wanted, make_taps, title_of
-    from ..io.target import plan_targets
+    from ..io.target import open_fifos, plan_targets
 
     if transforms:
         from ..diagnostics.dump import trace_format
@@ -63,6 +67,7 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
         fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
     video, stats = targets[0], (targets[1] if stats_json else None)
     try:
+        open_fifos(targets[1:], stall_timeout_s)  # the video's FIFO is its sink's (stabcli.io.sinks.open_sink)
         taps = make_taps(targets[1 + bool(stats_json):], config, title_of(input), plot_dir, plot_format)
     except (StabError, OSError) as e:
         fail(str(e))

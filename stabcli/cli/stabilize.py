@@ -272,7 +272,8 @@ def _run_one(o, config, given) -> None:
     # The view first: a port in use is refused before any diagnostic file is made.
     view = open_view(o.view_at, input, config) if o.view_at is not None else None
     target, stats_target, taps = plan_outputs(input, output, o.overwrite, config, o.stats_json, o.transforms,
-                                              o.plot_dir, o.plot_format, o.show_tracks, o.compare, o.motion_file)
+                                              o.plot_dir, o.plot_format, o.show_tracks, o.compare, o.motion_file,
+                                              stall_timeout_s=o.stall_timeout or None)
     taps += [view] if view is not None else []
     source_opts = SourceOptions(input_format=demuxer, size=o.size, pix_fmt=o.pix_fmt, fps=o.fps,
                                 copy_audio=not o.no_audio, stream=o.stream_index)

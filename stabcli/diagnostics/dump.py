@@ -204,15 +204,11 @@ class TraceWriter:
         self.rows = 0
         #: the trace went to stdout and its reader has gone (``| head``): no more rows, no error
         self.reader_left = False
-        where = self.target.write_path
         try:
-            if self.path == "-":  # stdout: ours to close, not the process's
-                self._f = open(1, "w", newline="", closefd=False)
             # Binary for JSON: its closing bracket is overwritten by each new row (seek needs bytes).
-            elif self.format == "json":
-                self._f = open(where, "wb")
-            else:
-                self._f = open(where, "w", newline="")
+            # Stdout is ours to close, not the process's; a FIFO is opened once its reader is there.
+            self._f = self.target.open_file("wb") if self.format == "json" else \
+                self.target.open_file("w", newline="")
         except OSError as e:
             raise StabError(f"{self.path}: cannot create trace ({e.strerror or e})") from None
         self.config = config

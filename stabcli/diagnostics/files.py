@@ -41,8 +41,8 @@ def make_taps(targets, config, title: str, plot_dir: str | None = None, plot_for
             writer = TraceWriter(by_role["--transforms"][0], config)
             taps.append(writer)
         if plot_dir:
-            # A trace on stdout cannot be read back: the plots then keep their own copy.
-            dump = writer if writer is not None and writer.path != "-" else None
+            # A trace on stdout or into a FIFO cannot be read back: the plots then keep their own copy.
+            dump = writer if writer is not None and writer.target.is_file else None
             taps.append(PlotTap(plot_dir, title=title, ext=plot_format, crop_percent=config.render.crop_percent,
                                 dump=dump, targets=by_role.get("--plot", []), smoother=config.smoothing.method))
         if "--show-tracks" in by_role:

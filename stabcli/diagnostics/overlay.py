@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from ..io.sinks import FileSink, SinkOptions
+from ..io.sinks import STDOUT_FORMAT, FileSink, SinkOptions
 from ..io.target import Target
 
 OUTLIER_BGR = (0, 0, 255)
@@ -74,7 +74,14 @@ class _VideoTap:
 
     def _open(self, info) -> None:
         self._tb = info.time_base
-        self._sink = FileSink(self.target.write_path, replace(info, copy_streams=()), self.opts)
+        info = replace(info, copy_streams=())
+        if self.target.in_place:
+            # A FIFO, a device, stdout: a stream, written as -o writes one (NUT unless a format is given),
+            # through a file Python opened (a FIFO's once its reader is there; FFmpeg's own open waits for ever).
+            stream = self.target.open_file("wb", buffering=0)
+            self._sink = FileSink(stream, info, replace(self.opts, format=self.opts.format or STDOUT_FORMAT))
+        else:
+            self._sink = FileSink(self.target.write_path, info, self.opts)
 
     def _write(self, image: np.ndarray, time_s: float) -> None:
         pts = int(round(time_s / float(self._tb))) if self._tb else None

@@ -34,6 +34,15 @@ def figure_paths(out_dir, ext: str = "png", stem: str | None = None, smoother: s
             for name in figure_names(smoother)]
 
 
+def _save(figure, target, ext: str, dpi: int) -> None:
+    """Write ``figure`` where ``target``'s bytes go: its partial file, or a FIFO (opened once its reader is there)."""
+    if not target.in_place:
+        figure.savefig(target.write_path, format=ext, dpi=dpi)
+        return
+    with target.open_file("wb") as f:
+        figure.savefig(f, format=ext, dpi=dpi)
+
+
 def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_percent: float | None = 10.0,
              size: tuple[int, int] | None = None, stem: str | None = None, dpi: int = 100,
              targets: list | None = None, smoother: str | None = None) -> list[str]:
@@ -68,7 +77,7 @@ def plot_all(trace: dict, out_dir, title: str = "", ext: str = "png", crop_perce
                    for n in names]
     for name, target in zip(names, targets):
         try:
-            figures[name]().savefig(target.write_path, format=ext, dpi=dpi)
+            _save(figures[name](), target, ext, dpi)
         except OSError as e:
             target.discard()
             from ..io.target import write_reason

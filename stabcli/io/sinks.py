@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import errno
 import os
-import stat
 import time
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -22,6 +21,7 @@ from ..errors import StabError
 from ..picture import YUV420
 from .encoding import RAW_FORMATS, plan_output, resolve_codec  # noqa: F401 (resolve_codec: used from here)
 from .sources import StreamInfo
+from .target import is_fifo, open_fifo_writer
 
 #: errno of a failed write that is the disk's doing, not the codec's (said by the run as they are)
 _DISK_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EIO, errno.EROFS, errno.EACCES, errno.EPIPE, errno.ECONNRESET,
@@ -339,35 +339,9 @@ def _stream_file(where, open_timeout_s: float | None = None):
     """
     if isinstance(where, int):
         return open(where, "wb", buffering=0, closefd=False)
-    if open_timeout_s and _is_fifo(where):
-        return open(_open_fifo_writer(where, open_timeout_s), "wb", buffering=0)
+    if is_fifo(where):  # None: waits for ever, but in steps a signal can end (a plain open cannot be)
+        return open(open_fifo_writer(where, open_timeout_s or None), "wb", buffering=0)
     return open(where, "wb", buffering=0)
-
-
-def _is_fifo(path: str) -> bool:
-    try:
-        return stat.S_ISFIFO(os.stat(path).st_mode)
-    except OSError:
-        return False
-
-
-def _open_fifo_writer(path: str, timeout_s: float) -> int:
-    """Open a FIFO for writing once a reader has it open, waiting at most ``timeout_s``: a plain open
-    waits for ever, and a reader that never comes is a stalled output like one that stops reading."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
-        except OSError as e:
-            if e.errno != errno.ENXIO:  # ENXIO: no reader yet
-                raise
-            if time.monotonic() >= deadline:
-                raise StabError(f"{path}: no program opened this FIFO to read within {timeout_s:g} s "
-                                f"(--stall-timeout)") from None
-            time.sleep(0.05)
-            continue
-        os.set_blocking(fd, True)
-        return fd
 
 
 #: A file is one target among others; the name reads better where it is one.

@@ -18,7 +18,12 @@ overlay videos are all :class:`Target` objects, planned together by
 * devices, FIFOs, sockets, anything under ``/dev`` or ``/proc`` and links to
   them (``/dev/stdout``, a link to ``/proc/self/fd/1``) are written in place,
   never replaced: renaming onto ``/dev/stdout`` would replace the link itself
-  with a regular file.
+  with a regular file;
+* a FIFO is opened only once a program has it open to read, waiting at most
+  the run's stall timeout (:func:`open_fifo_writer`): a plain open would wait
+  for ever. The CLI opens the FIFOs of its diagnostics when it plans them
+  (:func:`open_fifos`), so one nobody reads fails the run before any work,
+  not after it (``--stats-json`` and the figures are written at the end).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from __future__ import annotations
 import errno
 import os
 import stat
+import time
 from dataclasses import dataclass
 
 from ..errors import StabError
@@ -84,6 +90,36 @@ def written_in_place(path: str) -> bool:
     except (OSError, ValueError):
         return False
     return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def is_fifo(path: str) -> bool:
+    """Is ``path`` (links followed) a FIFO?"""
+    try:
+        return stat.S_ISFIFO(os.stat(path).st_mode)
+    except (OSError, ValueError):
+        return False
+
+
+def open_fifo_writer(path: str, timeout_s: float | None) -> int:
+    """Open a FIFO for writing once a reader has it open, waiting at most ``timeout_s`` (None: for ever).
+
+    A plain open waits for ever, and a reader that never comes is a stalled output like
+    one that stops reading. The wait polls a non-blocking open, so a signal ends it at once.
+    """
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    while True:
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+        except OSError as e:
+            if e.errno != errno.ENXIO:  # ENXIO: no reader yet
+                raise
+            if deadline is not None and time.monotonic() >= deadline:
+                raise StabError(f"{path}: no program opened this FIFO to read within {timeout_s:g} s "
+                                f"(--stall-timeout)") from None
+            time.sleep(0.05)
+            continue
+        os.set_blocking(fd, True)
+        return fd
 
 
 def partial_name(path: str) -> str:
@@ -196,6 +232,8 @@ class Target:
     #: (st_dev, st_ino, st_ctime_ns) of the file at ``path`` when it was checked; None when there was none
     checked: tuple[int, int, int] | None = None
     committed: bool = False
+    #: the write end of a FIFO opened ahead of the writing (:func:`open_fifos`); :meth:`open_file` takes it
+    fd: int | None = None
 
     @property
     def write_path(self) -> str:
@@ -205,6 +243,29 @@ class Target:
     def is_file(self) -> bool:
         """A regular file written through a partial file (not stdout, an URL or a device)."""
         return not self.in_place
+
+    def open_file(self, mode: str = "wb", timeout_s: float | None = None, **kw):
+        """A file object on where this target's bytes go: stdout for ``-``, the FIFO, else :attr:`write_path`.
+
+        A FIFO is the one :func:`open_fifos` opened, or is opened now, waiting at most
+        ``timeout_s`` for its reader (None: the default stall timeout), never for ever.
+        """
+        if self.fd is None and self.in_place and is_fifo(self.path):
+            from .writer import STALL_TIMEOUT_S
+
+            self.fd = open_fifo_writer(self.path, STALL_TIMEOUT_S if timeout_s is None else timeout_s)
+        if self.fd is not None:
+            fd, self.fd = self.fd, None  # the file object owns it from here
+            return open(fd, mode, **kw)
+        if self.path == "-":  # stdout, as for every other output (not a file named "-")
+            return open(1, mode, closefd=False, **kw)
+        return open(self.write_path, mode, **kw)
+
+    def release(self) -> None:
+        """Close a FIFO opened ahead that nothing took (the run ended before writing it)."""
+        fd, self.fd = self.fd, None
+        if fd is not None:
+            os.close(fd)
 
     def commit(self) -> str:
         """Put the finished partial file in place; returns the path it ended up at."""
@@ -247,11 +308,7 @@ class Target:
     def write_bytes(self, data: bytes) -> str:
         """Write a small file whole (stats, a motion file) and put it in place; StabError naming it if that fails."""
         try:
-            if self.path == "-":  # stdout, as for every other output (not a file named "-")
-                with open(1, "wb", closefd=False) as f:
-                    f.write(data)
-                return self.commit()
-            with open(self.write_path, "wb") as f:
+            with self.open_file("wb") as f:
                 f.write(data)
         except OSError as e:
             self.discard()
@@ -261,6 +318,7 @@ class Target:
 
     def discard(self) -> None:
         """Remove the partial file (nothing worth keeping); the target is left as it was."""
+        self.release()
         if self.in_place or self.committed:
             return
         try:
@@ -309,6 +367,27 @@ def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwri
             target.checked = _identity(path)
         targets.append(target)
     return targets
+
+
+def open_fifos(targets: list[Target], timeout_s: float | None) -> None:
+    """Open now every target that is a FIFO, waiting at most ``timeout_s`` for each one's reader (None: for ever).
+
+    Written later (a tap's first frame, ``--stats-json`` after the whole run), a FIFO
+    nobody reads would be found out only then; opened here, it fails the run before
+    any work. Should one fail, those opened are closed and the error goes on.
+
+    Raises
+    ------
+    StabError : ``PATH: no program opened this FIFO to read within N s (--stall-timeout)``.
+    """
+    try:
+        for t in targets:
+            if t.in_place and t.fd is None and is_fifo(t.path):
+                t.fd = open_fifo_writer(t.path, timeout_s)
+    except BaseException:
+        for t in targets:
+            t.release()
+        raise
 
 
 def _reads_from(spec: str) -> bool:
