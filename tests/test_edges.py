@@ -14,6 +14,7 @@ import json
 import os
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -201,6 +202,67 @@ def test_a_fifo_nobody_reads_times_out_at_the_stall_timeout(tmp_path, clip):
     res = cli(clip, "-o", fifo, "--stall-timeout", "1", timeout=60)
     assert res.returncode == 1 and "no program opened this FIFO to read within 1 s" in one_error(res.stderr)
     assert time.monotonic() - t0 < 30
+
+
+def _diagnostics_fifo(tmp_path, option: str) -> tuple[list, object]:
+    """The arguments that send ``option``'s output into a new FIFO, and that FIFO."""
+    if option == "--plot":  # one figure of the folder is a FIFO
+        plots = tmp_path / "plots"
+        plots.mkdir()
+        fifo = plots / "motion.png"
+        os.mkfifo(fifo)
+        return ["--plot", plots], fifo
+    fifo = tmp_path / ("trace.csv" if option == "--transforms" else "diag")  # a trace is named by its format
+    os.mkfifo(fifo)
+    return [option, fifo], fifo
+
+
+@pytest.mark.parametrize("option", ["--transforms", "--stats-json", "--compare", "--show-tracks", "--plot"])
+def test_a_diagnostics_fifo_nobody_reads_is_refused_before_any_work(tmp_path, clip, option):
+    """As ``-o FIFO``: one line after --stall-timeout, exit 1. Opened when planned, so even --stats-json
+    and the figures, written at the end, are refused before the first frame: nothing is written."""
+    args, fifo = _diagnostics_fifo(tmp_path, option)
+    out = tmp_path / "out.mp4"
+    t0 = time.monotonic()
+    res = cli(clip, "-o", out, *args, "--stall-timeout", "1", "-q", timeout=60)
+    assert res.returncode == 1
+    assert one_error(res.stderr) == (f"stabilize: error: {fifo}: no program opened this FIFO to read within 1 s "
+                                     f"(--stall-timeout)")
+    assert time.monotonic() - t0 < 30
+    assert not out.exists() and leftovers(tmp_path) == []
+
+
+def _read_all(fifo, into: list) -> threading.Thread:
+    """A reader for ``fifo``: everything written to it ends up in ``into[0]``."""
+    def read():
+        with open(fifo, "rb") as f:
+            into.append(f.read())
+    thread = threading.Thread(target=read, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.mark.parametrize("option", ["--transforms", "--stats-json", "--compare", "--show-tracks", "--plot"])
+def test_a_diagnostics_fifo_that_is_read_gets_its_output(tmp_path, clip, option):
+    args, fifo = _diagnostics_fifo(tmp_path, option)
+    got: list = []
+    reader = _read_all(fifo, got)
+    out = tmp_path / "out.mp4"
+    res = cli(clip, "-o", out, *args, "--stall-timeout", "5", "-q", timeout=120)
+    assert res.returncode == 0, res.stderr
+    reader.join(10)
+    data = got[0]
+    if option == "--stats-json":
+        assert json.loads(data)["frames"] == N
+    elif option == "--transforms":
+        lines = data.decode().splitlines()
+        assert lines[0].startswith("# stabcli-trace 1 ") and len(lines) == 2 + N
+    elif option == "--plot":
+        assert data[:4] == b"\x89PNG" and stat.S_ISFIFO(os.stat(fifo).st_mode)
+    else:  # a video stream, as -o FIFO writes one
+        (tmp_path / "got.nut").write_bytes(data)
+        assert probe(tmp_path / "got.nut")["frames"] == N
+    assert probe(out)["frames"] == N and leftovers(tmp_path) == []
 
 
 def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
@@ -585,6 +647,67 @@ def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, batch_clip, sig):
     assert leftovers(out) == []
     assert not (out / "z_stab.mp4").exists()  # never started
     assert 0 < probe(out / "x_stab.mp4")["frames"] < 1200
+
+
+def _pool_workers(pid: int) -> list[int]:
+    """The batch's pool workers among its children (not multiprocessing's resource tracker)."""
+    def cmdline(p):
+        try:
+            with open(f"/proc/{p}/cmdline", "rb") as f:
+                return f.read()
+        except OSError:
+            return b""
+    return [p for p in _children(pid) if b"spawn_main" in cmdline(p)]
+
+
+def _appears(folder, prefix: str, seconds: float) -> bool:
+    """Does a file named ``prefix...`` show up in ``folder`` within ``seconds``?"""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if any(n.startswith(prefix) for n in os.listdir(folder)):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG are Linux")
+def test_a_batch_dying_thread_by_thread_starts_no_queued_file(tmp_path, batch_clip):
+    """SIGKILL ends a process thread by thread, and PR_SET_PDEATHSIG's SIGTERM reaches a worker when the
+    *thread* that spawned it ends: the batch process, its other threads still exiting, is then its parent
+    yet. A worker that finalised its file on that SIGTERM took the queued z, and the kill's end cut z
+    (the flaky SIGKILL case above). Here the two moments are pulled apart: SIGTERM to the workers, then,
+    once their files are in place, the SIGKILL."""
+    src = tmp_path / "in"
+    src.mkdir()
+    for name in ("x.mp4", "y.mp4", "z.mp4"):
+        os.link(batch_clip, src / name)
+    out = tmp_path / "out"
+    proc = start(src, "-o", f"{out}/", "--jobs", "2", "-q", start_new_session=True)
+    try:
+        deadline = time.time() + 60
+        while not (out.is_dir() and all(any(n.startswith(f".{s}_stab.partial.") for n in os.listdir(out))
+                                        for s in "xy")):
+            assert time.time() < deadline and proc.poll() is None
+            time.sleep(0.05)
+        wait_for_partial(out, "x_stab")
+        workers = _pool_workers(proc.pid)
+        assert len(workers) == 2
+        for pid in workers:  # what the kernel sends as the batch's main thread ends
+            os.kill(pid, signal.SIGTERM)
+        deadline = time.time() + 60
+        while not ((out / "x_stab.mp4").exists() and (out / "y_stab.mp4").exists()):
+            assert time.time() < deadline
+            time.sleep(0.05)
+        z_started = _appears(out, ".z_stab.partial.", 2.0)
+    finally:
+        proc.kill()  # the rest of the batch process's death
+        proc.communicate(timeout=60)
+    deadline = time.time() + 30
+    while _alive(workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not z_started and not (out / "z_stab.mp4").exists()
+    assert _alive(workers) == [] and leftovers(out) == []
+    assert [0 < probe(out / f"{s}_stab.mp4")["frames"] < 1200 for s in "xy"] == [True, True]
 
 
 # --- 8. stopped early: before the first frame, or during pass 1 ----------------------------------
