@@ -104,6 +104,26 @@ def test_plot_bad_trace_is_one_line_and_exit_1(files, tmp_path, which, reason):
     assert not (tmp_path / "figs").exists()
 
 
+@pytest.mark.parametrize("command", ["plot", "view"])
+@pytest.mark.parametrize("header, reason", [
+    ("# stabcli-trace 1 [1,2]", "expected a JSON object, found list"),
+    ('# stabcli-trace 1 {"width": -5, "height": "x"}', "width must be a positive whole number, found -5"),
+    ('# stabcli-trace 1 {"width": 320, "height": "x"}', "height must be a positive whole number, found 'x'"),
+    ('# stabcli-trace 1 {"crop_percent": "ten"}', "crop_percent must be a number from 0 to 50"),
+    ('{"format":"stabcli-trace","version":1,"meta":[1],"frames":[]}', "expected a JSON object"),
+])
+def test_a_damaged_trace_header_is_one_line_naming_the_file(files, tmp_path, command, header, reason):
+    # The header is JSON anyone may edit: a tool must not trust its types (was an AttributeError, a ValueError).
+    body = "" if header.startswith("{") else "".join(files["trace"].read_text().splitlines(True)[1:])
+    bad = tmp_path / ("bad.json" if header.startswith("{") else "bad.csv")
+    bad.write_text(header + "\n" + body)
+    extra = ["-o", tmp_path / "figs"] if command == "plot" else ["--no-browser", "--listen", "127.0.0.1:0"]
+    code, _, err = run_app(command, bad, *extra)
+    assert code == 1
+    line = one_line_error(err)
+    assert f"{bad}: damaged trace header" in line and reason in line
+
+
 @pytest.mark.parametrize("args", [["--size", "320by180"], ["--size", "0x180"], ["--format", "gif"],
                                   ["--crop", "80"], []])
 def test_plot_usage_errors_exit_2(files, tmp_path, args):

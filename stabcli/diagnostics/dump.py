@@ -338,7 +338,7 @@ def _open_trace(path):
                 except json.JSONDecodeError as e:
                     raise StabError(f"{path}: not a JSON trace ({e.msg} at line {e.lineno})") from None
                 if isinstance(doc, dict) and doc.get("format") == TRACE_FORMAT:
-                    meta, rows = doc.get("meta") or {}, doc.get("frames")
+                    meta, rows = doc.get("meta"), doc.get("frames")
                 else:
                     rows = doc  # an older stabcli's trace: a bare list of rows
                 if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
@@ -352,7 +352,41 @@ def _open_trace(path):
         raise StabError(f"{path}: not a stabcli trace (binary data)") from None
     except OSError as e:
         raise StabError(f"{path}: cannot read ({e.strerror or e})") from None
-    return rows, header, meta
+    return rows, header, checked_meta(meta, path)
+
+
+#: Header fields the tools read, and the check each must pass (a trace's header may be edited by hand).
+_META_CHECKS = {
+    "width": ("a positive whole number", lambda v: _whole(v) and v > 0),
+    "height": ("a positive whole number", lambda v: _whole(v) and v > 0),
+    "crop_percent": ("a number from 0 to 50", lambda v: _number(v) and 0 <= v <= 50),
+    "input": ("a file name", lambda v: isinstance(v, str)),
+}
+
+
+def _whole(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def checked_meta(meta, path) -> dict:
+    """A trace's header as read, refused as damaged when the tools could not use it.
+
+    ``plot`` and ``view`` take the frame size, crop and input name from it; a
+    field they cannot use is one line naming the file, never a traceback later.
+    A field given as ``null`` reads as missing: the tools' defaults apply.
+    """
+    if meta is None:
+        return {}
+    if not isinstance(meta, dict):
+        raise StabError(f"{path}: damaged trace header (expected a JSON object, found {type(meta).__name__})")
+    for key, (want, ok) in _META_CHECKS.items():
+        if meta.get(key) is not None and not ok(meta[key]):
+            raise StabError(f"{path}: damaged trace header ({key} must be {want}, found {meta[key]!r})")
+    return {k: v for k, v in meta.items() if not (k in _META_CHECKS and v is None)}
 
 
 def read_trace_meta(path) -> dict:
