@@ -39,7 +39,15 @@ class PlanMismatch(ValueError):
     The second pass of an offline run met a frame the first pass did not see
     there (the file decoded otherwise, or is longer): it would get another
     frame's correction, so the run stops before it.
+
+    ``ran_out`` says the frame is past the plan's last one (``covers`` frames):
+    the input goes on where the motion ends, which is no decoding fault.
     """
+
+    def __init__(self, message: str, covers: int = 0, ran_out: bool = False):
+        super().__init__(message)
+        self.covers = covers
+        self.ran_out = ran_out
 
 
 

@@ -189,7 +189,7 @@ def _stabilizer(run: _Run):
     if run.motion_file is not None and not needs_two_passes(config):
         # A one-pass smoother from the motion measured before: this run's own pipeline (limiter,
         # feedback, trace), only the measuring skipped, so it gives what one pass would.
-        motion = motionfile.read_motion(run.motion_file, config, info)
+        motion = motionfile.read_motion(run.motion_file, config, info, run.max_frames)
         stab = Stabilizer(config, fps=info.fps, on_frame=run.on_frame, on_output=on_output, motion=motion)
     elif needs_two_passes(config):
         plan = first_pass(run.input_spec, info, config, run.source_opts or SourceOptions(), run.live,
@@ -287,16 +287,30 @@ def _write(run: _Run) -> None:
             signal.signal(signal.SIGXFSZ, old_xfsz)
 
 
+def _mismatch_line(run: _Run, end) -> str:
+    """What stopped the output at a frame the plan does not have.
+
+    A motion file that ends before the input (measured on another input, or
+    on part of it) is an error: the output holds only part of the input. A
+    frame the first pass saw otherwise is damage read differently the second
+    time: a frame past it could get another frame's correction.
+    """
+    name = run.info.name or "input"
+    if end.plan_ran_out and run.motion_file is not None:
+        line = (f"{name}: {run.motion_file} covers only {end.frames_in} frames and the input goes on; the output "
+                f"stops there (give --max-frames {end.frames_in}, or run `stabcli detect` on this input)")
+        run.result.ended_early = line  # exit 1 with the video kept, as for an input that ended early
+        return line
+    return f"{name}: frame {end.frames_in} did not decode as in the first pass; the output stops there"
+
+
 def _finish(run: _Run, end, sink, writer, reader) -> None:
     """After the loop (signals deferred): account for the input, close the video, put it in place, then the taps."""
     src, info, target, result, lat = run.src, run.info, run.target, run.result, run.result.latency
     result.frames_in, result.frames_out = end.frames_in, end.frames_out
     result.downstream_closed, result.stalled = end.downstream_closed, end.stalled
     if end.plan_mismatch:
-        # The file decoded differently the second time (damage read otherwise): a frame past
-        # this point could get another frame's correction, so the output stops there.
-        result.warnings.append(f"{info.name or 'input'}: frame {end.frames_in} did not decode as in the "
-                               f"first pass; the output stops there")
+        result.warnings.append(_mismatch_line(run, end))
     result.dropped = lat.dropped = reader.dropped
     result.decode_errors = src.decode_errors
     if not (result.interrupted or result.downstream_closed or result.stalled):
@@ -304,7 +318,7 @@ def _finish(run: _Run, end, sink, writer, reader) -> None:
                    ) or end.plan_mismatch
         result.frames_missing, said = input_warnings(info, src, result.frames_in + result.dropped, end.span,
                                                      stopped)
-        result.ended_early = next((w for w in said if ": ended early" in w), "")
+        result.ended_early = next((w for w in said if ": ended early" in w), result.ended_early)
         result.warnings += said
     if not result.stalled:
         try:

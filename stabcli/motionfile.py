@@ -25,18 +25,29 @@ one*, in full-resolution centred coordinates (:mod:`stabcli.geometry`);
 of the fit (``--auto-ignore``; a file from before that column reads as 0). Numbers are
 written with Python's shortest round-trip repr, so reading gives back exactly
 what was measured. A reader refuses a file of another format or a newer version.
+
+``max_frames`` (only in a file `stabcli detect --max-frames N` wrote) is that
+N: a file with N rows then covers only the input's first N frames, and a run
+that would go further is refused before its first frame.
+
+Every number is finite (JSON has no NaN; a failed estimate or a scene cut is
+a zero motion with its ``failure``), and a motion stays within what two
+overlapping pictures can show (:func:`implausible`): a file with any other
+value is refused as damaged, never smoothed into a flat picture.
 """
 
 from __future__ import annotations
 
 import gzip
 import json
+import math
 import os
+import zlib
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .errors import StabError
+from .errors import SettingError, StabError
 from .motion import MotionEstimate
 
 
@@ -90,8 +101,12 @@ def _analysis(config) -> dict:
     return json.loads(json.dumps({**motion, **asdict(config.features)}))
 
 
-def dumps(motion, config, input_name: str) -> bytes:
-    """A :class:`MotionPass` as the file's bytes (see the module docstring)."""
+def dumps(motion, config, input_name: str, max_frames: int | None = None) -> bytes:
+    """A :class:`MotionPass` as the file's bytes (see the module docstring).
+
+    ``max_frames`` is the limit the motion was measured under (``stabcli detect
+    --max-frames``), recorded so that a run past it can be refused.
+    """
     from . import __version__
 
     rows = []
@@ -103,13 +118,18 @@ def dumps(motion, config, input_name: str) -> bytes:
     doc = {"format": FORMAT, "version": VERSION, "stabcli": __version__, "input": input_name,
            "width": int(motion.size[0]), "height": int(motion.size[1]), "fps": float(motion.fps),
            "frames": len(rows), "analysis": _analysis(config), "columns": list(COLUMNS), "rows": rows}
+    if max_frames is not None:
+        doc["max_frames"] = int(max_frames)
     return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
 
 
 def loads(data: bytes, name: str = "motion file"):
     """The :class:`MotionPass` and the header (everything but the rows) of a file's bytes."""
     if data[:2] == b"\x1f\x8b":
-        data = gzip.decompress(data)
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError, zlib.error):  # cut off (EOFError) or not gzip past its magic (BadGzipFile)
+            raise StabError(f"{name}: damaged motion file (its gzip data is cut off or corrupt)") from None
     try:
         doc = json.loads(data)
     except (ValueError, UnicodeDecodeError):
@@ -132,20 +152,64 @@ def loads(data: bytes, name: str = "motion file"):
             t = r[cols["time_s"]]
             times.append(None if t is None else float(t))
         motion = MotionPass(float(doc["fps"]), (int(doc["width"]), int(doc["height"])), estimates, dts, times)
+        declared = doc["frames"]
     except (KeyError, IndexError, TypeError, ValueError):
         raise StabError(f"{name}: damaged motion file (a row or a header field is missing)") from None
+    why = implausible(motion)
+    if why is None and declared != len(motion):
+        why = f"its header says {declared} frames, it holds {len(motion)}"
+    if why is not None:
+        raise StabError(f"{name}: damaged motion file ({why})")
     header = {k: v for k, v in doc.items() if k != "rows"}
     return motion, header
 
 
-def write_motion(target, motion, config, input_name: str) -> None:
+#: The largest change of scale a row may hold between two frames (ln 2: twice the size). The
+#: estimator refuses far less (``max_scale_change``); this only tells a measure from damage.
+MAX_LOG_SCALE = math.log(2.0)
+#: The longest time step between two frames of one clip that a row may hold (s): a day.
+MAX_DT_S = 86400.0
+
+
+def implausible(motion: MotionPass) -> str | None:
+    """Why ``motion`` cannot have been measured (a number a frame pair cannot give), or None.
+
+    A shift of more than the picture's width (height) leaves two pictures
+    nothing in common to measure it on; a turn past half a turn or a zoom past
+    twice is no motion between neighbours either. NaN, infinities and values
+    such as 1e300 (a damaged or hand-edited file) would make every smoother's
+    path, and so every picture, NaN.
+    """
+    w, h = motion.size
+    if not (w > 0 and h > 0 and math.isfinite(motion.fps) and motion.fps > 0):
+        return f"frame size {w}x{h} at {motion.fps:g} fps"
+    bounds = np.array([w, h, math.pi, MAX_LOG_SCALE])
+    for i, (est, dt, t) in enumerate(zip(motion.estimates, motion.dts, motion.times)):
+        p = np.asarray(est.params, float)
+        bad = [(COLUMNS[k], p[k]) for k in range(4) if not abs(p[k]) <= bounds[k]]  # `not <=`: NaN fails too
+        if not 0 <= dt <= MAX_DT_S:
+            bad.append(("dt_s", dt))
+        if t is not None and not math.isfinite(t):
+            bad.append(("time_s", t))
+        if not 0 <= est.fixed_share <= 1:
+            bad.append(("fixed_share", est.fixed_share))
+        if bad:
+            return f"row {i}: " + ", ".join(f"{k} {float(v):g}" for k, v in bad) + " is out of range"
+    return None
+
+
+def write_motion(target, motion, config, input_name: str, max_frames: int | None = None) -> None:
     """Write the file through the output rule (``target``: a :class:`~stabcli.io.target.Target`)."""
-    data = dumps(motion, config, input_name)
+    data = dumps(motion, config, input_name, max_frames)
     target.write_bytes(gzip.compress(data, mtime=0) if target.path.endswith(".gz") else data)
 
 
-def read_motion(path: str, config, info) -> object:
-    """Load ``path`` for a run of ``config`` on an input described by ``info`` (a StreamInfo); refuse a mismatch."""
+def read_motion(path: str, config, info, max_frames: int | None = None) -> object:
+    """Load ``path`` for a run of ``config`` on an input described by ``info`` (a StreamInfo); refuse a mismatch.
+
+    ``max_frames`` is the run's limit: a file measured on fewer frames (``stabcli
+    detect --max-frames``) is refused for a run that would go past them.
+    """
     try:
         with open(path, "rb") as f:
             data = f.read()
@@ -159,7 +223,23 @@ def read_motion(path: str, config, info) -> object:
     if differ:
         raise StabError(f"{path}: measured with other motion settings ({', '.join(differ)}); give the same "
                         f"--motion/--analysis-width as `stabcli detect` had, or detect again")
+    _check_covers(path, motion, header, max_frames)
     return motion
+
+
+def _check_covers(path: str, motion: MotionPass, header: dict, max_frames: int | None) -> None:
+    """Refuse a file cut short by detect's ``--max-frames`` for a run that goes further.
+
+    Only a file that says so is refused up front: one that ended with its
+    input covers all of it, whatever the container declares (a truncated
+    file declares more than it holds). A run that still runs out of motion
+    (another input) stops there with an error (:mod:`stabcli.job`).
+    """
+    cut = header.get("max_frames")
+    n = len(motion)
+    if isinstance(cut, int) and n >= cut and (max_frames is None or max_frames > n):
+        raise SettingError(f"{path}: covers only the first {n} frames (`stabcli detect --max-frames {cut}`); "
+                           f"give --max-frames {n} or detect the whole input")
 
 
 def motion_file_name(path: str) -> bool:

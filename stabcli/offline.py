@@ -134,7 +134,7 @@ def first_pass(input_spec: str, info, config: StabilizerConfig, source_opts, liv
     except ValueError as e:
         raise StabError(str(e)) from None
     if motion_file is not None:  # the first pass was run before (stabcli detect): the input is read once
-        return plan_path(motionfile.read_motion(motion_file, config, info), config)
+        return plan_path(motionfile.read_motion(motion_file, config, info, max_frames), config)
     if live or input_spec == "-" or not os.path.isfile(input_spec):
         raise SettingError(f"{info.name or input_spec}: {mode} reads the input twice; give it a file "
                            f"(not a pipe, camera or stream), a --motion-file from `stabcli detect`, or use a "
@@ -167,7 +167,7 @@ class PlannedStabilizer(StabilizerBase):
         idx = self.clock.count
         if not self.plan.matches(idx, time_s):
             raise PlanMismatch(f"frame {idx} is not the frame the first pass saw there (the plan covers "
-                               f"{len(self.plan)} frames)")
+                               f"{len(self.plan)} frames)", len(self.plan), idx >= len(self.plan))
         frame, _, idx, time_s, _ = self.clock.accept(frame, time_s, luma)
         if self._renderer is None:
             self._renderer = Renderer(self.config.render, self.clock.size)

@@ -115,7 +115,7 @@ class Stabilizer(StabilizerBase):
         """Feed one frame with the caller's ``tag``; every :class:`~stabcli.frames.Output` now final, in order."""
         if self.motion is not None and not self.motion.matches(self.clock.count, time_s):
             raise PlanMismatch(f"frame {self.clock.count} is not the frame the motion file has there (it covers "
-                               f"{len(self.motion)} frames)")
+                               f"{len(self.motion)} frames)", len(self.motion), self.clock.count >= len(self.motion))
         frame, luma, idx, time_s, dt = self.clock.accept(frame, time_s, luma)
         if self._smoother is None:
             self._start(self.clock.size)

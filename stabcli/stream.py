@@ -77,6 +77,8 @@ class StreamEnd:
     stalled: bool = False
     #: pass 2 met a frame pass 1 did not see there: the output stops before it
     plan_mismatch: bool = False
+    #: ... and that frame was past the last the plan (or motion file) has: the motion ran out
+    plan_ran_out: bool = False
 
     @property
     def interrupted(self) -> bool:
@@ -154,9 +156,9 @@ def run_stream(items: Iterable, stab, writer, output: str = "the output", latenc
                 w0 = time.perf_counter()
                 try:
                     outs = stab.push_tagged(fr.image, fr.time_s, fr.luma, (fr.pts, item.read_at))
-                except PlanMismatch:
+                except PlanMismatch as e:
                     end.frames_in -= 1
-                    end.plan_mismatch = True
+                    end.plan_mismatch, end.plan_ran_out = True, e.ran_out
                     break
                 lat.work.add((time.perf_counter() - w0) * 1e3)
                 end.span.add(fr.time_s)

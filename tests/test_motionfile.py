@@ -116,3 +116,71 @@ def test_detect_obeys_the_output_rule(clip, motion):
     assert code == 1 and "already exists (use -y" in err
     code, _, err = detect(clip, "-o", clip.parent / "m.txt", "-q")
     assert code == 2 and "ends in .json" in err
+
+
+@pytest.mark.parametrize("column, value", [(0, float("nan")), (1, 1e300), (2, float("inf")), (3, -5.0), (4, -1.0)])
+@pytest.mark.parametrize("smoother", ["planner-hp", "l1"])
+def test_a_motion_file_with_a_value_no_frame_pair_can_give_is_damaged(clip, motion, tmp_path, column, value,
+                                                                      smoother):
+    # JSON has no NaN: a stabcli never writes one. A row of NaN or 1e300 made every frame flat grey
+    # (exit 0) and l1's linprog an internal error.
+    doc = json.loads(motion.read_text())
+    doc["rows"][5][column] = value
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    out = tmp_path / "o.mkv"
+    code, text = run_cli(clip, "-o", out, "-q", "--motion-file", bad, "--smoother", smoother)
+    assert code == 1 and f"{bad}: damaged motion file (row 5: {doc['columns'][column]}" in one_line_error(text)
+    assert not out.exists()
+
+
+def test_a_motion_file_with_fewer_rows_than_its_header_says_is_damaged(clip, motion, tmp_path):
+    doc = json.loads(motion.read_text())
+    doc["rows"] = doc["rows"][:10]
+    bad = tmp_path / "short.json"
+    bad.write_text(json.dumps(doc))
+    code, text = run_cli(clip, "-o", tmp_path / "o.mkv", "-q", "--motion-file", bad)
+    assert code == 1 and "damaged motion file (its header says 90 frames, it holds 10)" in one_line_error(text)
+
+
+def test_a_motion_file_of_the_first_frames_is_refused_for_a_run_past_them(clip, tmp_path):
+    part = tmp_path / "m5.json"
+    assert detect(clip, "-o", part, "-q", "--max-frames", "5")[0] == 0
+    for extra in ([], ["--max-frames", "6"], ["--smoother", "l1"]):
+        out = tmp_path / "o.mkv"
+        code, text = run_cli(clip, "-o", out, "-q", "--motion-file", part, *extra)
+        assert code == 2 and "covers only the first 5 frames" in one_line_error(text) and "--max-frames 5" in text
+        assert not out.exists()
+    code, text = run_cli(clip, "-o", tmp_path / "ok.mkv", "-q", "--motion-file", part, "--max-frames", "5")
+    assert code == 0, text
+    assert len(read_frames(tmp_path / "ok.mkv")) == 5
+    # detect --max-frames past the input's end measured all of it: nothing to refuse.
+    whole = tmp_path / "all.json"
+    assert detect(clip, "-o", whole, "-q", "--max-frames", "500")[0] == 0
+    assert run_cli(clip, "-o", tmp_path / "all.mkv", "-q", "--motion-file", whole)[0] == 0
+
+
+@pytest.mark.parametrize("smoother", ["planner-hp", "l1"])
+def test_motion_that_runs_out_before_the_input_is_an_error_and_keeps_the_frames(clip, tmp_path, smoother):
+    # A file that does not say it was cut (another stabcli, another input): known only when it runs out.
+    part = tmp_path / "m5.json"
+    assert detect(clip, "-o", part, "-q", "--max-frames", "5")[0] == 0
+    doc = json.loads(part.read_text())
+    del doc["max_frames"]
+    part.write_text(json.dumps(doc))
+    out = tmp_path / "o.mkv"
+    code, text = run_cli(clip, "-o", out, "-q", "--motion-file", part, "--smoother", smoother)
+    line = one_line_error(text)
+    assert code == 1 and f"{part} covers only 5 frames and the input goes on" in line
+    assert "did not decode" not in line and "holds the 5 frames done" in line
+    assert len(read_frames(out)) == 5
+
+
+@pytest.mark.parametrize("data", [b"", b"garbage garbage"], ids=["cut", "not-gzip"])
+def test_a_damaged_gzip_motion_file_is_one_line_naming_it(clip, motion, tmp_path, data):
+    bad = tmp_path / "m.json.gz"
+    bad.write_bytes(gzip.compress(motion.read_bytes())[:100] if not data else b"\x1f\x8b" + data)
+    out = tmp_path / "g.mp4"
+    code, text = run_cli(clip, "-o", out, "-q", "--motion-file", bad)
+    assert code == 1 and one_line_error(text) == (f"stabilize: error: {bad}: damaged motion file (its gzip data "
+                                                  f"is cut off or corrupt)")

@@ -219,7 +219,7 @@ def detect(input, output, model, analysis_width, ignore, auto_ignore, max_frames
     finally:
         if bar is not None:
             bar.close()
-    _guarded(write_motion, target, motion, config, input)
+    _guarded(write_motion, target, motion, config, input, max_frames)
     if not quiet:
         from ..entry import say
 
