@@ -36,6 +36,7 @@ from .diagnostics.taps import TapSet
 from .errors import SettingError, StabError
 from .io.damage import input_warnings
 from .io.reader import ThreadedReader
+from .io.encoding import check_frame_rate, resolve_codec
 from .io.sinks import SinkOptions, live_preset, open_sink
 from .io.sources import SourceOptions, open_source
 from .io.target import Target, plan_targets
@@ -181,6 +182,8 @@ def _open_input(run: _Run) -> None:
 def _stabilizer(run: _Run):
     """The stabilizer of this run: planned (offline modes, after their first pass) or one-pass."""
     info, config, taps = run.info, run.config, run.taps
+    # A rate the encoder cannot store is a setting this input cannot take: refused before any pass reads a frame.
+    check_frame_rate(run.sink_opts.codec, resolve_codec(run.sink_opts)[1], info.fps)
     if run.live:
         why = live_refusal(config, info.fps)
         if why:

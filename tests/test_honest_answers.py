@@ -347,6 +347,36 @@ def test_mpeg4_encoder_takes_a_matroska_input(tmp_path, ext):
     assert decoded(tmp_path / f"out.{ext}") == 30
 
 
+def _frame_times(path) -> list[float]:
+    with av.open(str(path)) as c:
+        return [float(f.time) for f in c.decode(video=0)]
+
+
+@pytest.mark.parametrize("codec", ["mpeg2video", "mpeg1video"])
+@pytest.mark.parametrize("src_ext, ext", [("mp4", "mkv"), ("mp4", "mp4"), ("mkv", "mkv"), ("mkv", "ts")])
+def test_mpeg2_encoder_gets_the_frame_rate_time_base_it_needs(tmp_path, codec, src_ext, ext):
+    """MPEG-1/2 store a frame rate: the input's 1/15360 (MP4) or 1/90000 was refused at the first frame."""
+    src = build(tmp_path / f"in.{src_ext}")
+    out = tmp_path / f"out.{ext}"
+    p = run(src, "-o", out, "-q", "--codec", codec)
+    assert p.returncode == 0 and lines(p) == []
+    times, want = _frame_times(out), _frame_times(src)
+    assert len(times) == len(want) == 30
+    steps = np.diff(times)  # every frame one period after the last, as in the input
+    assert np.allclose(steps, np.diff(want), atol=2e-3)
+
+
+@pytest.mark.parametrize("extra", [[], ["--smoother", "l1"]])
+def test_a_frame_rate_mpeg2_cannot_store_is_refused_before_any_frame(tmp_path, extra):
+    src = build(tmp_path / "in.mkv", fps=7)
+    out = tmp_path / "out.mkv"
+    p = run(src, "-o", out, "-q", "--codec", "mpeg2video", *extra)
+    assert p.returncode == 2
+    assert lines(p) == ["stabilize: error: --codec mpeg2video: cannot encode the input's 7 fps (MPEG-1/2 does "
+                        "not support 7/1 fps); choose another --codec (libx264, mpeg4)"]
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["in.mkv"]
+
+
 # --------------------------------------------------------------------------- 17: --live on a file
 
 @pytest.mark.realtime

@@ -290,12 +290,85 @@ def _takes(codec: str, pix_fmt: str, option: str, value: str) -> bool:
     return taken
 
 
-def _context(codec: str, pix_fmt: str, size: tuple[int, int], fps: float):
+#: Encoders whose time base denominator must fit in 16 bits.
+SHORT_TICK_CODECS = {"mpeg4", "h263", "h263p", "flv", "msmpeg4v2", "msmpeg4v3", "wmv1", "wmv2"}
+#: Muxers whose time base is one frame (AVI): a finer one would round two
+#: close frames of a variable-rate input onto one tick, which they refuse.
+FRAME_TICK_MUXERS = {"avi"}
+#: Encoders that store a frame rate, not a clock (MPEG-1/2's frame_rate_code): they refuse any
+#: time base but 1/fps, and an fps not in their table.
+FRAME_RATE_CODECS = {"mpeg1video", "mpeg2video"}
+#: The input time base the pre-flight check stands in for (before the input is open): a fine one,
+#: as MP4's 1/15360 or MPEG-TS's 1/90000, which is what a sink keeps.
+PREFLIGHT_TIME_BASE = Fraction(1, 90000)
+
+
+def codec_time_base(codec: str, muxer: str, in_tb: Fraction, rate: Fraction) -> Fraction:
+    """The time base the output's encoder is given: the one the sink uses, and the pre-flight check tries.
+
+    Timestamps pass through at the input's own precision, so variable frame
+    rate stays in sync with audio. A coarse time base (MKV's 1 ms) is moved to
+    1/90000 (exact for 1 ms): the MP4 muxer would rescale a coarse one after
+    the header, which breaks the encoder's flushed timestamps.
+    """
+    tb = in_tb if in_tb.denominator >= 10000 else Fraction(1, 90000)
+    if codec in SHORT_TICK_CODECS and tb.denominator > 65535:
+        # MPEG-4 part 2 and its kin store the time base in 16 bits; 1/60000 is
+        # exact for 1 ms and for 24, 25, 29.97, 30, 50 and 60 fps.
+        tb = Fraction(1, 60000)
+    if muxer in FRAME_TICK_MUXERS or codec in FRAME_RATE_CODECS:
+        # Such a container or encoder counts frames, not time: timestamps are rounded
+        # to frame ticks, and the +1 rule in the sink's write() keeps close ones apart.
+        tb = 1 / rate
+    return tb
+
+
+def output_rate(fps: float | None) -> Fraction:
+    """The output's frame rate as the sink gives it to the muxer and encoder (30 for an unknown one)."""
+    return Fraction(fps).limit_denominator(1001) if fps else Fraction(30)
+
+
+def check_frame_rate(codec: str, pix_fmt: str, fps: float | None) -> None:
+    """Refuse (:class:`SettingError`) an encoder of :data:`FRAME_RATE_CODECS` for a rate it cannot store.
+
+    The pre-flight check runs before the input is open, at 30 fps: the
+    input's own rate is tried here, once it is known, before the first frame.
+    """
+    if codec not in FRAME_RATE_CODECS:
+        return
+    rate = output_rate(fps)
+    reason = _rate_refusal(codec, pix_fmt, rate)
+    if reason is not None:
+        # Named by the setting, not the file: the sink writes a hidden partial file the user never named.
+        raise SettingError(f"--codec {codec}: cannot encode the input's {float(rate):g} fps ({reason}); choose "
+                           f"another --codec (libx264, mpeg4)")
+
+
+@lru_cache(maxsize=16)
+def _rate_refusal(codec: str, pix_fmt: str, rate: Fraction) -> str | None:
+    """Why ``codec`` will not open at ``rate`` (FFmpeg's own words), or None."""
+    error = None
+    with av.logging.Capture(local=False) as logs, _quiet_stderr() as said:
+        level = av.logging.get_level()
+        av.logging.set_level(av.logging.ERROR)
+        try:
+            ctx = _context(codec, pix_fmt, (64, 64), rate)
+            ctx.open()
+        except av.error.FFmpegError as e:
+            error = e
+        finally:
+            restore_level(level)
+            ctx = None
+    return None if error is None else _reason(error, logs, said.text)
+
+
+def _context(codec: str, pix_fmt: str, size: tuple[int, int], fps: float, muxer: str = ""):
+    """An encoder context as the sink sets it up (its time base for a fine input time base)."""
     ctx = av.CodecContext.create(codec, "w")
     ctx.width, ctx.height = size
     ctx.pix_fmt = pix_fmt
     rate = Fraction(fps).limit_denominator(1001)
-    ctx.framerate, ctx.time_base = rate, 1 / rate
+    ctx.framerate, ctx.time_base = rate, codec_time_base(codec, muxer, PREFLIGHT_TIME_BASE, rate)
     return ctx
 
 
@@ -315,7 +388,7 @@ def check_output(target: str, opts, given=(), label: str | None = None, size: tu
         level = av.logging.get_level()
         av.logging.set_level(av.logging.ERROR)
         try:
-            ctx = _context(plan.codec, plan.pix_fmt, even_size(*size, plan.pix_fmt), fps)
+            ctx = _context(plan.codec, plan.pix_fmt, even_size(*size, plan.pix_fmt), fps, plan.muxer)
             ctx.options = dict(options)
             if plan.qscale is not None:
                 ctx.qscale, ctx.global_quality = True, plan.qscale
@@ -339,8 +412,8 @@ def check_output(target: str, opts, given=(), label: str | None = None, size: tu
 
 def _refusal(label: str, plan: OutputPlan, options: dict, error: Exception, logs, said: str) -> str:
     """The one line for an encoder that would not open: its own reason, and what to try."""
-    reasons = [m.strip() for _, _, m in logs if m.strip()] + [ln.strip() for ln in said.splitlines() if ln.strip()]
-    reason = reasons[-1] if reasons else (getattr(error, "strerror", None) or str(error))
+    reasons = _reasons(logs, said)
+    reason = _reason(error, logs, said)
     if "preset" in options and "preset" in " ".join(reasons + [str(error)]).lower():
         known = PRESETS.get(plan.codec)
         return (f"--preset {options['preset']}: {plan.codec} has no such preset"
@@ -349,6 +422,17 @@ def _refusal(label: str, plan: OutputPlan, options: dict, error: Exception, logs
         return (f"--preset {options['preset']}: {plan.codec} refused it ({reason}); "
                 f"leave --preset out or give one of its own")
     return f"{label}: encoder {plan.codec} cannot be opened ({reason}); choose another --codec"
+
+
+def _reasons(logs, said: str) -> list[str]:
+    """What FFmpeg logged and the library printed while trying an encoder, one line each."""
+    return [m.strip() for _, _, m in logs if m.strip()] + [ln.strip() for ln in said.splitlines() if ln.strip()]
+
+
+def _reason(error: Exception, logs, said: str) -> str:
+    """The encoder's own reason for refusing (its last line), else the error's."""
+    reasons = _reasons(logs, said)
+    return reasons[-1] if reasons else (getattr(error, "strerror", None) or str(error))
 
 
 def _try_header(target: str, plan: OutputPlan, label: str) -> None:

@@ -20,7 +20,10 @@ import numpy as np
 
 from ..errors import StabError
 from ..picture import YUV420
-from .encoding import RAW_FORMATS, plan_output, resolve_codec  # noqa: F401 (resolve_codec: used from here)
+from .encoding import (  # noqa: F401 (resolve_codec, the tick sets: used from here)
+    FRAME_RATE_CODECS, FRAME_TICK_MUXERS, RAW_FORMATS, SHORT_TICK_CODECS, check_frame_rate, codec_time_base,
+    output_rate, plan_output, resolve_codec,
+)
 from .sources import StreamInfo
 
 #: errno of a failed write that is the disk's doing, not the codec's (said by the run as they are)
@@ -37,11 +40,6 @@ STDOUT_FORMAT = "nut"
 #: not variable frame rate: phones and webcams vary their period by milliseconds,
 #: a stalled camera by a second or two.
 MAX_PTS_JUMP_S = 10.0
-#: Encoders whose time base denominator must fit in 16 bits.
-SHORT_TICK_CODECS = {"mpeg4", "h263", "h263p", "flv", "msmpeg4v2", "msmpeg4v3", "wmv1", "wmv2"}
-#: Muxers whose time base is one frame (AVI): a finer one would round two
-#: close frames of a variable-rate input onto one tick, which they refuse.
-FRAME_TICK_MUXERS = {"avi"}
 
 
 @dataclass(frozen=True)
@@ -133,7 +131,7 @@ class AVSink:
             raise StabError(f"{target}: cannot create output ({e.strerror or e})") from None
         except OSError as e:
             raise StabError(f"{target}: cannot create output ({e.strerror or e})") from None
-        rate = Fraction(info.fps).limit_denominator(1001) if info.fps else Fraction(30)
+        rate = output_rate(info.fps)
         try:
             self._v = self._c.add_stream(codec, rate=rate)
         except Exception as e:
@@ -142,20 +140,10 @@ class AVSink:
         self.size = even_size(info.width, info.height, pix_fmt)
         self._v.width, self._v.height = self.size
         self._v.pix_fmt = pix_fmt
-        # Timestamps pass through at the input's own precision, so variable frame
-        # rate stays in sync with audio. A coarse time base (MKV's 1 ms) is moved
-        # to 1/90000 (exact for 1 ms): the MP4 muxer would rescale a coarse one
-        # after the header, which breaks the encoder's flushed timestamps.
         self._in_tb = info.time_base
-        self._tb = info.time_base if info.time_base.denominator >= 10000 else Fraction(1, 90000)
-        if codec in SHORT_TICK_CODECS and self._tb.denominator > 65535:
-            # MPEG-4 part 2 and its kin store the time base in 16 bits; 1/60000 is
-            # exact for 1 ms and for 24, 25, 29.97, 30, 50 and 60 fps.
-            self._tb = Fraction(1, 60000)
-        if self._c.format.name in FRAME_TICK_MUXERS:
-            # Such a container counts frames, not time: timestamps are rounded to
-            # frame ticks, and the +1 rule in write() keeps close ones apart.
-            self._tb = 1 / rate
+        self._tb = codec_time_base(codec, self._c.format.name, info.time_base, rate)
+        # Known only now the input is open: refused (exit 2) before the first frame, not at it.
+        check_frame_rate(codec, pix_fmt, info.fps)
         self._v.time_base = self._tb
         self._v.codec_context.time_base = self._tb
         options = dict(plan.options)
