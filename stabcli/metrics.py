@@ -47,10 +47,10 @@ class CentreShifts:
         h, w = gray.shape
         y0, x0 = int(h * self.border), int(w * self.border)
         g = gray[y0:h - y0, x0:w - x0]
-        scale = 1.0
-        if g.shape[1] > self.width:
-            scale = g.shape[1] / self.width
-            g = cv2.resize(g, (self.width, round(g.shape[0] / scale)), interpolation=cv2.INTER_AREA)
+        size = metered_size(g.shape[1], g.shape[0], self.width)
+        sx, sy = g.shape[1] / size[0], g.shape[0] / size[1]
+        if size != (g.shape[1], g.shape[0]):
+            g = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
         g = g.astype(np.float32)
         if self._win is None:
             self._win = cv2.createHanningWindow(g.shape[::-1], cv2.CV_32F)
@@ -58,7 +58,24 @@ class CentreShifts:
         if prev is None:
             return None
         dx, dy, da = align(prev, g, self._win)
-        return dx * scale, dy * scale, da
+        return dx * sx, dy * sy, da
+
+
+#: Fewest pixels a side of the measured picture keeps: the phase correlation's window needs two,
+#: and a side of a few pixels holds no motion worth the name.
+MIN_METERED_SIDE = 8
+
+
+def metered_size(w: int, h: int, width: int) -> tuple[int, int]:
+    """(width, height) a ``w`` x ``h`` centre is measured at: at most ``width`` wide, same shape.
+
+    A side the shrink would take below :data:`MIN_METERED_SIDE` (a 2000x8
+    strip made 320x1) keeps that many pixels, or all it has: the motion is
+    then scaled back per axis.
+    """
+    if w <= width:
+        return w, h
+    return width, max(min(h, MIN_METERED_SIDE), round(h * width / w))
 
 
 def gray_of(frame: np.ndarray) -> np.ndarray:

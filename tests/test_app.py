@@ -143,3 +143,15 @@ def test_plot_keeps_existing_figures_unless_y(files, tmp_path):
     assert run_app("plot", files["trace"], "-o", out_dir, "-y")[0] == 0
     assert (out_dir / "gain.png").read_bytes()[:4] == b"\x89PNG"
     assert [n for n in out_dir.iterdir() if ".partial." in n.name] == []
+
+
+@pytest.mark.parametrize("size", [(2000, 8), (8, 2000)])
+def test_score_takes_an_extreme_aspect_ratio(tmp_path, size):
+    # Shrunk to 320 wide, a 2000x8 strip's centre was 1 pixel tall: the phase correlation's window refused it.
+    from stabcli.synth import shaky_clip
+
+    clip = tmp_path / "strip.mkv"
+    write_clip(str(clip), shaky_clip(12, size, FPS, shake_px=1.0, seed=1)[0], FPS)
+    code, out, err = run_app("score", clip, clip, "--json")
+    assert code == 0, err
+    assert json.loads(out)["frames"] == 12
