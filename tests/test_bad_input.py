@@ -649,8 +649,11 @@ def has_encoder(name: str) -> bool:
     ("x.mp4", ["--crf", "60"], "--crf 60: libx264 takes 0 to 51"),
     ("x.mp4", ["--compare", "c.xyz"], "--compare c.xyz: no video container is known for the extension .xyz"),
     ("x.mp4", ["--smoother", "l1", "--preset", "turbo"], "--preset turbo: libx264 has no such preset"),
+    # Only containers that hold the encoder are suggested: never the one refused.
+    ("x.mkv", ["--codec", "png"], "-o x.mkv: the matroska container cannot hold png; write .mp4 or .mov instead"),
+    ("x.mp4", ["--codec", "qtrle"], "-o x.mp4: the mp4 container cannot hold qtrle; write .mov instead"),
 ], ids=["unknown-ext", "no-ext", "image", "preset", "preset-vp9", "webm-h264", "crf-lossless", "crf-range",
-        "compare-ext", "two-pass"])
+        "compare-ext", "two-pass", "mkv-png", "mp4-qtrle"])
 def test_outputs_that_cannot_work_are_refused_before_the_first_frame(tmp_path, sample, monkeypatch, out, args,
                                                                        needle):
     monkeypatch.chdir(tmp_path)

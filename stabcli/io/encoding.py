@@ -144,6 +144,16 @@ def _holds(muxer: str, codec: str) -> bool:
         return True  # refused for another reason, which check_output reports
 
 
+#: The containers a refusal suggests instead, in order of preference (extension, muxer).
+SUGGESTED_CONTAINERS = ((".mkv", "matroska"), (".mp4", "mp4"), (".mov", "mov"))
+
+
+def _containers_for(codec: str, muxer: str) -> str:
+    """The first two of :data:`SUGGESTED_CONTAINERS` that can hold ``codec`` ("" for none), never ``muxer``."""
+    names = [ext for ext, m in SUGGESTED_CONTAINERS if m != muxer and _holds(m, codec)][:2]
+    return " or ".join(names)
+
+
 def resolve_codec(opts, muxer: str | None = None) -> tuple[str, str]:
     """(codec, pix_fmt) for these options written to ``muxer`` (``opts.format`` when None)."""
     muxer = muxer or opts.format
@@ -208,13 +218,15 @@ def plan_output(target: str, opts, given=(), label: str | None = None) -> Output
     notes: list[str] = []
     warnings: list[str] = []
     if not _holds(muxer, codec):
+        elsewhere = _containers_for(codec, muxer)
         if opts.codec:
             fallback = DEFAULT_CODEC_FOR.get(muxer)
-            other = f"leave --codec out ({fallback} is chosen) or " if fallback else ""
-            raise SettingError(f"{label}: the {muxer} container cannot hold {codec}; {other}write .mkv or .mp4 "
-                               f"instead")
-        raise SettingError(f"{label}: the {muxer} container cannot hold {codec}; give another --codec, or write "
-                           f".mkv or .mp4")
+            hints = ([f"leave --codec out ({fallback} is chosen)"] if fallback else []) + (
+                [f"write {elsewhere} instead"] if elsewhere else [])
+            hint = " or ".join(hints) if hints else "choose another --codec"
+            raise SettingError(f"{label}: the {muxer} container cannot hold {codec}; {hint}")
+        raise SettingError(f"{label}: the {muxer} container cannot hold {codec}; give another --codec"
+                           + (f", or write {elsewhere}" if elsewhere else ""))
     if opts.codec is None and codec in DEFAULT_CODEC_FOR.values():
         notes.append(f"{label}: {muxer} holds no H.264; encoding {codec} (--codec changes it)")
     options: dict = {}
