@@ -2,6 +2,8 @@
 
 import json
 import pathlib
+import subprocess
+import sys
 
 import pytest
 from click.testing import CliRunner
@@ -79,6 +81,29 @@ def test_score_bad_file_is_one_line_and_exit_1(files, which, reason):
 def test_score_usage_errors_exit_2(files):
     assert run_app("score", files["shaky"])[0] == 2
     assert run_app("score", files["shaky"], files["steady"], "--max-frames", "0")[0] == 2
+
+
+@pytest.mark.parametrize("args, says", [
+    (["detect", "in.mp4", "-o", "x.txt"], "Invalid value for -o: x.txt: a motion file ends in .json or .json.gz "
+                                          "(stabcli detect --help lists the options)"),
+    (["detect"], "Missing argument 'INPUT'. (stabcli detect --help lists the options)"),
+    (["score", "a.mp4"], "Missing argument 'OUTPUT'. (stabcli score --help lists the options)"),
+    (["plot", "run.csv", "-o", "p", "--size", "3by4"], "Invalid value for '--size': '3by4' is not WIDTHxHEIGHT"),
+    (["bogus"], "No such command 'bogus'. (stabcli --help lists the options)"),
+    (["--bogus"], "No such option '--bogus'."),
+])
+def test_usage_errors_are_one_line_as_stabilizes(tmp_path, args, says):
+    # Through the console script's entry point: Click's own block (Usage:, Try ..., Error:) was shown.
+    res = subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()", *args],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert res.returncode == 2 and res.stdout == ""
+    assert says in one_line_error(res.stderr)
+
+
+def test_the_tool_box_alone_still_shows_its_help():
+    res = subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()"],
+                         capture_output=True, text=True, timeout=60)
+    assert "Commands:" in res.stdout + res.stderr and "error" not in res.stderr
 
 
 def test_plot_from_a_saved_trace(files, tmp_path):

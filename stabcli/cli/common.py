@@ -54,32 +54,73 @@ def ffmpeg_habit(token: str, next_token: str | None, known: set[str]) -> str | N
 
 
 class OneLineUsageError(click.UsageError):
-    """A usage error shown as the one line a script reads, with where to look."""
+    """A usage error shown as the one line a script reads, with where to look.
+
+    ``prog`` starts the line (``stabilize``, ``stabcli``); ``command`` is the
+    command whose ``--help`` lists the options (``stabcli detect``).
+    """
+
+    def __init__(self, message: str, prog: str = "stabilize", command: str | None = None):
+        super().__init__(message)
+        self.prog, self.command = prog, command or prog
 
     def show(self, file=None) -> None:
         line = " ".join(self.format_message().split())
-        say(f"stabilize: error: {line} (stabilize --help lists the options)")
+        say(f"{self.prog}: error: {line} ({self.command} --help lists the options)")
 
 
-class StabCommand(click.Command):
-    """The stabilize command: every usage error in one line; FFmpeg spellings answered with ours."""
+class OneLineErrors:
+    """For a Click command or group: every usage error as one :class:`OneLineUsageError` line.
+
+    Mixed in before ``click.Command`` or ``click.Group``; ``prog`` names the
+    program (the first word of the line). A group called without a command
+    still shows its help (Click's NoArgsIsHelpError), which is asked for.
+    """
+
+    prog = "stabilize"
 
     def make_context(self, info_name, args, parent=None, **extra):
         args = list(args)
+        where = f"{parent.command_path} {info_name}" if parent is not None else self.prog
         try:
             return super().make_context(info_name, list(args), parent=parent, **extra)
+        except (OneLineUsageError, click.exceptions.NoArgsIsHelpError):
+            raise
         except click.NoSuchOption as e:
-            raise OneLineUsageError(self._habit(args, e.option_name) or e.format_message()) from None
+            raise OneLineUsageError(self._habit(args, e.option_name) or e.format_message(), self.prog,
+                                    where) from None
         except click.UsageError as e:
-            raise OneLineUsageError(e.format_message()) from None
+            raise OneLineUsageError(e.format_message(), self.prog, where) from None
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
-        except OneLineUsageError:
+        except (OneLineUsageError, click.exceptions.NoArgsIsHelpError):
             raise
-        except click.UsageError as e:
-            raise OneLineUsageError(e.format_message()) from None
+        except click.UsageError as e:  # raised by the command's own checks, or a group's unknown command
+            raise OneLineUsageError(e.format_message(), self.prog,
+                                    ctx.command_path if ctx.parent is not None else self.prog) from None
+
+    def _habit(self, args: list[str], option: str) -> str | None:
+        """A better line for the unknown ``option`` than Click's (None: Click's)."""
+        return None
+
+
+class ToolCommand(OneLineErrors, click.Command):
+    """A ``stabcli`` sub-command: usage errors in one line, as ``stabilize``'s."""
+
+    prog = "stabcli"
+
+
+class ToolGroup(OneLineErrors, click.Group):
+    """The ``stabcli`` group: an unknown command in one line; its sub-commands are :class:`ToolCommand`."""
+
+    prog = "stabcli"
+    command_class = ToolCommand
+
+
+class StabCommand(OneLineErrors, click.Command):
+    """The stabilize command: every usage error in one line; FFmpeg spellings answered with ours."""
 
     def _habit(self, args: list[str], option: str) -> str | None:
         """What the user meant by the token that Click read as the unknown ``option``."""

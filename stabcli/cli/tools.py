@@ -14,7 +14,7 @@ left behind, or compare runs) lives under ``stabcli``::
 
 Exit codes: 0 done; 1 a file is missing, unreadable, not a video or not a
 trace (one line on stderr, never a traceback; ``STABCLI_DEBUG=1`` shows
-one); 2 usage error (Click's message); 130 interrupted.
+one); 2 usage error (one line too, as stabilize's); 130 interrupted.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import click
 
 from .. import __version__
 from ..errors import StabError, failure_line, is_internal
-from .common import fail, parse_ignore, parse_size
+from .common import ToolGroup, fail, parse_ignore, parse_size
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -45,7 +45,7 @@ def _guarded(fn, *args, **kw):
         _fail(*failure_line(e))
 
 
-@click.group(name="stabcli", context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(name="stabcli", cls=ToolGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="stabcli")
 def main():
     """Tools around stabilization: score a result, plot or view a saved trace.
