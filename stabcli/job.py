@@ -293,18 +293,23 @@ def _write(run: _Run) -> None:
 def _mismatch_line(run: _Run, end) -> str:
     """What stopped the output at a frame the plan does not have.
 
-    A motion file that ends before the input (measured on another input, or
-    on part of it) is an error: the output holds only part of the input. A
-    frame the first pass saw otherwise is damage read differently the second
-    time: a frame past it could get another frame's correction.
+    A motion file that ends before the input, or has another frame at that
+    place (measured on another input, or on part of it), is an error: the
+    output holds only part of the input. A frame the first pass of this run
+    saw otherwise is damage read differently the second time: a frame past it
+    could get another frame's correction.
     """
-    name = run.info.name or "input"
-    if end.plan_ran_out and run.motion_file is not None:
-        line = (f"{name}: {run.motion_file} covers only {end.frames_in} frames and the input goes on; the output "
-                f"stops there (give --max-frames {end.frames_in}, or run `stabcli detect` on this input)")
-        run.result.ended_early = line  # exit 1 with the video kept, as for an input that ended early
-        return line
-    return f"{name}: frame {end.frames_in} did not decode as in the first pass; the output stops there"
+    name, n = run.info.name or "input", end.frames_in
+    if run.motion_file is None:
+        return f"{name}: frame {n} did not decode as in the first pass; the output stops there"
+    if end.plan_ran_out:
+        line = (f"{name}: {run.motion_file} covers only {n} frames and the input goes on; the output stops there "
+                f"(give --max-frames {n}, or run `stabcli detect` on this input)")
+    else:
+        line = (f"{name}: frame {n} is not at the time {run.motion_file} has for it (measured on another input?); "
+                f"the output stops there (run `stabcli detect` on this input)")
+    run.result.ended_early = line  # exit 1 with the video kept, as for an input that ended early
+    return line
 
 
 def _finish(run: _Run, end, sink, writer, reader) -> None:

@@ -184,3 +184,16 @@ def test_a_damaged_gzip_motion_file_is_one_line_naming_it(clip, motion, tmp_path
     code, text = run_cli(clip, "-o", out, "-q", "--motion-file", bad)
     assert code == 1 and one_line_error(text) == (f"stabilize: error: {bad}: damaged motion file (its gzip data "
                                                   f"is cut off or corrupt)")
+
+
+def test_a_motion_file_of_another_clip_is_an_error_where_it_parts_from_the_input(clip, motion, tmp_path):
+    # Exit 0 with "did not decode as in the first pass" blamed the input for the motion file's frames.
+    doc = json.loads(motion.read_text())
+    doc["rows"][7][doc["columns"].index("time_s")] += 0.5
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(doc))
+    out = tmp_path / "o.mkv"
+    code, text = run_cli(clip, "-o", out, "-q", "--motion-file", other)
+    line = one_line_error(text)
+    assert code == 1 and f"frame 7 is not at the time {other} has for it" in line and "did not decode" not in line
+    assert len(read_frames(out)) == 7
