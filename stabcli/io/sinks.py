@@ -12,7 +12,6 @@ import os
 import stat
 import time
 from dataclasses import dataclass, field
-from fractions import Fraction
 from typing import Protocol
 
 import av
@@ -125,6 +124,9 @@ class AVSink:
         self.dropped_streams: list[str] = []
         plan = plan_output(target, opts)
         codec, pix_fmt = plan.codec, plan.pix_fmt
+        # Known only once the input is open (stabilize checks it before any pass; this is for library
+        # use): refused (exit 2) before the file is created, not at the first frame.
+        check_frame_rate(codec, pix_fmt, info.fps)
         try:
             self._c = av.open(target, mode="w", format=plan.muxer, options=dict(plan.container_options) or None)
         except av.error.FFmpegError as e:
@@ -142,8 +144,6 @@ class AVSink:
         self._v.pix_fmt = pix_fmt
         self._in_tb = info.time_base
         self._tb = codec_time_base(codec, self._c.format.name, info.time_base, rate)
-        # Known only now the input is open: refused (exit 2) before the first frame, not at it.
-        check_frame_rate(codec, pix_fmt, info.fps)
         self._v.time_base = self._tb
         self._v.codec_context.time_base = self._tb
         options = dict(plan.options)
