@@ -36,6 +36,7 @@ from .diagnostics.taps import TapSet
 from .errors import SettingError, StabError
 from .io.damage import input_warnings
 from .io.reader import ThreadedReader
+from .io.encoding import check_frame_rate, resolve_codec
 from .io.sinks import SinkOptions, live_preset, open_sink
 from .io.sources import SourceOptions, open_source
 from .io.target import Target, plan_targets
@@ -181,6 +182,8 @@ def _open_input(run: _Run) -> None:
 def _stabilizer(run: _Run):
     """The stabilizer of this run: planned (offline modes, after their first pass) or one-pass."""
     info, config, taps = run.info, run.config, run.taps
+    # A rate the encoder cannot store is a setting this input cannot take: refused before any pass reads a frame.
+    check_frame_rate(run.sink_opts.codec, resolve_codec(run.sink_opts)[1], info.fps)
     if run.live:
         why = live_refusal(config, info.fps)
         if why:
@@ -189,7 +192,7 @@ def _stabilizer(run: _Run):
     if run.motion_file is not None and not needs_two_passes(config):
         # A one-pass smoother from the motion measured before: this run's own pipeline (limiter,
         # feedback, trace), only the measuring skipped, so it gives what one pass would.
-        motion = motionfile.read_motion(run.motion_file, config, info)
+        motion = motionfile.read_motion(run.motion_file, config, info, run.max_frames)
         stab = Stabilizer(config, fps=info.fps, on_frame=run.on_frame, on_output=on_output, motion=motion)
     elif needs_two_passes(config):
         plan = first_pass(run.input_spec, info, config, run.source_opts or SourceOptions(), run.live,
@@ -287,16 +290,35 @@ def _write(run: _Run) -> None:
             signal.signal(signal.SIGXFSZ, old_xfsz)
 
 
+def _mismatch_line(run: _Run, end) -> str:
+    """What stopped the output at a frame the plan does not have.
+
+    A motion file that ends before the input, or has another frame at that
+    place (measured on another input, or on part of it), is an error: the
+    output holds only part of the input. A frame the first pass of this run
+    saw otherwise is damage read differently the second time: a frame past it
+    could get another frame's correction.
+    """
+    name, n = run.info.name or "input", end.frames_in
+    if run.motion_file is None:
+        return f"{name}: frame {n} did not decode as in the first pass; the output stops there"
+    if end.plan_ran_out:
+        line = (f"{name}: {run.motion_file} covers only {n} frames and the input goes on; the output stops there "
+                f"(give --max-frames {n}, or run `stabcli detect` on this input)")
+    else:
+        line = (f"{name}: frame {n} is not at the time {run.motion_file} has for it (measured on another input?); "
+                f"the output stops there (run `stabcli detect` on this input)")
+    run.result.ended_early = line  # exit 1 with the video kept, as for an input that ended early
+    return line
+
+
 def _finish(run: _Run, end, sink, writer, reader) -> None:
     """After the loop (signals deferred): account for the input, close the video, put it in place, then the taps."""
     src, info, target, result, lat = run.src, run.info, run.target, run.result, run.result.latency
     result.frames_in, result.frames_out = end.frames_in, end.frames_out
     result.downstream_closed, result.stalled = end.downstream_closed, end.stalled
     if end.plan_mismatch:
-        # The file decoded differently the second time (damage read otherwise): a frame past
-        # this point could get another frame's correction, so the output stops there.
-        result.warnings.append(f"{info.name or 'input'}: frame {end.frames_in} did not decode as in the "
-                               f"first pass; the output stops there")
+        result.warnings.append(_mismatch_line(run, end))
     result.dropped = lat.dropped = reader.dropped
     result.decode_errors = src.decode_errors
     if not (result.interrupted or result.downstream_closed or result.stalled):
@@ -304,7 +326,7 @@ def _finish(run: _Run, end, sink, writer, reader) -> None:
                    ) or end.plan_mismatch
         result.frames_missing, said = input_warnings(info, src, result.frames_in + result.dropped, end.span,
                                                      stopped)
-        result.ended_early = next((w for w in said if ": ended early" in w), "")
+        result.ended_early = next((w for w in said if ": ended early" in w), result.ended_early)
         result.warnings += said
     if not result.stalled:
         try:

@@ -2,6 +2,8 @@
 
 import json
 import pathlib
+import subprocess
+import sys
 
 import pytest
 from click.testing import CliRunner
@@ -81,6 +83,29 @@ def test_score_usage_errors_exit_2(files):
     assert run_app("score", files["shaky"], files["steady"], "--max-frames", "0")[0] == 2
 
 
+@pytest.mark.parametrize("args, says", [
+    (["detect", "in.mp4", "-o", "x.txt"], "Invalid value for -o: x.txt: a motion file ends in .json or .json.gz "
+                                          "(stabcli detect --help lists the options)"),
+    (["detect"], "Missing argument 'INPUT'. (stabcli detect --help lists the options)"),
+    (["score", "a.mp4"], "Missing argument 'OUTPUT'. (stabcli score --help lists the options)"),
+    (["plot", "run.csv", "-o", "p", "--size", "3by4"], "Invalid value for '--size': '3by4' is not WIDTHxHEIGHT"),
+    (["bogus"], "No such command 'bogus'. (stabcli --help lists the options)"),
+    (["--bogus"], "No such option '--bogus'."),
+])
+def test_usage_errors_are_one_line_as_stabilizes(tmp_path, args, says):
+    # Through the console script's entry point: Click's own block (Usage:, Try ..., Error:) was shown.
+    res = subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()", *args],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert res.returncode == 2 and res.stdout == ""
+    assert says in one_line_error(res.stderr)
+
+
+def test_the_tool_box_alone_still_shows_its_help():
+    res = subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()"],
+                         capture_output=True, text=True, timeout=60)
+    assert "Commands:" in res.stdout + res.stderr and "error" not in res.stderr
+
+
 def test_plot_from_a_saved_trace(files, tmp_path):
     out_dir = tmp_path / "figs"
     code, out, err = run_app("plot", files["trace"], "-o", out_dir, "--format", "svg", "--size", "320x180",
@@ -104,6 +129,26 @@ def test_plot_bad_trace_is_one_line_and_exit_1(files, tmp_path, which, reason):
     assert not (tmp_path / "figs").exists()
 
 
+@pytest.mark.parametrize("command", ["plot", "view"])
+@pytest.mark.parametrize("header, reason", [
+    ("# stabcli-trace 1 [1,2]", "expected a JSON object, found list"),
+    ('# stabcli-trace 1 {"width": -5, "height": "x"}', "width must be a positive whole number, found -5"),
+    ('# stabcli-trace 1 {"width": 320, "height": "x"}', "height must be a positive whole number, found 'x'"),
+    ('# stabcli-trace 1 {"crop_percent": "ten"}', "crop_percent must be a number from 0 to 50"),
+    ('{"format":"stabcli-trace","version":1,"meta":[1],"frames":[]}', "expected a JSON object"),
+])
+def test_a_damaged_trace_header_is_one_line_naming_the_file(files, tmp_path, command, header, reason):
+    # The header is JSON anyone may edit: a tool must not trust its types (was an AttributeError, a ValueError).
+    body = "" if header.startswith("{") else "".join(files["trace"].read_text().splitlines(True)[1:])
+    bad = tmp_path / ("bad.json" if header.startswith("{") else "bad.csv")
+    bad.write_text(header + "\n" + body)
+    extra = ["-o", tmp_path / "figs"] if command == "plot" else ["--no-browser", "--listen", "127.0.0.1:0"]
+    code, _, err = run_app(command, bad, *extra)
+    assert code == 1
+    line = one_line_error(err)
+    assert f"{bad}: damaged trace header" in line and reason in line
+
+
 @pytest.mark.parametrize("args", [["--size", "320by180"], ["--size", "0x180"], ["--format", "gif"],
                                   ["--crop", "80"], []])
 def test_plot_usage_errors_exit_2(files, tmp_path, args):
@@ -123,3 +168,15 @@ def test_plot_keeps_existing_figures_unless_y(files, tmp_path):
     assert run_app("plot", files["trace"], "-o", out_dir, "-y")[0] == 0
     assert (out_dir / "gain.png").read_bytes()[:4] == b"\x89PNG"
     assert [n for n in out_dir.iterdir() if ".partial." in n.name] == []
+
+
+@pytest.mark.parametrize("size", [(2000, 8), (8, 2000)])
+def test_score_takes_an_extreme_aspect_ratio(tmp_path, size):
+    # Shrunk to 320 wide, a 2000x8 strip's centre was 1 pixel tall: the phase correlation's window refused it.
+    from stabcli.synth import shaky_clip
+
+    clip = tmp_path / "strip.mkv"
+    write_clip(str(clip), shaky_clip(12, size, FPS, shake_px=1.0, seed=1)[0], FPS)
+    code, out, err = run_app("score", clip, clip, "--json")
+    assert code == 0, err
+    assert json.loads(out)["frames"] == 12
