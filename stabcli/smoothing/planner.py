@@ -140,6 +140,7 @@ class PlannerTuning:
     # less a dead zone of speed_ref_deadzone frame widths / heights a second: sway stays shake).
     speed_ref_gain: float = 0.0
     speed_ref_deadzone: float = 0.03
+    speed_ref_sustain_s: float = 1.0  # ... and no faster than the camera went over this long (a jolt is no pan)
     centre_tau_s: float | None = None  # the prediction's own damped Kalman filter (None: the one above)
     rotation_adapt: bool = False  # the angle's share of the margin follows the roll's share of the shake
     rotation_share_max: float = 0.95  # ... up to this share (rotation_share is then the least)
@@ -327,6 +328,8 @@ class PlannerSmoother:
         elif tune.predictor != "hold":
             raise ValueError(f"unknown planner predictor {tune.predictor!r}")
         self._n = 0  # frames pushed
+        # The newest raw x/y poses over speed_ref_sustain_s (px): how far the camera really went lately.
+        self._recent: deque = deque(maxlen=max(2, round(tune.speed_ref_sustain_s * stream.fps) + 1))
         self._next_out = 0
         self._shot_start = 0  # index of the current shot's first frame
         self._emitted = np.zeros(4)  # the newest frame's path as sent out
@@ -355,6 +358,7 @@ class PlannerSmoother:
             if self._centre_kf is not None:
                 self._centre_kf.reset(raw)
             self._shown.clear()
+            self._recent.clear()
             self._shown.extend([raw * self.scale] * self.n_hist)
             self._plan = None
             self._active[:] = 0
@@ -376,6 +380,7 @@ class PlannerSmoother:
         if self._predictor is not None:
             self._predictor.observe(raw_px, fallback=ahead)  # judged against the pose the plan holds without it
         self._raw.append((raw_px, ahead, sm.gain, sm.innovation, raw))
+        self._recent.append(raw_px[:2].copy())
         self._n += 1
         if len(self._raw) > self.lag_frames:
             out.append(self._emit())
@@ -492,9 +497,17 @@ class PlannerSmoother:
         cross ``speed_ref_deadzone`` of the frame in a second counts (3 %: the default crop's margin
         in 1.5 s, whatever the crop): sway and shake are slower than that or too fast for the slow
         filter, so the response to them stays <= 1. (A dead zone scaled with the margin left a
-        large crop's pans trailing by 0.7 s.)
+        large crop's pans trailing by 0.7 s.) Nor more than the camera's mean velocity over the last
+        ``speed_ref_sustain_s``: without that bound the jolts of `car_speedbumps` read as pans and its
+        independent jitter score rose 22 % (23.5 -> 28.7 px; 25.7 with it), the stabilizer's own
+        path level.
         """
         v = self._kf.velocity[:2] * self.scale[:2]  # px/s
+        if len(self._recent) > 1:
+            # A speed bump's jolt moves the filter as fast as a pan, and is back within the second:
+            # only as fast as the camera went over the last second, in the same direction, counts.
+            went = (self._recent[-1] - self._recent[0]) / ((len(self._recent) - 1) * self._dt)
+            v = np.where(np.sign(went) == np.sign(v), np.sign(v) * np.minimum(np.abs(v), np.abs(went)), 0.0)
         v0 = self.tune.speed_ref_deadzone * np.asarray(self.size, float)
         return self.tune.speed_ref_gain * np.sign(v) * np.maximum(np.abs(v) - v0, 0.0) * self._dt
 
