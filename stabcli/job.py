@@ -243,7 +243,8 @@ def _write(run: _Run) -> None:
             writer.hurry()
 
     try:
-        sink = open_sink(target.write_path, info, run.sink_opts, open_timeout_s=run.stall_timeout_s)
+        fd, target.fd = target.fd, None  # a FIFO opened with the run's other outputs: the sink's now
+        sink = open_sink(target.write_path, info, run.sink_opts, open_timeout_s=run.stall_timeout_s, fd=fd)
         writer = ThreadedWriter(sink, on_written=lambda s: lat.to_written.add(s * 1e3),
                                 stall_timeout_s=run.stall_timeout_s if target.in_place else None)
         result.dropped_streams = list(sink.dropped_streams)

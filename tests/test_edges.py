@@ -204,6 +204,19 @@ def test_a_fifo_nobody_reads_times_out_at_the_stall_timeout(tmp_path, clip):
     assert time.monotonic() - t0 < 30
 
 
+@pytest.mark.parametrize("smoother", ["planner-hp", "l1"])
+def test_a_video_fifo_nobody_reads_is_refused_before_the_input_is_read(tmp_path, smoother):
+    """The -o FIFO was opened with the video: after the input (here a FIFO nobody writes to, which
+    blocks its open), and for a two-pass smoother after the whole first pass."""
+    src, fifo = tmp_path / "in.y4m", tmp_path / "out"
+    os.mkfifo(src)
+    os.mkfifo(fifo)
+    t0 = time.monotonic()
+    res = cli(src, "-o", fifo, "--smoother", smoother, "--stall-timeout", "1", timeout=60)
+    assert res.returncode == 1 and "no program opened this FIFO to read within 1 s" in one_error(res.stderr)
+    assert time.monotonic() - t0 < 30
+
+
 def _diagnostics_fifo(tmp_path, option: str) -> tuple[list, object]:
     """The arguments that send ``option``'s output into a new FIFO, and that FIFO."""
     if option == "--plot":  # one figure of the folder is a FIFO

@@ -67,7 +67,7 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
         fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
     video, stats = targets[0], (targets[1] if stats_json else None)
     try:
-        open_fifos(targets[1:], stall_timeout_s)  # the video's FIFO is its sink's (stabcli.io.sinks.open_sink)
+        open_fifos(targets, stall_timeout_s)  # the video's too: a two-pass run found out after its first pass
         taps = make_taps(targets[1 + bool(stats_json):], config, title_of(input), plot_dir, plot_format)
     except (StabError, OSError) as e:
         fail(str(e))

@@ -336,10 +336,12 @@ def _stream_file(where, open_timeout_s: float | None = None):
 FileSink = AVSink
 
 
-def open_sink(target: str, info: StreamInfo, opts: SinkOptions, open_timeout_s: float | None = None) -> AVSink:
+def open_sink(target: str, info: StreamInfo, opts: SinkOptions, open_timeout_s: float | None = None,
+              fd: int | None = None) -> AVSink:
     """``-`` writes to stdout (NUT by default), an URL streams, anything else is a file.
 
-    ``open_timeout_s``: how long a FIFO may wait for its reader (None: for ever)."""
+    ``open_timeout_s``: how long a FIFO may wait for its reader (None: for ever); ``fd``: the
+    FIFO ``target`` already opened for writing (:func:`stabcli.io.target.open_fifos`), the sink's to close."""
     from dataclasses import replace
 
     from .sources import is_url
@@ -351,5 +353,6 @@ def open_sink(target: str, info: StreamInfo, opts: SinkOptions, open_timeout_s: 
         fmt = opts.format or ("mpegts" if target.startswith(("udp:", "srt:", "tcp:")) else None)
         return AVSink(target, info, replace(opts, format=fmt))
     if written_in_place(target):  # /dev/null, /dev/stdout, a FIFO: no extension to go by, a stream like stdout
-        return AVSink(_stream_file(target, open_timeout_s), info, replace(opts, format=opts.format or STDOUT_FORMAT))
+        stream = open(fd, "wb", buffering=0) if fd is not None else _stream_file(target, open_timeout_s)
+        return AVSink(stream, info, replace(opts, format=opts.format or STDOUT_FORMAT))
     return AVSink(target, info, opts)
