@@ -633,15 +633,20 @@ def _alive(pids) -> list[int]:
     return alive
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG are Linux")
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP", "SIGKILL"])
-def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, batch_clip, sig):
+def _start_batch_of_three(tmp_path, clip) -> tuple:
+    """(output folder, process) of a 2-worker batch over x, y and z (z queued), in its own session."""
     src = tmp_path / "in"
     src.mkdir()
     for name in ("x.mp4", "y.mp4", "z.mp4"):
-        os.link(batch_clip, src / name)
+        os.link(clip, src / name)
     out = tmp_path / "out"
-    proc = start(src, "-o", f"{out}/", "--jobs", "2", "-q", start_new_session=True)
+    return out, start(src, "-o", f"{out}/", "--jobs", "2", "-q", start_new_session=True)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG are Linux")
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP", "SIGKILL"])
+def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, batch_clip, sig):
+    out, proc = _start_batch_of_three(tmp_path, batch_clip)
     deadline = time.time() + 60
     while not (out.is_dir() and any(n.startswith(".x_stab.partial.") for n in os.listdir(out))):
         assert time.time() < deadline and proc.poll() is None
@@ -690,12 +695,7 @@ def test_a_batch_dying_thread_by_thread_starts_no_queued_file(tmp_path, batch_cl
     yet. A worker that finalised its file on that SIGTERM took the queued z, and the kill's end cut z
     (the flaky SIGKILL case above). Here the two moments are pulled apart: SIGTERM to the workers, then,
     once their files are in place, the SIGKILL."""
-    src = tmp_path / "in"
-    src.mkdir()
-    for name in ("x.mp4", "y.mp4", "z.mp4"):
-        os.link(batch_clip, src / name)
-    out = tmp_path / "out"
-    proc = start(src, "-o", f"{out}/", "--jobs", "2", "-q", start_new_session=True)
+    out, proc = _start_batch_of_three(tmp_path, batch_clip)
     try:
         deadline = time.time() + 60
         while not (out.is_dir() and all(any(n.startswith(f".{s}_stab.partial.") for n in os.listdir(out))
