@@ -46,7 +46,7 @@ from .modes import live_refusal, needs_two_passes
 from .offline import PlannedStabilizer, first_pass
 from .pipeline import Stabilizer
 from .result import RunResult
-from .signals import Stopped, deferred_signals, stop_on_signals
+from .signals import Stopped, deferred_signals, signal_number, stop_on_signals
 from .stream import DownstreamClosed, run_stream, writing
 from .trace import FrameRecord
 
@@ -355,7 +355,7 @@ def _finish(run: _Run, end, sink, writer, reader) -> None:
         target.discard()
         run.taps.abort()
         if result.signal is not None:
-            raise Stopped(signal.Signals[result.signal])
+            raise Stopped(signal_number(result.signal))
         return
     if target.is_file:
         _put_in_place(target, result.frames_out, run.input_spec)

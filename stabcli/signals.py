@@ -34,6 +34,12 @@ def signal_name(signum: int) -> str:
         return f"SIGRTMIN+{signum - low}" if low is not None and signum > low else f"signal {signum}"
 
 
+def signal_number(name: str) -> int:
+    """The number of a :func:`signal_name` (``SIGRTMIN+3`` too)."""
+    base, _, k = name.partition("+")
+    return int(getattr(signal, base)) + int(k or 0)
+
+
 class Stopped(KeyboardInterrupt):
     """A signal asked the run to end; ``signame`` says which (``SIGTERM``)."""
 
@@ -102,7 +108,7 @@ def deferred_signals(note):
     (see :class:`stabcli.io.writer.ThreadedWriter`).
     """
     def handler(signum, frame):
-        note(signal.Signals(signum).name)
+        note(signal_name(signum))
 
     saved = _install(handler)
     try:

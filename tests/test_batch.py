@@ -157,6 +157,18 @@ def test_skip_existing_replaces_only_what_an_earlier_run_left(tmp_path, clips):
     assert code == 0 and probe(out / "a_stab.mp4")["frames"] == N
 
 
+def test_skip_existing_never_waits_on_a_fifo_under_an_outputs_name(tmp_path, clips):
+    """Asked whether a FIFO there was a video, the batch opened it and waited for a writer for ever."""
+    out = tmp_path / "out"
+    out.mkdir()
+    os.mkfifo(out / "a_stab.mp4")
+    res = subprocess.run([sys.executable, "-m", "stabcli", str(clips / "a.mp4"), str(clips / "c.mkv"), "-o",
+                          str(out), "--skip-existing", "--jobs", "1"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1, res.stderr
+    assert "no program opened this FIFO" in row(res.stdout + res.stderr, str(clips / "a.mp4"))
+    assert probe(out / "c_stab.mkv")["frames"] == N
+
+
 def test_transforms_and_plots_per_file(tmp_path, clips):
     tr, pl = tmp_path / "traces", tmp_path / "plots"
     code, text = run_cli(clips / "a.mp4", clips / "b.mov", "-o", f"{tmp_path}/out/", "--transforms", tr,

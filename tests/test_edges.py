@@ -25,6 +25,7 @@ import pytest
 from stabcli.config import SmoothingConfig
 from stabcli.errors import StabError
 from stabcli.io.target import Target, plan_targets, written_in_place
+from stabcli.signals import signal_number
 from stabcli.synth import shaky_clip, write_clip
 
 from .conftest import FPS, default_sigint, probe, read_frames
@@ -581,12 +582,6 @@ def test_a_tcp_peer_that_stops_reading(long_clip):
 
 # --- 7. every catchable signal, and a batch's workers ----------------------------------------------
 
-def _signum(name: str) -> int:
-    """``SIGTERM`` or a real-time ``SIGRTMIN+N`` as a number."""
-    base, _, k = name.partition("+")
-    return getattr(signal, base) + int(k or 0)
-
-
 # SIGSTKFLT, SIGTRAP and the real-time signals killed the run and left an unplayable partial file.
 @pytest.mark.parametrize("sig", ["SIGHUP", "SIGQUIT", "SIGUSR1", "SIGALRM", "SIGTERM", "SIGSTKFLT", "SIGTRAP",
                                  "SIGRTMIN+2"])
@@ -598,7 +593,7 @@ def test_every_stop_signal_keeps_a_playable_file(tmp_path, batch_clip, sig):
     out = tmp_path / "out.mp4"
     proc = start(batch_clip, "-o", out, "-q")
     wait_for_partial(tmp_path, "out")
-    proc.send_signal(_signum(sig))
+    proc.send_signal(signal_number(sig))
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
     line = [ln for ln in err.splitlines() if ln.strip()]
@@ -606,6 +601,19 @@ def test_every_stop_signal_keeps_a_playable_file(tmp_path, batch_clip, sig):
     n = int(line[0].split("holds the ")[1].split()[0])
     assert 0 < n < 1200 and probe(out)["frames"] == n
     assert leftovers(tmp_path) == []
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGRTMIN"), reason="no real-time signals here")
+def test_a_real_time_signal_while_finalising_is_noted_by_name():
+    """During finalising a signal is only noted; a real-time one raised ValueError there (the enum
+    names only SIGRTMIN and SIGRTMAX), which could have discarded the finished video."""
+    from stabcli.signals import deferred_signals
+
+    noted = []
+    with deferred_signals(noted.append):
+        os.kill(os.getpid(), signal.SIGRTMIN + 2)
+        time.sleep(0.05)  # the handler runs in the main thread, between bytecodes
+    assert noted == ["SIGRTMIN+2"] and signal_number(noted[0]) == signal.SIGRTMIN + 2
 
 
 def _children(pid: int) -> list[int]:

@@ -110,13 +110,15 @@ def is_video_file(path: str) -> bool:
     ``--skip-existing`` redoes such a file; anything else under an output's
     name (notes, a file of another kind) is replaced only with ``-y``.
     """
+    if not os.path.isfile(path):  # a FIFO's open would wait for a writer, for ever
+        return False
     if playable_frames(path) is not None:
         return True
     try:
         with open(path, "rb") as f:
-            head = f.read(376)
+            head = f.read(565)
     except OSError:
         return False
-    if len(head) >= 189 and head[0] == 0x47 and head[188] == 0x47:  # MPEG-TS: a sync byte every 188
+    if len(head) == 565 and head[0] == head[188] == head[376] == head[564] == 0x47:  # MPEG-TS: sync every 188
         return True
     return any(head[at:at + len(magic)] == magic for at, magic in _CONTAINER_MAGIC)
