@@ -361,6 +361,27 @@ def test_a_batch_with_stderr_gone_still_finishes_every_file(tmp_path, clip):
     assert [probe(out / n)["frames"] for n in ("a_stab.mp4", "b_stab.mp4")] == [N, N]
 
 
+def test_an_overlay_streams_to_an_url(tmp_path, clip):
+    """--compare tcp://... was opened as a file named so ("No such file or directory")."""
+    server = socket.create_server(("127.0.0.1", 0))
+    got = bytearray()
+
+    def receive():
+        conn, _ = server.accept()
+        with conn:
+            while chunk := conn.recv(65536):
+                got.extend(chunk)
+
+    t = threading.Thread(target=receive, daemon=True)
+    t.start()
+    port = server.getsockname()[1]
+    res = cli(clip, "-o", tmp_path / "out.mp4", "--compare", f"tcp://127.0.0.1:{port}", "-q")
+    t.join(timeout=30)
+    server.close()
+    assert res.returncode == 0, res.stderr
+    assert len(got) > 10_000 and got[0] == 0x47  # an MPEG-TS stream, as -o streams one
+
+
 # --- 3. two runs, one name -----------------------------------------------------------------------
 
 def test_partial_names_are_unique_per_run(tmp_path):

@@ -16,7 +16,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from ..io.sinks import STDOUT_FORMAT, FileSink, SinkOptions
+from ..io.sinks import STDOUT_FORMAT, FileSink, SinkOptions, open_sink
+from ..io.sources import is_url
 from ..io.target import Target
 
 OUTLIER_BGR = (0, 0, 255)
@@ -75,7 +76,9 @@ class _VideoTap:
     def _open(self, info) -> None:
         self._tb = info.time_base
         info = replace(info, copy_streams=())
-        if self.target.in_place:
+        if is_url(self.target.path):  # streamed as -o streams one (mpegts over udp/srt/tcp)
+            self._sink = open_sink(self.target.path, info, self.opts)
+        elif self.target.in_place:
             # A FIFO, a device, stdout: a stream, written as -o writes one (NUT unless a format is given),
             # through a file Python opened (a FIFO's once its reader is there; FFmpeg's own open waits for ever).
             stream = self.target.open_file("wb", buffering=0)
