@@ -152,6 +152,8 @@ def parse_mode(mode: str):
 
 
 def _number(text: str):
+    if text in ("True", "False"):
+        return text == "True"
     for kind in (int, float):
         try:
             return kind(text)

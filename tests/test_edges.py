@@ -411,6 +411,20 @@ def test_a_file_that_appears_meanwhile_is_not_replaced(tmp_path):
     assert out.read_bytes() == b"a fourth program"
 
 
+def test_a_long_name_that_appears_meanwhile_still_keeps_this_runs_file(tmp_path):
+    """The kept-aside name (NAME.PID.EXT) of a name as long as the folder takes was too long: the
+    rename failed and the finished file was discarded."""
+    out = tmp_path / ("b" * (os.pathconf(tmp_path, "PC_NAME_MAX") - 4) + ".mp4")
+    target = plan_targets(None, [("-o", str(out))], False)[0]
+    with open(target.write_path, "wb") as f:
+        f.write(b"this run")
+    out.write_bytes(b"another run")
+    with pytest.raises(StabError, match="kept this run's file as") as e:
+        target.commit()
+    aside = str(e.value).rsplit(" as ", 1)[1]
+    assert open(aside, "rb").read() == b"this run" and out.read_bytes() == b"another run"
+
+
 def test_two_concurrent_runs_on_one_output_never_corrupt_it(tmp_path, long_clip):
     out = tmp_path / "out.mp4"
     procs = [start(long_clip, "-o", out, "-q", "--max-frames", 300) for _ in range(2)]

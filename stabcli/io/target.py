@@ -132,16 +132,22 @@ def partial_name(path: str) -> str:
     d, name = os.path.split(path)
     stem, ext = os.path.splitext(name)
     folder = os.path.realpath(d or ".")
-    tail = f".partial.{os.getpid()}{ext}"
-    # A name the folder takes must not fail for its partial file's longer one: the stem gives way,
-    # and a digest of it keeps two long names that begin alike apart.
-    room = _name_max(folder) - len(os.fsencode("." + tail))
+    return os.path.join(folder, _fitted(folder, ".", stem, f".partial.{os.getpid()}{ext}"))
+
+
+def _fitted(folder: str, head: str, stem: str, tail: str) -> str:
+    """``head + stem + tail``, the stem shortened to fit the folder's longest name.
+
+    A name the folder takes must not fail for the longer one made from it (a partial file, a
+    file kept aside); a digest of the stem keeps two long names that begin alike apart.
+    """
+    room = _name_max(folder) - len(os.fsencode(head + tail))
     if len(os.fsencode(stem)) > room:
         digest = "~" + hashlib.sha1(os.fsencode(stem)).hexdigest()[:8]
         while len(os.fsencode(stem + digest)) > room and stem:
             stem = stem[:-1]
         stem += digest
-    return os.path.join(folder, f".{stem}{tail}")
+    return head + stem + tail
 
 
 def _name_max(folder: str) -> int:
@@ -327,8 +333,9 @@ class Target:
             raise StabError(f"{path}: cannot put the finished file in place ({write_reason(e)})") from None
 
     def _keep_beside(self, partial: str, why: str) -> str:
-        stem, ext = os.path.splitext(self.path)
-        aside = f"{stem}.{os.getpid()}{ext}"
+        folder, name = os.path.split(self.path)
+        stem, ext = os.path.splitext(name)
+        aside = os.path.join(folder, _fitted(folder or ".", "", stem, f".{os.getpid()}{ext}"))
         self._rename(partial, aside)
         raise StabError(f"{self.path}: {why}; left it alone and kept this run's file as {aside}")
 

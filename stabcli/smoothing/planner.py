@@ -279,6 +279,7 @@ class PlannerSmoother:
         self.scale = stream.axis_px  # raw units -> px of apparent motion, per axis
         t_frames = max(tune.time_scale * cfg.time_constant_s * stream.fps, 1.0)
         self._bank = []
+        self._speed_ref = None  # the high-pass plan's (speed_reference); the smooth plan has none
         if tune.cost == "highpass":
             # Plan far enough ahead that the newest frame's own kernel is inside the window,
             # and remember as much of the shown path as the oldest cost row reaches back.
@@ -531,7 +532,7 @@ class PlannerSmoother:
         anchor = self._plan[1] if self._plan is not None else c[0]
         b = self.G @ hist + c
         b[0] += self.wa * anchor
-        if self.tune.speed_ref_gain:
+        if self.tune.speed_ref_gain and self._speed_ref is not None:
             b[:, :2] += np.outer(self._speed_ref, self._deliberate_velocity())
         z = self.M_inv @ b
         self._free = z[0].copy()  # the plan's first frame with no crop bound, for _kept
