@@ -116,7 +116,11 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
                else TapSet(taps), live, realtime, planar, max_frames, stall_timeout_s, motion_file, on_frame,
                progress, analysis_progress, should_stop)
     with stop_on_signals():
-        _open_input(run)
+        try:
+            _open_input(run)
+        except BaseException:
+            _drop_outputs(run)
+            raise
         try:
             if on_start:
                 on_start(run.info)
@@ -124,6 +128,7 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
             run.stab = _stabilizer(run)
         except BaseException:
             run.src.close()
+            _drop_outputs(run)
             raise
         notes = _live_sink_options(run)
         plan = getattr(run.stab, "plan", None)
@@ -132,6 +137,13 @@ def stabilize_file(input_spec: str, output: str | Target, config: StabilizerConf
                                zoom_wanted=getattr(plan, "zoom_wanted", 0.0), info=run.info)
         _write(run)
         return run.result
+
+
+def _drop_outputs(run: _Run) -> None:
+    """The run failed before its first frame: no tap's partial file stays, no FIFO opened ahead stays open
+    (in a batch or a program the process goes on; a reader would wait for the end until it does)."""
+    run.taps.abort()
+    run.target.release()
 
 
 @dataclass

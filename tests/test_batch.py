@@ -169,6 +169,16 @@ def test_skip_existing_never_waits_on_a_fifo_under_an_outputs_name(tmp_path, cli
     assert probe(out / "c_stab.mkv")["frames"] == N
 
 
+def test_a_file_that_fails_to_open_leaves_no_partial_trace(tmp_path, clips):
+    """Its trace, opened with the run's outputs, stayed as .bad.partial.PID.csv."""
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(os.urandom(4096))
+    tr = tmp_path / "traces"
+    code, text = run_cli(bad, clips / "a.mp4", "-o", f"{tmp_path}/out/", "--transforms", tr, "--jobs", "1")
+    assert code == 1 and "FAILED" in row(text, str(bad))
+    assert sorted(os.listdir(tr)) == ["a.csv"]
+
+
 def test_transforms_and_plots_per_file(tmp_path, clips):
     tr, pl = tmp_path / "traces", tmp_path / "plots"
     code, text = run_cli(clips / "a.mp4", clips / "b.mov", "-o", f"{tmp_path}/out/", "--transforms", tr,

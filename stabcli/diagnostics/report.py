@@ -142,6 +142,8 @@ class PlotTap:
         """The run failed, or this tap did: draw nothing (figures are written only by :meth:`close`)."""
         self._recorder = None
         self.dump = None
+        for target in self.targets or []:
+            target.release()  # a figure's FIFO opened ahead: its reader sees the end now, not at exit
 
     def close(self) -> None:
         if self._recorder is None and self.dump is None:
