@@ -7,6 +7,8 @@ import fcntl
 import itertools
 import os
 import pathlib
+import re
+import threading
 
 import av
 import numpy as np
@@ -130,6 +132,52 @@ def default_sigint() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+class StderrWatch:
+    """A child's stderr, read on a thread as it comes, so a test acts on what the run has printed.
+
+    A progress bar's count is the clock to stop a run by: the muxer writes a file in 256 KiB
+    blocks, and on a loaded machine a batch's second file had finished (its queued third one
+    started) before the first block of the file beside it landed.
+    """
+
+    def __init__(self, proc):
+        self.proc = proc
+        self._chunks: list[str] = []
+        self._ended = False
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        fd = self.proc.stderr.fileno()
+        for chunk in iter(lambda: os.read(fd, 65536), b""):
+            with self._cond:
+                self._chunks.append(chunk.decode(errors="replace"))
+                self._cond.notify_all()
+        with self._cond:
+            self._ended = True
+            self._cond.notify_all()
+
+    def wait_for(self, pattern: str, timeout: float = 60.0) -> bool:
+        """Has ``pattern`` shown up within ``timeout`` s (False if the run ended first)?"""
+        def seen():
+            return re.search(pattern, "".join(self._chunks)) is not None
+        with self._cond:
+            self._cond.wait_for(lambda: seen() or self._ended, timeout)
+            return seen()
+
+    def frames_done(self, name: str, timeout: float = 60.0) -> bool:
+        """Has the bar of file ``name`` counted a frame (the run is inside its frame loop)?"""
+        return self.wait_for(rf"{re.escape(name)}:[^\n]*?\| *[1-9]\d*/\d+", timeout)
+
+    def finish(self, timeout: float = 60.0) -> str:
+        """Wait for the run's end; all it printed."""
+        self.proc.wait(timeout=timeout)
+        self._thread.join(timeout)
+        with self._cond:
+            return "".join(self._chunks)
 
 
 def needs_env(var: str):

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from stabcli.cli import main
 from stabcli.synth import shaky_clip, write_clip
 
-from .conftest import FPS, default_sigint, probe
+from .conftest import FPS, StderrWatch, default_sigint, probe
 
 N = 30  # frames per clip: 1 s, enough for the smoother, quick to encode
 
@@ -261,16 +261,13 @@ def test_ctrl_c_stops_the_batch_and_keeps_what_was_written(tmp_path):
         shutil.copyfile(src / "x.mp4", src / name)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--jobs", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
                             preexec_fn=default_sigint)
-    def partial():  # x's hidden file, named with the pid of the worker writing it
-        return max(out.glob(".x_stab.partial.*.mp4"), key=lambda p: p.stat().st_size, default=None)
-
-    deadline = time.time() + 60
-    while time.time() < deadline and not ((p := partial()) and p.stat().st_size > 30_000):
-        time.sleep(0.05)
+    watch = StderrWatch(proc)
+    # As soon as x is inside its frame loop: y runs beside it and must not have finished yet.
+    assert watch.frames_done("x.mp4"), watch.finish()
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
-    _, err = proc.communicate(timeout=60)
+    err = watch.finish()
     assert proc.returncode == 130, err
     assert "Traceback" not in err
     assert "interrupted" in row(err, str(src / "x.mp4"))

@@ -28,7 +28,7 @@ from stabcli.io.target import Target, plan_targets, written_in_place
 from stabcli.signals import signal_number
 from stabcli.synth import shaky_clip, write_clip
 
-from .conftest import FPS, default_sigint, probe, read_frames
+from .conftest import FPS, StderrWatch, default_sigint, probe, read_frames
 
 N = 60
 
@@ -677,28 +677,26 @@ def _alive(pids) -> list[int]:
 
 
 def _start_batch_of_three(tmp_path, clip) -> tuple:
-    """(output folder, process) of a 2-worker batch over x, y and z (z queued), in its own session."""
+    """(output folder, process, its stderr watched) of a 2-worker batch over x, y and z (z queued), in
+    its own session."""
     src = tmp_path / "in"
     src.mkdir()
     for name in ("x.mp4", "y.mp4", "z.mp4"):
         os.link(clip, src / name)
     out = tmp_path / "out"
-    return out, start(src, "-o", f"{out}/", "--jobs", "2", "-q", start_new_session=True)
+    proc = start(src, "-o", f"{out}/", "--jobs", "2", start_new_session=True)  # bars: the clock to stop by
+    return out, proc, StderrWatch(proc)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG are Linux")
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP", "SIGKILL"])
 def test_a_stopped_batch_leaves_no_worker_behind(tmp_path, batch_clip, sig):
-    out, proc = _start_batch_of_three(tmp_path, batch_clip)
-    deadline = time.time() + 60
-    while not (out.is_dir() and any(n.startswith(".x_stab.partial.") for n in os.listdir(out))):
-        assert time.time() < deadline and proc.poll() is None
-        time.sleep(0.05)
-    wait_for_partial(out, "x_stab")
+    out, proc, watch = _start_batch_of_three(tmp_path, batch_clip)
+    assert watch.frames_done("x.mp4"), watch.finish()
     workers = _children(proc.pid)
     assert workers
     proc.send_signal(getattr(signal, sig))  # the batch process alone, not its group
-    proc.communicate(timeout=60)
+    watch.finish()
     if sig != "SIGKILL":
         assert proc.returncode == 130
     deadline = time.time() + 30
@@ -738,14 +736,9 @@ def test_a_batch_dying_thread_by_thread_starts_no_queued_file(tmp_path, batch_cl
     yet. A worker that finalised its file on that SIGTERM took the queued z, and the kill's end cut z
     (the flaky SIGKILL case above). Here the two moments are pulled apart: SIGTERM to the workers, then,
     once their files are in place, the SIGKILL."""
-    out, proc = _start_batch_of_three(tmp_path, batch_clip)
+    out, proc, watch = _start_batch_of_three(tmp_path, batch_clip)
     try:
-        deadline = time.time() + 60
-        while not (out.is_dir() and all(any(n.startswith(f".{s}_stab.partial.") for n in os.listdir(out))
-                                        for s in "xy")):
-            assert time.time() < deadline and proc.poll() is None
-            time.sleep(0.05)
-        wait_for_partial(out, "x_stab")
+        assert watch.frames_done("x.mp4") and watch.frames_done("y.mp4"), watch.finish()
         workers = _pool_workers(proc.pid)
         assert len(workers) == 2
         for pid in workers:  # what the kernel sends as the batch's main thread ends
@@ -757,7 +750,7 @@ def test_a_batch_dying_thread_by_thread_starts_no_queued_file(tmp_path, batch_cl
         z_started = _appears(out, ".z_stab.partial.", 2.0)
     finally:
         proc.kill()  # the rest of the batch process's death
-        proc.communicate(timeout=60)
+        watch.finish()
     deadline = time.time() + 30
     while _alive(workers) and time.time() < deadline:
         time.sleep(0.1)
