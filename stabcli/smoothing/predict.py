@@ -47,7 +47,6 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
-from scipy.signal import lfilter
 
 #: Largest trace of a model's inverse correlation matrix: with forgetting and no motion (a tripod
 #: feed) it would grow by 1 / forget every frame until it overflows ("covariance wind-up").
@@ -171,14 +170,16 @@ class MotionPredictor:
         if not self.ready or steps <= 0:
             return None
         fade = np.cumprod(np.full(steps, self.damping))
-        out = np.empty((steps, self.axes))
-        for a in range(self.axes):
-            # The model run forward on its own output: an all-pole filter with no input, started
-            # from the past motions. Its state (transposed direct form, as scipy's lfiltic would
-            # build it, in one product) is zi[m] = sum_j w[m + j] h[j], h newest first.
-            w = self._w[a]
-            zi = np.correlate(w, self._hist[a], "full")[len(w) - 1:]
-            out[:, a] = np.cumsum(fade * lfilter([1.0], np.r_[1.0, -w], np.zeros(steps), zi=zi)[0])
+        # The model run forward on its own output, from the past motions (newest first); for all
+        # axes at once. A loop in numpy, not scipy's lfilter: scipy.signal alone took a second
+        # to import at every start of the command.
+        w, hist = self._w, self._hist.copy()
+        motion = np.empty((steps, self.axes))
+        for n in range(steps):
+            motion[n] = np.einsum("ij,ij->i", w, hist)
+            hist[:, 1:] = hist[:, :-1]
+            hist[:, 0] = motion[n]
+        out = np.cumsum(fade[:, None] * motion, axis=0)
         if not np.isfinite(out).all():
             return None  # a fit unstable enough to overflow over the horizon: hold until it refits
         out = np.clip(out, -np.asarray(limit, float), np.asarray(limit, float))
