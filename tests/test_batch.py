@@ -169,6 +169,54 @@ def test_skip_existing_never_waits_on_a_fifo_under_an_outputs_name(tmp_path, cli
     assert probe(out / "c_stab.mkv")["frames"] == N
 
 
+def _full_fifo(path):
+    """A FIFO whose reader is there but never reads, its buffer already full; the reader's fd."""
+    os.mkfifo(path)
+    r = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    w = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+    try:
+        while True:
+            os.write(w, b"\0" * 4096)
+    except BlockingIOError:
+        pass
+    os.close(w)
+    return r
+
+
+def test_a_batch_obeys_stall_timeout_on_every_fifo(tmp_path, clips, frames):
+    """The batch's taps waited the default 10 s for a FIFO's reader, whatever --stall-timeout said, and
+    its videos took the default limit for a reader that stopped reading: each file fails within the
+    limit given, with its own line, and the others are done."""
+    write_clip(str(clips / "d.mkv"), frames, FPS)
+    out, tr = tmp_path / "out", tmp_path / "traces"
+    out.mkdir()
+    tr.mkdir()
+    os.mkfifo(out / "c_stab.mkv")  # a video FIFO nobody opens to read
+    os.mkfifo(tr / "a.csv")  # a trace FIFO nobody opens to read
+    held = _full_fifo(out / "d_stab.mkv")  # a video FIFO whose reader stopped reading
+    try:
+        t0 = time.monotonic()
+        res = subprocess.run([sys.executable, "-m", "stabcli", str(clips / "a.mp4"), str(clips / "c.mkv"),
+                              str(clips / "d.mkv"), str(clips / "b.mov"), "-o", str(out), "--transforms", str(tr),
+                              "--stall-timeout", "1", "--jobs", "1"], capture_output=True, text=True, timeout=120)
+        took = time.monotonic() - t0
+    finally:
+        os.close(held)
+    text = res.stdout + res.stderr
+    assert res.returncode == 1 and "Traceback" not in text, text
+    assert "no program opened this FIFO to read within 1 s" in row(text, str(clips / "a.mp4"))
+    assert "no program opened this FIFO to read within 1 s" in row(text, str(clips / "c.mkv"))
+    assert "the reader took no data for 1 s" in row(text, str(clips / "d.mkv"))
+    assert "ok" in row(text, str(clips / "b.mov")) and probe(out / "b_stab.mov")["frames"] == N
+    assert took < 25, took  # three waits of 1 s, not of 10 s
+
+
+@pytest.mark.parametrize("value", ["-1", "nan", "1e9", "soon"])
+def test_a_batch_refuses_a_stall_timeout_a_single_run_refuses(tmp_path, clips, value):
+    code, text = run_cli(clips, "-o", f"{tmp_path}/out/", "--stall-timeout", value)
+    assert code == 2 and "--stall-timeout" in text and not (tmp_path / "out").exists()
+
+
 def test_a_file_that_fails_to_open_leaves_no_partial_trace(tmp_path, clips):
     """Its trace, opened with the run's outputs, stayed as .bad.partial.PID.csv."""
     bad = tmp_path / "bad.mp4"

@@ -35,18 +35,27 @@ class JobResult:
 
 
 def _build_taps(job: Job, settings: BatchSettings, overwrite: bool) -> tuple:
-    """The job's video target and its taps, every file checked together (:func:`stabcli.io.target.plan_targets`)."""
+    """The job's video target and its taps, every file checked together (:func:`stabcli.io.target.plan_targets`).
+
+    Every FIFO among them, the video's too, is opened now, as a single run opens them: one nobody
+    reads fails this file within ``--stall-timeout``, before it starts. Should the taps fail to
+    be made, the FIFOs are closed again: the batch goes on, and their readers would wait for its end.
+    """
     from ..diagnostics.files import diagnostics_wanted, make_taps, title_of
     from ..io.target import open_fifos, plan_targets
-    from ..io.writer import STALL_TIMEOUT_S
 
     wanted = diagnostics_wanted(settings.config, job.transforms, job.plot_dir, settings.plot_format)
     if job.plot_dir:
         os.makedirs(job.plot_dir, exist_ok=True)
     targets = plan_targets(job.input, [("-o", job.output)] + wanted, overwrite)
-    open_fifos(targets[1:], STALL_TIMEOUT_S)  # a FIFO among them: refused before the file starts, as in one run
-    return targets[0], make_taps(targets[1:], settings.config, title_of(job.input), job.plot_dir,
-                                 settings.plot_format)
+    open_fifos(targets, settings.stall_timeout_s)
+    try:
+        taps = make_taps(targets[1:], settings.config, title_of(job.input), job.plot_dir, settings.plot_format)
+    except BaseException:
+        for t in targets:
+            t.release()
+        raise
+    return targets[0], taps
 
 
 def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int], None] | None = None,
@@ -105,7 +114,7 @@ def run_job(job: Job, settings: BatchSettings, report: Callable[[int, str, int],
         target, taps = _build_taps(job, settings, overwrite)
         run = stabilize_file(job.input, target, settings.config, settings.sink_opts, overwrite=overwrite,
                              progress=progress, on_start=on_start, max_frames=settings.max_frames, taps=taps,
-                             live=False, should_stop=should_stop)
+                             live=False, should_stop=should_stop, stall_timeout_s=settings.stall_timeout_s)
     except Exception as e:  # one file's failure (a bug too) must not end the batch: its one line
         return _failed(result, failure_line(e, job.label)[0], job)
     result.frames, result.seconds, result.warnings = run.frames_out, run.seconds, list(run.warnings)

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 from ..config import StabilizerConfig
 from ..errors import SettingError, StabError
 from ..io.sinks import SinkOptions
+from ..io.writer import STALL_TIMEOUT_S
 
 #: Extensions a folder input is scanned for (lower case, compared case-insensitively).
 VIDEO_EXTS = (".mp4", ".mkv", ".mov", ".avi", ".ts", ".webm", ".m4v")
@@ -41,6 +42,9 @@ class BatchSettings:
     plot_format: str = "png"
     #: cv2.setNumThreads in the worker; None leaves OpenCV's default (all cores)
     cv_threads: int | None = None
+    #: ``--stall-timeout``: seconds an output FIFO may wait for its reader, and any output a stalled
+    #: reader may take no data, before the file fails (None: for ever), as in a single run
+    stall_timeout_s: float | None = STALL_TIMEOUT_S
 
 
 def _is_glob(spec: str) -> bool:

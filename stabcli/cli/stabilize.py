@@ -238,7 +238,8 @@ def _run_batch(o, config, given) -> int:
         raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
     sink_opts = SinkOptions(codec=o.codec, crf=o.crf, preset=o.preset, copy_audio=not o.no_audio)
     settings = batch.BatchSettings(config=config, sink_opts=sink_opts, overwrite=o.overwrite,
-                                   skip_existing=o.skip_existing, max_frames=o.max_frames, plot_format=o.plot_format)
+                                   skip_existing=o.skip_existing, max_frames=o.max_frames, plot_format=o.plot_format,
+                                   stall_timeout_s=o.stall_timeout or None)
     return run_batch(list(o.inputs), o.output, settings, o.transforms, o.plot_dir, o.suffix, o.out_ext, o.n_jobs,
                      o.cluster, o.quiet, given)
 
