@@ -39,6 +39,7 @@ from .io.reader import ThreadedReader
 from .io.encoding import check_frame_rate, resolve_codec
 from .io.sinks import SinkOptions, live_preset, open_sink
 from .io.sources import SourceOptions, open_source
+from .io.pipe import hurry_pipes
 from .io.target import Target, plan_targets
 from .io.writer import STALL_TIMEOUT_S, OutputStalled, ThreadedWriter
 from .memory import check_look_ahead
@@ -253,6 +254,7 @@ def _write(run: _Run) -> None:
             result.signal = result.signal or name
         if writer is not None:
             writer.hurry()
+        hurry_pipes()  # a tap's FIFO too: a stalled reader must not hold the stop up for the whole limit
 
     try:
         fd, target.fd = target.fd, None  # a FIFO opened with the run's other outputs: the sink's now

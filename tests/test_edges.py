@@ -279,6 +279,38 @@ def test_a_diagnostics_fifo_that_is_read_gets_its_output(tmp_path, clip, option)
     assert probe(out)["frames"] == N and leftovers(tmp_path) == []
 
 
+def _stop_reading(fifo) -> int:
+    """Open ``fifo`` as a reader that never reads, and fill its buffer; the reader's descriptor."""
+    r = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    w = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+    try:
+        while True:
+            os.write(w, b"\0" * 4096)
+    except BlockingIOError:
+        pass
+    os.close(w)
+    return r
+
+
+@pytest.mark.parametrize("option", ["--transforms", "--stats-json", "--compare", "--show-tracks", "--plot"])
+def test_a_diagnostics_fifo_whose_reader_stops_is_dropped_after_the_stall_timeout(tmp_path, clip, option):
+    """The run blocked for ever in the tap's write. Now, as a tap that hits a full disk: after
+    --stall-timeout with no data taken it is dropped and named (exit 1), and the video is complete."""
+    args, fifo = _diagnostics_fifo(tmp_path, option)
+    held = _stop_reading(fifo)
+    out = tmp_path / "out.mp4"
+    try:
+        t0 = time.monotonic()
+        res = cli(clip, "-o", out, *args, "--stall-timeout", "1", "-q", timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        os.close(held)
+    assert res.returncode == 1
+    line = one_error(res.stderr)
+    assert line.startswith(f"stabilize: error: {fifo}") and "its reader took no data for 1 s" in line, line
+    assert took < 30 and probe(out)["frames"] == N and leftovers(tmp_path) == []
+
+
 def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
     stats = tmp_path / "s.json"
     stats.write_text("earlier")
@@ -597,6 +629,30 @@ def test_an_interrupt_ends_a_run_blocked_on_its_output(stalled_fifo, long_clip, 
     _, err = proc.communicate(timeout=30)
     assert time.monotonic() - t0 < 4, err
     assert proc.returncode == 130 and "Traceback" not in err and "taking no data" in err
+
+
+def test_an_interrupt_ends_a_run_blocked_on_a_diagnostics_fifo(tmp_path, long_clip):
+    """With no limit (--stall-timeout 0) a tap's FIFO that stops reading holds the run; a stop signal
+    still ends it within the video's patience: the tap is dropped, the video finalised and kept."""
+    fifo, out = tmp_path / "trace.csv", tmp_path / "out.mp4"
+    os.mkfifo(fifo)
+    held = _stop_reading(fifo)
+    proc = start(long_clip, "-o", out, "--transforms", fifo, "--stall-timeout", "0", "-q")
+    try:
+        _wait_until_blocked_in_a_pipe_write(proc.pid)
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        os.close(held)
+    assert took < 6, err
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert f"{fifo}: its reader took no data" in err
+    assert 0 < probe(out)["frames"] < 600 and leftovers(tmp_path) == []
 
 
 def test_a_tcp_peer_that_stops_reading(long_clip):

@@ -24,6 +24,8 @@ overlay videos are all :class:`Target` objects, planned together by
   for ever. The CLI opens the FIFOs of its diagnostics when it plans them
   (:func:`open_fifos`), so one nobody reads fails the run before any work,
   not after it (``--stats-json`` and the figures are written at the end).
+  A diagnostics FIFO's writes then wait as long at most for a reader that
+  stopped reading (:mod:`stabcli.io.pipe`), as the video's do.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ import time
 from dataclasses import dataclass
 
 from ..errors import StabError
+from .writer import STALL_TIMEOUT_S
 
 #: errno -> what a user can do about a failed write.
 WRITE_REASONS = {
@@ -267,6 +270,9 @@ class Target:
     committed: bool = False
     #: the write end of a FIFO opened ahead of the writing (:func:`open_fifos`); :meth:`open_file` takes it
     fd: int | None = None
+    #: seconds a FIFO's reader may take to come, then to take each write (None: for ever); the run's,
+    #: set by :func:`open_fifos`
+    stall_timeout_s: float | None = STALL_TIMEOUT_S
 
     @property
     def write_path(self) -> str:
@@ -277,19 +283,21 @@ class Target:
         """A regular file written through a partial file (not stdout, an URL or a device)."""
         return not self.in_place
 
-    def open_file(self, mode: str = "wb", timeout_s: float | None = None, **kw):
+    def open_file(self, mode: str = "wb", **kw):
         """A file object on where this target's bytes go: stdout for ``-``, the FIFO, else :attr:`write_path`.
 
         A FIFO is the one :func:`open_fifos` opened, or is opened now, waiting at most
-        ``timeout_s`` for its reader (None: the default stall timeout), never for ever.
+        :attr:`stall_timeout_s` for its reader, never for ever; and its writes wait
+        at most as long for a reader that stopped reading (:mod:`stabcli.io.pipe`): a
+        write it does not take fails with ``ETIMEDOUT``, as a full disk fails one.
         """
         if self.fd is None and self.in_place and is_fifo(self.path):
-            from .writer import STALL_TIMEOUT_S
-
-            self.fd = open_fifo_writer(self.path, STALL_TIMEOUT_S if timeout_s is None else timeout_s)
+            self.fd = open_fifo_writer(self.path, self.stall_timeout_s)
         if self.fd is not None:
+            from .pipe import open_guarded
+
             fd, self.fd = self.fd, None  # the file object owns it from here
-            return open(fd, mode, **kw)
+            return open_guarded(fd, mode, self.stall_timeout_s, **kw)
         if self.path == "-":  # stdout, as for every other output (not a file named "-")
             return open(1, mode, closefd=False, **kw)
         return open(self.write_path, mode, **kw)
@@ -408,12 +416,15 @@ def open_fifos(targets: list[Target], timeout_s: float | None) -> None:
 
     Written later (a tap's first frame, ``--stats-json`` after the whole run), a FIFO
     nobody reads would be found out only then; opened here, it fails the run before
-    any work. Should one fail, those opened are closed and the error goes on.
+    any work. Should one fail, those opened are closed and the error goes on. Every
+    target keeps ``timeout_s`` as its :attr:`Target.stall_timeout_s`: its writes wait as long.
 
     Raises
     ------
     StabError : ``PATH: no program opened this FIFO to read within N s (--stall-timeout)``.
     """
+    for t in targets:
+        t.stall_timeout_s = timeout_s
     try:
         for t in targets:
             if t.in_place and t.fd is None and is_fifo(t.path):

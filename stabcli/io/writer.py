@@ -166,6 +166,14 @@ class ThreadedWriter:
             self._cv.notify_all()
         self._thread.join(timeout=INTERRUPT_PATIENCE_S)
 
+    def abandon(self) -> None:
+        """The output stalled and is given up: drop what is queued behind the sink call under way, and
+        close the sink on the worker once that call returns; never wait for it (it may never return)."""
+        with self._cv:
+            under_way = [self._q[0]] if self._q and self._busy_since is not None else []  # _run pops it
+            self._q = deque(under_way + [("close", None, None, None)])
+            self._cv.notify_all()
+
     @property
     def blocked(self) -> bool:
         """The worker is inside a sink call right now (after :meth:`abort`: it could not be stopped)."""
