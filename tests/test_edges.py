@@ -311,6 +311,71 @@ def test_a_diagnostics_fifo_whose_reader_stops_is_dropped_after_the_stall_timeou
     assert took < 30 and probe(out)["frames"] == N and leftovers(tmp_path) == []
 
 
+def toolbox(*args, timeout=120) -> subprocess.CompletedProcess:
+    """``stabcli ARGS`` as its console script runs it."""
+    return subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def saved_trace(tmp_path_factory, clip):
+    path = tmp_path_factory.mktemp("saved") / "run.csv"
+    res = cli(clip, "-o", path.with_suffix(".mp4"), "--transforms", path, "-q")
+    assert res.returncode == 0, res.stderr
+    return path
+
+
+def _tool_fifo(tmp_path, command: str, clip, trace) -> tuple[list, object]:
+    """The arguments of ``stabcli detect`` or ``stabcli plot`` writing into a new FIFO, and that FIFO."""
+    if command == "detect":
+        fifo = tmp_path / "motion.json"
+        args = ["detect", clip, "-o", fifo, "-q"]
+    else:
+        (tmp_path / "plots").mkdir()
+        fifo = tmp_path / "plots" / "motion.png"
+        args = ["plot", trace, "-o", tmp_path / "plots"]
+    os.mkfifo(fifo)
+    return args, fifo
+
+
+@pytest.mark.parametrize("reader", ["none", "stalled"])
+@pytest.mark.parametrize("command", ["detect", "plot"])
+def test_detect_and_plot_take_stall_timeout_for_their_fifos(tmp_path, clip, saved_trace, command, reader):
+    """They waited the default 10 s, and the error named a --stall-timeout they did not have; the
+    detect FIFO was opened only after the whole pass. Now as stabilize: refused before the work,
+    and a reader that stops reading is given up after the limit."""
+    args, fifo = _tool_fifo(tmp_path, command, clip, saved_trace)
+    held = _stop_reading(fifo) if reader == "stalled" else None
+    try:
+        t0 = time.monotonic()
+        res = toolbox(*args, "--stall-timeout", "1", timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        if held is not None:
+            os.close(held)
+    assert res.returncode == 1
+    line = one_error(res.stderr)
+    if reader == "none":
+        assert line == f"stabcli: error: {fifo}: no program opened this FIFO to read within 1 s (--stall-timeout)"
+    else:
+        assert line.startswith(f"stabcli: error: {fifo}") and "its reader took no data for 1 s" in line, line
+    assert took < 30
+
+
+@pytest.mark.parametrize("command", ["detect", "plot"])
+def test_detect_and_plot_into_a_fifo_that_is_read(tmp_path, clip, saved_trace, command):
+    args, fifo = _tool_fifo(tmp_path, command, clip, saved_trace)
+    got: list = []
+    reader = _read_all(fifo, got)
+    res = toolbox(*args, "--stall-timeout", "5", timeout=120)
+    assert res.returncode == 0, res.stderr
+    reader.join(10)
+    if command == "detect":
+        assert json.loads(got[0])["width"] > 0  # the motion file, whole
+    else:
+        assert got[0][:4] == b"\x89PNG"
+
+
 def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
     stats = tmp_path / "s.json"
     stats.write_text("earlier")

@@ -24,6 +24,15 @@ class FiniteFloatRange(click.FloatRange):
         return number
 
 
+def stall_timeout_option(help: str):
+    """``--stall-timeout SECONDS``, one definition for every command that writes files: the same
+    range (0 to a day, finite; 0 waits for ever), the same default, each with its own help."""
+    from ..io.writer import STALL_TIMEOUT_S
+
+    return click.option("--stall-timeout", type=FiniteFloatRange(min=0, max=86400), default=STALL_TIMEOUT_S,
+                        show_default=True, metavar="SECONDS", help=help)
+
+
 #: What an FFmpeg user types, and the stabcli spelling of it (an option, or a sentence).
 FFMPEG_HABITS = {
     "-c:v": "--codec", "-vcodec": "--codec", "-codec:v": "--codec", "-c": "--codec", "-codec": "--codec",

@@ -19,7 +19,6 @@ from ..errors import StabError, failure_line, is_internal
 from ..io.sinks import FORMATS, SinkOptions, check_codec
 from ..io.sources import RAW_PIX_FMTS, SourceOptions
 from ..io.target import is_terminal_output
-from ..io.writer import STALL_TIMEOUT_S
 from ..settings import OptionError, build_config
 from ..smoothing import REGISTRY
 from .batch import run_batch
@@ -33,6 +32,7 @@ from .common import (
     parse_crop,
     parse_ignore,
     parse_size,
+    stall_timeout_option,
 )
 from .display import RunProgress, bar_label, summary_line
 from .outputs import check_outputs, open_view, plan_outputs, write_stats_json
@@ -77,8 +77,7 @@ def smoother_help() -> str:
 @click.option("--stats", "show_stats", is_flag=True, help="Print achieved fps and per-frame latency percentiles at the end.")
 @click.option("--stats-json", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Write the --stats figures as JSON (- for stdout).")
-@click.option("--stall-timeout", type=FiniteFloatRange(min=0, max=86400), default=STALL_TIMEOUT_S, show_default=True,
-              metavar="SECONDS", help="Give up on a pipe, device or network output whose reader takes no data for this long (0: wait for ever).")
+@stall_timeout_option("Give up on a pipe, device or network output whose reader takes no data for this long (0: wait for ever).")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default=SmoothingConfig.method, show_default=True,
               help=smoother_help())

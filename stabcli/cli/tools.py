@@ -28,7 +28,11 @@ import click
 
 from .. import __version__
 from ..errors import StabError, failure_line, is_internal
-from .common import ToolGroup, fail, parse_ignore, parse_size
+from .common import ToolGroup, fail, parse_ignore, parse_size, stall_timeout_option
+
+#: ``--stall-timeout``'s help where the outputs are files (a FIFO among them), not streams.
+STALL_HELP = ("Give up on an output FIFO that no program opens to read, or whose reader takes no data, "
+              "after this long (0: wait for ever).")
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -144,7 +148,8 @@ def score(input, output, as_json, max_frames):
               help="Frame size of the run, for the budget lines [default: from the trace's header; left out "
                    "for an older trace without it].")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace figures already in DIR.")
-def plot(trace, out_dir, ext, title, crop, size, overwrite):
+@stall_timeout_option(STALL_HELP)
+def plot(trace, out_dir, ext, title, crop, size, overwrite, stall_timeout):
     """Draw figures from a saved trace (CSV or JSON).
 
     TRACE is the per-frame file a run wrote; nothing is re-run. Writes
@@ -153,7 +158,7 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite):
     """
     from ..diagnostics.dump import read_trace, read_trace_meta
     from ..diagnostics.report import figure_paths, plot_all
-    from ..io.target import plan_targets
+    from ..io.target import open_fifos, plan_targets
 
     columns = _guarded(read_trace, trace)
     # A trace says what made it (stabcli.diagnostics.dump.trace_meta): nothing to re-type.
@@ -167,6 +172,7 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite):
     _guarded(os.makedirs, out_dir, exist_ok=True)
     # The same rule as every file stabilize writes: never the trace itself, -y to replace.
     targets = _guarded(plan_targets, trace, [("-o", p) for p in figure_paths(out_dir, ext)], overwrite)
+    _guarded(open_fifos, targets, stall_timeout or None)  # a figure's FIFO nobody reads: refused before drawing
     for path in _guarded(plot_all, columns, out_dir, title, ext=ext, crop_percent=crop, size=size,
                          targets=targets):
         click.echo(path)
@@ -187,7 +193,8 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite):
 @click.option("--max-frames", type=click.IntRange(min=1), default=None, metavar="N", help="Only the first N frames.")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing motion file.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def detect(input, output, model, analysis_width, ignore, auto_ignore, max_frames, overwrite, quiet):
+@stall_timeout_option(STALL_HELP)
+def detect(input, output, model, analysis_width, ignore, auto_ignore, max_frames, overwrite, quiet, stall_timeout):
     """Measure the motion of INPUT once and save it (the first pass of the offline modes).
 
     Then `stabilize INPUT -o OUT --motion-file FILE --smoother l1` (or any
@@ -195,7 +202,7 @@ def detect(input, output, model, analysis_width, ignore, auto_ignore, max_frames
     is versioned JSON, described in stabcli/motionfile.py.
     """
     from ..config import FeatureConfig, MotionConfig, MotionModel, StabilizerConfig
-    from ..io.target import plan_targets
+    from ..io.target import open_fifos, plan_targets
     from ..motionfile import motion_file_name, write_motion
     from ..offline import detect_file
 
@@ -205,6 +212,7 @@ def detect(input, output, model, analysis_width, ignore, auto_ignore, max_frames
                                                      auto_ignore=auto_ignore),
                               motion=MotionConfig(model=MotionModel(model)))
     target = _guarded(plan_targets, input, [("-o", output)], overwrite)[0]
+    _guarded(open_fifos, [target], stall_timeout or None)  # a FIFO nobody reads: refused before the whole pass
     bar = None
     if not quiet:
         from tqdm import tqdm
