@@ -1,6 +1,7 @@
 """The `stabcli` tool box as a user types it: `stabcli score` and `stabcli plot`."""
 
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -9,6 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from stabcli.cli.tools import main
+from stabcli.config import SmoothingConfig, StabilizerConfig
 from stabcli.diagnostics import TraceWriter
 from stabcli.job import stabilize_file
 from stabcli.synth import write_clip
@@ -118,6 +120,22 @@ def test_plot_from_a_saved_trace(files, tmp_path):
         text = pathlib.Path(p).read_text(encoding="utf-8")
         assert text.startswith("<?xml") and "<svg" in text
     assert "my clip" in pathlib.Path(paths[0]).read_text(encoding="utf-8")  # the title, kept as a comment
+
+
+def test_plot_of_a_trace_without_a_gain_names_each_figure_by_what_it_shows(files, tmp_path):
+    """A gaussian run has no Kalman gain: the gain figure was left out but its name was not, so the
+    features figure went to gain.png, the summary to features.png, and summary.png was never made."""
+    trace = tmp_path / "gauss.csv"
+    stabilize_file(str(files["shaky"]), str(tmp_path / "g.mp4"), taps=[TraceWriter(trace)],
+                   config=StabilizerConfig(smoothing=SmoothingConfig(method="gaussian")))
+    out_dir = tmp_path / "figs"
+    code, out, err = run_app("plot", trace, "-o", out_dir, "--format", "svg")
+    assert code == 0, err
+    names = [p.rsplit("/", 1)[-1] for p in out.split()]
+    assert names == ["motion.svg", "path.svg", "features.svg", "summary.svg"] == sorted(os.listdir(out_dir),
+                                                                                         key=names.index)
+    assert "motion estimation" in (out_dir / "features.svg").read_text(encoding="utf-8")  # titles: comments
+    assert "stabilization summary" in (out_dir / "summary.svg").read_text(encoding="utf-8")
 
 
 @pytest.mark.parametrize("which, reason", [("missing.csv", "no such file"), ("other.csv", "not a stabcli trace"),

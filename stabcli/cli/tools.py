@@ -171,7 +171,9 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite, stall_timeout):
         title = meta.get("input") and os.path.basename(meta["input"]) or os.path.splitext(os.path.basename(trace))[0]
     _guarded(os.makedirs, out_dir, exist_ok=True)
     # The same rule as every file stabilize writes: never the trace itself, -y to replace.
-    targets = _guarded(plan_targets, trace, [("-o", p) for p in figure_paths(out_dir, ext)], overwrite)
+    # The figures this trace gets (no gain one without a Kalman gain): each drawn into its own name.
+    targets = _guarded(plan_targets, trace, [("-o", p) for p in figure_paths(out_dir, ext, trace=columns)],
+                       overwrite)
     _guarded(open_fifos, targets, stall_timeout or None)  # a figure's FIFO nobody reads: refused before drawing
     for path in _guarded(plot_all, columns, out_dir, title, ext=ext, crop_percent=crop, size=size,
                          targets=targets):

@@ -27,11 +27,13 @@ def figure_names(smoother: str | None = None, trace: dict | None = None) -> tupl
     return FIGURES if gain else tuple(n for n in FIGURES if n != "gain")
 
 
-def figure_paths(out_dir, ext: str = "png", stem: str | None = None, smoother: str | None = None) -> list[str]:
-    """The files :func:`plot_all` writes into ``out_dir`` for ``smoother``, in :data:`FIGURES` order."""
+def figure_paths(out_dir, ext: str = "png", stem: str | None = None, smoother: str | None = None,
+                 trace: dict | None = None) -> list[str]:
+    """The files :func:`plot_all` writes into ``out_dir`` for ``smoother`` (or, without one, for ``trace``),
+    in :data:`FIGURES` order: the figures :func:`plot_all` draws, one to one."""
     ext = ext.lower().lstrip(".")
     return [os.path.join(os.fspath(out_dir), f"{stem}_{name}.{ext}" if stem else f"{name}.{ext}")
-            for name in figure_names(smoother)]
+            for name in figure_names(smoother, trace)]
 
 
 def _save(figure, target, ext: str, dpi: int) -> None:
