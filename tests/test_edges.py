@@ -311,6 +311,34 @@ def test_a_diagnostics_fifo_whose_reader_stops_is_dropped_after_the_stall_timeou
     assert took < 30 and probe(out)["frames"] == N and leftovers(tmp_path) == []
 
 
+def test_a_json_trace_into_a_fifo_is_the_document_a_file_gets(tmp_path, clip):
+    """The JSON writer sought back over its closing brackets at every row: into a FIFO the trace
+    failed at its first frame (illegal seek). Streamed, its reader gets the bytes a file holds."""
+    fifo, file = tmp_path / "fifo.json", tmp_path / "file.json"
+    os.mkfifo(fifo)
+    got: list = []
+    reader = _read_all(fifo, got)
+    res = cli(clip, "-o", tmp_path / "a.mp4", "--transforms", fifo, "--stall-timeout", "5", "-q", timeout=120)
+    assert res.returncode == 0, res.stderr
+    reader.join(10)
+    assert cli(clip, "-o", tmp_path / "b.mp4", "--transforms", file, "-q").returncode == 0
+    doc = json.loads(got[0])
+    assert doc["format"] == "stabcli-trace" and len(doc["frames"]) == N
+    assert got[0] == file.read_bytes() and leftovers(tmp_path) == []
+
+
+def test_a_json_trace_of_no_frame_into_a_pipe_is_valid(tmp_path):
+    """Closed before its first row (no frame came), the streamed document still closes."""
+    from stabcli.diagnostics import TraceWriter
+
+    r, w = os.pipe()
+    writer = TraceWriter(Target(str(tmp_path / "t.json"), "--transforms", in_place=True, fd=w))
+    writer.close()
+    with open(r, "rb") as f:
+        doc = json.loads(f.read())
+    assert doc["format"] == "stabcli-trace" and doc["frames"] == []
+
+
 def toolbox(*args, timeout=120) -> subprocess.CompletedProcess:
     """``stabcli ARGS`` as its console script runs it."""
     return subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()", *map(str, args)],

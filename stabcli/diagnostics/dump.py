@@ -26,7 +26,9 @@ budget). Columns, in file order:
 CSV writes a missing number as ``nan``; JSON (a list of objects, one per
 frame) writes it as ``null``. Both are written row by row and flushed, so
 memory stays flat over any length of run and the file on disk is complete
-and valid after every frame. Like every file stabcli writes, the trace is a
+and valid after every frame. Into a FIFO, which cannot be sought back in, the
+JSON's closing brackets come once, after the last row: its reader gets the
+very bytes the file would hold. Like every file stabcli writes, the trace is a
 :class:`~stabcli.io.target.Target`: rows go to a hidden partial file that
 :meth:`TraceWriter.close` puts in place.
 """
@@ -132,7 +134,7 @@ def _column(values: list, kind: str) -> np.ndarray:
 def trace_format(path: str) -> str:
     """``"csv"`` or ``"json"`` from the file name (``-``, stdout: CSV); StabError for anything else."""
     if str(path) == "-":
-        return "csv"  # rows as they come: a JSON list is rewritten at its end, which a pipe cannot do
+        return "csv"  # rows as they come, each line whole: a script can read them as the run goes
     ext = os.path.splitext(str(path))[1].lower()
     if ext not in (".csv", ".json"):
         raise StabError(f"{path}: a trace file must end in .csv or .json")
@@ -211,6 +213,8 @@ class TraceWriter:
                 self.target.open_file("w", newline="")
         except OSError as e:
             raise StabError(f"{self.path}: cannot create trace ({e.strerror or e})") from None
+        #: JSON rows overwrite the closing brackets (a file), or stream before them (a FIFO: no seek)
+        self._rewrites = self.format == "json" and self._f.seekable()
         self.config = config
         self._head_written = False
         if self.format == "csv":
@@ -225,7 +229,7 @@ class TraceWriter:
             self._csv.writerow(NAMES)
         else:
             head = f'{{"format":"{TRACE_FORMAT}","version":{TRACE_VERSION},"meta":{meta},"frames":['.encode()
-            self._f.write(head + b"]}\n")
+            self._f.write(head + (self._tail() if self._rewrites else b""))
             self._end = len(head)  # byte offset just after the last row (before the closing brackets)
         self._f.flush()
 
@@ -257,12 +261,18 @@ class TraceWriter:
             text = json.dumps({k: _json_value(v) for k, v in row.items()}, allow_nan=False)
             # The new row replaces the closing "\n]}\n" and a new one follows it, so the
             # file is a complete JSON object after every frame (never shorter: no stale bytes).
-            self._f.seek(self._end)
+            if self._rewrites:
+                self._f.seek(self._end)
             self._f.write((b"\n" if self.rows == 0 else b",\n") + text.encode())
-            self._end = self._f.tell()
-            self._f.write(b"\n]}\n")
+            if self._rewrites:
+                self._end = self._f.tell()
+                self._f.write(b"\n]}\n")
         self.rows += 1
         self._f.flush()
+
+    def _tail(self) -> bytes:
+        """What closes the JSON document after the rows so far."""
+        return b"]}\n" if self.rows == 0 else b"\n]}\n"
 
     def frame(self, record: FrameRecord, source_image=None, output_image=None) -> None:
         self.add(record)
@@ -271,6 +281,8 @@ class TraceWriter:
         """Close the file (it is already complete) and put it in place; safe to call twice."""
         if not self._f.closed and not self._head_written and not self.reader_left:
             self._write_head()  # no frame at all: still a valid, self-describing trace
+        if not self._f.closed and self.format == "json" and not self._rewrites:
+            self._f.write(self._tail())  # streamed: the brackets a file holds after every row, once
         if not self._f.closed:
             try:
                 self._f.close()
