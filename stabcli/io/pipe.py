@@ -105,7 +105,7 @@ class GuardedPipe(io.RawIOBase):
                 except OutputStalled as e:
                     raise self._give_up(e) from None
         finally:
-            if not self._stalled and not self._writer.blocked:
+            if not self._writer.running:
                 self._sink.close()  # the worker failed (EPIPE: the reader left) before its close
             _OPEN.discard(self)
             super().close()

@@ -175,6 +175,11 @@ class ThreadedWriter:
             self._cv.notify_all()
 
     @property
+    def running(self) -> bool:
+        """The worker has not ended: it will still make the calls queued (a close among them)."""
+        return self._thread.is_alive()
+
+    @property
     def blocked(self) -> bool:
         """The worker is inside a sink call right now (after :meth:`abort`: it could not be stopped)."""
         return self._thread.is_alive() and self._busy_since is not None
