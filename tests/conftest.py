@@ -125,6 +125,20 @@ def cut_clip(src, dst, max_frames: int) -> int:
     return write_clip(str(dst), frames, fps, crf=18), fps
 
 
+def stop_reading(fifo) -> int:
+    """Open ``fifo`` as a reader that never reads, its buffer filled: a writer's next write blocks. The
+    reader's descriptor (close it to end the stall)."""
+    r = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    w = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+    try:
+        while True:
+            os.write(w, b"\0" * 4096)
+    except BlockingIOError:
+        pass
+    os.close(w)
+    return r
+
+
 def default_sigint() -> None:
     """``preexec_fn`` for a child that must see Ctrl-C: a job started in the
     background (``cmd &``, nohup, some CI runners) inherits SIGINT ignored, and

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from stabcli.cli import main
 from stabcli.synth import shaky_clip, write_clip
 
-from .conftest import FPS, StderrWatch, default_sigint, probe
+from .conftest import FPS, StderrWatch, default_sigint, probe, stop_reading
 
 N = 30  # frames per clip: 1 s, enough for the smoother, quick to encode
 
@@ -169,20 +169,6 @@ def test_skip_existing_never_waits_on_a_fifo_under_an_outputs_name(tmp_path, cli
     assert probe(out / "c_stab.mkv")["frames"] == N
 
 
-def _full_fifo(path):
-    """A FIFO whose reader is there but never reads, its buffer already full; the reader's fd."""
-    os.mkfifo(path)
-    r = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    w = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
-    try:
-        while True:
-            os.write(w, b"\0" * 4096)
-    except BlockingIOError:
-        pass
-    os.close(w)
-    return r
-
-
 def test_a_batch_obeys_stall_timeout_on_every_fifo(tmp_path, clips, frames):
     """The batch's taps waited the default 10 s for a FIFO's reader, whatever --stall-timeout said, and
     its videos took the default limit for a reader that stopped reading: each file fails within the
@@ -193,7 +179,8 @@ def test_a_batch_obeys_stall_timeout_on_every_fifo(tmp_path, clips, frames):
     tr.mkdir()
     os.mkfifo(out / "c_stab.mkv")  # a video FIFO nobody opens to read
     os.mkfifo(tr / "a.csv")  # a trace FIFO nobody opens to read
-    held = _full_fifo(out / "d_stab.mkv")  # a video FIFO whose reader stopped reading
+    os.mkfifo(out / "d_stab.mkv")
+    held = stop_reading(out / "d_stab.mkv")  # a video FIFO whose reader stopped reading
     try:
         t0 = time.monotonic()
         res = subprocess.run([sys.executable, "-m", "stabcli", str(clips / "a.mp4"), str(clips / "c.mkv"),

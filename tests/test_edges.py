@@ -28,7 +28,7 @@ from stabcli.io.target import Target, plan_targets, written_in_place
 from stabcli.signals import signal_number
 from stabcli.synth import shaky_clip, write_clip
 
-from .conftest import FPS, StderrWatch, default_sigint, probe, read_frames
+from .conftest import FPS, StderrWatch, default_sigint, probe, read_frames, stop_reading
 
 N = 60
 
@@ -279,25 +279,12 @@ def test_a_diagnostics_fifo_that_is_read_gets_its_output(tmp_path, clip, option)
     assert probe(out)["frames"] == N and leftovers(tmp_path) == []
 
 
-def _stop_reading(fifo) -> int:
-    """Open ``fifo`` as a reader that never reads, and fill its buffer; the reader's descriptor."""
-    r = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
-    w = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
-    try:
-        while True:
-            os.write(w, b"\0" * 4096)
-    except BlockingIOError:
-        pass
-    os.close(w)
-    return r
-
-
 @pytest.mark.parametrize("option", ["--transforms", "--stats-json", "--compare", "--show-tracks", "--plot"])
 def test_a_diagnostics_fifo_whose_reader_stops_is_dropped_after_the_stall_timeout(tmp_path, clip, option):
     """The run blocked for ever in the tap's write. Now, as a tap that hits a full disk: after
     --stall-timeout with no data taken it is dropped and named (exit 1), and the video is complete."""
     args, fifo = _diagnostics_fifo(tmp_path, option)
-    held = _stop_reading(fifo)
+    held = stop_reading(fifo)
     out = tmp_path / "out.mp4"
     try:
         t0 = time.monotonic()
@@ -373,7 +360,7 @@ def test_detect_and_plot_take_stall_timeout_for_their_fifos(tmp_path, clip, save
     detect FIFO was opened only after the whole pass. Now as stabilize: refused before the work,
     and a reader that stops reading is given up after the limit."""
     args, fifo = _tool_fifo(tmp_path, command, clip, saved_trace)
-    held = _stop_reading(fifo) if reader == "stalled" else None
+    held = stop_reading(fifo) if reader == "stalled" else None
     try:
         t0 = time.monotonic()
         res = toolbox(*args, "--stall-timeout", "1", timeout=60)
@@ -673,14 +660,7 @@ def stalled_fifo(tmp_path):
     """A FIFO whose reader is there but never reads, its buffer already full."""
     path = tmp_path / "pipe"
     os.mkfifo(path)
-    r = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    w = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
-    try:
-        while True:
-            os.write(w, b"\0" * 4096)
-    except BlockingIOError:
-        pass
-    os.close(w)
+    r = stop_reading(path)
     yield path
     os.close(r)
 
@@ -729,7 +709,7 @@ def test_an_interrupt_ends_a_run_blocked_on_a_diagnostics_fifo(tmp_path, long_cl
     still ends it within the video's patience: the tap is dropped, the video finalised and kept."""
     fifo, out = tmp_path / "trace.csv", tmp_path / "out.mp4"
     os.mkfifo(fifo)
-    held = _stop_reading(fifo)
+    held = stop_reading(fifo)
     proc = start(long_clip, "-o", out, "--transforms", fifo, "--stall-timeout", "0", "-q")
     try:
         _wait_until_blocked_in_a_pipe_write(proc.pid)
