@@ -279,6 +279,38 @@ def test_a_diagnostics_fifo_that_is_read_gets_its_output(tmp_path, clip, option)
     assert probe(out)["frames"] == N and leftovers(tmp_path) == []
 
 
+def test_a_tap_pipe_given_up_fails_at_once_and_its_reader_still_sees_the_end():
+    """After the limit a write fails (ETIMEDOUT), later ones and the close at once; the descriptor is
+    closed by the writer's worker once its blocked write returns, so a reader that reads again gets
+    the end of the stream, not a wait for the whole process to end."""
+    from stabcli.io.pipe import open_guarded
+
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    try:
+        while True:
+            os.write(w, b"\0" * 4096)
+    except BlockingIOError:
+        pass
+    os.set_blocking(w, True)
+    f = open_guarded(w, "wb", 0.5, buffering=0)
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match="its reader took no data for 0.5 s"):
+        for _ in range(10):
+            f.write(b"x" * 1000)
+    assert time.monotonic() - t0 < 5
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError):
+        f.write(b"y")
+    f.close()
+    assert time.monotonic() - t0 < 0.5
+    got: list = []
+    reader = threading.Thread(target=lambda: got.append(open(r, "rb").read()), daemon=True)
+    reader.start()
+    reader.join(10)  # returns at the end: the worker closed the write end after its blocked write
+    assert not reader.is_alive() and set(got[0]) <= {0, ord("x")}
+
+
 @pytest.mark.parametrize("option", ["--transforms", "--stats-json", "--compare", "--show-tracks", "--plot"])
 def test_a_diagnostics_fifo_whose_reader_stops_is_dropped_after_the_stall_timeout(tmp_path, clip, option):
     """The run blocked for ever in the tap's write. Now, as a tap that hits a full disk: after
