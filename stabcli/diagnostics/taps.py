@@ -1,7 +1,8 @@
 """The taps of one run, kept apart from the video's fate.
 
 A tap (trace dump, plots, overlay video) observes: when one fails (a full
-disk under ``--transforms``, a read-only ``--plot`` folder) it is aborted (its
+disk under ``--transforms``, a read-only ``--plot`` folder, a FIFO whose reader
+stopped reading for ``--stall-timeout``: :mod:`stabcli.io.pipe`) it is aborted (its
 partial file removed), dropped for the rest of the run and reported with its
 own path; the video goes on and is kept. A tap has ``start(info)``,
 ``frame(record, source_image, output_image)``, ``close()`` and optionally
