@@ -28,7 +28,7 @@ from stabcli.io.target import Target, plan_targets, written_in_place
 from stabcli.signals import signal_number
 from stabcli.synth import shaky_clip, write_clip
 
-from .conftest import FPS, StderrWatch, default_sigint, probe, read_frames
+from .conftest import FPS, StderrWatch, default_sigint, probe, read_frames, stop_reading
 
 N = 60
 
@@ -277,6 +277,150 @@ def test_a_diagnostics_fifo_that_is_read_gets_its_output(tmp_path, clip, option)
         (tmp_path / "got.nut").write_bytes(data)
         assert probe(tmp_path / "got.nut")["frames"] == N
     assert probe(out)["frames"] == N and leftovers(tmp_path) == []
+
+
+def test_a_tap_pipe_given_up_fails_at_once_and_its_reader_still_sees_the_end():
+    """After the limit a write fails (ETIMEDOUT), later ones and the close at once; the descriptor is
+    closed by the writer's worker once its blocked write returns, so a reader that reads again gets
+    the end of the stream, not a wait for the whole process to end."""
+    from stabcli.io.pipe import open_guarded
+
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    try:
+        while True:
+            os.write(w, b"\0" * 4096)
+    except BlockingIOError:
+        pass
+    os.set_blocking(w, True)
+    f = open_guarded(w, "wb", 0.5, buffering=0)
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match="its reader took no data for 0.5 s"):
+        for _ in range(10):
+            f.write(b"x" * 1000)
+    assert time.monotonic() - t0 < 5
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError):
+        f.write(b"y")
+    f.close()
+    assert time.monotonic() - t0 < 0.5
+    got: list = []
+    reader = threading.Thread(target=lambda: got.append(open(r, "rb").read()), daemon=True)
+    reader.start()
+    reader.join(10)  # returns at the end: the worker closed the write end after its blocked write
+    assert not reader.is_alive() and set(got[0]) <= {0, ord("x")}
+
+
+@pytest.mark.parametrize("option", ["--transforms", "--stats-json", "--compare", "--show-tracks", "--plot"])
+def test_a_diagnostics_fifo_whose_reader_stops_is_dropped_after_the_stall_timeout(tmp_path, clip, option):
+    """The run blocked for ever in the tap's write. Now, as a tap that hits a full disk: after
+    --stall-timeout with no data taken it is dropped and named (exit 1), and the video is complete."""
+    args, fifo = _diagnostics_fifo(tmp_path, option)
+    held = stop_reading(fifo)
+    out = tmp_path / "out.mp4"
+    try:
+        t0 = time.monotonic()
+        res = cli(clip, "-o", out, *args, "--stall-timeout", "1", "-q", timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        os.close(held)
+    assert res.returncode == 1
+    line = one_error(res.stderr)
+    assert line.startswith(f"stabilize: error: {fifo}") and "its reader took no data for 1 s" in line, line
+    assert took < 30 and probe(out)["frames"] == N and leftovers(tmp_path) == []
+
+
+def test_a_json_trace_into_a_fifo_is_the_document_a_file_gets(tmp_path, clip):
+    """The JSON writer sought back over its closing brackets at every row: into a FIFO the trace
+    failed at its first frame (illegal seek). Streamed, its reader gets the bytes a file holds."""
+    fifo, file = tmp_path / "fifo.json", tmp_path / "file.json"
+    os.mkfifo(fifo)
+    got: list = []
+    reader = _read_all(fifo, got)
+    res = cli(clip, "-o", tmp_path / "a.mp4", "--transforms", fifo, "--stall-timeout", "5", "-q", timeout=120)
+    assert res.returncode == 0, res.stderr
+    reader.join(10)
+    assert cli(clip, "-o", tmp_path / "b.mp4", "--transforms", file, "-q").returncode == 0
+    doc = json.loads(got[0])
+    assert doc["format"] == "stabcli-trace" and len(doc["frames"]) == N
+    assert got[0] == file.read_bytes() and leftovers(tmp_path) == []
+
+
+def test_a_json_trace_of_no_frame_into_a_pipe_is_valid(tmp_path):
+    """Closed before its first row (no frame came), the streamed document still closes."""
+    from stabcli.diagnostics import TraceWriter
+
+    r, w = os.pipe()
+    writer = TraceWriter(Target(str(tmp_path / "t.json"), "--transforms", in_place=True, fd=w))
+    writer.close()
+    with open(r, "rb") as f:
+        doc = json.loads(f.read())
+    assert doc["format"] == "stabcli-trace" and doc["frames"] == []
+
+
+def toolbox(*args, timeout=120) -> subprocess.CompletedProcess:
+    """``stabcli ARGS`` as its console script runs it."""
+    return subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def saved_trace(tmp_path_factory, clip):
+    path = tmp_path_factory.mktemp("saved") / "run.csv"
+    res = cli(clip, "-o", path.with_suffix(".mp4"), "--transforms", path, "-q")
+    assert res.returncode == 0, res.stderr
+    return path
+
+
+def _tool_fifo(tmp_path, command: str, clip, trace) -> tuple[list, object]:
+    """The arguments of ``stabcli detect`` or ``stabcli plot`` writing into a new FIFO, and that FIFO."""
+    if command == "detect":
+        fifo = tmp_path / "motion.json"
+        args = ["detect", clip, "-o", fifo, "-q"]
+    else:
+        (tmp_path / "plots").mkdir()
+        fifo = tmp_path / "plots" / "motion.png"
+        args = ["plot", trace, "-o", tmp_path / "plots"]
+    os.mkfifo(fifo)
+    return args, fifo
+
+
+@pytest.mark.parametrize("reader", ["none", "stalled"])
+@pytest.mark.parametrize("command", ["detect", "plot"])
+def test_detect_and_plot_take_stall_timeout_for_their_fifos(tmp_path, clip, saved_trace, command, reader):
+    """They waited the default 10 s, and the error named a --stall-timeout they did not have; the
+    detect FIFO was opened only after the whole pass. Now as stabilize: refused before the work,
+    and a reader that stops reading is given up after the limit."""
+    args, fifo = _tool_fifo(tmp_path, command, clip, saved_trace)
+    held = stop_reading(fifo) if reader == "stalled" else None
+    try:
+        t0 = time.monotonic()
+        res = toolbox(*args, "--stall-timeout", "1", timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        if held is not None:
+            os.close(held)
+    assert res.returncode == 1
+    line = one_error(res.stderr)
+    if reader == "none":
+        assert line == f"stabcli: error: {fifo}: no program opened this FIFO to read within 1 s (--stall-timeout)"
+    else:
+        assert line.startswith(f"stabcli: error: {fifo}") and "its reader took no data for 1 s" in line, line
+    assert took < 30
+
+
+@pytest.mark.parametrize("command", ["detect", "plot"])
+def test_detect_and_plot_into_a_fifo_that_is_read(tmp_path, clip, saved_trace, command):
+    args, fifo = _tool_fifo(tmp_path, command, clip, saved_trace)
+    got: list = []
+    reader = _read_all(fifo, got)
+    res = toolbox(*args, "--stall-timeout", "5", timeout=120)
+    assert res.returncode == 0, res.stderr
+    reader.join(10)
+    if command == "detect":
+        assert json.loads(got[0])["width"] > 0  # the motion file, whole
+    else:
+        assert got[0][:4] == b"\x89PNG"
 
 
 def test_stats_json_obeys_the_rule_and_is_put_in_place(tmp_path, clip):
@@ -548,14 +692,7 @@ def stalled_fifo(tmp_path):
     """A FIFO whose reader is there but never reads, its buffer already full."""
     path = tmp_path / "pipe"
     os.mkfifo(path)
-    r = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    w = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
-    try:
-        while True:
-            os.write(w, b"\0" * 4096)
-    except BlockingIOError:
-        pass
-    os.close(w)
+    r = stop_reading(path)
     yield path
     os.close(r)
 
@@ -597,6 +734,30 @@ def test_an_interrupt_ends_a_run_blocked_on_its_output(stalled_fifo, long_clip, 
     _, err = proc.communicate(timeout=30)
     assert time.monotonic() - t0 < 4, err
     assert proc.returncode == 130 and "Traceback" not in err and "taking no data" in err
+
+
+def test_an_interrupt_ends_a_run_blocked_on_a_diagnostics_fifo(tmp_path, long_clip):
+    """With no limit (--stall-timeout 0) a tap's FIFO that stops reading holds the run; a stop signal
+    still ends it within the video's patience: the tap is dropped, the video finalised and kept."""
+    fifo, out = tmp_path / "trace.csv", tmp_path / "out.mp4"
+    os.mkfifo(fifo)
+    held = stop_reading(fifo)
+    proc = start(long_clip, "-o", out, "--transforms", fifo, "--stall-timeout", "0", "-q")
+    try:
+        _wait_until_blocked_in_a_pipe_write(proc.pid)
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        os.close(held)
+    assert took < 6, err
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert f"{fifo}: its reader took no data" in err
+    assert 0 < probe(out)["frames"] < 600 and leftovers(tmp_path) == []
 
 
 def test_a_tcp_peer_that_stops_reading(long_clip):

@@ -19,7 +19,6 @@ from ..errors import StabError, failure_line, is_internal
 from ..io.sinks import FORMATS, SinkOptions, check_codec
 from ..io.sources import RAW_PIX_FMTS, SourceOptions
 from ..io.target import is_terminal_output
-from ..io.writer import STALL_TIMEOUT_S
 from ..settings import OptionError, build_config
 from ..smoothing import REGISTRY
 from .batch import run_batch
@@ -33,6 +32,7 @@ from .common import (
     parse_crop,
     parse_ignore,
     parse_size,
+    stall_timeout_option,
 )
 from .display import RunProgress, bar_label, summary_line
 from .outputs import check_outputs, open_view, plan_outputs, write_stats_json
@@ -77,8 +77,7 @@ def smoother_help() -> str:
 @click.option("--stats", "show_stats", is_flag=True, help="Print achieved fps and per-frame latency percentiles at the end.")
 @click.option("--stats-json", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="Write the --stats figures as JSON (- for stdout).")
-@click.option("--stall-timeout", type=FiniteFloatRange(min=0, max=86400), default=STALL_TIMEOUT_S, show_default=True,
-              metavar="SECONDS", help="Give up on a pipe, device or network output whose reader takes no data for this long (0: wait for ever).")
+@stall_timeout_option("Give up on a pipe, device or network output whose reader takes no data for this long (0: wait for ever).")
 @click.option("-y", "--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--smoother", type=click.Choice(sorted(REGISTRY)), default=SmoothingConfig.method, show_default=True,
               help=smoother_help())
@@ -238,7 +237,8 @@ def _run_batch(o, config, given) -> int:
         raise click.UsageError(f"{', '.join(refused)}: not available with several inputs (batch mode)")
     sink_opts = SinkOptions(codec=o.codec, crf=o.crf, preset=o.preset, copy_audio=not o.no_audio)
     settings = batch.BatchSettings(config=config, sink_opts=sink_opts, overwrite=o.overwrite,
-                                   skip_existing=o.skip_existing, max_frames=o.max_frames, plot_format=o.plot_format)
+                                   skip_existing=o.skip_existing, max_frames=o.max_frames, plot_format=o.plot_format,
+                                   stall_timeout_s=o.stall_timeout or None)
     return run_batch(list(o.inputs), o.output, settings, o.transforms, o.plot_dir, o.suffix, o.out_ext, o.n_jobs,
                      o.cluster, o.quiet, given)
 
