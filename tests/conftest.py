@@ -170,7 +170,8 @@ class StderrWatch:
 
     def frames_done(self, name: str, timeout: float = 60.0) -> bool:
         """Has the bar of file ``name`` counted a frame (the run is inside its frame loop)?"""
-        return self.wait_for(rf"{re.escape(name)}:[^\n]*?\| *[1-9]\d*/\d+", timeout)
+        # "x.mp4:  3%|# | 27/900 [...]", or "x.mkv: 27frame [...]" when the length is unknown
+        return self.wait_for(rf"{re.escape(name)}:( |[^\n]*?\| *)[1-9]\d*(/\d+|frame)", timeout)
 
     def finish(self, timeout: float = 60.0) -> str:
         """Wait for the run's end; all it printed."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pathlib
 import signal
 import socket
 import stat
@@ -20,6 +21,7 @@ import sys
 import threading
 import time
 
+import av
 import pytest
 
 from stabcli.config import SmoothingConfig
@@ -55,6 +57,12 @@ def long_clip(tmp_path_factory):
 def batch_clip(tmp_path_factory):
     """40 s at 320x180: a batch file is far from done when the signal lands, even on a loaded machine."""
     return _render(tmp_path_factory, "edges_batch", 1200, (320, 180), 7)
+
+
+@pytest.fixture(scope="module")
+def run_out_clip(tmp_path_factory):
+    """10 s at 320x180, for batches whose files run to their end: stopped by the progress bars' clock."""
+    return _render(tmp_path_factory, "edges_batch_short", 300, (320, 180), 8)
 
 
 def sha(path) -> str:
@@ -729,34 +737,91 @@ def _appears(folder, prefix: str, seconds: float) -> bool:
     return False
 
 
+def _row(err: str, tmp_path, name: str) -> str:
+    """The summary line of in/NAME.mp4 in a batch's stderr."""
+    rows = [ln for ln in err.splitlines() if ln.startswith(f"{tmp_path}/in/{name}.mp4 ")]
+    assert len(rows) == 1, err
+    return rows[0]
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and PR_SET_PDEATHSIG are Linux")
-def test_a_batch_dying_thread_by_thread_starts_no_queued_file(tmp_path, batch_clip):
+def test_a_worker_sent_sigterm_finishes_its_file_and_takes_no_other(tmp_path, run_out_clip):
     """SIGKILL ends a process thread by thread, and PR_SET_PDEATHSIG's SIGTERM reaches a worker when the
     *thread* that spawned it ends: the batch process, its other threads still exiting, is then its parent
     yet. A worker that finalised its file on that SIGTERM took the queued z, and the kill's end cut z
-    (the flaky SIGKILL case above). Here the two moments are pulled apart: SIGTERM to the workers, then,
-    once their files are in place, the SIGKILL."""
-    out, proc, watch = _start_batch_of_three(tmp_path, batch_clip)
+    (the flaky SIGKILL case above). Here the two moments are pulled apart: SIGTERM to both workers while
+    the batch lives. Each finalises its file and ends without taking z; the batch, alive, gives z to a
+    new worker (a batch really dying starts none), and says the two files were stopped (exit 1)."""
+    out, proc, watch = _start_batch_of_three(tmp_path, run_out_clip)
     try:
         assert watch.frames_done("x.mp4") and watch.frames_done("y.mp4"), watch.finish()
         workers = _pool_workers(proc.pid)
         assert len(workers) == 2
         for pid in workers:  # what the kernel sends as the batch's main thread ends
             os.kill(pid, signal.SIGTERM)
-        deadline = time.time() + 60
-        while not ((out / "x_stab.mp4").exists() and (out / "y_stab.mp4").exists()):
-            assert time.time() < deadline
-            time.sleep(0.05)
-        z_started = _appears(out, ".z_stab.partial.", 2.0)
+        err = watch.finish(timeout=120)
     finally:
-        proc.kill()  # the rest of the batch process's death
-        watch.finish()
-    deadline = time.time() + 30
-    while _alive(workers) and time.time() < deadline:
-        time.sleep(0.1)
-    assert not z_started and not (out / "z_stab.mp4").exists()
+        proc.kill()
+    assert proc.returncode == 1, err
     assert _alive(workers) == [] and leftovers(out) == []
-    assert [0 < probe(out / f"{s}_stab.mp4")["frames"] < 1200 for s in "xy"] == [True, True]
+    for name in ("x", "y"):
+        assert "interrupted" in _row(err, tmp_path, name), err
+        assert 0 < probe(out / f"{name}_stab.mp4")["frames"] < 300
+    assert probe(out / "z_stab.mp4")["frames"] == 300
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc is Linux")
+def test_a_worker_killed_mid_file_costs_that_file_alone(tmp_path, run_out_clip):
+    """The kernel's OOM killer sends SIGKILL to one worker: concurrent.futures' pool broke and failed every
+    file of the batch, the one beside it (finished and written, yet reported failed) and the queued one."""
+    out, proc, watch = _start_batch_of_three(tmp_path, run_out_clip)
+    try:
+        assert watch.frames_done("x.mp4"), watch.finish()
+        victim = next(p for p in _pool_workers(proc.pid) if any(
+            n.startswith(f".x_stab.partial.{p}.") for n in os.listdir(out)))
+        os.kill(victim, signal.SIGKILL)
+        err = watch.finish(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1, err
+    assert "FAILED" in _row(err, tmp_path, "x") and "killed by SIGKILL" in _row(err, tmp_path, "x"), err
+    assert [probe(out / f"{n}_stab.mp4")["frames"] for n in "yz"] == [300, 300]
+    assert leftovers(out) == []  # an MP4 cut by a kill has no index: removed, not left hidden
+    assert not (out / "x_stab.mp4").exists()
+
+
+def test_what_a_killed_worker_leaves_is_kept_if_it_plays(tmp_path, batch_clip):
+    """A Matroska file cut by SIGKILL plays as far as it got: put in place, never over a file."""
+    from stabcli.batch.local import _salvage
+    from stabcli.batch.plan import Job
+    from stabcli.io.target import partial_name
+
+    whole = tmp_path / "whole.mkv"
+    with av.open(str(batch_clip)) as src, av.open(str(whole), "w") as dst:
+        v = dst.add_stream_from_template(src.streams.video[0])
+        for packet in src.demux(src.streams.video[0]):
+            if packet.dts is not None:
+                packet.stream = v
+                dst.mux(packet)
+    cut = whole.read_bytes()[: whole.stat().st_size // 2]
+    job = Job(0, str(batch_clip), str(tmp_path / "x_stab.mkv"), "x.mkv", transforms=str(tmp_path / "x.csv"))
+    pid = 4_000_000  # no such process
+    for path, data in ((job.output, cut), (job.transforms, b"frame,dx\n0,0.1\n")):
+        with open(partial_name(path, pid), "wb") as f:
+            f.write(data)
+    tail = _salvage(job, pid)
+    n = probe(tmp_path / "x_stab.mkv")["frames"]
+    assert 0 < n < 1200 and tail == f"; {n} frames kept"
+    assert leftovers(tmp_path) == [] and not (tmp_path / "x.csv").exists()
+    # An MP4 cut so has no index and is removed; a file already at the name is never replaced.
+    mp4 = Job(1, str(batch_clip), str(tmp_path / "y_stab.mp4"), "y.mp4")
+    with open(partial_name(mp4.output, pid), "wb") as f:
+        f.write(pathlib.Path(batch_clip).read_bytes()[:100_000])
+    assert _salvage(mp4, pid) == "" and leftovers(tmp_path) == [] and not (tmp_path / "y_stab.mp4").exists()
+    with open(partial_name(job.output, pid), "wb") as f:
+        f.write(cut)
+    before = sha(tmp_path / "x_stab.mkv")
+    assert "frames kept in" in _salvage(job, pid) and sha(tmp_path / "x_stab.mkv") == before
 
 
 # --- 8. stopped early: before the first frame, or during pass 1 ----------------------------------

@@ -3,7 +3,9 @@
 Workers ignore SIGINT and die with their parent; the runner stops them
 through a shared flag that a running file sees at its next frame. A worker
 sent SIGTERM (how the batch process's death reaches it) finalises the file it
-is on and starts no other.
+is on and starts no other. Each worker gets one file at a time on its own
+pipe, so a worker that dies costs only the file it was on (not the pool, as
+with concurrent.futures, whose pool breaks and fails every file with it).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ class _Worker:
     #: A plain flag, not a threading.Event: the SIGTERM handler sets it, and a handler that took the Event's
     #: lock while the main thread held it (setting it too) would wait for itself for ever.
     orphaned: bool = False
-    busy: threading.Event = field(default_factory=threading.Event)  # a file is being stabilized
+    busy: threading.Event = field(default_factory=threading.Event)  # a file is being stabilized or reported
 
 
 _WORKER: _Worker | None = None
@@ -115,23 +117,50 @@ def _init_worker(stop, queue, ppid: int) -> None:
     _die_with_parent()
 
 
-def _pool_task(job: Job, settings: BatchSettings) -> JobResult:
+def _run_one(job: Job, settings: BatchSettings) -> JobResult:
     """Run one file in a pool worker; a file stopped by anything but the batch's stop flag ends the worker."""
     w = _WORKER
-    w.busy.set()
     try:
         # Orphaned first: a dead batch process may hold the lock of the shared stop flag.
         result = run_job(job, settings, report=lambda i, kind, n: w.queue.put((i, kind, n)),
                          should_stop=lambda: _orphaned() or w.stop.is_set())
     except KeyboardInterrupt:  # a signal before the file's first frame: nothing written
         result = JobResult(job.index, job.label, job.output, "interrupted")
-    finally:
-        w.busy.clear()
-    if result.status == "interrupted" and (_orphaned() or not w.stop.is_set()):
-        # Not the batch's flag, so the batch died or this worker was sent SIGTERM (a run takes
-        # it over from _on_sigterm): either way no other file may start here.
-        w.orphaned = True
     return result
+
+
+def _serve(conn, settings: BatchSettings, stop, queue, ppid: int) -> None:
+    """A pool worker's life: take a file from ``conn``, send back its result, until told to end.
+
+    Busy until the result is sent: the watchdog of an orphaned worker must not end the
+    process between a finished file and its report (the batch would call it lost).
+    """
+    _init_worker(stop, queue, ppid)
+    w = _WORKER
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):  # the batch process is gone
+            break
+        if job is None:
+            break
+        w.busy.set()
+        try:
+            if w.orphaned:  # SIGTERM came before this file: handed back unstarted, for another worker
+                conn.send((JobResult(job.index, job.label, job.output, "cancelled"), False))
+                break
+            result = _run_one(job, settings)
+            # Not the batch's flag, so the batch died or this worker was sent SIGTERM (a run takes
+            # it over from _on_sigterm): either way no other file may start in this process.
+            if result.status == "interrupted" and (_orphaned() or not w.stop.is_set()):
+                w.orphaned = True
+            conn.send((result, not w.orphaned))  # False: this worker ends, send it nothing more
+        except (BrokenPipeError, EOFError, OSError):
+            break
+        finally:
+            w.busy.clear()
+        if w.orphaned:
+            break
 
 
 def _drain(queue, observer, timeout: float) -> None:
@@ -147,50 +176,183 @@ def _drain(queue, observer, timeout: float) -> None:
         pass
 
 
+@dataclass
+class _Slot:
+    """One worker process as the batch sees it: its pipe, and the file it is on (None: idle)."""
+
+    process: object
+    conn: object
+    job: Job | None = None
+    ending: bool = False  # it said it ends (sent SIGTERM): it gets no more files
+
+
+#: Times a file whose worker died before the file started is handed to another worker.
+UNSTARTED_RETRIES = 1
+
+
+def _result(conn) -> tuple[JobResult | None, bool]:
+    """``(result, more)`` a worker has sent: its file's result (None: none yet, or the worker is
+    gone) and whether it takes another file."""
+    try:
+        return conn.recv() if conn.poll() else (None, True)
+    except (EOFError, OSError):
+        return None, False
+
+
+def _death(process) -> str:
+    """Why a worker process ended, for the line of the file it was on."""
+    from ..signals import signal_name
+
+    code = process.exitcode
+    if code is not None and code < 0:
+        hint = "; out of memory?" if signal_name(-code) == "SIGKILL" else ""
+        return f"worker process died (killed by {signal_name(-code)}{hint})"
+    return f"worker process died (exit code {code})"
+
+
+def _salvage(job: Job, pid: int) -> str:
+    """What worker ``pid``, killed, left of ``job``; the end of the file's failure line.
+
+    A streamed container (Matroska, MPEG-TS) cut by the kill plays as far as it was written: it is
+    put in place, never over a file. What does not play (an MP4 has no index until it is closed)
+    and the half-written trace are removed, not left hidden in the folder.
+    """
+    from ..io.target import partial_name
+    from .resume import playable_frames
+
+    kept = ""
+    for path in filter(None, (job.output, job.transforms)):
+        partial = partial_name(path, pid)
+        if not os.path.isfile(partial):
+            continue
+        frames = playable_frames(partial) if path == job.output else None
+        if frames:
+            try:
+                os.link(partial, path)  # fails if a file has that name: nothing is replaced
+            except OSError:
+                return f"; {frames} frames kept in {partial}"
+            kept = f"; {frames} frames kept"
+        try:
+            os.unlink(partial)
+        except OSError:
+            pass
+    return kept
+
+
 def run_local(jobs: list[Job], settings: BatchSettings, n_jobs: int | None = None,
               observer=None) -> tuple[list[JobResult], bool]:
     """Run ``jobs`` on this machine, ``n_jobs`` files at a time (default: one per core).
 
     Returns the results in job order and whether the batch was interrupted.
+
+    A worker that dies (the kernel's OOM killer, a crash, a signal sent to it alone)
+    costs the file it was on, never the others: the batch hands files out one at a
+    time on each worker's own pipe, so it knows which file a dead worker held, and
+    starts another worker for the files still to do.
     """
     observer = observer or NullObserver()
     n_jobs = max(1, min(n_jobs or os.cpu_count() or 1, len(jobs)))
     if n_jobs == 1:
         return _run_in_process(jobs, settings, observer)
-    import concurrent.futures as cf
     import multiprocessing as mp
+    from collections import deque
     from dataclasses import replace
+    from multiprocessing.connection import wait
+
+    from ..signals import deferred_signals
 
     settings = replace(settings, cv_threads=1 if settings.cv_threads is None else settings.cv_threads)
     ctx = mp.get_context("spawn")
     stop, queue = ctx.Event(), ctx.Queue()
+    todo = deque(jobs)
     results: dict[int, JobResult] = {}
-    interrupted = False
-    from ..signals import stop_on_signals
+    slots: list[_Slot] = []
+    asked: list[str] = []  # the stop signals received, noted by the handler (it may not take a lock)
+    started: set[int] = set()  # files a worker has opened (its "start" report)
+    retries = {j.index: UNSTARTED_RETRIES for j in jobs}
 
-    # SIGTERM and SIGHUP to the batch stop it as Ctrl-C does (stabcli.signals): the flag is set,
-    # queued files are cancelled, running ones finalise, and the pool is waited for.
-    with stop_on_signals(), cf.ProcessPoolExecutor(n_jobs, mp_context=ctx, initializer=_init_worker,
-                                                   initargs=(stop, queue, os.getpid())) as pool:
-        pending = {}
+    class Seen:  # notes each file's start on its way to the observer
+        def started(self, index, total):
+            started.add(index)
+            observer.started(index, total)
+
+        def advanced(self, index, n):
+            observer.advanced(index, n)
+    seen = Seen()
+
+    def finish(job: Job, result: JobResult) -> None:
+        results[job.index] = result
+        observer.finished(job.index, result)
+
+    def spawn() -> _Slot:
+        mine, theirs = ctx.Pipe()
+        p = ctx.Process(target=_serve, args=(theirs, settings, stop, queue, os.getpid()), daemon=True)
+        p.start()
+        theirs.close()
+        return _Slot(p, mine)
+
+    # Ctrl-C, SIGTERM, SIGHUP... to the batch stop it (stabcli.signals): the flag is set, files
+    # not yet handed out are cancelled, running ones finalise, and the workers are waited for.
+    # Noted, not raised: raised, a stop could fall between a worker's result and its record.
+    with deferred_signals(asked.append):
         try:
-            for job in jobs:
-                pending[pool.submit(_pool_task, job, settings)] = job
-        except KeyboardInterrupt:
-            interrupted = True
-            stop.set()
-        while pending:
-            try:
-                _drain(queue, observer, 0.1)
-                for fut in [f for f in pending if f.done()]:
-                    job = pending.pop(fut)
-                    results[job.index] = _outcome(fut, job, "worker process died")
-                    observer.finished(job.index, results[job.index])
-            except KeyboardInterrupt:
-                # Not-started files see the flag and return at once; running ones finalise.
-                interrupted = True
-                stop.set()
-    return [results[j.index] for j in jobs], interrupted
+            while todo or any(s.job for s in slots):
+                if asked and not stop.is_set():
+                    stop.set()
+                if stop.is_set():
+                    while todo:
+                        job = todo.popleft()
+                        finish(job, JobResult(job.index, job.label, job.output, "cancelled"))
+                while todo and sum(not s.ending for s in slots) < n_jobs:
+                    slots.append(spawn())
+                for slot in slots:
+                    if slot.job is None and not slot.ending and todo:
+                        slot.job = todo.popleft()
+                        try:
+                            slot.conn.send(slot.job)
+                        except OSError:  # it died idle: the file goes to the next worker
+                            todo.appendleft(slot.job)
+                            slot.job = None
+                wait([s.conn for s in slots] + [s.process.sentinel for s in slots], timeout=0.1)
+                _drain(queue, seen, 0)
+                for slot in list(slots):
+                    dead = not slot.process.is_alive()  # asked first: a result sent before its end is in the pipe
+                    result, more = _result(slot.conn)
+                    slot.ending = slot.ending or not more
+                    if result is not None and slot.job is not None:
+                        job, slot.job = slot.job, None
+                        if result.status == "cancelled" and not stop.is_set():
+                            todo.appendleft(job)  # a worker sent SIGTERM as it took the file: not the batch's stop
+                        else:
+                            finish(job, result)
+                    if dead:
+                        slot.process.join()
+                        slots.remove(slot)
+                        job, slot.job = slot.job, None
+                        if job is None:
+                            continue
+                        _drain(queue, seen, 0)
+                        if job.index not in started and retries[job.index] > 0:
+                            # Died before the file was opened (a stop signal as it took it, say): the file
+                            # itself had no part in it, once. Twice, it may have: then it fails.
+                            retries[job.index] -= 1
+                            todo.appendleft(job)
+                        else:
+                            lost = _death(slot.process) + _salvage(job, slot.process.pid)
+                            finish(job, _failed(JobResult(job.index, job.label, job.output, "failed"), lost, job))
+        finally:
+            stop.set()  # on the way out by an error too: running files finalise rather than run on
+            for slot in slots:
+                try:
+                    slot.conn.send(None)
+                except OSError:
+                    pass
+            for slot in slots:
+                slot.process.join(ORPHAN_GRACE_S)
+                if slot.process.is_alive():
+                    slot.process.kill()
+    _drain(queue, seen, 0)
+    return [results[j.index] for j in jobs], bool(asked)
 
 
 def _run_in_process(jobs, settings, observer) -> tuple[list[JobResult], bool]:
@@ -210,8 +372,6 @@ def _run_in_process(jobs, settings, observer) -> tuple[list[JobResult], bool]:
         results.append(res)
         observer.finished(job.index, res)
     return results, any(r.status == "interrupted" for r in results)
-
-
 def _outcome(fut, job: Job, lost: str) -> JobResult:
     try:
         return fut.result()

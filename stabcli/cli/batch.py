@@ -15,7 +15,7 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
               given=frozenset()) -> int:
     """Batch mode: plan, run (here or on a cluster), print the table; the exit code.
 
-    0 all done or skipped; 1 any file failed; 2 a setting that cannot work; 130 interrupted.
+    0 all done or skipped; 1 any file failed (or was stopped alone); 2 a setting that cannot work; 130 interrupted.
     """
     import time
 
@@ -66,4 +66,5 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
         say(f"stabilize: {totals_line(results, seconds)}; wrote {output}")
     if interrupted:
         return 130
-    return 1 if any(r.status == "failed" for r in results) else 0
+    # A file interrupted while the batch went on (its worker was sent SIGTERM) is not done either.
+    return 1 if any(r.status in ("failed", "interrupted") for r in results) else 0

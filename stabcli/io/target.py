@@ -123,8 +123,9 @@ def open_fifo_writer(path: str, timeout_s: float | None) -> int:
         return fd
 
 
-def partial_name(path: str) -> str:
-    """The hidden file ``path`` is written to until it is complete: same folder, same extension, this run's pid.
+def partial_name(path: str, pid: int | None = None) -> str:
+    """The hidden file ``path`` is written to until it is complete: same folder, same extension, the pid
+    of the run writing it (``pid``; default this process).
 
     The folder is resolved as the kernel will resolve the target's (symbolic
     links followed, ``..`` after them), so the final rename never crosses file systems.
@@ -132,7 +133,7 @@ def partial_name(path: str) -> str:
     d, name = os.path.split(path)
     stem, ext = os.path.splitext(name)
     folder = os.path.realpath(d or ".")
-    return os.path.join(folder, _fitted(folder, ".", stem, f".partial.{os.getpid()}{ext}"))
+    return os.path.join(folder, _fitted(folder, ".", stem, f".partial.{os.getpid() if pid is None else pid}{ext}"))
 
 
 def _fitted(folder: str, head: str, stem: str, tail: str) -> str:
