@@ -173,7 +173,7 @@ def fit_affine(output_img: np.ndarray, input_img: np.ndarray, width: int = 320, 
     """Affine 2x3 ``A`` with ``input(A @ p) ~ output(p)``: output pixel positions -> input positions.
 
     ECC (``MOTION_AFFINE``) coarse to fine over ``levels`` halvings of a
-    ``width``-pixel copy; pixels of the output that are black (a border
+    ``width``-pixel-wide copy (at most four times as tall); pixels of the output that are black (a border
     the stabilizer added) are left out of the fit. Returns ``None`` when
     ECC does not converge, or ends with a correlation below ``MIN_FIT_CC``
     (the frames were not registered). Translations are in pixels of the ``width`` copy
@@ -181,8 +181,11 @@ def fit_affine(output_img: np.ndarray, input_img: np.ndarray, width: int = 320, 
     """
     def gray(img):
         g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        s = width / g.shape[1]
-        return cv2.resize(g, (width, max(8, round(g.shape[0] * s))), interpolation=cv2.INTER_AREA)
+        # ``width`` wide, and at most four times that tall: made 320 wide, an 8x2000 strip was
+        # 320x80000, and its ECC took 7 s a frame.
+        s = min(width / g.shape[1], 4 * width / g.shape[0])
+        return cv2.resize(g, (max(8, round(g.shape[1] * s)), max(8, round(g.shape[0] * s))),
+                          interpolation=cv2.INTER_AREA)
 
     out_g, in_g = gray(output_img), gray(input_img)
     if in_g.shape != out_g.shape:
