@@ -68,13 +68,19 @@ def detect_motion(frames: Iterable[tuple[np.ndarray, float | None]], config: Sta
     clock = FrameClock(fps)
     estimator = MotionEstimator(config.features, config.motion)
     estimates, dts, times = [], [], []
-    for image, t in frames:
-        _, luma, _, _, dt = clock.accept(image, t, None)
-        estimates.append(estimator.estimate(*analysis_gray(luma, config.features.analysis_width)))
-        dts.append(dt)
-        times.append(t)
-        if progress:
-            progress(len(estimates))
+    try:
+        for image, t in frames:
+            _, luma, _, _, dt = clock.accept(image, t, None)
+            estimates.append(estimator.estimate(*analysis_gray(luma, config.features.analysis_width)))
+            dts.append(dt)
+            times.append(t)
+            if progress:
+                progress(len(estimates))
+    except KeyboardInterrupt as stop:
+        # What was measured goes with the stop (``stop.motion``): `stabcli detect` keeps it.
+        n = min(len(estimates), len(dts), len(times))  # the stop may fall between two appends
+        stop.motion = MotionPass(fps, clock.size or (0, 0), estimates[:n], dts[:n], times[:n])
+        raise
     return MotionPass(fps, clock.size or (0, 0), estimates, dts, times)
 
 

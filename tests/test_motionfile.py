@@ -197,3 +197,31 @@ def test_a_motion_file_of_another_clip_is_an_error_where_it_parts_from_the_input
     line = one_line_error(text)
     assert code == 1 and f"frame 7 is not at the time {other} has for it" in line and "did not decode" not in line
     assert len(read_frames(out)) == 7
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_stopped_detect_keeps_the_motion_it_measured(tmp_path, sig):
+    """A stop used to throw the whole pass away ("interrupted", nothing written): the frames measured
+    are kept, marked as measured on that many, and a run of that many frames takes the file."""
+    import os
+    import signal
+
+    from .conftest import StderrWatch, default_sigint
+
+    long = tmp_path / "long.mp4"
+    write_clip(str(long), shaky_clip(900, (320, 180), FPS, shake_px=3.0, seed=4)[0], FPS)
+    out = tmp_path / "m.json"
+    proc = subprocess.Popen([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()", "detect", str(long),
+                             "-o", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=default_sigint)
+    watch = StderrWatch(proc)
+    assert watch.frames_done("long.mp4 motion"), watch.finish()
+    os.kill(proc.pid, getattr(signal, sig))
+    err = watch.finish()
+    assert proc.returncode == 130, err
+    line = [ln for ln in err.replace("\r", "\n").splitlines() if "error" in ln]
+    assert len(line) == 1 and "Traceback" not in err, err
+    n = json.loads(out.read_text())["max_frames"]
+    assert 0 < n < 900 and f"the {n} frames measured are in {out}" in line[0], line
+    code, text = run_cli(long, "-o", tmp_path / "o.mkv", "--motion-file", out, "--max-frames", n, "-q")
+    assert code == 0, text

@@ -39,6 +39,17 @@ def _fail(message: str, code: int = 1) -> None:
     fail(message, code, prog="stabcli")
 
 
+def _measure(detect_file, input, config, max_frames, progress):
+    """``(motion, None)``; on a stop signal after some frames, ``(what was measured, the stop)``."""
+    try:
+        return detect_file(input, config, max_frames=max_frames, progress=progress), None
+    except KeyboardInterrupt as stop:
+        motion = getattr(stop, "motion", None)
+        if motion is None or not len(motion):
+            raise
+        return motion, stop
+
+
 def _guarded(fn, *args, **kw):
     """Run a library call; turn every failure into one line on stderr and an exit code."""
     try:
@@ -224,11 +235,20 @@ def detect(input, output, model, analysis_width, ignore, auto_ignore, max_frames
         bar = tqdm(unit="frame", desc=f"{os.path.basename(input)} motion", file=QuietStderr(), mininterval=0.5,
                    total=max_frames)
     try:
-        motion = _guarded(detect_file, input, config, max_frames=max_frames,
-                          progress=(lambda n: bar.update(n - bar.n)) if bar is not None else None)
+        motion, stop = _guarded(_measure, detect_file, input, config, max_frames,
+                                (lambda n: bar.update(n - bar.n)) if bar is not None else None)
     finally:
         if bar is not None:
             bar.close()
+    if stop is not None:
+        # Stopped: the frames measured are kept, marked as measured on that many (a run on more refuses it).
+        from ..signals import deferred_signals
+
+        with deferred_signals(lambda name: None):  # a second signal must not cost the file being written
+            _guarded(write_motion, target, motion, config, input, len(motion))
+        why = failure_line(stop)[0]
+        _fail(f"{why}; the {len(motion)} frames measured are in {output} (stabilize takes it with "
+              f"--max-frames {len(motion)})", 130)
     _guarded(write_motion, target, motion, config, input, max_frames)
     if not quiet:
         from ..entry import say
