@@ -153,6 +153,41 @@ def test_guarded_view_refuses_pictures_and_data_without_its_token():
         view.close()
 
 
+def test_idle_and_trickling_sockets_never_lock_the_operator_out():
+    """40 connections that send nothing, or a byte now and then, took all 32 places: every real request
+    failed. A newcomer now takes the place of one only waiting (the address holding most first); a
+    connection being answered (an event stream) is never dropped."""
+    from stabcli.view.server import MAX_CLIENTS
+
+    view = ViewTap("0.0.0.0:0", token="t0ken")  # a LAN bind: the idle sockets need no token
+    held = []
+    try:
+        view.start(_info())
+        img = np.full((180, 320, 3), 90, np.uint8)
+        view.frame(_record(0), img, img)
+        port = int(view.url.split(":")[2].split("/")[0])
+        events = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        events.request("GET", "/events?token=t0ken")
+        stream = events.getresponse()
+        assert stream.status == 200
+        for i in range(MAX_CLIENTS + 8):  # from another address than the operator's: 127.0.0.2
+            sock = socket.create_connection(("127.0.0.1", port), source_address=("127.0.0.2", 0))
+            if i % 2:
+                sock.sendall(b"GET /status")  # a request line that never ends
+            held.append(sock)
+        time.sleep(0.3)
+        for _ in range(5):
+            code, _, body = _get(f"http://127.0.0.1:{port}/status.json?token=t0ken")
+            assert code == 200 and json.loads(body)["info"]["width"] == 320
+        view.frame(_record(1), img, img)
+        assert b"event:" in stream.read1(65536)  # the stream open before the flood is still served
+        assert view.server._httpd.clients <= MAX_CLIENTS
+    finally:
+        for sock in held:
+            sock.close()
+        view.close()
+
+
 def test_loopback_view_answers_only_to_loopback_host_names():
     """A web page elsewhere cannot reach the view through a DNS name rebound to 127.0.0.1."""
     view = ViewTap("127.0.0.1:0")

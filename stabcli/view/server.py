@@ -19,7 +19,11 @@ any browser speaks:
 * ``GET /status.json`` the same info and status, once (tests, scripts).
 
 Each socket has a send timeout, so a client that never reads is dropped
-after ``CLIENT_TIMEOUT_S`` and its thread ends. With a token (any bind other
+after ``CLIENT_TIMEOUT_S`` and its thread ends. Connections are limited to
+``MAX_CLIENTS``; when the view is full, a new one takes the place of one that
+is only waiting for a request (the address holding the most goes first, the
+longest idle of it), so idle or trickling sockets, which need no token, can
+never lock the operator out; connections being answered are never dropped. With a token (any bind other
 than loopback), every request but the page itself must carry it. Without
 one (loopback), the Host header must name the loopback, so a web page
 elsewhere cannot reach the view through a DNS name rebound to 127.0.0.1.
@@ -74,27 +78,51 @@ class _Server(ThreadingHTTPServer):
         self.hub = hub
         self.token = token
         self.loopback = address.loopback
-        self.clients = 0
         self.event_streams = 0
         self._count = threading.Lock()
+        #: every connection counted: socket -> [client address, waiting for a request since (None: answering)]
+        self.conns: dict = {}
         super().__init__((address.host, address.port), _Handler)
+
+    @property
+    def clients(self) -> int:
+        return len(self.conns)
 
     def process_request(self, request, client_address):
         with self._count:
-            full = self.clients >= MAX_CLIENTS
-            if not full:
-                self.clients += 1
-        if full:
-            self.shutdown_request(request)
-            return
+            if len(self.conns) >= MAX_CLIENTS:
+                victim = self._idlest()
+                if victim is None:  # every one is being answered: the newcomer waits for its browser's retry
+                    self.shutdown_request(request)
+                    return
+                self.conns.pop(victim)
+                try:
+                    victim.shutdown(socket.SHUT_RDWR)  # its blocked read returns; its thread ends
+                except OSError:
+                    pass
+            self.conns[request] = [client_address[0], time.monotonic()]
         super().process_request(request, client_address)
+
+    def _idlest(self):
+        """The connection to drop for a newcomer: waiting, of the address that holds most, longest idle."""
+        held: dict = {}
+        for host, _ in self.conns.values():
+            held[host] = held.get(host, 0) + 1
+        waiting = [(held[host], -since, sock) for sock, (host, since) in self.conns.items() if since is not None]
+        return max(waiting, key=lambda w: w[:2])[2] if waiting else None
+
+    def waiting(self, request, yes: bool) -> None:
+        """Mark ``request`` as waiting for its next request (droppable) or being answered."""
+        with self._count:
+            if request in self.conns:
+                self.conns[request][1] = time.monotonic() if yes else None
 
     def process_request_thread(self, request, client_address):
         try:
             super().process_request_thread(request, client_address)
         finally:
             with self._count:
-                self.clients -= 1
+                self.conns.pop(request, None)
 
     def handle_error(self, request, client_address):
         pass  # a browser closed mid-answer: nothing the run or the operator should hear about
@@ -113,6 +141,16 @@ class _Handler(BaseHTTPRequestHandler):
 
     def log_message(self, format, *args):  # noqa: A002 - the base class's name
         pass  # stderr carries the progress bar and the summary, not an access log
+
+    def handle_one_request(self):
+        self.server.waiting(self.connection, True)  # reading a request line: a newcomer may take the place
+        super().handle_one_request()
+
+    def parse_request(self) -> bool:
+        whole = super().parse_request()  # its headers read too: trickled, they leave it droppable
+        if whole:
+            self.server.waiting(self.connection, False)  # answered to its end, never dropped
+        return whole
 
     def do_GET(self):  # noqa: N802 - the base class's name
         url = urlsplit(self.path)
