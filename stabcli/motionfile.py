@@ -132,29 +132,36 @@ def loads(data: bytes, name: str = "motion file"):
             raise StabError(f"{name}: damaged motion file (its gzip data is cut off or corrupt)") from None
     try:
         doc = json.loads(data)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):  # RecursionError: lists nested a thousand deep
         raise StabError(f"{name}: not a stabcli motion file (not JSON)") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise StabError(f"{name}: not a stabcli motion file (made by `stabcli detect`)")
-    if not isinstance(doc.get("version"), int) or doc["version"] > VERSION:
+    if not _is_int(doc.get("version")):
+        raise StabError(f"{name}: damaged motion file (its version is {doc.get('version')!r}, not a number)")
+    if doc["version"] > VERSION:
         raise StabError(f"{name}: motion file version {doc.get('version')} is newer than this stabcli reads "
                         f"({VERSION}); upgrade stabcli or run `stabcli detect` again")
     try:
         cols = {c: i for i, c in enumerate(doc["columns"])}
         estimates, dts, times = [], [], []
         for r in doc["rows"]:
-            params = np.array([r[cols[c]] for c in COLUMNS[:4]], float)
-            extra = {k: float(r[cols[k]]) if k in cols else v for k, v in OPTIONAL.items()}
-            estimates.append(MotionEstimate(params, r[cols["method"]], r[cols["features"]], r[cols["tracked"]],
-                                            r[cols["inliers"]], r[cols["failure"]], bool(r[cols["scene_cut"]]),
+            params = np.array([_number(r[cols[c]]) for c in COLUMNS[:4]], float)
+            extra = {k: _number(r[cols[k]]) if k in cols else v for k, v in OPTIONAL.items()}
+            estimates.append(MotionEstimate(params, _text(r[cols["method"]]), _count(r[cols["features"]]),
+                                            _count(r[cols["tracked"]]), _count(r[cols["inliers"]]),
+                                            _text(r[cols["failure"]], none=True), _flag(r[cols["scene_cut"]]),
                                             **extra))
-            dts.append(float(r[cols["dt_s"]]))
+            dts.append(_number(r[cols["dt_s"]]))
             t = r[cols["time_s"]]
-            times.append(None if t is None else float(t))
-        motion = MotionPass(float(doc["fps"]), (int(doc["width"]), int(doc["height"])), estimates, dts, times)
+            times.append(None if t is None else _number(t))
+        motion = MotionPass(_number(doc["fps"]), (_count(doc["width"]), _count(doc["height"])), estimates, dts,
+                            times)
         declared = doc["frames"]
-    except (KeyError, IndexError, TypeError, ValueError):
-        raise StabError(f"{name}: damaged motion file (a row or a header field is missing)") from None
+        if not isinstance(doc.get("analysis", {}), dict):
+            raise TypeError("analysis")
+    except (KeyError, IndexError, TypeError, ValueError, OverflowError):
+        raise StabError(f"{name}: damaged motion file (a row or a header field is missing or of the wrong "
+                        f"kind)") from None
     why = implausible(motion)
     if why is None and declared != len(motion):
         why = f"its header says {declared} frames, it holds {len(motion)}"
@@ -164,9 +171,40 @@ def loads(data: bytes, name: str = "motion file"):
     return motion, header
 
 
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _number(v) -> float:
+    """A JSON number as written (``"30"`` or ``true`` is damage, not a number)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise TypeError(v)
+    return float(v)
+
+
+def _count(v) -> int:
+    if not _is_int(v) or not 0 <= v < 2**31:
+        raise ValueError(v)
+    return v
+
+
+def _text(v, none: bool = False) -> str | None:
+    if (v is None and none) or isinstance(v, str):
+        return v
+    raise TypeError(v)
+
+
+def _flag(v) -> bool:
+    if not isinstance(v, bool):  # "yes" was taken as true, and changed the output's frames
+        raise TypeError(v)
+    return v
+
+
 #: The largest change of scale a row may hold between two frames (ln 2: twice the size). The
 #: estimator refuses far less (``max_scale_change``); this only tells a measure from damage.
 MAX_LOG_SCALE = math.log(2.0)
+#: The highest frame rate a file may declare: past a high-speed camera's (1e308 was taken).
+MAX_FPS = 100_000.0
 #: The longest time step between two frames of one clip that a row may hold (s): a day.
 MAX_DT_S = 86400.0
 
@@ -181,7 +219,7 @@ def implausible(motion: MotionPass) -> str | None:
     path, and so every picture, NaN.
     """
     w, h = motion.size
-    if not (w > 0 and h > 0 and math.isfinite(motion.fps) and motion.fps > 0):
+    if not (w > 0 and h > 0 and 0 < motion.fps <= MAX_FPS):
         return f"frame size {w}x{h} at {motion.fps:g} fps"
     bounds = np.array([w, h, math.pi, MAX_LOG_SCALE])
     for i, (est, dt, t) in enumerate(zip(motion.estimates, motion.dts, motion.times)):

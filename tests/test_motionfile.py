@@ -134,6 +134,45 @@ def test_a_motion_file_with_a_value_no_frame_pair_can_give_is_damaged(clip, moti
     assert not out.exists()
 
 
+def _scene_cut_yes(doc):
+    doc["rows"][5][doc["columns"].index("scene_cut")] = "yes"
+
+
+def _failure_dict(doc):
+    doc["rows"][5][doc["columns"].index("failure")] = {"a": 1}
+
+
+def _huge_count(doc):
+    doc["rows"][5][doc["columns"].index("features")] = 99999999999999999999
+
+
+@pytest.mark.parametrize("damage", [
+    _scene_cut_yes, _failure_dict, _huge_count,  # "yes" was taken as a cut and changed the frames
+    lambda doc: doc.update(analysis="x"), lambda doc: doc.update(version="1"),
+    lambda doc: doc.update(fps=1e308), lambda doc: doc.update(fps="30"),
+], ids=["scene_cut_yes", "failure_dict", "huge_count", "analysis_str", "version_str", "fps_1e308", "fps_str"])
+def test_a_motion_file_with_a_field_of_the_wrong_kind_is_damaged(clip, motion, tmp_path, damage):
+    """Each of these was an internal error ("please report it"), a false message, or taken."""
+    doc = json.loads(motion.read_text())
+    damage(doc)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    code, text = run_cli(clip, "-o", tmp_path / "o.mkv", "-q", "--motion-file", bad)
+    assert code == 1 and f"{bad}: damaged motion file" in one_line_error(text)
+    assert not (tmp_path / "o.mkv").exists()
+
+
+def test_a_motion_file_or_trace_nested_a_thousand_deep_is_one_line(tmp_path, clip):
+    from stabcli.cli.tools import main as tools
+
+    deep = "[" * 100_000 + "]" * 100_000
+    (tmp_path / "deep.json").write_text(deep)
+    code, text = run_cli(clip, "-o", tmp_path / "o.mkv", "-q", "--motion-file", tmp_path / "deep.json")
+    assert code == 1 and "not a stabcli motion file" in one_line_error(text)
+    res = CliRunner().invoke(tools, ["plot", str(tmp_path / "deep.json"), "-o", str(tmp_path / "figs")])
+    assert res.exit_code == 1 and "not a stabcli trace" in res.stderr and "internal error" not in res.stderr
+
+
 def test_a_motion_file_with_fewer_rows_than_its_header_says_is_damaged(clip, motion, tmp_path):
     doc = json.loads(motion.read_text())
     doc["rows"] = doc["rows"][:10]

@@ -345,6 +345,8 @@ def _open_trace(path):
                     doc = json.load(f)
                 except json.JSONDecodeError as e:
                     raise StabError(f"{path}: not a JSON trace ({e.msg} at line {e.lineno})") from None
+                except RecursionError:  # lists in lists a thousand deep: no trace, and no reason to recurse
+                    raise StabError(f"{path}: not a stabcli trace (nested too deep)") from None
                 if isinstance(doc, dict) and doc.get("format") == TRACE_FORMAT:
                     meta, rows = doc.get("meta"), doc.get("frames")
                 else:
@@ -417,5 +419,5 @@ def read_trace(path) -> dict[str, np.ndarray]:
         raise StabError(f"{path}: not a stabcli trace (missing columns: {shown})")
     try:
         return {name: _column([r.get(name) for r in rows], kind) for name, kind in COLUMNS}
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, OverflowError) as e:  # OverflowError: a frame number past int64
         raise StabError(f"{path}: not a stabcli trace (bad value: {e})") from None
