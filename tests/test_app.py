@@ -167,6 +167,17 @@ def test_a_damaged_trace_header_is_one_line_naming_the_file(files, tmp_path, com
     assert f"{bad}: damaged trace header" in line and reason in line
 
 
+@pytest.mark.parametrize("where", ["file", "/dev/null"])
+def test_plot_into_something_not_a_folder_says_so(files, tmp_path, where):
+    target = tmp_path / "notes.txt" if where == "file" else where
+    if where == "file":
+        target.write_text("mine")
+    code, _, err = run_app("plot", files["trace"], "-o", target)
+    assert code == 2 and f"{target}: not a folder" in one_line_error(err)  # was "File exists"
+    if where == "file":
+        assert target.read_text() == "mine"
+
+
 @pytest.mark.parametrize("args", [["--size", "320by180"], ["--size", "0x180"], ["--format", "gif"],
                                   ["--crop", "80"], []])
 def test_plot_usage_errors_exit_2(files, tmp_path, args):

@@ -180,6 +180,8 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite, stall_timeout):
         crop = float(meta.get("crop_percent", 10.0))
     if title is None:
         title = meta.get("input") and os.path.basename(meta["input"]) or os.path.splitext(os.path.basename(trace))[0]
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):  # makedirs says only "File exists"
+        _fail(f"{out_dir}: not a folder; -o names the folder the figures go into", 2)
     _guarded(os.makedirs, out_dir, exist_ok=True)
     # The same rule as every file stabilize writes: never the trace itself, -y to replace.
     # The figures this trace gets (no gain one without a Kalman gain): each drawn into its own name.
