@@ -192,6 +192,27 @@ def _open_input(run: _Run) -> None:
         src.picture = "yuv420p"
 
 
+def ignore_notes(rects, width: int, height: int) -> list[str]:
+    """What the ``--ignore`` rectangles do on a ``width`` x ``height`` input that the user may not mean.
+
+    Raises SettingError when together they leave no part of the frame to track (each frame would fall
+    back); a rectangle wholly outside the frame ignores nothing, and is said so.
+    """
+    if not rects or not width or not height:
+        return []
+    import numpy as np
+
+    free = np.ones((height, width), bool)
+    notes = []
+    for x, y, w, h in rects:
+        if x >= width or y >= height:
+            notes.append(f"--ignore {x},{y},{w},{h} lies outside the {width}x{height} frame: it ignores nothing")
+        free[y:y + h, x:x + w] = False
+    if not free.any():
+        raise SettingError(f"--ignore leaves nothing of the {width}x{height} frame to measure the motion on")
+    return notes
+
+
 def _stabilizer(run: _Run):
     """The stabilizer of this run: planned (offline modes, after their first pass) or one-pass."""
     info, config, taps = run.info, run.config, run.taps
@@ -201,6 +222,8 @@ def _stabilizer(run: _Run):
         why = live_refusal(config, info.fps)
         if why:
             raise SettingError(f"{info.name or run.input_spec}: {why}")
+    for note in ignore_notes(config.features.ignore_px, info.width, info.height):
+        getattr(run.src, "notes", []).append(note)
     on_output = taps.frame if taps else None
     if run.motion_file is not None and not needs_two_passes(config):
         # A one-pass smoother from the motion measured before: this run's own pipeline (limiter,

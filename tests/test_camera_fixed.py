@@ -262,3 +262,19 @@ def test_the_command_finds_the_overlay_says_so_and_the_video_is_steadier(clips, 
         return jitter_px([f[40:SMALL_HOOD_TOP - 5] for f in read_frames(path)], FPS)
 
     assert scene_jitter(tmp_path / "auto.mp4") < 0.5 * scene_jitter(tmp_path / "off.mp4")
+
+
+def test_ignore_rectangles_that_cannot_mean_what_they_say_are_answered_before_the_first_frame(tmp_path):
+    """--ignore 0,0,99999,99999 was taken without a word: every frame fell back, exit 0."""
+    from stabcli.synth import write_clip
+
+    from .test_cli import run_cli
+
+    clip = tmp_path / "in.mp4"
+    write_clip(str(clip), shaky_clip(20, SIZE, FPS, shake_px=2.0, seed=3)[0], FPS)
+    code, text = run_cli(clip, "-o", tmp_path / "a.mp4", "-q", "--ignore", "0,0,99999,99999")
+    assert code == 2 and "leaves nothing of the 320x180 frame" in text and not (tmp_path / "a.mp4").exists()
+    code, text = run_cli(clip, "-o", tmp_path / "b.mp4", "-q", "--ignore", "0,0,160,180", "--ignore", "160,0,200,99")
+    assert code == 0 and "warning" not in text  # most of the frame, not all of it
+    code, text = run_cli(clip, "-o", tmp_path / "c.mp4", "-q", "--ignore", "400,0,10,10")
+    assert code == 0 and "--ignore 400,0,10,10 lies outside the 320x180 frame: it ignores nothing" in text
