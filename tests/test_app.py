@@ -108,6 +108,18 @@ def test_the_tool_box_alone_still_shows_its_help():
     assert "Commands:" in res.stdout + res.stderr and "error" not in res.stderr
 
 
+def test_a_misspelt_mplbackend_never_stops_the_figures(files, tmp_path):
+    """The figures use no backend; MPLBACKEND=nonsense made matplotlib's import fail: an internal error
+    in `stabcli plot`, and under `stabilize --plot` only after the whole run."""
+    import os
+
+    env = {**os.environ, "MPLBACKEND": "nonsense"}
+    res = subprocess.run([sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()", "plot",
+                          str(files["trace"]), "-o", str(tmp_path / "figs")], capture_output=True, text=True,
+                         timeout=120, env=env)
+    assert res.returncode == 0 and (tmp_path / "figs" / "path.png").read_bytes()[:4] == b"\x89PNG", res.stderr
+
+
 def test_plot_from_a_saved_trace(files, tmp_path):
     out_dir = tmp_path / "figs"
     code, out, err = run_app("plot", files["trace"], "-o", out_dir, "--format", "svg", "--size", "320x180",

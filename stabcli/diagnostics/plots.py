@@ -13,6 +13,7 @@ the smoothed camera in green, the crop budget as dashed black lines.
 from __future__ import annotations
 
 import math
+import os
 import re
 from collections import Counter
 
@@ -217,7 +218,17 @@ def _draw_features(ax, t: dict) -> None:
 # ---------------------------------------------------------------- figures
 
 
+def _without_env_backend() -> None:
+    """Forget ``MPLBACKEND`` before matplotlib is first imported: the figures are drawn on their own Agg
+    canvas and never use a backend, and a misspelt one made the import fail (after a whole run under --plot)."""
+    import sys
+
+    if "matplotlib" not in sys.modules:
+        os.environ.pop("MPLBACKEND", None)
+
+
 def _figure(rows: int, cols: int, size_in: tuple[float, float], title: str, what: str):
+    _without_env_backend()
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
