@@ -997,3 +997,16 @@ def test_compare_into_a_full_device_is_a_write_error_not_an_internal_one(tmp_pat
     line = refused(stab(sample, "-o", out, "-q", "--compare", "/dev/full"), code=1)
     assert line == "stabilize: error: /dev/full: no space left on device"
     assert probe(out)["frames"] == 60 and leftovers(tmp_path) == []  # the video does not pay for it
+
+
+@pytest.mark.parametrize("args", [["--size", "10x10"], ["--pix-fmt", "gray"], ["--fps", "0.1"]])
+def test_raw_input_options_on_an_input_that_says_its_own_are_refused(tmp_path, args):
+    """They were ignored without a word: the run looked as asked and was not."""
+    from stabcli.synth import shaky_clip, write_clip
+
+    clip = tmp_path / "in.mp4"
+    write_clip(str(clip), shaky_clip(10, (160, 90), 30.0, shake_px=1.0, seed=2)[0], 30.0)
+    res = subprocess.run([sys.executable, "-m", "stabcli", str(clip), "-o", str(tmp_path / "o.mp4"), *args],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and f"{args[0]}: for raw input" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "o.mp4").exists()

@@ -23,7 +23,7 @@ from typing import Protocol
 import av
 import numpy as np
 
-from ..errors import StabError
+from ..errors import SettingError, StabError
 
 
 @dataclass(frozen=True)
@@ -150,6 +150,18 @@ def camera_index(spec: str) -> int | str | None:
     return None
 
 
+def _is_device(spec: str) -> bool:
+    """A camera: an index, or a device file (not a regular file, a pipe or an URL)."""
+    if camera_index(spec) is not None and not os.path.exists(spec):
+        return True
+    try:
+        import stat
+
+        return spec.startswith("/dev/") and stat.S_ISCHR(os.stat(spec).st_mode)
+    except OSError:
+        return False
+
+
 def open_source(spec: str, opts: SourceOptions | None = None):
     """Open ``spec`` as a :class:`Source`.
 
@@ -169,6 +181,12 @@ def open_source(spec: str, opts: SourceOptions | None = None):
             raise StabError("raw input needs --size WxH, --pix-fmt and --fps")
         options.update(video_size=f"{opts.size[0]}x{opts.size[1]}", pixel_format=opts.pix_fmt,
                        framerate=f"{opts.fps:g}")
+    # Describing raw input (or asking a camera), they would be silently ignored by a file, a stream or
+    # a pipe that says its own size and rate; refused instead, so a run never looks as asked and is not.
+    raw_only = [n for n, v in (("--size", opts.size), ("--pix-fmt", opts.pix_fmt), ("--fps", opts.fps)) if v]
+    if raw_only and opts.input_format != "rawvideo" and not _is_device(spec):
+        raise SettingError(f"{'/'.join(raw_only)}: for raw input (--input-format rawvideo) or a camera; "
+                           f"{spec} gives its own (leave {' '.join(raw_only)} out)")
     if spec == "-":
         if sys.stdin is None or not _fd_open(0):
             raise StabError("-: stdin is closed, nothing to read (pipe a video in: ... | stabilize - -o OUT)")
