@@ -21,8 +21,8 @@ ZOOM = 1 / 0.9
 TUNES = {"planner": PlannerTuning(), "planner-hp": HIGHPASS}
 
 
-def run(path, delay=0, zoom=ZOOM, tune="planner", fps=FPS, **cfg):
-    sm = PlannerSmoother(SmoothingConfig(**cfg), Stream(fps, SIZE, zoom), delay, TUNES[tune])
+def run(path, delay=0, zoom=ZOOM, tune="planner", fps=FPS, size=SIZE, **cfg):
+    sm = PlannerSmoother(SmoothingConfig(**cfg), Stream(fps, size, zoom), delay, TUNES[tune])
     out, first = [], None
     for i, p in enumerate(path):
         got = sm.push(p, 1 / fps)
@@ -70,13 +70,13 @@ def test_crop_bound_never_crossed_on_violent_shake(delay, tune):
         assert window_inside(frame_warp(smooth - raw, ZOOM, SIZE), SIZE)
 
 
-def response(f_hz, delay, amp=3.0, tune="planner", fps=FPS, **cfg):
+def response(f_hz, delay, amp=3.0, tune="planner", fps=FPS, zoom=ZOOM, size=SIZE, cycles=8, **cfg):
     """Output amplitude over input amplitude on a sine of ``f_hz`` (steady gate off unless ``cfg`` sets it)."""
-    n = int(max(8 / f_hz, 6) * fps) + 60
+    n = int(max(cycles / f_hz, 6) * fps) + 60
     t = np.arange(n) / fps
     path = np.zeros((n, 4))
     path[:, 0] = amp * np.sin(2 * np.pi * f_hz * t + 0.3)
-    out, _, _ = run(path, delay, tune=tune, fps=fps, **{"steady_jitter_px": 0, **cfg})
+    out, _, _ = run(path, delay, zoom=zoom, tune=tune, fps=fps, size=size, **{"steady_jitter_px": 0, **cfg})
     k = n // 3
     basis = np.stack([np.sin(2 * np.pi * f_hz * t[k:]), np.cos(2 * np.pi * f_hz * t[k:]), np.ones(n - k)], 1)
     co = np.linalg.lstsq(basis, out[k:, 0], rcond=None)[0]
@@ -140,7 +140,8 @@ def test_a_new_shot_starts_from_its_own_pose(tune, delay):
 
 
 def _pan_lag_and_overshoot(tune, size, speed):
-    """(lag s, px past the stop) of a pan easing in at 2 s and out at 8 s, 1 px shake, shown at 30 fps."""
+    """(lag s, px past the stop, px behind it) of a pan easing in at 2 s and out at 8 s, 1 px shake,
+    shown at 30 fps."""
     n = int(12 * FPS)
     t = np.arange(n) / FPS
     x = np.cumsum(speed * np.clip(np.minimum(t - 2, 9 - t), 0, 1)) / FPS
@@ -157,18 +158,22 @@ def _pan_lag_and_overshoot(tune, size, speed):
     out = np.array(out)
     steady = (t > 3) & (t < 8)
     err = [np.std((out[k:] - x[: n - k])[steady[k:]]) for k in range(40)]
-    return int(np.argmin(err)) / FPS, float(np.abs(out[t > 9] - x[-1]).max())
+    after = out[t > 9] - x[-1]
+    return int(np.argmin(err)) / FPS, max(float(after.max()), 0.0), max(float(-after.min()), 0.0)
 
 
 @pytest.mark.parametrize("size,speed", [((1920, 1080), 150.0), ((640, 360), 60.0)])
 def test_planner_hp_keeps_up_with_a_deliberate_pan(size, speed):
     """The speed cost is measured from a pan's own velocity, so the view keeps up with it instead
-    of trailing to the crop's edge and running past the stop (measured from zero: 0.67 s and 40 px
-    at 1080p, 0.43 s and 11 px at 640x360)."""
-    lag, over = _pan_lag_and_overshoot(HIGHPASS, size, speed)
-    old_lag, old_over = _pan_lag_and_overshoot(replace(HIGHPASS, speed_ref_gain=0.0), size, speed)
+    of trailing to the crop's edge (measured from zero: 0.67 s and still 40 px behind the stop
+    at 1080p, 0.43 s and 11 px at 640x360; now 0.40 s and 20 px, 0.33 s and 8 px). It runs a few px
+    further past the stop for it (14 px against 11 at 1080p; 17 before the reference was bounded
+    by where the camera is heading)."""
+    lag, over, behind = _pan_lag_and_overshoot(HIGHPASS, size, speed)
+    old_lag, old_over, old_behind = _pan_lag_and_overshoot(replace(HIGHPASS, speed_ref_gain=0.0), size, speed)
     assert lag <= 0.8 * old_lag and lag <= 0.41, (lag, old_lag)
-    assert over <= 0.6 * old_over, (over, old_over)
+    assert behind <= 0.8 * old_behind, (behind, old_behind)
+    assert over <= 1.5 * old_over, (over, old_over)
 
 
 @pytest.mark.parametrize("amp", (20.0, 60.0))
@@ -176,6 +181,21 @@ def test_planner_hp_sway_is_never_taken_for_a_pan(amp):
     """Slow sway of tens of px stays inside the dead zone of the pan's velocity: the output moves
     no more than the camera (a reference velocity with no dead zone reached 1.04x at 60 px)."""
     assert max(response(f, 0, amp, tune="planner-hp") for f in (0.05, 0.1, 0.2, 0.3, 0.5)) <= 1.0
+
+
+@pytest.mark.parametrize("size,crop,fps,f_hz,amp", [
+    ((640, 360), 0.1, 30.0, 0.05, 300.0),  # was 1.005
+    ((640, 360), 0.3, 30.0, 0.05, 300.0),  # 1.015
+    ((640, 360), 0.3, 30.0, 0.1, 150.0),  # 1.017
+    ((640, 360), 0.3, 60.0, 0.1, 300.0),  # 1.037
+    ((1920, 1080), 0.1, 60.0, 0.1, 300.0),  # 1.003
+])
+def test_planner_hp_never_leads_a_large_slow_sweep(size, crop, fps, f_hz, amp):
+    """A sweep of hundreds of px is a pan to the speed cost's reference, and the reference (the slow
+    filter's velocity) lags the camera's: it still pushed the plan on while the camera turned back,
+    and the view ran a few px past each turn (up to 1.037x the camera with a 30 % crop). Bounded by
+    the camera's velocity 1.2 s ahead, the plan never leads the camera."""
+    assert response(f_hz, 0, amp, tune="planner-hp", fps=fps, zoom=1 / (1 - crop), size=size, cycles=3) <= 1.0
 
 
 def test_planner_hp_gives_the_roll_the_margin_only_when_the_camera_rolls():

@@ -141,6 +141,10 @@ class PlannerTuning:
     speed_ref_gain: float = 0.0
     speed_ref_deadzone: float = 0.03
     speed_ref_sustain_s: float = 1.0  # ... and no faster than the camera went over this long (a jolt is no pan)
+    # ... nor than the camera will be moving this far ahead (s), by a quadratic fit to its last
+    # speed_ref_fit_s (0: no such bound): a decelerating camera is not asked to be led.
+    speed_ref_ahead_s: float = 0.0
+    speed_ref_fit_s: float = 2.0
     centre_tau_s: float | None = None  # the prediction's own damped Kalman filter (None: the one above)
     rotation_adapt: bool = False  # the angle's share of the margin follows the roll's share of the shake
     rotation_share_max: float = 0.95  # ... up to this share (rotation_share is then the least)
@@ -183,19 +187,33 @@ class PlannerTuning:
 #:   took the translation's budget (1.58 against 1.67 at 300 frames for a fifth), a fixed fifth
 #:   left a rolling camera's roll in (1.2x less roll instead of 12x);
 #: * the speed cost is measured from a deliberate move's velocity (:meth:`PlannerSmoother._deliberate_velocity`):
-#:   a 150 px/s pan at 1080p (1 px shake) trails by 0.40 s instead of 0.67 and runs 17 px past its
-#:   stop instead of 40 (at 640x360, 60 px/s: 0.33 s against 0.43, 6 px against 11), the limiter cuts
-#:   1 frame of it instead of 18; replay level (1.716 -> 1.721 / 2.505 -> 2.507, pan_with_shake 6.38
-#:   -> 6.80); the response to sway of 3-60 px stays as it was (<= 0.999), a +-150 px sweep at 0.05 Hz
-#:   goes 0.987 -> 1.005 (0.8 px at its turns; 1.022 with a 30 % crop at 0.1 Hz, a sweep across half
-#:   the frame). With a 30 % crop a 1080p pan trails 0.40 s instead of 0.70. A share of 1 or a 2 s dead
+#:   a 150 px/s pan at 1080p (1 px shake) trails by 0.40 s instead of 0.67 and is at most 17 px short
+#:   of its stop after it instead of 40 (at 640x360, 60 px/s: 0.33 s against 0.43, 6 px against 11), the
+#:   limiter cuts 1 frame of it instead of 18; replay level (1.716 -> 1.721 / 2.505 -> 2.507,
+#:   pan_with_shake 6.38 -> 6.80); the response to sway of 3-60 px stays as it was (<= 0.999), but
+#:   large slow sweeps went past their turns: +-150 px at 0.05 Hz 0.987 -> 1.005, up to 1.037 with a
+#:   30 % crop. With a 30 % crop a 1080p pan trails 0.40 s instead of 0.70. A share of 1 or a 2 s dead
 #:   zone trailed less (0.27 s) but moved up to 1.015x the camera on the 10 % crop's sweeps
 #:   (``python benchmarks/pan_follow.py --modes "planner-hp,planner-hp{speed_ref_gain=0}" --crops 10,30``);
+#: * ... and is no faster than the camera will be moving 1.5 s ahead (``speed_ref_ahead_s``, a
+#:   quadratic fit to its last 2 s): the sweeps then stay <= 1 (worst 0.999 over +-50-300 px,
+#:   0.02-0.2 Hz, 10 and 30 % crops, 640x360 and 1080p, 15-60 fps; ``--sweeps`` in pan_follow.py); the
+#:   pan's lag is unchanged, it runs 14 px past the stop instead of 17 and is 20 px short of it just
+#:   after instead of 17; replay level (1.721 -> 1.720 / 2.510 -> 2.512). Bounding the reference by the
+#:   camera's velocity now (a fit ahead by 0 s) left 1.007-1.008; by the 0.1 s filter's damped velocity,
+#:   no pan was followed any more (0.67 s); by the camera's gap to the plan, the lag grew to 0.47 s;
+#:   fitted over 1 s instead of 2, the fit's noise trailed a pan one frame more (0.43 s);
 #: * the tube of the predicted frames is the wall (a tube narrowed by the jitter, the smooth
 #:   planner's, did nothing here) and no budget-driven strength bank: the cost itself follows pans.
 HIGHPASS = PlannerTuning(cost="highpass", adapt=False, jitter_k=0.0, velocity_gain=0.0, budget_share=0.9,
                          rotation_share=0.2, scale_share=0.05, highpass_weight=1000.0, highpass_speed=12.0,
-                         centre_tau_s=0.1, rotation_adapt=True, predictor="ar", speed_ref_gain=0.85)
+                         centre_tau_s=0.1, rotation_adapt=True, predictor="ar", speed_ref_gain=0.85,
+                         speed_ref_ahead_s=1.5)
+
+
+def _no_faster(v: np.ndarray, bound: np.ndarray) -> np.ndarray:
+    """``v`` no faster than ``bound`` per axis, and 0 where the two point opposite ways."""
+    return np.where(np.sign(bound) == np.sign(v), np.sign(v) * np.minimum(np.abs(v), np.abs(bound)), 0.0)
 
 
 def _diff(n: int, order: int) -> np.ndarray:
@@ -329,8 +347,12 @@ class PlannerSmoother:
         elif tune.predictor != "hold":
             raise ValueError(f"unknown planner predictor {tune.predictor!r}")
         self._n = 0  # frames pushed
-        # The newest raw x/y poses over speed_ref_sustain_s (px): how far the camera really went lately.
-        self._recent: deque = deque(maxlen=max(2, round(tune.speed_ref_sustain_s * stream.fps) + 1))
+        # The newest raw x/y poses (px) over speed_ref_sustain_s (how far the camera really went lately)
+        # or speed_ref_fit_s (where it is heading), whichever is longer.
+        self._sustain = max(1, round(tune.speed_ref_sustain_s * stream.fps))
+        fit = round(tune.speed_ref_fit_s * stream.fps) if tune.speed_ref_ahead_s > 0 else 0
+        self._recent: deque = deque(maxlen=max(self._sustain, fit) + 1)
+        self._ahead_fit = np.zeros(0)  # weights of _recent giving the camera's velocity speed_ref_ahead_s ahead
         self._next_out = 0
         self._shot_start = 0  # index of the current shot's first frame
         self._emitted = np.zeros(4)  # the newest frame's path as sent out
@@ -501,14 +523,28 @@ class PlannerSmoother:
         large crop's pans trailing by 0.7 s.) Nor more than the camera's mean velocity over the last
         ``speed_ref_sustain_s``: without that bound the jolts of `car_speedbumps` read as pans and its
         independent jitter score rose 22 % (23.5 -> 28.7 px; 25.7 with it), the stabilizer's own
-        path level.
+        path level. Nor, with ``speed_ref_ahead_s``, more than the camera's velocity that far ahead,
+        extrapolated by a quadratic fit to its last ``speed_ref_fit_s``: the slow filter's velocity
+        lags the camera's, so at the turn of a large slow sweep it still asked the plan to go on
+        while the camera was already turning back, and the plan led it (+-300 px at 0.1 Hz with a
+        30 % crop in 640x360 moved 1.034x the camera). The fit fades the reference while the camera
+        decelerates, before it turns; on a steady pan it is the pan's velocity and changes nothing
+        but its noise (fitted over 1 s instead of 2, that noise trailed a pan by one frame more).
         """
         v = self._kf.velocity[:2] * self.scale[:2]  # px/s
         if len(self._recent) > 1:
             # A speed bump's jolt moves the filter as fast as a pan, and is back within the second:
             # only as fast as the camera went over the last second, in the same direction, counts.
-            went = (self._recent[-1] - self._recent[0]) / ((len(self._recent) - 1) * self._dt)
-            v = np.where(np.sign(went) == np.sign(v), np.sign(v) * np.minimum(np.abs(v), np.abs(went)), 0.0)
+            k = min(len(self._recent) - 1, self._sustain)
+            v = _no_faster(v, (self._recent[-1] - self._recent[-1 - k]) / (k * self._dt))
+        if self.tune.speed_ref_ahead_s > 0 and len(self._recent) > 3:
+            if len(self._ahead_fit) != len(self._recent):
+                # Least-squares quadratic in the poses' age (s, 0 the newest), differentiated at
+                # speed_ref_ahead_s: one fixed weight vector per window length.
+                age = (np.arange(len(self._recent)) - (len(self._recent) - 1)) * self._dt
+                fit = np.linalg.pinv(np.stack([np.ones_like(age), age, age**2], 1))
+                self._ahead_fit = np.array([0.0, 1.0, 2.0 * self.tune.speed_ref_ahead_s]) @ fit
+            v = _no_faster(v, self._ahead_fit @ np.asarray(self._recent))
         v0 = self.tune.speed_ref_deadzone * np.asarray(self.size, float)
         return self.tune.speed_ref_gain * np.sign(v) * np.maximum(np.abs(v) - v0, 0.0) * self._dt
 
