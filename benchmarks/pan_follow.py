@@ -59,7 +59,8 @@ def follow(mode: str, size: tuple[int, int], speed: float, crop: float) -> tuple
     steady = (t > 3) & (t < 8)
     err = [np.std((shown[k:, 0] - intended[: n - k])[steady[k:]]) for k in range(int(2 * FPS))]
     after = shown[t > 9, 0] - intended[-1]
-    return int(np.argmin(err)) / FPS, max(float(after.max()), 0.0), max(float(-after.min()), 0.0), int((factor < 1).sum())
+    lag = int(np.argmin(err)) / FPS
+    return lag, max(float(after.max()), 0.0), max(float(-after.min()), 0.0), int((factor < 1).sum())
 
 
 def sweep(mode: str, size: tuple[int, int], crop: float, fps: float, f_hz: float, amp: float) -> tuple[float, float]:
@@ -94,7 +95,8 @@ def main(argv=None) -> int:
     for m in modes:
         rp.parse_mode(m)
     if args.sweeps:
-        print("sweeps (steady gate off, no shake): gain at the sweep's frequency / largest excursion, over the camera's")
+        print("sweeps (steady gate off, no shake): gain at the sweep's frequency / largest excursion, "
+              "over the camera's")
         print(f"{'mode':34s} {'size':>10s} {'crop':>5s} {'fps':>4s} {'Hz':>5s} {'+-px':>5s} {'gain':>7s} {'peak':>7s}")
         worst = {}
         for m in modes:
