@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,6 +52,17 @@ class PlanMismatch(ValueError):
 
 
 
+class Accepted(NamedTuple):
+    """A frame :meth:`FrameClock.check` found good, with the place it takes in the stream."""
+
+    frame: object
+    luma: np.ndarray
+    index: int
+    time_s: float
+    dt: float
+    size: tuple[int, int]
+
+
 class FrameClock:
     """Index, time and time step of each frame; every frame must have the first one's size.
 
@@ -67,37 +79,60 @@ class FrameClock:
         self.count = 0
         self._last: float | None = None
 
-    def accept(self, frame, time_s: float | None, luma: np.ndarray | None):
-        """Check one frame; ``(frame, luma, index, time_s, dt_s)``.
+    def check(self, frame, time_s: float | None, luma: np.ndarray | None) -> Accepted:
+        """Check one frame and work out its place, changing nothing: a frame refused here
+        (``ValueError``) leaves the clock as if it had never been given.
 
         ``luma`` (H x W uint8) is the picture the motion is measured on; by
         default the Y plane of a :class:`~stabcli.picture.YUV420`, else the
-        frame itself (a BGR frame is converted by the analysis).
+        frame itself (a BGR or BGRA frame is converted by the analysis).
         """
         if isinstance(frame, YUV420):
             default_luma = frame.y
         else:
             default_luma = frame = np.asarray(frame)
-            if frame.ndim not in (2, 3) or frame.dtype != np.uint8:
-                raise ValueError(f"expected an HxW or HxWxC uint8 frame, got {frame.dtype} {frame.shape}")
+            if frame.dtype != np.uint8 or not (frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] in (3, 4))):
+                raise ValueError(f"expected an HxW (gray), HxWx3 (BGR) or HxWx4 (BGRA) uint8 frame, "
+                                 f"got {frame.dtype} {frame.shape}")
         h, w = frame.shape[:2]
+        if h < 1 or w < 1:
+            raise ValueError(f"the frame is empty ({w}x{h})")
         if luma is None:
             luma = default_luma
-        elif luma.shape[:2] != (h, w):
-            raise ValueError(f"luma is {luma.shape[1]}x{luma.shape[0]}, the frame {w}x{h}")
-        if self.size is None:
-            self.size = (w, h)
-        elif (w, h) != self.size:
+        else:
+            luma = np.asarray(luma)
+            if luma.ndim != 2 or luma.shape != (h, w):
+                raise ValueError(f"luma must be an HxW array of the frame's size ({w}x{h}), got {luma.shape}")
+        if luma.dtype != np.uint8:
+            raise ValueError(f"luma must be uint8, got {luma.dtype}")
+        if self.size is not None and (w, h) != self.size:
             raise ValueError(f"frame size changed from {self.size[0]}x{self.size[1]} to {w}x{h}")
         idx = self.count
-        self.count += 1
-        if time_s is None or time_s != time_s:
+        if time_s is not None:
+            try:
+                time_s = float(time_s)
+            except (TypeError, ValueError):
+                raise ValueError(f"time_s must be a number of seconds or None, not {time_s!r}") from None
+        if time_s is None or not math.isfinite(time_s):
             time_s = idx / self.fps
         dt = (time_s - self._last) if self._last is not None else 1.0 / self.fps
         if not (0 < dt < 10):
             dt = 1.0 / self.fps
-        self._last = time_s
-        return frame, luma, idx, time_s, dt
+        return Accepted(frame, luma, idx, time_s, dt, (w, h))
+
+    def commit(self, frame: Accepted) -> None:
+        """Count a frame :meth:`check` accepted: the next one comes after it."""
+        assert frame.index == self.count, "a checked frame committed out of turn"
+        if self.size is None:
+            self.size = frame.size
+        self.count += 1
+        self._last = frame.time_s
+
+    def accept(self, frame, time_s: float | None, luma: np.ndarray | None):
+        """:meth:`check` and :meth:`commit` one frame; ``(frame, luma, index, time_s, dt_s)``."""
+        a = self.check(frame, time_s, luma)
+        self.commit(a)
+        return a.frame, a.luma, a.index, a.time_s, a.dt
 
 
 class Delivery:
@@ -161,8 +196,10 @@ class StabilizerBase:
     def flush_tagged(self) -> list[Output]:
         return []
     def process(self, frame, time_s: float | None = None, luma: np.ndarray | None = None):
-        """Stabilize one frame (H x W x 3 uint8 BGR, H x W gray, or a :class:`~stabcli.picture.YUV420`);
-        returns a frame of the same size and kind (``None`` while a look-ahead fills).
+        """Stabilize one frame (H x W x 3 uint8 BGR, H x W x 4 BGRA, H x W gray, or a
+        :class:`~stabcli.picture.YUV420`); returns a frame of the same size and kind (``None``
+        while a look-ahead fills). Any other frame, or a bad ``luma``, raises ``ValueError``
+        and changes nothing: the next good frame goes on as if it had never been given.
 
         ``luma`` (H x W uint8) is the picture the motion is measured on; by default the
         Y plane of a YUV420 frame, else the gray of a BGR one. A caller that decodes YUV

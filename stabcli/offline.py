@@ -168,15 +168,17 @@ class PlannedStabilizer(StabilizerBase):
         if not self.plan.matches(idx, time_s):
             raise PlanMismatch(f"frame {idx} is not the frame the first pass saw there (the plan covers "
                                f"{len(self.plan)} frames)", len(self.plan), idx >= len(self.plan))
-        frame, _, idx, time_s, _ = self.clock.accept(frame, time_s, luma)
+        got = self.clock.check(frame, time_s, luma)  # a refused frame changes nothing
+        frame, idx, time_s = got.frame, got.index, got.time_s
         if self._renderer is None:
-            self._renderer = Renderer(self.config.render, self.clock.size)
+            self._renderer = Renderer(self.config.render, got.size)
         plan = self.plan
         est, raw, path = plan.estimates[idx], plan.raw[idx], plan.path[idx]
         # The plan was limited to its zoom with the whole clip in view; only the exact
         # geometry check is left (the plan's is linearised).
-        corr, factor = limit_correction(path - raw, plan.zoom, self.clock.size)
+        corr, factor = limit_correction(path - raw, plan.zoom, got.size)
         out = self._renderer.warp(frame, corr, zoom=plan.zoom)
+        self.clock.commit(got)
         rec = frame_record(idx, time_s, est, raw, path, corr, factor * plan.factor[idx], plan.zoom)
         return [self._deliver(rec, frame, out, tag)]
 

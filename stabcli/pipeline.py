@@ -106,9 +106,9 @@ class Stabilizer(StabilizerBase):
             raise ValueError(f"the {self.config.smoothing.method} smoother needs the whole motion path first: "
                              f"run it in two passes (stabcli.offline.stabilize_two_pass, or "
                              f"PlannedStabilizer(stabcli.offline.plan_path(...)))")
-        self._smoother = smoother
-        self._renderer = Renderer(render, size)
-        self._limiter = BudgetLimiter(self._renderer.zoom, size, self.fps, max_zoom=render.max_zoom)
+        renderer = Renderer(render, size)
+        limiter = BudgetLimiter(renderer.zoom, size, self.fps, max_zoom=render.max_zoom)
+        self._smoother, self._renderer, self._limiter = smoother, renderer, limiter
 
     def push_tagged(self, frame, time_s: float | None = None, luma: np.ndarray | None = None,
                     tag=None) -> list[Output]:
@@ -116,14 +116,27 @@ class Stabilizer(StabilizerBase):
         if self.motion is not None and not self.motion.matches(self.clock.count, time_s):
             raise PlanMismatch(f"frame {self.clock.count} is not the frame the motion file has there (it covers "
                                f"{len(self.motion)} frames)", len(self.motion), self.clock.count >= len(self.motion))
-        frame, luma, idx, time_s, dt = self.clock.accept(frame, time_s, luma)
-        if self._smoother is None:
-            self._start(self.clock.size)
-        if self.motion is not None:
-            est = self.motion.estimates[idx]
-        else:
-            gray, scale = analysis_gray(luma, self.config.features.analysis_width)
-            est = self.estimator.estimate(gray, scale, keep_tracks=self.record_tracks)
+        # Everything that can refuse the frame or fail on it runs before any state changes (the
+        # clock, the raw path, the frames held): a refused frame, or an estimator that raised,
+        # leaves the stabilizer as if the frame had never been given.
+        got = self.clock.check(frame, time_s, luma)
+        frame, luma, idx, time_s, dt = got.frame, got.luma, got.index, got.time_s, got.dt
+        first = self._smoother is None
+        if first:
+            self._start(got.size)
+        saved = self.estimator.snapshot()
+        try:
+            if self.motion is not None:
+                est = self.motion.estimates[idx]
+            else:
+                gray, scale = analysis_gray(luma, self.config.features.analysis_width)
+                est = self.estimator.estimate(gray, scale, keep_tracks=self.record_tracks)
+        except BaseException:
+            self.estimator.restore(saved)
+            if first:  # sized on a frame that is not in: the next frame sizes them
+                self._smoother = self._renderer = self._limiter = None
+            raise
+        self.clock.commit(got)
         tracks = est.tracks
         if est.scene_cut:
             self._smoother.reset(self._raw)

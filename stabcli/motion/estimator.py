@@ -9,6 +9,8 @@ violent jolt must not stop a live feed.
 
 from __future__ import annotations
 
+import copy
+
 import math
 from dataclasses import dataclass, field, replace
 
@@ -170,6 +172,22 @@ class MotionEstimator:
     def points(self) -> np.ndarray:
         """Corners currently tracked, (N, 2) analysis pixels (for overlays)."""
         return self._pts.reshape(-1, 2)
+
+    def snapshot(self) -> dict:
+        """What :meth:`restore` needs to undo one :meth:`estimate` that raised.
+
+        The estimator's attributes are replaced, never changed in place, except
+        the camera-fixed layers' (small arrays, copied).
+        """
+        state = dict(self.__dict__)
+        if self.fixed is not None:
+            state["fixed"] = copy.deepcopy(self.fixed)
+        return state
+
+    def restore(self, state: dict) -> None:
+        """Back to a :meth:`snapshot`: as if the frames since had never been given."""
+        self.__dict__.clear()
+        self.__dict__.update(state)
 
     def estimate(self, gray: np.ndarray, scale: float = 1.0, keep_tracks: bool = False) -> MotionEstimate:
         """Motion from the previous frame to ``gray``.
