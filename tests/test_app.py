@@ -198,3 +198,45 @@ def test_score_takes_an_extreme_aspect_ratio(tmp_path, size):
     code, out, err = run_app("score", clip, clip, "--json")
     assert code == 0, err
     assert json.loads(out)["frames"] == 12
+
+
+# --- a standard output that fails: one line, or a quiet end when its reader left -----------------
+
+TOOLBOX = [sys.executable, "-c", "from stabcli.entry import toolbox; toolbox()"]
+
+
+def to_full_stdout(cmd):
+    """Run ``cmd`` with its standard output on /dev/full (every write: ENOSPC)."""
+    with open("/dev/full", "w") as full:
+        return subprocess.run(cmd, stdout=full, stderr=subprocess.PIPE, text=True, timeout=120)
+
+
+def to_closed_pipe(cmd):
+    """Run ``cmd`` with its standard output a pipe whose reader has already left (every write: EPIPE)."""
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        return subprocess.run(cmd, stdout=w, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(w)
+
+
+def _tool_args(files, tmp_path, which):
+    return {"plot": ["plot", files["trace"], "-o", tmp_path / "figs", "-y"],
+            "score": ["score", files["shaky"], files["steady"]],
+            "score --json": ["score", files["shaky"], files["steady"], "--json"],
+            "--version": ["--version"], "--help": ["--help"]}[which]
+
+
+@pytest.mark.parametrize("which", ["plot", "score", "score --json", "--version", "--help"])
+def test_a_full_stdout_is_one_line_and_exit_1(files, tmp_path, which):
+    res = to_full_stdout(TOOLBOX + [str(a) for a in _tool_args(files, tmp_path, which)])
+    assert res.returncode == 1, res.stderr
+    assert one_line_error(res.stderr) == "stabcli: error: cannot write to standard output (No space left on device)"
+
+
+@pytest.mark.parametrize("which", ["plot", "score --json", "--version", "--help"])
+def test_a_closed_stdout_pipe_ends_quietly(files, tmp_path, which):
+    """``stabcli score a b --json | head -c 1``: the reader left, nothing to report (as stabilize's video)."""
+    res = to_closed_pipe(TOOLBOX + [str(a) for a in _tool_args(files, tmp_path, which)])
+    assert (res.returncode, res.stderr) == (0, "")

@@ -194,3 +194,41 @@ def test_an_error_never_ends_up_glued_to_a_bar_a_signal_cut_short(capsys):
     bars.end_line()
     out.write("stabilize: error: stopped by SIGTERM; nothing written\n")
     assert capsys.readouterr().err.splitlines()[-1] == "stabilize: error: stopped by SIGTERM; nothing written"
+
+
+STABILIZE = [sys.executable, "-c", "from stabcli.entry import stabilize; stabilize()"]
+
+
+@pytest.mark.parametrize("args", [["--help"], ["--version"]])
+def test_a_full_stdout_is_one_line_and_exit_1(args):
+    """``stabilize --help >/dev/full``: one line on stderr, exit 1, no traceback."""
+    with open("/dev/full", "w") as full:
+        res = subprocess.run(STABILIZE + args, stdout=full, stderr=subprocess.PIPE, text=True, timeout=60)
+    assert res.returncode == 1, res.stderr
+    assert one_line_error(res.stderr) == "stabilize: error: cannot write to standard output (No space left on device)"
+
+
+@pytest.mark.parametrize("args", [["--help"], ["--version"]])
+def test_a_closed_stdout_pipe_ends_quietly(args):
+    """``stabilize --help | head -1`` with the reader gone before the first write: exit 0, nothing said."""
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        res = subprocess.run(STABILIZE + args, stdout=w, stderr=subprocess.PIPE, text=True, timeout=60)
+    finally:
+        os.close(w)
+    assert (res.returncode, res.stderr) == (0, "")
+
+
+def test_a_video_to_a_closed_stdout_pipe_still_ends_quietly(tmp_path):
+    """The video's own writes to ``-`` go through FFmpeg, not sys.stdout: their reader leaving is still quiet."""
+    src = tmp_path / "in.mp4"
+    write_clip(str(src), shaky_clip(20, (160, 90), FPS, seed=2)[0], FPS)
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        res = subprocess.run(STABILIZE + [str(src), "-o", "-", "-q"], stdout=w, stderr=subprocess.PIPE, text=True,
+                             timeout=120)
+    finally:
+        os.close(w)
+    assert (res.returncode, res.stderr) == (0, "")
