@@ -627,6 +627,77 @@ def test_dev_stdout_redirected_to_a_file_is_written_in_place(tmp_path, clip):
     assert not written_in_place(str(tmp_path / "plain.mp4"))
 
 
+# --- 4b. FFmpeg's local spellings and /proc paths obey the file rules ----------------------------
+
+def _container(path) -> str:
+    with av.open(str(path)) as c:
+        return c.format.name
+
+
+def test_what_a_path_finally_is_decides_in_place(tmp_path):
+    """By what the path resolves to, not by its spelling: a file under /proc/self/root is a file."""
+    keep = tmp_path / "keep.mp4"
+    keep.write_bytes(b"kept")
+    link = tmp_path / "lnk.mp4"
+    os.symlink(f"/proc/self/root{keep}", link)
+    for path in (f"/proc/self/root{keep}", str(link), f"/proc/self/root{tmp_path}/new.mp4"):
+        assert not written_in_place(path), path
+    assert written_in_place("/dev/null") and written_in_place("/proc/self/fd/0") and written_in_place("/dev/fd/0")
+
+
+@pytest.mark.parametrize("how", ["proc", "link"])
+@pytest.mark.parametrize("option", ["-o", "--compare", "--transforms"])
+def test_a_file_reached_through_proc_obeys_the_file_rules(tmp_path, clip, option, how):
+    """``-o /proc/self/cwd/keep.mp4`` (or a link into /proc) replaced keep.mp4 without -y, in place, as NUT."""
+    keep = tmp_path / ("keep.csv" if option == "--transforms" else "keep.mp4")
+    keep.write_bytes(b"keep me")
+    if how == "proc":
+        name = f"/proc/self/cwd/{keep.name}"
+    else:
+        name = "lnk" + keep.suffix
+        os.symlink(f"/proc/self/cwd/{keep.name}", tmp_path / name)
+    args = ["-o", name] if option == "-o" else ["-o", "out.mp4", option, name]
+    res = cli(clip, *args, "-q", cwd=tmp_path)
+    assert res.returncode == 1 and "already exists (use -y to overwrite)" in one_error(res.stderr), res.stderr
+    assert keep.read_bytes() == b"keep me"
+    res = cli(clip, *args, "-q", "-y", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    written = tmp_path / name if how == "link" else keep  # -y replaces a link as it is, as for any link
+    if option == "--transforms":
+        assert written.read_bytes() != b"keep me" and b"," in written.read_bytes()
+    else:
+        assert _container(written).startswith("mov,mp4") and probe(written)["frames"] == N
+    assert leftovers(tmp_path) == []
+
+
+@pytest.mark.skipif(not os.access("/dev/shm", os.W_OK), reason="no writable /dev/shm")
+def test_a_file_in_dev_shm_is_a_file(tmp_path, clip):
+    out = pathlib.Path(f"/dev/shm/stabcli-test-{os.getpid()}.mp4")
+    try:
+        out.write_bytes(b"keep me")
+        res = cli(clip, "-o", out, "-q")
+        assert res.returncode == 1 and "already exists" in one_error(res.stderr) and out.read_bytes() == b"keep me"
+        res = cli(clip, "-o", out, "-q", "-y")
+        assert res.returncode == 0 and _container(out).startswith("mov,mp4"), res.stderr
+    finally:
+        out.unlink(missing_ok=True)
+
+
+def test_detect_and_plot_through_proc_obey_the_file_rules(tmp_path, clip, saved_trace):
+    motion = f"/proc/self/root{tmp_path}/m.json"
+    assert toolbox("detect", clip, "-o", motion, "-q").returncode == 0
+    before = sha(tmp_path / "m.json")
+    res = toolbox("detect", clip, "-o", motion, "-q")
+    assert res.returncode == 1 and "already exists (use -y" in one_error(res.stderr), res.stderr
+    plots = f"/proc/self/root{tmp_path}/kp"
+    assert toolbox("plot", saved_trace, "-o", plots).returncode == 0
+    figure = sha(tmp_path / "kp" / "motion.png")
+    res = toolbox("plot", saved_trace, "-o", plots)
+    assert res.returncode == 1 and "already exists (use -y" in one_error(res.stderr), res.stderr
+    assert sha(tmp_path / "m.json") == before and sha(tmp_path / "kp" / "motion.png") == figure
+    assert leftovers(tmp_path) == [] and leftovers(tmp_path / "kp") == []
+
+
 # --- 5. a failing diagnostics output never costs the video ---------------------------------------
 
 def test_a_failing_figure_is_named_and_the_video_stays(tmp_path, clip):

@@ -15,10 +15,12 @@ overlay videos are all :class:`Target` objects, planned together by
   the name, which fails if one appeared meanwhile; with ``-y``, the file
   replaced must still be the one that was checked. Otherwise this run's file
   is kept beside it under a visible name, and the error says where;
-* devices, FIFOs, sockets, anything under ``/dev`` or ``/proc`` and links to
-  them (``/dev/stdout``, a link to ``/proc/self/fd/1``) are written in place,
-  never replaced: renaming onto ``/dev/stdout`` would replace the link itself
-  with a regular file;
+* devices, FIFOs, sockets and a process's open files (``/dev/stdout``,
+  ``/dev/fd/3``, a link to ``/proc/self/fd/1``) are written in place, never
+  replaced: renaming onto ``/dev/stdout`` would replace the link itself with a
+  regular file. What counts is what the path finally is, not how it is
+  spelled: a regular file reached through ``/proc/self/cwd``, ``/dev/shm`` or a
+  link into ``/proc`` is a file like any other;
 * a FIFO is opened only once a program has it open to read, waiting at most
   the run's stall timeout (:func:`open_fifo_writer`): a plain open would wait
   for ever. The CLI opens the FIFOs of its diagnostics when it plans them
@@ -33,6 +35,7 @@ from __future__ import annotations
 import errno
 import hashlib
 import os
+import re
 import stat
 import time
 from dataclasses import dataclass
@@ -50,8 +53,9 @@ WRITE_REASONS = {
     errno.EIO: "input/output error (failing disk or lost network share?)",
 }
 
-#: Folders whose entries are kernel objects, written as they are and never renamed onto.
-_KERNEL_DIRS = ("/dev/", "/proc/", "/sys/")
+#: A process's open file as a path (``/proc/self/fd/1``, ``/proc/PID/task/TID/fd/3``; ``/dev/stdout`` and
+#: ``/dev/fd/N`` are links to one): the stream the caller gave, written as it is, whatever it leads to.
+_FD_LINK = re.compile(r"^/proc/(?:self|thread-self|\d+)(?:/task/\d+)?/fd/\d+$")
 
 
 def write_reason(e: BaseException) -> str:
@@ -80,20 +84,33 @@ def _link_chain(path: str, max_hops: int = 40) -> list[str]:
 def written_in_place(path: str) -> bool:
     """Stdout, an URL, or a path that must be written as it is, never through a partial file renamed onto it.
 
-    That is a device, a FIFO or a socket (``/dev/null``, ``mkfifo`` pipes), or
-    a path that is, or leads through links to, ``/dev``, ``/proc`` or ``/sys``
-    (``/dev/stdout`` redirected to a file is a link to one; replacing it would
-    replace the link).
+    That is what the path finally is, links followed (magic ``/proc`` links
+    too), not where it is spelled: a device, a FIFO or a socket (``/dev/null``,
+    ``mkfifo`` pipes), or an open file descriptor of this process
+    (``/dev/stdout``, ``/dev/fd/3``, ``/proc/self/fd/1``, or a link to one),
+    whatever it leads to: redirected to a file it is the caller's stream, and
+    replacing it would replace the link. A regular file or a new name is a
+    file, however it is reached (``/proc/self/cwd/x.mp4``, ``/dev/shm/x.mp4``,
+    a link into ``/proc``): ``-y``, a partial file, the container from its name.
     """
     if path == "-" or is_url(path):
         return True
-    if os.path.exists(path) and any(p.startswith(_KERNEL_DIRS) for p in _link_chain(path)):
+    if os.path.exists(path) and any(_FD_LINK.match(_canonical(p)) for p in _link_chain(path)):
         return True
     try:
         mode = os.stat(path).st_mode
     except (OSError, ValueError):
         return False
     return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def _canonical(path: str) -> str:
+    """``path`` with its folder resolved (``/dev/fd/1`` -> ``/proc/PID/fd/1``) and its last part kept as it is."""
+    d, name = os.path.split(path)
+    try:
+        return os.path.join(os.path.realpath(d or "."), name)
+    except (OSError, ValueError):
+        return path
 
 
 def is_fifo(path: str) -> bool:
