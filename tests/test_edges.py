@@ -634,6 +634,73 @@ def _container(path) -> str:
         return c.format.name
 
 
+@pytest.mark.parametrize("option", ["-o", "--compare", "--show-tracks", "--transforms", "--stats-json"])
+def test_a_file_url_output_is_refused_before_any_work(tmp_path, clip, option):
+    """``-o file://$PWD/victim.mp4`` skipped every file rule (an URL): FFmpeg overwrote the input,
+    and an existing file without -y. Now refused with the plain path to give instead, exit 2."""
+    victim = tmp_path / ("victim.csv" if option == "--transforms" else
+                         "victim.json" if option == "--stats-json" else "victim.mp4")
+    victim.write_bytes(clip.read_bytes())
+    inp = tmp_path / "in.mp4"
+    inp.write_bytes(clip.read_bytes())
+    before = sorted(os.listdir(tmp_path))
+    for spelling in (f"file://{victim}", f"file:{victim}", f"file:{victim.name}", f"FILE://{victim}"):
+        args = ["-o", spelling] if option == "-o" else ["-o", tmp_path / "out.mp4", option, spelling]
+        res = cli(victim if option == "-o" else inp, *args, "-q", cwd=tmp_path)
+        assert res.returncode == 2, res.stderr
+        line = one_error(res.stderr)
+        assert "for a local file give its path itself, without file:" in line and spelling in line, line
+    assert sha(victim) == sha(clip) and sorted(os.listdir(tmp_path)) == before
+
+
+@pytest.mark.parametrize("url", ["crypto+file://{}", "async://{}", "tee://{}", "md5://{}", "cache://{}",
+                                 "subfile://{}", "concat://{}", "pipe://1", "fd://1", "nosuch://{}"])
+def test_output_urls_ffmpeg_writes_on_this_machine_are_refused(tmp_path, clip, url):
+    """Only network streams may be output URLs: the others open a local file or descriptor past the checks."""
+    victim = tmp_path / "victim.mp4"
+    victim.write_bytes(clip.read_bytes())
+    res = cli(clip, "-o", url.format(victim), "-q")
+    assert res.returncode == 2 and "is not a network stream" in one_error(res.stderr), res.stderr
+    assert sha(victim) == sha(clip) and os.listdir(tmp_path) == ["victim.mp4"]
+
+
+def test_names_with_a_protocol_but_no_slashes_are_local_files(tmp_path, clip):
+    """``tee:victim.mp4`` is a file of that name (as an input of that name is read), never victim.mp4."""
+    victim = tmp_path / "victim.mp4"
+    victim.write_bytes(clip.read_bytes())
+    for name in ("tee:victim.mp4", "crypto:victim.mp4", "pipe:1.mp4"):
+        res = cli(victim, "-o", name, "-q", cwd=tmp_path)
+        assert res.returncode == 0, res.stderr
+        assert probe(tmp_path / name)["frames"] == N
+    res = cli(victim, "-o", "pipe:1", "-q", cwd=tmp_path)  # a name like any other: no extension, no container
+    assert res.returncode == 2 and one_error(res.stderr).endswith(
+        "-o pipe:1: no extension to choose the container by; add one (.mp4, .mkv, .mov, .ts, .nut) or name "
+        "it with --format"), res.stderr
+    assert sha(victim) == sha(clip) and leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("option", ["-o", "--transforms", "--plot"])
+def test_a_batch_into_a_file_url_folder_is_refused_and_makes_no_folder(tmp_path, clip, option):
+    """``-o file:///tmp/x/`` made a local folder tree called ``file:`` and wrote there."""
+    args = ["-o", f"file://{tmp_path}/x/"] if option == "-o" else ["-o", tmp_path / "out", option,
+                                                                   f"file://{tmp_path}/x"]
+    (tmp_path / "in").mkdir()
+    inputs = [tmp_path / "in" / "a.mp4", tmp_path / "in" / "b.mp4"]
+    for path in inputs:
+        path.write_bytes(clip.read_bytes())
+    res = cli(*inputs, *args, "-q", cwd=tmp_path)
+    assert res.returncode == 2 and "without file:" in one_error(res.stderr), res.stderr
+    assert os.listdir(tmp_path) == ["in"] and sorted(os.listdir(tmp_path / "in")) == ["a.mp4", "b.mp4"]
+
+
+def test_detect_and_plot_refuse_a_file_url(tmp_path, clip, saved_trace):
+    res = toolbox("detect", clip, "-o", f"file://{tmp_path}/m.json", "-q")
+    assert res.returncode == 2 and "without file:" in one_error(res.stderr), res.stderr
+    res = toolbox("plot", saved_trace, "-o", f"file://{tmp_path}/plots")
+    assert res.returncode == 2 and "without file:" in one_error(res.stderr), res.stderr
+    assert os.listdir(tmp_path) == [] and not os.path.exists("file:")
+
+
 def test_what_a_path_finally_is_decides_in_place(tmp_path):
     """By what the path resolves to, not by its spelling: a file under /proc/self/root is a file."""
     keep = tmp_path / "keep.mp4"

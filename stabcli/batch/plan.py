@@ -126,6 +126,11 @@ def plan_jobs(specs: list[str], out_dir: str, suffix: str = "_stab", ext: str | 
         if any(sep and sep in value for sep in (os.sep, os.altsep, "\0")):
             # "/../../x" wrote outside the -o folder, where -y could replace anything
             raise SettingError(f"{option} {value!r}: a name part, not a path: no {os.sep} in it")
+    from ..io.target import check_output_name
+
+    for option, folder in (("-o", out_dir), ("--transforms", transforms_dir), ("--plot", plot_dir)):
+        if folder:
+            check_output_name(folder, option)  # -o file:///tmp/x/ made a local folder tree "file:/tmp/x"
     check_output_folder(out_dir)
     inputs = expand_inputs(specs)
     planned = [(path, explicit, os.path.abspath(os.path.join(out_dir, output_name(path, suffix, ext))))

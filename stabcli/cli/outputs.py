@@ -46,7 +46,7 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
     Returns ``(video target, stats target or None, taps)``.
     """
     from ..diagnostics.files import diagnostics_wanted, make_taps, title_of
-    from ..io.target import open_fifos, plan_targets
+    from ..io.target import check_output_name, open_fifos, plan_targets
 
     if transforms:
         from ..diagnostics.dump import trace_format
@@ -59,10 +59,11 @@ def plan_outputs(input, output, overwrite, config, stats_json, transforms, plot_
     wanted += diagnostics_wanted(config, transforms, plot_dir, plot_format, show_tracks, compare)
     try:
         if plot_dir:
+            check_output_name(plot_dir, "--plot")  # file:///tmp/p made a local folder tree "file:"
             os.makedirs(plot_dir, exist_ok=True)
         targets = plan_targets(input, wanted, overwrite, reads=[("--motion-file", motion_file)])
     except StabError as e:
-        fail(str(e))
+        fail(str(e), getattr(e, "exit_code", 1))
     except OSError as e:
         fail(f"{plot_dir}: cannot create plot folder ({e.strerror or e})")
     video, stats = targets[0], (targets[1] if stats_json else None)

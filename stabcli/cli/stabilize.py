@@ -204,6 +204,20 @@ def _config(o):
     return config
 
 
+def _refuse_local_protocols(output: str, o) -> None:
+    """``file:``, ``crypto+file://``, ``tee://``, ... as an output: FFmpeg would write a local file past every
+    file rule (the input, -y, a partial file). Refused first, exit 2, before an URL's container is asked for."""
+    from ..io.target import check_output_name
+
+    for role, path in (("-o", output), ("--stats-json", o.stats_json), ("--transforms", o.transforms),
+                       ("--show-tracks", o.show_tracks), ("--compare", o.compare), ("--plot", o.plot_dir)):
+        if path:
+            try:
+                check_output_name(path, role)
+            except StabError as e:
+                fail(str(e), 2)
+
+
 #: Muxers FFmpeg names from an extension that write the container a --format asks for (or its subset).
 SAME_CONTAINER = {"mp4": {"mp4", "mov", "ipod", "3gp", "3g2", "psp", "ismv"}, "matroska": {"matroska", "webm"}}
 
@@ -256,6 +270,7 @@ def _run_one(o, config, given) -> None:
                             live_preset=o.preset if "preset" in given else "auto")
     diag_opts = SinkOptions(copy_audio=False)  # what the overlay videos are written with
     demuxer = {"y4m": "yuv4mpegpipe"}.get(o.input_format, o.input_format)
+    _refuse_local_protocols(output, o)
     if input == "-" and 0 in CLOSED_STD_FDS:
         fail("stdin is closed; pipe a video into it (ffmpeg -i in.mp4 -f nut - | stabilize - -o out.mp4)", 2)
     on_stdout = [flag for flag, path in (("-o", output), ("--stats-json", o.stats_json), ("--transforms", o.transforms))

@@ -158,8 +158,9 @@ def plot(trace, out_dir, ext, title, crop, size, overwrite, stall_timeout):
     """
     from ..diagnostics.dump import read_trace, read_trace_meta
     from ..diagnostics.report import figure_paths, plot_all
-    from ..io.target import open_fifos, plan_targets
+    from ..io.target import check_output_name, open_fifos, plan_targets
 
+    _guarded(check_output_name, out_dir)  # before any folder is made: file:///tmp/p made one called "file:"
     columns = _guarded(read_trace, trace)
     # A trace says what made it (stabcli.diagnostics.dump.trace_meta): nothing to re-type.
     meta = _guarded(read_trace_meta, trace)

@@ -88,7 +88,7 @@ def seekable(target) -> bool:
     """
     if not isinstance(target, str):
         return False
-    if target == "-" or target.startswith("pipe:") or _is_url(target):
+    if target == "-" or _is_url(target):  # a file called pipe:1 is a file, as every output name is
         return False
     try:
         return stat.S_ISREG(os.stat(target).st_mode)
@@ -193,7 +193,7 @@ def plan_output(target: str, opts, given=(), label: str | None = None) -> Output
 
     Parameters
     ----------
-    target : a file, ``-`` (or ``pipe:1``), an URL or a device/FIFO path.
+    target : a file, ``-``, an URL or a device/FIFO path.
     opts : the :class:`~stabcli.io.sinks.SinkOptions`.
     given : the settings the user gave explicitly (``"crf"``, ``"preset"``): an
         encoder that cannot honour one of them is refused (:class:`SettingError`)
@@ -203,7 +203,7 @@ def plan_output(target: str, opts, given=(), label: str | None = None) -> Output
     if not isinstance(target, str):  # a file object (stdout, a FIFO, a device): written as a stream
         name = getattr(target, "name", None)
         label = label or (name if isinstance(name, str) else "output")
-        target = "pipe:1"
+        target = "-"
     label = label or target
     muxer = _muxer(target, opts.format, label)
     if muxer in _MANY_FILES and not _is_url(target):

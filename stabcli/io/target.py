@@ -69,6 +69,45 @@ def is_url(spec: str) -> bool:
     return _is_url(spec)
 
 
+#: The FFmpeg protocols an output URL may name: network streams. Any other writes on this machine behind
+#: every file rule (no input check, no -y, no partial file): ``file://``, ``crypto+file://``, ``async://``,
+#: ``tee://``, ``md5://`` open the local path after the scheme, ``pipe://`` and ``fd://`` a descriptor.
+NETWORK_SCHEMES = frozenset({
+    "udp", "udplite", "rtp", "srtp", "tcp", "tls", "unix", "sctp", "srt", "rist", "zmq", "prompeg",
+    "http", "https", "ftp", "sftp", "icecast", "gopher", "gophers", "rtsp", "rtsps",
+    "rtmp", "rtmpe", "rtmps", "rtmpt", "rtmpte", "rtmpts"})
+
+
+def check_output_name(spec: str, role: str = "-o") -> None:
+    """Refuse an output FFmpeg would write as a local file past the file rules, before any work.
+
+    ``file:`` (``file://PATH``, ``file:PATH``) is FFmpeg's spelling of a local file:
+    the path itself is checked like any other (never the input, -y, a partial file).
+    An URL (``scheme://``) must be a network stream (:data:`NETWORK_SCHEMES`, each
+    part of a nested ``a+b://``). Other names with a colon (``pipe:1``, ``tee:a``)
+    are local file names, written as such through a partial file, as inputs are read.
+
+    Raises
+    ------
+    SettingError : one line naming the output and the option, exit 2.
+    """
+    from ..errors import SettingError
+
+    spec = os.fspath(spec)
+    where = f"{spec} ({role})" if role != "-o" else spec
+    if spec[:5].lower() == "file:":
+        plain = spec[5:]
+        if plain.startswith("//"):
+            plain = plain[2:]
+        raise SettingError(f"{where}: for a local file give its path itself, without file: ({plain or '.'})")
+    if is_url(spec):
+        scheme = spec.split(":", 1)[0].lower()
+        if not all(part in NETWORK_SCHEMES for part in scheme.split("+")):
+            raise SettingError(f"{where}: {scheme}:// is not a network stream (FFmpeg would write on this machine "
+                               f"past the output checks); give a file path, - for stdout, or an URL such as "
+                               f"udp://, srt://, rtmp://")
+
+
 def _link_chain(path: str, max_hops: int = 40) -> list[str]:
     """``path`` and every path its symbolic links lead to, as absolute paths (magic /proc links included)."""
     chain = [os.path.abspath(path)]
@@ -405,11 +444,13 @@ def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwri
 
     Raises
     ------
-    StabError : one line naming the path and the option it came from.
+    StabError : one line naming the path and the option it came from (SettingError, exit 2, for an
+        output FFmpeg would write past these rules: :func:`check_output_name`).
     """
     targets: list[Target] = []
     for role, path in outputs:
         path = os.fspath(path)
+        check_output_name(path, role)
         where = f"{path} ({role})" if role != "-o" else path
         in_place = written_in_place(path)
         for other in targets:
