@@ -765,6 +765,23 @@ def test_detect_and_plot_through_proc_obey_the_file_rules(tmp_path, clip, saved_
     assert leftovers(tmp_path) == [] and leftovers(tmp_path / "kp") == []
 
 
+def test_a_folder_renamed_mid_run_names_where_the_finished_file_is(tmp_path):
+    """The error said only "cannot put the finished file in place (No such file or directory)"."""
+    folder = tmp_path / "od1"
+    folder.mkdir()
+    target = plan_targets(None, [("-o", str(folder / "o.mp4"))], False)[0]
+    with open(target.write_path, "wb") as f:
+        f.write(b"finished frames")
+    partial_name = os.path.basename(target.write_path)
+    folder.rename(tmp_path / "od1moved")
+    with pytest.raises(StabError) as e:
+        target.commit()
+    moved = tmp_path / "od1moved" / partial_name
+    assert str(e.value) == (f"{folder / 'o.mp4'}: cannot put the finished file in place: its folder was moved "
+                            f"or removed while this run was writing; the finished file is {moved}")
+    assert moved.read_bytes() == b"finished frames"
+
+
 # --- 5. a failing diagnostics output never costs the video ---------------------------------------
 
 def test_a_failing_figure_is_named_and_the_video_stays(tmp_path, clip):

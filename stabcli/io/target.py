@@ -330,6 +330,9 @@ class Target:
     #: seconds a FIFO's reader may take to come, then to take each write (None: for ever); the run's,
     #: set by :func:`open_fifos`
     stall_timeout_s: float | None = STALL_TIMEOUT_S
+    #: (st_dev, st_ino) of the folder the partial file is written in, when it was checked: found again
+    #: beside its old name should it be renamed mid-run (:meth:`_moved_partial`)
+    folder_id: tuple[int, int] | None = None
 
     @property
     def write_path(self) -> str:
@@ -394,8 +397,30 @@ class Target:
         try:
             os.replace(partial, path)
         except OSError as e:
+            if e.errno == errno.ENOENT and not os.path.lexists(partial):
+                # The folder was renamed or removed while this run wrote: the finished file went with it.
+                raise StabError(f"{path}: cannot put the finished file in place: its folder was moved or removed "
+                                f"while this run was writing; the finished file is {self._moved_partial(partial)}"
+                                ) from None
             self.discard()
             raise StabError(f"{path}: cannot put the finished file in place ({write_reason(e)})") from None
+
+    def _moved_partial(self, partial: str) -> str:
+        """Where the partial file is now its folder was renamed: the folder is looked for beside its old
+        name (``od1`` renamed ``od1moved``), by its identity; else the partial file's name, to look for."""
+        folder, name = os.path.split(partial)
+        if self.folder_id is not None:
+            try:
+                with os.scandir(os.path.dirname(folder)) as entries:
+                    for entry in entries:
+                        if entry.is_dir(follow_symlinks=False):
+                            st = entry.stat(follow_symlinks=False)
+                            moved = os.path.join(entry.path, name)
+                            if (st.st_dev, st.st_ino) == self.folder_id and os.path.lexists(moved):
+                                return moved
+            except OSError:
+                pass
+        return f"the hidden {name}, in that folder wherever it went"
 
     def _keep_beside(self, partial: str, why: str) -> str:
         folder, name = os.path.split(self.path)
@@ -466,6 +491,7 @@ def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwri
         if not in_place:
             _check_file(target, where)
             target.checked = _identity(path)
+            target.folder_id = file_id(os.path.dirname(target.write_path))
         targets.append(target)
     return targets
 
