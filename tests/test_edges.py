@@ -627,6 +627,161 @@ def test_dev_stdout_redirected_to_a_file_is_written_in_place(tmp_path, clip):
     assert not written_in_place(str(tmp_path / "plain.mp4"))
 
 
+# --- 4b. FFmpeg's local spellings and /proc paths obey the file rules ----------------------------
+
+def _container(path) -> str:
+    with av.open(str(path)) as c:
+        return c.format.name
+
+
+@pytest.mark.parametrize("option", ["-o", "--compare", "--show-tracks", "--transforms", "--stats-json"])
+def test_a_file_url_output_is_refused_before_any_work(tmp_path, clip, option):
+    """``-o file://$PWD/victim.mp4`` skipped every file rule (an URL): FFmpeg overwrote the input,
+    and an existing file without -y. Now refused with the plain path to give instead, exit 2."""
+    victim = tmp_path / ("victim.csv" if option == "--transforms" else
+                         "victim.json" if option == "--stats-json" else "victim.mp4")
+    victim.write_bytes(clip.read_bytes())
+    inp = tmp_path / "in.mp4"
+    inp.write_bytes(clip.read_bytes())
+    before = sorted(os.listdir(tmp_path))
+    for spelling in (f"file://{victim}", f"file:{victim}", f"file:{victim.name}", f"FILE://{victim}"):
+        args = ["-o", spelling] if option == "-o" else ["-o", tmp_path / "out.mp4", option, spelling]
+        res = cli(victim if option == "-o" else inp, *args, "-q", cwd=tmp_path)
+        assert res.returncode == 2, res.stderr
+        line = one_error(res.stderr)
+        assert "for a local file give its path itself, without file:" in line and spelling in line, line
+    assert sha(victim) == sha(clip) and sorted(os.listdir(tmp_path)) == before
+
+
+@pytest.mark.parametrize("url", ["crypto+file://{}", "async://{}", "tee://{}", "md5://{}", "cache://{}",
+                                 "subfile://{}", "concat://{}", "pipe://1", "fd://1", "nosuch://{}"])
+def test_output_urls_ffmpeg_writes_on_this_machine_are_refused(tmp_path, clip, url):
+    """Only network streams may be output URLs: the others open a local file or descriptor past the checks."""
+    victim = tmp_path / "victim.mp4"
+    victim.write_bytes(clip.read_bytes())
+    res = cli(clip, "-o", url.format(victim), "-q")
+    assert res.returncode == 2 and "is not a network stream" in one_error(res.stderr), res.stderr
+    assert sha(victim) == sha(clip) and os.listdir(tmp_path) == ["victim.mp4"]
+
+
+def test_names_with_a_protocol_but_no_slashes_are_local_files(tmp_path, clip):
+    """``tee:victim.mp4`` is a file of that name (as an input of that name is read), never victim.mp4."""
+    victim = tmp_path / "victim.mp4"
+    victim.write_bytes(clip.read_bytes())
+    for name in ("tee:victim.mp4", "crypto:victim.mp4", "pipe:1.mp4"):
+        res = cli(victim, "-o", name, "-q", cwd=tmp_path)
+        assert res.returncode == 0, res.stderr
+        assert probe(tmp_path / name)["frames"] == N
+    res = cli(victim, "-o", "pipe:1", "-q", cwd=tmp_path)  # a name like any other: no extension, no container
+    assert res.returncode == 2 and one_error(res.stderr).endswith(
+        "-o pipe:1: no extension to choose the container by; add one (.mp4, .mkv, .mov, .ts, .nut) or name "
+        "it with --format"), res.stderr
+    assert sha(victim) == sha(clip) and leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("option", ["-o", "--transforms", "--plot"])
+def test_a_batch_into_a_file_url_folder_is_refused_and_makes_no_folder(tmp_path, clip, option):
+    """``-o file:///tmp/x/`` made a local folder tree called ``file:`` and wrote there."""
+    args = ["-o", f"file://{tmp_path}/x/"] if option == "-o" else ["-o", tmp_path / "out", option,
+                                                                   f"file://{tmp_path}/x"]
+    (tmp_path / "in").mkdir()
+    inputs = [tmp_path / "in" / "a.mp4", tmp_path / "in" / "b.mp4"]
+    for path in inputs:
+        path.write_bytes(clip.read_bytes())
+    res = cli(*inputs, *args, "-q", cwd=tmp_path)
+    assert res.returncode == 2 and "without file:" in one_error(res.stderr), res.stderr
+    assert os.listdir(tmp_path) == ["in"] and sorted(os.listdir(tmp_path / "in")) == ["a.mp4", "b.mp4"]
+
+
+def test_detect_and_plot_refuse_a_file_url(tmp_path, clip, saved_trace):
+    res = toolbox("detect", clip, "-o", f"file://{tmp_path}/m.json", "-q")
+    assert res.returncode == 2 and "without file:" in one_error(res.stderr), res.stderr
+    res = toolbox("plot", saved_trace, "-o", f"file://{tmp_path}/plots")
+    assert res.returncode == 2 and "without file:" in one_error(res.stderr), res.stderr
+    assert os.listdir(tmp_path) == [] and not os.path.exists("file:")
+
+
+def test_what_a_path_finally_is_decides_in_place(tmp_path):
+    """By what the path resolves to, not by its spelling: a file under /proc/self/root is a file."""
+    keep = tmp_path / "keep.mp4"
+    keep.write_bytes(b"kept")
+    link = tmp_path / "lnk.mp4"
+    os.symlink(f"/proc/self/root{keep}", link)
+    for path in (f"/proc/self/root{keep}", str(link), f"/proc/self/root{tmp_path}/new.mp4"):
+        assert not written_in_place(path), path
+    assert written_in_place("/dev/null") and written_in_place("/proc/self/fd/0") and written_in_place("/dev/fd/0")
+
+
+@pytest.mark.parametrize("how", ["proc", "link"])
+@pytest.mark.parametrize("option", ["-o", "--compare", "--transforms"])
+def test_a_file_reached_through_proc_obeys_the_file_rules(tmp_path, clip, option, how):
+    """``-o /proc/self/cwd/keep.mp4`` (or a link into /proc) replaced keep.mp4 without -y, in place, as NUT."""
+    keep = tmp_path / ("keep.csv" if option == "--transforms" else "keep.mp4")
+    keep.write_bytes(b"keep me")
+    if how == "proc":
+        name = f"/proc/self/cwd/{keep.name}"
+    else:
+        name = "lnk" + keep.suffix
+        os.symlink(f"/proc/self/cwd/{keep.name}", tmp_path / name)
+    args = ["-o", name] if option == "-o" else ["-o", "out.mp4", option, name]
+    res = cli(clip, *args, "-q", cwd=tmp_path)
+    assert res.returncode == 1 and "already exists (use -y to overwrite)" in one_error(res.stderr), res.stderr
+    assert keep.read_bytes() == b"keep me"
+    res = cli(clip, *args, "-q", "-y", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    written = tmp_path / name if how == "link" else keep  # -y replaces a link as it is, as for any link
+    if option == "--transforms":
+        assert written.read_bytes() != b"keep me" and b"," in written.read_bytes()
+    else:
+        assert _container(written).startswith("mov,mp4") and probe(written)["frames"] == N
+    assert leftovers(tmp_path) == []
+
+
+@pytest.mark.skipif(not os.access("/dev/shm", os.W_OK), reason="no writable /dev/shm")
+def test_a_file_in_dev_shm_is_a_file(tmp_path, clip):
+    out = pathlib.Path(f"/dev/shm/stabcli-test-{os.getpid()}.mp4")
+    try:
+        out.write_bytes(b"keep me")
+        res = cli(clip, "-o", out, "-q")
+        assert res.returncode == 1 and "already exists" in one_error(res.stderr) and out.read_bytes() == b"keep me"
+        res = cli(clip, "-o", out, "-q", "-y")
+        assert res.returncode == 0 and _container(out).startswith("mov,mp4"), res.stderr
+    finally:
+        out.unlink(missing_ok=True)
+
+
+def test_detect_and_plot_through_proc_obey_the_file_rules(tmp_path, clip, saved_trace):
+    motion = f"/proc/self/root{tmp_path}/m.json"
+    assert toolbox("detect", clip, "-o", motion, "-q").returncode == 0
+    before = sha(tmp_path / "m.json")
+    res = toolbox("detect", clip, "-o", motion, "-q")
+    assert res.returncode == 1 and "already exists (use -y" in one_error(res.stderr), res.stderr
+    plots = f"/proc/self/root{tmp_path}/kp"
+    assert toolbox("plot", saved_trace, "-o", plots).returncode == 0
+    figure = sha(tmp_path / "kp" / "motion.png")
+    res = toolbox("plot", saved_trace, "-o", plots)
+    assert res.returncode == 1 and "already exists (use -y" in one_error(res.stderr), res.stderr
+    assert sha(tmp_path / "m.json") == before and sha(tmp_path / "kp" / "motion.png") == figure
+    assert leftovers(tmp_path) == [] and leftovers(tmp_path / "kp") == []
+
+
+def test_a_folder_renamed_mid_run_names_where_the_finished_file_is(tmp_path):
+    """The error said only "cannot put the finished file in place (No such file or directory)"."""
+    folder = tmp_path / "od1"
+    folder.mkdir()
+    target = plan_targets(None, [("-o", str(folder / "o.mp4"))], False)[0]
+    with open(target.write_path, "wb") as f:
+        f.write(b"finished frames")
+    partial_name = os.path.basename(target.write_path)
+    folder.rename(tmp_path / "od1moved")
+    with pytest.raises(StabError) as e:
+        target.commit()
+    moved = tmp_path / "od1moved" / partial_name
+    assert str(e.value) == (f"{folder / 'o.mp4'}: cannot put the finished file in place: its folder was moved "
+                            f"or removed while this run was writing; the finished file is {moved}")
+    assert moved.read_bytes() == b"finished frames"
+
+
 # --- 5. a failing diagnostics output never costs the video ---------------------------------------
 
 def test_a_failing_figure_is_named_and_the_video_stays(tmp_path, clip):

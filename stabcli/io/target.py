@@ -15,10 +15,12 @@ overlay videos are all :class:`Target` objects, planned together by
   the name, which fails if one appeared meanwhile; with ``-y``, the file
   replaced must still be the one that was checked. Otherwise this run's file
   is kept beside it under a visible name, and the error says where;
-* devices, FIFOs, sockets, anything under ``/dev`` or ``/proc`` and links to
-  them (``/dev/stdout``, a link to ``/proc/self/fd/1``) are written in place,
-  never replaced: renaming onto ``/dev/stdout`` would replace the link itself
-  with a regular file;
+* devices, FIFOs, sockets and a process's open files (``/dev/stdout``,
+  ``/dev/fd/3``, a link to ``/proc/self/fd/1``) are written in place, never
+  replaced: renaming onto ``/dev/stdout`` would replace the link itself with a
+  regular file. What counts is what the path finally is, not how it is
+  spelled: a regular file reached through ``/proc/self/cwd``, ``/dev/shm`` or a
+  link into ``/proc`` is a file like any other;
 * a FIFO is opened only once a program has it open to read, waiting at most
   the run's stall timeout (:func:`open_fifo_writer`): a plain open would wait
   for ever. The CLI opens the FIFOs of its diagnostics when it plans them
@@ -33,6 +35,7 @@ from __future__ import annotations
 import errno
 import hashlib
 import os
+import re
 import stat
 import time
 from dataclasses import dataclass
@@ -50,8 +53,9 @@ WRITE_REASONS = {
     errno.EIO: "input/output error (failing disk or lost network share?)",
 }
 
-#: Folders whose entries are kernel objects, written as they are and never renamed onto.
-_KERNEL_DIRS = ("/dev/", "/proc/", "/sys/")
+#: A process's open file as a path (``/proc/self/fd/1``, ``/proc/PID/task/TID/fd/3``; ``/dev/stdout`` and
+#: ``/dev/fd/N`` are links to one): the stream the caller gave, written as it is, whatever it leads to.
+_FD_LINK = re.compile(r"^/proc/(?:self|thread-self|\d+)(?:/task/\d+)?/fd/\d+$")
 
 
 def write_reason(e: BaseException) -> str:
@@ -63,6 +67,45 @@ def is_url(spec: str) -> bool:
     from .sources import is_url as _is_url
 
     return _is_url(spec)
+
+
+#: The FFmpeg protocols an output URL may name: network streams. Any other writes on this machine behind
+#: every file rule (no input check, no -y, no partial file): ``file://``, ``crypto+file://``, ``async://``,
+#: ``tee://``, ``md5://`` open the local path after the scheme, ``pipe://`` and ``fd://`` a descriptor.
+NETWORK_SCHEMES = frozenset({
+    "udp", "udplite", "rtp", "srtp", "tcp", "tls", "unix", "sctp", "srt", "rist", "zmq", "prompeg",
+    "http", "https", "ftp", "sftp", "icecast", "gopher", "gophers", "rtsp", "rtsps",
+    "rtmp", "rtmpe", "rtmps", "rtmpt", "rtmpte", "rtmpts"})
+
+
+def check_output_name(spec: str, role: str = "-o") -> None:
+    """Refuse an output FFmpeg would write as a local file past the file rules, before any work.
+
+    ``file:`` (``file://PATH``, ``file:PATH``) is FFmpeg's spelling of a local file:
+    the path itself is checked like any other (never the input, -y, a partial file).
+    An URL (``scheme://``) must be a network stream (:data:`NETWORK_SCHEMES`, each
+    part of a nested ``a+b://``). Other names with a colon (``pipe:1``, ``tee:a``)
+    are local file names, written as such through a partial file, as inputs are read.
+
+    Raises
+    ------
+    SettingError : one line naming the output and the option, exit 2.
+    """
+    from ..errors import SettingError
+
+    spec = os.fspath(spec)
+    where = f"{spec} ({role})" if role != "-o" else spec
+    if spec[:5].lower() == "file:":
+        plain = spec[5:]
+        if plain.startswith("//"):
+            plain = plain[2:]
+        raise SettingError(f"{where}: for a local file give its path itself, without file: ({plain or '.'})")
+    if is_url(spec):
+        scheme = spec.split(":", 1)[0].lower()
+        if not all(part in NETWORK_SCHEMES for part in scheme.split("+")):
+            raise SettingError(f"{where}: {scheme}:// is not a network stream (FFmpeg would write on this machine "
+                               f"past the output checks); give a file path, - for stdout, or an URL such as "
+                               f"udp://, srt://, rtmp://")
 
 
 def _link_chain(path: str, max_hops: int = 40) -> list[str]:
@@ -80,20 +123,33 @@ def _link_chain(path: str, max_hops: int = 40) -> list[str]:
 def written_in_place(path: str) -> bool:
     """Stdout, an URL, or a path that must be written as it is, never through a partial file renamed onto it.
 
-    That is a device, a FIFO or a socket (``/dev/null``, ``mkfifo`` pipes), or
-    a path that is, or leads through links to, ``/dev``, ``/proc`` or ``/sys``
-    (``/dev/stdout`` redirected to a file is a link to one; replacing it would
-    replace the link).
+    That is what the path finally is, links followed (magic ``/proc`` links
+    too), not where it is spelled: a device, a FIFO or a socket (``/dev/null``,
+    ``mkfifo`` pipes), or an open file descriptor of this process
+    (``/dev/stdout``, ``/dev/fd/3``, ``/proc/self/fd/1``, or a link to one),
+    whatever it leads to: redirected to a file it is the caller's stream, and
+    replacing it would replace the link. A regular file or a new name is a
+    file, however it is reached (``/proc/self/cwd/x.mp4``, ``/dev/shm/x.mp4``,
+    a link into ``/proc``): ``-y``, a partial file, the container from its name.
     """
     if path == "-" or is_url(path):
         return True
-    if os.path.exists(path) and any(p.startswith(_KERNEL_DIRS) for p in _link_chain(path)):
+    if os.path.exists(path) and any(_FD_LINK.match(_canonical(p)) for p in _link_chain(path)):
         return True
     try:
         mode = os.stat(path).st_mode
     except (OSError, ValueError):
         return False
     return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def _canonical(path: str) -> str:
+    """``path`` with its folder resolved (``/dev/fd/1`` -> ``/proc/PID/fd/1``) and its last part kept as it is."""
+    d, name = os.path.split(path)
+    try:
+        return os.path.join(os.path.realpath(d or "."), name)
+    except (OSError, ValueError):
+        return path
 
 
 def is_fifo(path: str) -> bool:
@@ -274,6 +330,9 @@ class Target:
     #: seconds a FIFO's reader may take to come, then to take each write (None: for ever); the run's,
     #: set by :func:`open_fifos`
     stall_timeout_s: float | None = STALL_TIMEOUT_S
+    #: (st_dev, st_ino) of the folder the partial file is written in, when it was checked: found again
+    #: beside its old name should it be renamed mid-run (:meth:`_moved_partial`)
+    folder_id: tuple[int, int] | None = None
 
     @property
     def write_path(self) -> str:
@@ -338,8 +397,30 @@ class Target:
         try:
             os.replace(partial, path)
         except OSError as e:
+            if e.errno == errno.ENOENT and not os.path.lexists(partial):
+                # The folder was renamed or removed while this run wrote: the finished file went with it.
+                raise StabError(f"{path}: cannot put the finished file in place: its folder was moved or removed "
+                                f"while this run was writing; the finished file is {self._moved_partial(partial)}"
+                                ) from None
             self.discard()
             raise StabError(f"{path}: cannot put the finished file in place ({write_reason(e)})") from None
+
+    def _moved_partial(self, partial: str) -> str:
+        """Where the partial file is now its folder was renamed: the folder is looked for beside its old
+        name (``od1`` renamed ``od1moved``), by its identity; else the partial file's name, to look for."""
+        folder, name = os.path.split(partial)
+        if self.folder_id is not None:
+            try:
+                with os.scandir(os.path.dirname(folder)) as entries:
+                    for entry in entries:
+                        if entry.is_dir(follow_symlinks=False):
+                            st = entry.stat(follow_symlinks=False)
+                            moved = os.path.join(entry.path, name)
+                            if (st.st_dev, st.st_ino) == self.folder_id and os.path.lexists(moved):
+                                return moved
+            except OSError:
+                pass
+        return f"the hidden {name}, in that folder wherever it went"
 
     def _keep_beside(self, partial: str, why: str) -> str:
         folder, name = os.path.split(self.path)
@@ -388,11 +469,13 @@ def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwri
 
     Raises
     ------
-    StabError : one line naming the path and the option it came from.
+    StabError : one line naming the path and the option it came from (SettingError, exit 2, for an
+        output FFmpeg would write past these rules: :func:`check_output_name`).
     """
     targets: list[Target] = []
     for role, path in outputs:
         path = os.fspath(path)
+        check_output_name(path, role)
         where = f"{path} ({role})" if role != "-o" else path
         in_place = written_in_place(path)
         for other in targets:
@@ -408,6 +491,7 @@ def plan_targets(input_spec: str | None, outputs: list[tuple[str, str]], overwri
         if not in_place:
             _check_file(target, where)
             target.checked = _identity(path)
+            target.folder_id = file_id(os.path.dirname(target.write_path))
         targets.append(target)
     return targets
 
