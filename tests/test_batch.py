@@ -329,3 +329,59 @@ def test_local_dask_cluster_writes_every_output(tmp_path, clips):
     for name in os.listdir(out):
         assert probe(out / name)["frames"] == N
     assert "cannot open as video" in row(text, str(clips / "broken.mp4"))
+
+
+@pytest.mark.parametrize("address", ["foo", "http://127.0.0.1:1", "inproc://x", "tcp://[::1", "tls://127.0.0.1:8786",
+                                     "ucx://127.0.0.1:8786", "", "tcp://127.0.0.1:99999", "tcp://127.0.0.1:0",
+                                     "tcp://host:port", "tcp://a b:1", "tcp://1.2.3.4:1/path"])
+def test_cluster_refuses_a_malformed_address_before_any_work(tmp_path, clips, address):
+    """Dask answered these with a traceback (exit 1) after the output folder was made; '' ran the batch
+    here instead; a port out of range waited the connect timeout and then said "cannot reach"."""
+    pytest.importorskip("distributed")
+    t0 = time.monotonic()
+    code, text = run_cli(clips, "-o", f"{tmp_path}/out/", "--cluster", address, "-q")
+    assert code == 2 and "--cluster" in text and len(text.strip().splitlines()) == 1, text
+    assert "Traceback" not in text and not (tmp_path / "out").exists()
+    assert time.monotonic() - t0 < 3
+
+
+def test_cluster_address_is_refused_in_a_single_run_even_empty(tmp_path, clips):
+    code, text = run_cli(clips / "a.mp4", "-o", tmp_path / "one.mp4", "--cluster", "")
+    assert code == 2 and "--cluster" in text and not (tmp_path / "one.mp4").exists()
+
+
+def test_cluster_nobody_listens_on_leaves_no_output_folder(tmp_path, clips):
+    pytest.importorskip("distributed")
+    code, text = run_cli(clips, "-o", f"{tmp_path}/out/", "--cluster", "tcp://127.0.0.1:1", "-q")
+    assert code == 1 and "cannot reach the Dask scheduler" in text and len(text.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT", "SIGHUP"])
+def test_cluster_without_workers_says_so_and_a_signal_ends_the_batch(tmp_path, clips, sig):
+    """With no worker the tasks never start: SIGTERM, SIGINT and SIGHUP were ignored (the batch waited for
+    them for ever after setting the stop flag); only SIGKILL ended it."""
+    distributed = pytest.importorskip("distributed")
+    out = tmp_path / "out"
+    with distributed.LocalCluster(n_workers=0, host="127.0.0.1", dashboard_address=None) as cluster:
+        proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(clips), "-o", f"{out}/", "--cluster",
+                                 cluster.scheduler_address], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                start_new_session=True, preexec_fn=default_sigint)
+        watch = StderrWatch(proc)
+        try:
+            assert watch.wait_for("has no workers yet; waiting", timeout=30), watch.finish()
+            assert watch.wait_for(r"batch: +0%", timeout=30)
+            time.sleep(1.0)  # the bar is drawn just before the tasks are submitted: past that, into the wait
+            t0 = time.monotonic()
+            proc.send_signal(getattr(signal, sig))
+            err = watch.finish(timeout=15)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 130, err
+    assert time.monotonic() - t0 < 10
+    assert "Traceback" not in err
+    for name in ("a.mp4", "b.mov", "c.mkv"):
+        assert "not started" in row(err, str(clips / name))
+    assert os.listdir(out) == []

@@ -27,7 +27,7 @@ Progress goes to an *observer* (``started(i, total_frames)``,
 is :class:`stabcli.cli.display.BatchDisplay` (tqdm), :class:`NullObserver` the default.
 """
 
-from .cluster import run_on_cluster
+from .cluster import check_address, connect, run_on_cluster, worker_count
 from .job import JobResult, NullObserver, run_job
 from .local import run_local
 from .plan import VIDEO_EXTS, BatchSettings, Job, expand_inputs, is_batch, output_name, plan_jobs
@@ -35,4 +35,4 @@ from .resume import declared_frames, output_is_complete, playable_frames
 
 __all__ = ["BatchSettings", "Job", "JobResult", "NullObserver", "VIDEO_EXTS", "declared_frames", "expand_inputs",
            "is_batch", "output_is_complete", "output_name", "plan_jobs", "playable_frames", "run_job", "run_local",
-           "run_on_cluster"]
+           "run_on_cluster", "check_address", "connect", "worker_count"]

@@ -32,18 +32,30 @@ def run_batch(inputs, output, settings, transforms, plot_dir, suffix, out_ext, n
     by_ext = {os.path.splitext(j.output)[1].lower(): j.output for j in jobs}
     check_outputs([(f"--ext {out_ext}" if out_ext else f"{path}", path, None) for path in by_ext.values()],
                   settings.sink_opts, given, quiet)
+    # The scheduler before any folder is made: one that cannot be reached leaves nothing behind.
+    client = None
+    if cluster:
+        try:
+            client = batch.connect(cluster)
+        except StabError as e:
+            fail(str(e))
+        if batch.worker_count(client) == 0:
+            # Said, not refused: an adaptive or queued cluster gets its workers after the client connects.
+            say(f"stabilize: the cluster at {cluster} has no workers yet; waiting for one (Ctrl-C stops)")
     try:
         for folder in filter(None, (output, transforms, plot_dir)):
             os.makedirs(folder, exist_ok=True)
-    except StabError as e:
-        fail(str(e))
-    except OSError as e:
+    except (StabError, OSError) as e:
+        if client is not None:
+            client.close()
+        if isinstance(e, StabError):
+            fail(str(e))
         fail(f"{e.filename or output}: {e.strerror or e}")
     display = None if quiet else BatchDisplay(jobs, file=QuietStderr())
     t0 = time.perf_counter()
     try:
-        if cluster:
-            results, interrupted = batch.run_on_cluster(jobs, settings, cluster, observer=display)
+        if client is not None:
+            results, interrupted = batch.run_on_cluster(jobs, settings, client, observer=display)
         else:
             results, interrupted = batch.run_local(jobs, settings, n_jobs, observer=display)
     except StabError as e:

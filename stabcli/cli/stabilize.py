@@ -157,7 +157,8 @@ def main(**options):
 
     if batch.is_batch(list(o.inputs), o.output):
         sys.exit(_run_batch(o, config, given))
-    batch_only = {"--jobs": o.n_jobs, "--ext": o.out_ext, "--skip-existing": o.skip_existing, "--cluster": o.cluster}
+    batch_only = {"--jobs": o.n_jobs, "--ext": o.out_ext, "--skip-existing": o.skip_existing,
+                  "--cluster": o.cluster is not None}  # --cluster '' too: given, it is not ignored
     if any(batch_only.values()):
         names = ", ".join(k for k, v in batch_only.items() if v)
         raise click.UsageError(f"{names}: only for a batch (several inputs, a folder, or -o FOLDER/)")
@@ -227,6 +228,12 @@ def _run_batch(o, config, given) -> int:
 
     if o.transforms == "-":
         raise click.UsageError("--transforms -: a batch writes one trace per file; give a folder")
+    cluster = o.cluster
+    if cluster is not None:  # '' included: refused, not taken for "run here"
+        try:
+            cluster = batch.check_address(cluster)
+        except ValueError as e:
+            fail(f"--cluster {o.cluster!r}: {e}", 2)
     batch_opts = {"--format": o.out_format, "--input-format": o.input_format, "--size": o.size,
                   "--pix-fmt": o.pix_fmt, "--fps": o.fps, "--live": o.live, "--realtime": o.realtime,
                   "--stats": o.show_stats, "--stats-json": o.stats_json, "--show-tracks": o.show_tracks,
@@ -240,7 +247,7 @@ def _run_batch(o, config, given) -> int:
                                    skip_existing=o.skip_existing, max_frames=o.max_frames, plot_format=o.plot_format,
                                    stall_timeout_s=o.stall_timeout or None)
     return run_batch(list(o.inputs), o.output, settings, o.transforms, o.plot_dir, o.suffix, o.out_ext, o.n_jobs,
-                     o.cluster, o.quiet, given)
+                     cluster, o.quiet, given)
 
 
 def _run_one(o, config, given) -> None:
