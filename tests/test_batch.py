@@ -385,3 +385,72 @@ def test_cluster_without_workers_says_so_and_a_signal_ends_the_batch(tmp_path, c
     for name in ("a.mp4", "b.mov", "c.mkv"):
         assert "not started" in row(err, str(clips / name))
     assert os.listdir(out) == []
+
+
+def test_cluster_stop_finalises_the_running_file_and_cancels_the_rest(tmp_path):
+    """A stop on a cluster batch: the file a worker is on finalises (kept, exit 130), the rest never start."""
+    distributed = pytest.importorskip("distributed")
+    src = tmp_path / "in"
+    src.mkdir()
+    long, _ = shaky_clip(600, (320, 180), FPS, shake_px=3.0, seed=9)
+    write_clip(str(src / "x.mp4"), long, FPS)
+    for name in ("y.mp4", "z.mp4"):
+        shutil.copyfile(src / "x.mp4", src / name)
+    out = tmp_path / "out"
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--cluster",
+                                 cluster.scheduler_address], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                start_new_session=True, preexec_fn=default_sigint)
+        watch = StderrWatch(proc)
+        try:
+            deadline = time.monotonic() + 60
+            def writing() -> bool:  # no progress comes back from a cluster: the partial file is the clock
+                names = os.listdir(out) if out.is_dir() else []
+                return any(".partial." in n and os.path.getsize(out / n) > 0 for n in names)
+            while time.monotonic() < deadline and not writing():
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGTERM)
+            err = watch.finish(timeout=40)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    assert "interrupted" in row(err, str(src / "x.mp4"))
+    assert "not started" in row(err, str(src / "y.mp4")) and "not started" in row(err, str(src / "z.mp4"))
+    assert sorted(os.listdir(out)) == ["x_stab.mp4"], os.listdir(out)
+    assert 0 < probe(out / "x_stab.mp4")["frames"] < 600
+
+
+def test_cluster_rerun_after_a_worker_died_leaves_no_partial_of_the_dead_one(tmp_path):
+    """The scheduler ran the file again on a new worker and the rerun succeeded, but the killed worker's
+    .x_stab.partial.PID.mp4 stayed in the output folder."""
+    distributed = pytest.importorskip("distributed")
+    src = tmp_path / "in"
+    src.mkdir()
+    clip, _ = shaky_clip(300, (320, 180), FPS, shake_px=3.0, seed=9)
+    write_clip(str(src / "x.mp4"), clip, FPS)
+    out = tmp_path / "out"
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--cluster",
+                                 cluster.scheduler_address], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        watch = StderrWatch(proc)
+        try:
+            deadline, pid = time.monotonic() + 60, None
+            while time.monotonic() < deadline and pid is None:
+                names = os.listdir(out) if out.is_dir() else []
+                pid = next((int(n.split(".")[-2]) for n in names if ".partial." in n), None)
+                time.sleep(0.02)
+            assert pid is not None, watch.finish()
+            os.kill(pid, signal.SIGKILL)  # the worker process, mid-file; its nanny starts another
+            err = watch.finish(timeout=90)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 0, err
+    assert sorted(os.listdir(out)) == ["x_stab.mp4"], os.listdir(out)
+    assert probe(out / "x_stab.mp4")["frames"] == 300

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import ipaddress
+import os
 import re
+import socket
 import time
 import uuid
 
 from ..errors import StabError
 from .job import REPORT_INTERVAL_S, JobResult, NullObserver, run_job
-from .local import ORPHAN_GRACE_S, _outcome
+from .local import ORPHAN_GRACE_S, _outcome, _salvage
 from .plan import BatchSettings, Job
 
 #: Seconds a stopped batch waits for the files already running on workers to finalise.
@@ -99,10 +101,55 @@ def worker_count(client) -> int | None:
         return None
 
 
-def _cluster_task(job: Job, settings: BatchSettings, stop_name: str) -> JobResult:
-    """One file on a Dask worker; the stop flag is a named distributed.Event, polled at most every 0.25 s."""
-    from distributed import Event
+def _attempts_name(stop_name: str, job: Job) -> str:
+    return f"{stop_name}-attempts-{job.index}"
 
+
+def _attempts(variable) -> list:
+    """``(host, pid)`` of each worker process that has taken this file so far ([] for the first)."""
+    try:
+        return [tuple(a) for a in variable.get(timeout=0)]
+    except Exception:  # never set: this is the first attempt
+        return []
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        pass
+    return True
+
+
+def _drop_partials(job: Job, pid: int) -> None:
+    """Remove what worker ``pid`` had half written of ``job`` (its video and trace partials)."""
+    from ..io.target import partial_name
+
+    for path in filter(None, (job.output, job.transforms)):
+        try:
+            os.unlink(partial_name(path, pid))
+        except OSError:
+            pass
+
+
+def _cluster_task(job: Job, settings: BatchSettings, stop_name: str) -> JobResult:
+    """One file on a Dask worker; the stop flag is a named distributed.Event, polled at most every 0.25 s.
+
+    The scheduler runs a file again when the worker it was on dies: each attempt notes its host
+    and pid in a named Variable, and the next one removes what a dead one half wrote (its partial
+    file is named by its pid), which else stayed hidden in the output folder.
+    """
+    from distributed import Event, Variable
+
+    attempts = Variable(_attempts_name(stop_name, job))
+    earlier = _attempts(attempts)
+    here = socket.gethostname()
+    for host, pid in earlier:
+        if host != here or not _alive(pid):  # on another host: the scheduler took that worker for gone
+            _drop_partials(job, pid)
+    attempts.set(earlier + [(here, os.getpid())])
     stop = Event(stop_name)
     last = [0.0, False]
 
@@ -172,7 +219,7 @@ def run_on_cluster(jobs: list[Job], settings: BatchSettings, address, observer=N
                 for fut in done.next_batch(block=False) if done.has_ready() else []:
                     job = futures[fut]
                     if job.index not in results:
-                        finish(job, _outcome(fut, job, "Dask worker lost"))
+                        finish(job, _ended(client, fut, job, stop.name))
                 if deadline is not None and time.monotonic() > deadline:
                     break
                 time.sleep(0.1)
@@ -184,3 +231,19 @@ def run_on_cluster(jobs: list[Job], settings: BatchSettings, address, observer=N
     finally:
         client.close()
     return [results[j.index] for j in jobs], bool(asked)
+
+
+def _ended(client, fut, job: Job, stop_name: str) -> JobResult:
+    """The result of a finished task; its attempts' record dropped (what a dead worker left salvaged first)."""
+    from distributed import Variable
+
+    attempts = Variable(_attempts_name(stop_name, job), client=client)
+    result = _outcome(fut, job, "Dask worker lost")
+    if fut.status == "error":  # not the file's own failure (run_job never raises): the workers died
+        kept = "".join(_salvage(job, pid) for _, pid in _attempts(attempts))
+        result.message += kept
+    try:
+        attempts.delete()
+    except Exception:
+        pass
+    return result
