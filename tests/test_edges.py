@@ -95,8 +95,11 @@ def wait_for_partial(folder, stem: str, min_bytes: int = 20_000, timeout: float 
     deadline = time.time() + timeout
     while time.time() < deadline:
         for name in os.listdir(folder):
-            if name.startswith(f".{stem}.partial.") and os.path.getsize(os.path.join(folder, name)) >= min_bytes:
-                return
+            try:
+                if name.startswith(f".{stem}.partial.") and os.path.getsize(os.path.join(folder, name)) >= min_bytes:
+                    return
+            except FileNotFoundError:  # put in place (or removed) between the listing and the size
+                continue
         time.sleep(0.05)
     raise AssertionError(f"no partial file of {stem} in {folder}")
 
@@ -887,6 +890,20 @@ def _wait_until_blocked_in_a_pipe_write(pid: int, timeout: float = 30) -> None:
         time.sleep(0.05)
 
 
+def _wait_until_idle(pid: int, timeout: float = 60) -> None:
+    """Until process ``pid`` has used no CPU for 0.75 s (every thread of it waits)."""
+    def cpu():
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])  # utime + stime
+
+    deadline, last, still = time.monotonic() + timeout, -1, 0
+    while time.monotonic() < deadline and still < 3:
+        now = cpu()
+        still, last = (still + 1 if now == last else 0), now
+        time.sleep(0.25)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_an_interrupt_ends_a_run_blocked_on_its_output(stalled_fifo, long_clip, sig):
     proc = start(long_clip, "-o", stalled_fifo, "--format", "nut", "-q")  # default timeout: 10 s
@@ -907,7 +924,11 @@ def test_an_interrupt_ends_a_run_blocked_on_a_diagnostics_fifo(tmp_path, long_cl
     held = stop_reading(fifo)
     proc = start(long_clip, "-o", out, "--transforms", fifo, "--stall-timeout", "0", "-q")
     try:
+        # The trace's writer thread blocks on the full FIFO at its first write, which can come before
+        # the first frame (a stop then leaves nothing: 3 runs in 8 failed so); the run is held only
+        # once its queue is full, a few frames on, and then the process uses no more CPU.
         _wait_until_blocked_in_a_pipe_write(proc.pid)
+        _wait_until_idle(proc.pid)
         assert proc.poll() is None
         proc.send_signal(signal.SIGINT)
         t0 = time.monotonic()
