@@ -1127,6 +1127,32 @@ def test_a_worker_killed_mid_file_costs_that_file_alone(tmp_path, run_out_clip):
     assert not (out / "x_stab.mp4").exists()
 
 
+def test_a_second_stop_ends_a_batch_whose_file_never_looks_at_the_flag(tmp_path, clip):
+    """A file blocked opening a FIFO nobody writes never polls the stop flag: the stopped batch waited
+    for it for ever, and every later Ctrl-C was only noted. A second signal ends it (as the grace would)."""
+    src = tmp_path / "in"
+    src.mkdir()
+    os.link(clip, src / "a.mp4")
+    os.mkfifo(src / "b.mp4")
+    out = tmp_path / "out"
+    proc = start(src / "a.mp4", src / "b.mp4", "-o", f"{out}/", "--jobs", "2", start_new_session=True)
+    watch = StderrWatch(proc)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "a_stab.mp4").exists():  # a is done; b waits for a writer
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        err = watch.finish(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert probe(out / "a_stab.mp4")["frames"] == 60 and leftovers(out) == []
+
+
 def test_what_a_killed_worker_leaves_is_kept_if_it_plays(tmp_path, batch_clip):
     """A Matroska file cut by SIGKILL plays as far as it got: put in place, never over a file."""
     from stabcli.batch.local import _salvage

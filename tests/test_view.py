@@ -175,7 +175,7 @@ def test_idle_and_trickling_sockets_never_lock_the_operator_out():
             if i % 2:
                 sock.sendall(b"GET /status")  # a request line that never ends
             held.append(sock)
-        time.sleep(0.3)
+        time.sleep(1.2)  # a connection younger than 1 s is about to be answered, not idle
         for _ in range(5):
             code, _, body = _get(f"http://127.0.0.1:{port}/status.json?token=t0ken")
             assert code == 200 and json.loads(body)["info"]["width"] == 320

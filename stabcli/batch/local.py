@@ -210,7 +210,7 @@ def _death(process) -> str:
     return f"worker process died (exit code {code})"
 
 
-def _salvage(job: Job, pid: int) -> str:
+def _salvage(job: Job, pid: int, keep: bool = True) -> str:
     """What worker ``pid``, killed, left of ``job``; the end of the file's failure line.
 
     A streamed container (Matroska, MPEG-TS) cut by the kill plays as far as it was written: it is
@@ -225,7 +225,7 @@ def _salvage(job: Job, pid: int) -> str:
         partial = partial_name(path, pid)
         if not os.path.isfile(partial):
             continue
-        frames = playable_frames(partial) if path == job.output else None
+        frames = playable_frames(partial) if keep and path == job.output else None
         if frames:
             try:
                 os.link(partial, path)  # fails if a file has that name: nothing is replaced
@@ -294,12 +294,20 @@ def run_local(jobs: list[Job], settings: BatchSettings, n_jobs: int | None = Non
     # Ctrl-C, SIGTERM, SIGHUP... to the batch stop it (stabcli.signals): the flag is set, files
     # not yet handed out are cancelled, running ones finalise, and the workers are waited for.
     # Noted, not raised: raised, a stop could fall between a worker's result and its record.
+    stop_at = None  # when the batch was told to stop
     with deferred_signals(asked.append):
         try:
             while todo or any(s.job for s in slots):
                 if asked and not stop.is_set():
                     stop.set()
                 if stop.is_set():
+                    stop_at = stop_at or time.monotonic()
+                    if len(asked) > 1 or time.monotonic() - stop_at > ORPHAN_GRACE_S:
+                        # A file that never looks at the flag (blocked opening a FIFO with no writer, a
+                        # stalled source) would hold the stop for ever: a second signal, or the grace, ends it.
+                        for slot in slots:
+                            if slot.job is not None and slot.process.is_alive():
+                                slot.process.kill()
                     while todo:
                         job = todo.popleft()
                         finish(job, JobResult(job.index, job.label, job.output, "cancelled"))
@@ -332,10 +340,17 @@ def run_local(jobs: list[Job], settings: BatchSettings, n_jobs: int | None = Non
                         if job is None:
                             continue
                         _drain(queue, seen, 0)
-                        if job.index not in started and retries[job.index] > 0:
+                        if stop.is_set():
+                            why = "stopped: its worker did not end within the stop's grace (ended now)"
+                            late = _failed(JobResult(job.index, job.label, job.output, "interrupted"),
+                                           why + _salvage(job, slot.process.pid), job)
+                            late.status = "interrupted"  # the batch's stop, not the file's failure
+                            finish(job, late)
+                        elif job.index not in started and retries[job.index] > 0:
                             # Died before the file was opened (a stop signal as it took it, say): the file
                             # itself had no part in it, once. Twice, it may have: then it fails.
                             retries[job.index] -= 1
+                            _salvage(job, slot.process.pid, keep=False)
                             todo.appendleft(job)
                         else:
                             lost = _death(slot.process) + _salvage(job, slot.process.pid)

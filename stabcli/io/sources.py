@@ -197,7 +197,7 @@ def open_source(spec: str, opts: SourceOptions | None = None):
         return AVSource("pipe:0", name="stdin", copy_audio=opts.copy_audio, picture=opts.picture, options=options,
                         stream=opts.stream, **open_kw)
     cam = camera_index(spec)
-    if cam is not None and not os.path.exists(spec):
+    if cam is not None and (not os.path.exists(spec) or _is_device(spec)):  # a file named "0" is a file
         return CameraSource(cam, opts)
     path = local_path(spec)
     if path is not None:

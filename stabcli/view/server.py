@@ -108,14 +108,21 @@ class _Server(ThreadingHTTPServer):
         held: dict = {}
         for host, _ in self.conns.values():
             held[host] = held.get(host, 0) + 1
-        waiting = [(held[host], -since, sock) for sock, (host, since) in self.conns.items() if since is not None]
+        # Waiting a while (1 s): a connection just accepted, or reading its request's last header
+        # line, is about to be answered, not idle.
+        settled = time.monotonic() - 1.0
+        waiting = [(held[host], -since, sock) for sock, (host, since) in self.conns.items()
+                   if since is not None and since < settled]
         return max(waiting, key=lambda w: w[:2])[2] if waiting else None
 
-    def waiting(self, request, yes: bool) -> None:
-        """Mark ``request`` as waiting for its next request (droppable) or being answered."""
+    def waiting(self, request, yes: bool) -> bool:
+        """Mark ``request`` as waiting for its next request (droppable) or being answered; False if it
+        was dropped for a newcomer meanwhile."""
         with self._count:
-            if request in self.conns:
-                self.conns[request][1] = time.monotonic() if yes else None
+            if request not in self.conns:
+                return False
+            self.conns[request][1] = time.monotonic() if yes else None
+            return True
 
     def process_request_thread(self, request, client_address):
         try:
@@ -148,8 +155,9 @@ class _Handler(BaseHTTPRequestHandler):
 
     def parse_request(self) -> bool:
         whole = super().parse_request()  # its headers read too: trickled, they leave it droppable
-        if whole:
-            self.server.waiting(self.connection, False)  # answered to its end, never dropped
+        if whole and not self.server.waiting(self.connection, False):  # answered to its end, never dropped
+            self.close_connection = True  # dropped for a newcomer as its request came in: no answer
+            return False
         return whole
 
     def do_GET(self):  # noqa: N802 - the base class's name
