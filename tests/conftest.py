@@ -187,6 +187,15 @@ class StderrWatch:
         # "x.mp4:  3%|# | 27/900 [...]", or "x.mkv: 27frame [...]" when the length is unknown
         return self.wait_for(rf"{re.escape(name)}:( |[^\n]*?\| *)[1-9]\d*(/\d+|frame)", timeout)
 
+    def __enter__(self) -> StderrWatch:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        """A run a failed assertion left going is killed, never left to the next test."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
     def finish(self, timeout: float = 60.0) -> str:
         """Wait for the run's end; all it printed."""
         self.proc.wait(timeout=timeout)

@@ -367,18 +367,13 @@ def test_cluster_without_workers_says_so_and_a_signal_ends_the_batch(tmp_path, c
         proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(clips), "-o", f"{out}/", "--cluster",
                                  cluster.scheduler_address], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 start_new_session=True, preexec_fn=default_sigint)
-        watch = StderrWatch(proc)
-        try:
+        with StderrWatch(proc) as watch:
             assert watch.wait_for("has no workers yet; waiting", timeout=30), watch.finish()
             assert watch.wait_for(r"batch: +0%", timeout=30)
             time.sleep(1.0)  # the bar is drawn just before the tasks are submitted: past that, into the wait
             t0 = time.monotonic()
             proc.send_signal(getattr(signal, sig))
             err = watch.finish(timeout=15)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
     assert proc.returncode == 130, err
     assert time.monotonic() - t0 < 10
     assert "Traceback" not in err
@@ -402,8 +397,7 @@ def test_cluster_stop_finalises_the_running_file_and_cancels_the_rest(tmp_path):
         proc = subprocess.Popen([sys.executable, "-m", "stabcli", str(src), "-o", f"{out}/", "--cluster",
                                  cluster.scheduler_address], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 start_new_session=True, preexec_fn=default_sigint)
-        watch = StderrWatch(proc)
-        try:
+        with StderrWatch(proc) as watch:
             deadline = time.monotonic() + 60
             def writing() -> bool:  # no progress comes back from a cluster: the partial file is the clock
                 names = os.listdir(out) if out.is_dir() else []
@@ -412,10 +406,6 @@ def test_cluster_stop_finalises_the_running_file_and_cancels_the_rest(tmp_path):
                 time.sleep(0.05)
             proc.send_signal(signal.SIGTERM)
             err = watch.finish(timeout=40)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
     assert proc.returncode == 130, err
     assert "Traceback" not in err
     assert "interrupted" in row(err, str(src / "x.mp4"))

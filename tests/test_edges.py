@@ -1136,8 +1136,7 @@ def test_a_second_stop_ends_a_batch_whose_file_never_looks_at_the_flag(tmp_path,
     os.mkfifo(src / "b.mp4")
     out = tmp_path / "out"
     proc = start(src / "a.mp4", src / "b.mp4", "-o", f"{out}/", "--jobs", "2", start_new_session=True)
-    watch = StderrWatch(proc)
-    try:
+    with StderrWatch(proc) as watch:
         deadline = time.monotonic() + 60
         while not (out / "a_stab.mp4").exists():  # a is done; b waits for a writer
             assert time.monotonic() < deadline and proc.poll() is None
@@ -1146,9 +1145,6 @@ def test_a_second_stop_ends_a_batch_whose_file_never_looks_at_the_flag(tmp_path,
         time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
         err = watch.finish(timeout=20)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert probe(out / "a_stab.mp4")["frames"] == 60 and leftovers(out) == []
 
